@@ -1,0 +1,20 @@
+"""Shared fixtures: every test gets its own stream directory on tmpfs."""
+
+import os
+import shutil
+import tempfile
+
+import pytest
+
+
+def _tmpfs_root():
+    return "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
+
+
+@pytest.fixture
+def shm_dir(monkeypatch):
+    """A private MILK_SHM_DIR on tmpfs, removed after the test."""
+    d = tempfile.mkdtemp(prefix="rtcd-test-", dir=_tmpfs_root())
+    monkeypatch.setenv("MILK_SHM_DIR", d)
+    yield d
+    shutil.rmtree(d, ignore_errors=True)
