@@ -183,10 +183,12 @@ class Reader:
 
     def read(self, timeout: float = 1.0, out: np.ndarray | None = None) -> np.ndarray:
         """Wait for the next frame and return an untorn copy of it."""
-        self.wait(timeout)
+        woke = self.wait(timeout)
         arr, c = self.stream.copy_frame(out)
-        if c != self.last_cnt0:
-            self._took(c)
+        if c > woke:  # newer frames arrived while copying: the one we woke for is skipped
+            self.missed += c - woke
+            self.missed_total += c - woke
+            self.last_cnt0 = c
         return arr
 
     def latest(self, out: np.ndarray | None = None) -> np.ndarray:

@@ -1,0 +1,125 @@
+"""Bad input gives a clear error naming the stream and the problem."""
+
+import os
+import struct
+
+import numpy as np
+import pytest
+
+from streams import (Reader, Stream, StreamFormatError, StreamNotFound, StreamShapeError,
+                     TooManyReaders)
+
+
+def test_missing_file(shm_dir):
+    with pytest.raises(StreamNotFound, match="stream 'nope': no stream file .*nope.im.shm"):
+        Stream.open("nope")
+    with pytest.raises(FileNotFoundError):   # also a FileNotFoundError, like pyMilk
+        Reader("nope")
+
+
+def _corrupt(path, offset, data):
+    with open(path, "r+b") as f:
+        f.seek(offset)
+        f.write(data)
+
+
+def test_wrong_version_string(shm_dir):
+    s = Stream.create("ver", (4,), np.float32)
+    _corrupt(s.path, 0, b"1.99\0")
+    with pytest.raises(StreamFormatError, match=r"stream 'ver': version string b'1.99'"):
+        Stream.open("ver")
+    s.destroy()
+
+
+def test_size_does_not_match_header(shm_dir):
+    s = Stream.create("size", (4, 4), np.float32)
+    with open(s.path, "r+b") as f:
+        f.truncate(os.path.getsize(s.path) - 8)
+    with pytest.raises(StreamFormatError, match="stream 'size': .* bytes but its header implies"):
+        Stream.open("size")
+    s.destroy()
+
+
+def test_file_shorter_than_header(shm_dir):
+    path = os.path.join(shm_dir, "short.im.shm")
+    open(path, "wb").write(b"2.00")
+    with pytest.raises(StreamFormatError, match="shorter than the 384-byte header"):
+        Stream.open("short")
+
+
+def test_unsupported_datatype_in_file(shm_dir):
+    s = Stream.create("dt", (4,), np.float32)
+    _corrupt(s.path, 136, bytes([42]))
+    with pytest.raises(StreamFormatError, match="stream 'dt': .*unsupported datatype code 42"):
+        Stream.open("dt")
+    s.destroy()
+
+
+def test_inconsistent_nelement(shm_dir):
+    s = Stream.create("nel", (4,), np.float32)
+    _corrupt(s.path, 128, struct.pack("<Q", 5))
+    with pytest.raises(StreamFormatError, match="nelement 5 does not match"):
+        Stream.open("nel")
+    s.destroy()
+
+
+def test_bad_naxis(shm_dir):
+    s = Stream.create("nax", (4,), np.float32)
+    _corrupt(s.path, 112, bytes([4]))
+    with pytest.raises(StreamFormatError, match="naxis is 4"):
+        Stream.open("nax")
+    s.destroy()
+
+
+@pytest.mark.parametrize("shape, dtype, match", [
+    ((2, 2), np.bool_, "unsupported datatype bool"),
+    ((2, 2), object, "unsupported datatype object"),
+    ((2, 2, 2, 2), np.float32, "1 to 3 axes"),
+    ((0, 4), np.float32, "at least one element"),
+])
+def test_bad_create_arguments(shm_dir, shape, dtype, match):
+    with pytest.raises(StreamShapeError, match=f"stream 'bad': .*{match}"):
+        Stream.create("bad", shape, dtype)
+    assert not os.listdir(shm_dir)  # nothing half-made left behind
+
+
+def test_shape_or_dtype_mismatch_on_write(shm_dir):
+    s = Stream.create("w", (4, 4), np.float32)
+    with pytest.raises(StreamShapeError, match=r"stream 'w': frame shape \(4, 5\) does not match"):
+        s.write(np.zeros((4, 5), np.float32))
+    with pytest.raises(StreamShapeError, match="frame dtype float64 does not match .* float32"):
+        s.write(np.zeros((4, 4)))
+    assert s.cnt0 == 0  # nothing was published
+    s.destroy()
+
+
+def test_eleventh_reader_refused(shm_dir):
+    s = Stream.create("many", (1,), np.uint8)
+    readers = [Reader(s) for _ in range(10)]
+    assert sorted(r.index for r in readers) == list(range(10))
+    with pytest.raises(TooManyReaders, match="stream 'many': all 10 semaphores are claimed"):
+        Reader(s)
+    readers[4].close()
+    r = Reader(s)   # a released slot is reusable
+    assert r.index == 4
+    for x in readers + [r]:
+        x.close()
+    s.destroy()
+
+
+def test_slot_of_a_dead_process_is_reclaimed(shm_dir):
+    s = Stream.create("dead", (1,), np.uint8)
+    pid = os.fork()
+    if pid == 0:
+        os._exit(0)
+    os.waitpid(pid, 0)
+    s.sem_read_pid[:] = pid     # every slot held by a process that no longer exists
+    r = Reader(s, preferred=2)
+    assert r.index == 2
+    r.close()
+    s.destroy()
+
+
+def test_invalid_stream_name(shm_dir):
+    with pytest.raises(ValueError, match="invalid stream name"):
+        Stream.create("a/b", (1,), np.uint8)
