@@ -39,6 +39,10 @@ class Reader:
         Semaphore index to claim when free.
     directory : path, optional
         Stream directory when ``stream`` is a name.
+    spin_s : float
+        Seconds to poll cnt0 before blocking on the semaphore (0: block at
+        once). Spinning cuts the wake-up latency on a dedicated core, at the
+        cost of that core's time.
 
     Attributes
     ----------
@@ -52,7 +56,8 @@ class Reader:
         Times the stream was re-created and re-opened under this reader.
     """
 
-    def __init__(self, stream, preferred: int | None = None, directory=None):
+    def __init__(self, stream, preferred: int | None = None, directory=None,
+                 spin_s: float = 0.0):
         if isinstance(stream, str):
             stream = Stream.open(stream, directory)
             self._owns_stream = True
@@ -67,6 +72,7 @@ class Reader:
         self.missed = 0
         self.missed_total = 0
         self.reopened = 0
+        self.spin_s = float(spin_s)
         self._claim()
         self.last_cnt0 = self.stream.cnt0
 
@@ -154,6 +160,11 @@ class Reader:
             if c != self.last_cnt0 and not s.writing:
                 self._took(c)
                 return c
+            if self.spin_s > 0:
+                c = self._spin_for_new(self.spin_s)
+                if c is not None:
+                    self._took(c)
+                    return c
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 raise StreamTimeout(self.name, f"no new frame within {timeout:g} s "
@@ -169,6 +180,17 @@ class Reader:
                 return c
             if s.is_stale():
                 self._reopen(deadline)
+
+    def _spin_for_new(self, limit_s: float):
+        s = self.stream
+        cnt = s._cnt0
+        wflag = s._write
+        last = self.last_cnt0
+        end = time.perf_counter() + limit_s
+        while time.perf_counter() < end:
+            if cnt[0] != last and not wflag[0]:
+                return int(cnt[0])
+        return None
 
     def _spin_until_written(self, limit_s: float = 0.01) -> None:
         end = time.monotonic() + limit_s
