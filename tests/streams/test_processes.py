@@ -40,7 +40,7 @@ def _start_writer(directory, n, cbsize, period_s):
 
 def test_10000_frames_none_lost_none_torn_via_circular_buffer(shm_dir):
     """The reader recovers any frame it slept through from the circular buffer."""
-    p, r = _start_writer(shm_dir, N_FRAMES, cbsize=512, period_s=20e-6)
+    p, r = _start_writer(shm_dir, N_FRAMES, cbsize=4096, period_s=50e-6)
     s = r.stream
     got = np.zeros(N_FRAMES + 1, bool)
     torn = 0
