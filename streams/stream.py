@@ -482,22 +482,28 @@ class Stream:
         from .reader import Reader
         return Reader(self, preferred=preferred)
 
-    def copy_frame(self, out: np.ndarray | None = None, retries: int = 1000):
+    def copy_frame(self, out: np.ndarray | None = None, limit_s: float = 0.05):
         """Copy the current frame without tearing; return ``(array, cnt0)``.
 
-        Copies while the write flag is clear and cnt0 is unchanged across the
-        copy, retrying when a writer interfered.
+        Copies while the write flag is clear and checks that cnt0 did not
+        change across the copy, retrying for up to ``limit_s`` seconds when a
+        writer interfered.
         """
         if out is None:
             out = np.empty(self.layout.shape, self.layout.dtype)
-        for _ in range(retries):
-            c = self._cnt0[0]
-            if self._write[0]:
-                continue
-            np.copyto(out, self.data)
-            if not self._write[0] and self._cnt0[0] == c:
-                return out, int(c)
-        raise StreamError(self.name, "could not copy an untorn frame: the writer never paused")
+        cnt, wflag = self._cnt0, self._write
+        end = None
+        while True:
+            c = cnt[0]
+            if not wflag[0]:
+                np.copyto(out, self.data)
+                if not wflag[0] and cnt[0] == c:
+                    return out, int(c)
+            if end is None:
+                end = time.perf_counter() + limit_s
+            elif time.perf_counter() > end:
+                raise StreamError(self.name, f"could not copy an untorn frame in {limit_s:g} s: "
+                                             "the writer never paused")
 
     def cb_slot(self, cnt0: int) -> int | None:
         """Circular-buffer slot holding frame ``cnt0``, or None when overwritten or unwritten."""
