@@ -1,0 +1,229 @@
+"""The CNN reconstructor of Landman et al. 2024 (a small U-net), in torch.
+
+Architecture (for the default ``crop_size=64``, ``channels=(8, 16, 32)``)::
+
+    image4 (N,4,64,64) ─ conv s2 ─ e1 (c1,32,32) ─ conv s2 ─ e2 (c2,16,16) ─ conv s2 ─ e3 (c3,8,8)
+                         drop 10%                 drop 10%
+    e3 ─ tconv s2 ─ d3 (c2,16,16) ┬ e2 ─ tconv s2 ─ d2 (c1,32,32) ┬ e1 ─ tconv s2 ─ correction (4,64,64)
+    y = image4 + correction  ─ [valid pixels] ─ drop 30% ─ fully connected ─ x output_scale ─ modes (nm)
+
+Every layer of the nonlinear part uses a leaky ReLU except the last
+transposed convolution, whose output is the (signed) correction added to
+the input image. The direct path image -> fully connected layer lets the
+network mimic a linear reconstructor. The output is multiplied by a fixed
+``output_scale`` buffer (the training set's modal standard deviation, nm), so
+the fully connected layer works with values of order 1.
+
+The fully connected layer dominates the cost: with ``valid_mask`` it reads
+only the pupil pixels (about 9,900 of 16,384 for 56 px pupils).
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import torch
+from torch import nn
+
+__all__ = ["UNetReconstructor", "relative_loss", "save_model", "load_model",
+           "MODEL_FORMAT_NAME", "MODEL_FORMAT_VERSION"]
+
+MODEL_FORMAT_NAME = "rtcd.cnn"
+MODEL_FORMAT_VERSION = 1
+
+
+class UNetReconstructor(nn.Module):
+    """U-net reconstructor: (N, 4, S, S) normalised images -> (N, n_modes) nm.
+
+    Parameters
+    ----------
+    n_modes : int
+        Number of modal coefficients.
+    crop_size : int
+        Side S of each pupil crop in pixels (a multiple of 8).
+    channels : (int, int, int)
+        Feature channels at the three encoder levels.
+    valid_mask : array of shape (4, S, S) bool, optional
+        Pixels fed to the fully connected layer; all pixels when omitted.
+    output_scale : float or array of shape (n_modes,)
+        Fixed output scale in nm (the training set's modal standard deviation).
+    negative_slope : float
+        Slope of the leaky ReLU for negative inputs.
+    dropout : (float, float, float)
+        Dropout after the first and second convolutions and before the fully
+        connected layer (paper: 0.1, 0.1, 0.3).
+    """
+
+    def __init__(self, n_modes: int, crop_size: int = 64, channels=(8, 16, 32),
+                 valid_mask=None, output_scale=1.0, negative_slope: float = 0.01,
+                 dropout=(0.1, 0.1, 0.3)):
+        super().__init__()
+        if crop_size % 8:
+            raise ValueError(f"crop_size must be a multiple of 8, got {crop_size}")
+        if len(channels) != 3 or min(channels) < 1:
+            raise ValueError(f"channels must be 3 positive ints, got {channels!r}")
+        if n_modes < 1:
+            raise ValueError(f"n_modes must be >= 1, got {n_modes}")
+        c1, c2, c3 = (int(c) for c in channels)
+        self.config = {"n_modes": int(n_modes), "crop_size": int(crop_size),
+                       "channels": [c1, c2, c3], "negative_slope": float(negative_slope),
+                       "dropout": [float(d) for d in dropout]}
+        self.enc1 = nn.Conv2d(4, c1, 3, stride=2, padding=1)
+        self.enc2 = nn.Conv2d(c1, c2, 3, stride=2, padding=1)
+        self.enc3 = nn.Conv2d(c2, c3, 3, stride=2, padding=1)
+        self.dec3 = nn.ConvTranspose2d(c3, c2, 4, stride=2, padding=1)
+        self.dec2 = nn.ConvTranspose2d(2 * c2, c1, 4, stride=2, padding=1)
+        self.dec1 = nn.ConvTranspose2d(2 * c1, 4, 4, stride=2, padding=1)
+        self.act = nn.LeakyReLU(negative_slope)
+        self.drop1 = nn.Dropout(dropout[0])
+        self.drop2 = nn.Dropout(dropout[1])
+        self.drop_fc = nn.Dropout(dropout[2])
+        n_pixels = 4 * crop_size * crop_size
+        if valid_mask is None:
+            self.register_buffer("valid_index", None)
+            n_in = n_pixels
+        else:
+            mask = np.asarray(valid_mask, dtype=bool)
+            if mask.shape != (4, crop_size, crop_size):
+                raise ValueError(f"valid_mask must have shape (4, {crop_size}, {crop_size}), "
+                                 f"got {mask.shape}")
+            index = torch.as_tensor(np.flatnonzero(mask), dtype=torch.int64)
+            if index.numel() == 0:
+                raise ValueError("valid_mask selects no pixel")
+            self.register_buffer("valid_index", index)
+            n_in = index.numel()
+        self.fc = nn.Linear(n_in, n_modes)
+        scale = torch.as_tensor(np.broadcast_to(np.asarray(output_scale, dtype=np.float32),
+                                                (n_modes,)).copy())
+        if not torch.all(torch.isfinite(scale)) or torch.any(scale <= 0):
+            raise ValueError("output_scale must be finite and > 0")
+        self.register_buffer("output_scale", scale)
+
+    @property
+    def n_modes(self) -> int:
+        """Number of modal coefficients produced."""
+        return self.config["n_modes"]
+
+    def valid_mask(self) -> np.ndarray | None:
+        """The (4, S, S) bool mask of pixels used by the fully connected layer."""
+        if self.valid_index is None:
+            return None
+        s = self.config["crop_size"]
+        mask = np.zeros(4 * s * s, dtype=bool)
+        mask[self.valid_index.cpu().numpy()] = True
+        return mask.reshape(4, s, s)
+
+    def forward(self, image4: torch.Tensor) -> torch.Tensor:
+        """Map (N, 4, S, S) normalised images to (N, n_modes) coefficients in nm."""
+        e1 = self.drop1(self.act(self.enc1(image4)))
+        e2 = self.drop2(self.act(self.enc2(e1)))
+        e3 = self.act(self.enc3(e2))
+        d3 = self.act(self.dec3(e3))
+        d2 = self.act(self.dec2(torch.cat([d3, e2], dim=1)))
+        correction = self.dec1(torch.cat([d2, e1], dim=1))
+        flat = (image4 + correction).flatten(1)
+        if self.valid_index is not None:
+            flat = flat.index_select(1, self.valid_index)
+        return self.fc(self.drop_fc(flat)) * self.output_scale
+
+    @classmethod
+    def from_config(cls, config: dict, state_dict: dict | None = None) -> "UNetReconstructor":
+        """Rebuild a model from :attr:`config` and, optionally, a state dict."""
+        valid_mask = None
+        if state_dict is not None and state_dict.get("valid_index") is not None:
+            s = config["crop_size"]
+            mask = np.zeros(4 * s * s, dtype=bool)
+            mask[np.asarray(state_dict["valid_index"].cpu())] = True
+            valid_mask = mask.reshape(4, s, s)
+        model = cls(config["n_modes"], config["crop_size"], config["channels"],
+                    valid_mask=valid_mask, negative_slope=config["negative_slope"],
+                    dropout=config["dropout"])
+        if state_dict is not None:
+            model.load_state_dict(state_dict)
+        return model
+
+
+def relative_loss(y_true: torch.Tensor, y_pred: torch.Tensor,
+                  eps_nm: float = 2.0) -> torch.Tensor:
+    """Relative reconstruction loss of the paper.
+
+    ``mean over the batch of ||y_true - y_pred|| / (||y_true|| + eps_nm)``,
+    norms over the modes.
+
+    Parameters
+    ----------
+    y_true, y_pred : Tensor of shape (N, n_modes)
+        True and predicted coefficients in nm.
+    eps_nm : float
+        Floor of the denominator in nm (2 nm in the paper), so tiny
+        aberrations do not dominate.
+    """
+    residual = torch.linalg.vector_norm(y_true - y_pred, dim=1)
+    size = torch.linalg.vector_norm(y_true, dim=1)
+    return torch.mean(residual / (size + eps_nm))
+
+
+def save_model(path, model: UNetReconstructor, preprocess_params, modes: dict,
+               training: dict | None = None) -> None:
+    """Write a trained model (architecture, weights, preprocessing, modes) to ``path``.
+
+    The file is a torch checkpoint readable with ``weights_only=True``;
+    :func:`load_model` rebuilds the model from it (e.g. for ``--init``).
+    """
+    module = model.module if hasattr(model, "module") else model
+    dark = preprocess_params.dark
+    payload = {
+        "format": MODEL_FORMAT_NAME,
+        "format_version": MODEL_FORMAT_VERSION,
+        "config": dict(module.config),
+        "state_dict": {k: v.detach().cpu() for k, v in module.state_dict().items()},
+        "preprocess": preprocess_params.to_dict(),
+        "dark": None if dark is None else torch.from_numpy(np.asarray(dark, np.float32)),
+        "modes": dict(modes),
+        "training": dict(training or {}),
+    }
+    path = os.fspath(path)
+    tmp = path + ".tmp"
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def load_model(path, map_location="cpu"):
+    """Read a file written by :func:`save_model`.
+
+    Returns
+    -------
+    model : UNetReconstructor
+        In eval mode.
+    info : dict
+        ``preprocess_params`` (PreprocessParams), ``modes``, ``training``, ``config``.
+
+    Raises
+    ------
+    ModelError
+        Naming the file when it is not an rtcd CNN model.
+    """
+    from .errors import ModelError
+    from .preprocess import PreprocessParams
+    path = os.fspath(path)
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # torch raises many types for a bad file
+        raise ModelError(f"{path}: cannot read torch model ({type(exc).__name__}: {exc})") \
+            from None
+    if not isinstance(payload, dict) or payload.get("format") != MODEL_FORMAT_NAME:
+        raise ModelError(f"{path}: not an {MODEL_FORMAT_NAME} model file")
+    if payload.get("format_version") != MODEL_FORMAT_VERSION:
+        raise ModelError(f"{path}: format_version {payload.get('format_version')!r} not "
+                         f"supported (this code reads {MODEL_FORMAT_VERSION})")
+    try:
+        model = UNetReconstructor.from_config(payload["config"], payload["state_dict"])
+        dark = payload.get("dark")
+        params = PreprocessParams.from_dict(payload["preprocess"],
+                                            dark=None if dark is None else dark.numpy())
+    except (KeyError, ValueError, RuntimeError) as exc:
+        raise ModelError(f"{path}: inconsistent model file ({exc})") from None
+    model.eval()
+    return model, {"preprocess_params": params, "modes": payload["modes"],
+                   "training": payload.get("training", {}), "config": payload["config"]}
