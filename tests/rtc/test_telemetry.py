@@ -1,0 +1,245 @@
+"""rtc.telemetry.record: frames, counters and timestamps of live streams to FITS."""
+
+import multiprocessing as mp
+import os
+import threading
+import time
+from datetime import datetime
+
+import numpy as np
+import pytest
+
+from rtc.fits import read_fits
+from rtc.telemetry import COLUMNS, TelemetryError, record
+from streams import Stream
+
+N_WRITTEN = 200
+N_RECORDED = 100
+PERIOD_S = 1e-3
+
+
+def _wait_for_readers(streams, timeout_s=10.0):
+    end = time.monotonic() + timeout_s
+    while not all(s.reader_pids() for s in streams):
+        if time.monotonic() > end:
+            raise RuntimeError("no reader claimed the streams")
+        time.sleep(0.001)
+
+
+def _writer_process(directory, created, written):
+    """Two streams at ~1 kHz; every pixel of frame k holds k (= its cnt0).
+
+    Writes N_WRITTEN frames; only on an overloaded machine, where the recorder
+    skipped so many that it still waits, it goes on (at most 5 s more).
+    """
+    os.environ["MILK_SHM_DIR"] = directory
+    cam = Stream.create("camA", (16, 16), np.float32, cbsize=16)
+    dm = Stream.create("dm_cmd", (2, 3, 4), np.uint16)
+    cam.set_keyword("EXPTIME", 0.001, "exposure [s]")
+    cam.set_keyword("mode", "fast")
+    cam.set_keyword("toolongname", 1)  # not a FITS key: skipped by record
+    created.set()
+    _wait_for_readers([cam, dm])
+    fc = np.empty((16, 16), np.float32)
+    fd = np.empty((2, 3, 4), np.uint16)
+    next_t = time.perf_counter()
+    k = 0
+    overtime = time.monotonic() + 5.0
+    while k < N_WRITTEN or (cam.reader_pids() and time.monotonic() < overtime):
+        k += 1
+        written.value = k
+        fc.fill(k)
+        cam.write(fc, cnt1=1000 + k)
+        fd.fill(k)
+        dm.write(fd, atime_ns=time.time_ns() - 50_000, cnt1=2 * k)
+        next_t += PERIOD_S
+        while time.perf_counter() < next_t:
+            pass
+    cam.close()
+    dm.close()
+
+
+def test_record_two_streams_from_a_writer_process(shm_dir, tmp_path):
+    ctx = mp.get_context("fork")
+    created = ctx.Event()
+    written = ctx.Value("l", 0)
+    p = ctx.Process(target=_writer_process, args=(shm_dir, created, written))
+    p.start()
+    try:
+        assert created.wait(10)
+        out = tmp_path / "tlm.fits"
+        t0 = time.time()
+        summary = record(["camA", "dm_cmd"], N_RECORDED, out, timeout_s=5.0)
+        t1 = time.time()
+    finally:
+        p.join(10)
+        if p.is_alive():
+            p.kill()
+    assert p.exitcode == 0
+
+    assert summary["path"] == str(out) and summary["frames"] == N_RECORDED
+    assert set(summary["streams"]) == {"camA", "dm_cmd"}
+    assert summary["streams"]["camA"]["shape"] == (16, 16)
+    assert summary["streams"]["camA"]["dtype"] == "float32"
+    assert summary["streams"]["dm_cmd"]["shape"] == (2, 3, 4)
+    assert summary["streams"]["dm_cmd"]["dtype"] == "uint16"
+    assert os.path.getsize(out) % 2880 == 0
+
+    hdus = read_fits(out)
+    assert [h[0] for h in hdus] == [None, "CAMA", "CAMA_T", "DM_CMD", "DM_CMD_T"]
+    _, prim_data, prim = hdus[0]
+    assert prim_data is None
+    assert prim["NFRAMES"] == N_RECORDED and prim["NSTREAMS"] == 2
+    assert (prim["STREAM0"], prim["STREAM1"]) == ("camA", "dm_cmd")
+    date = datetime.fromisoformat(prim["DATE"] + "+00:00").timestamp()
+    assert t0 - 1 <= date <= t1 + 1
+    assert prim["DATE-BEG"] <= prim["DATE-END"] <= prim["DATE"]
+
+    for name, ext, shape, dtype in (("camA", "CAMA", (16, 16), np.float32),
+                                    ("dm_cmd", "DM_CMD", (2, 3, 4), np.uint16)):
+        (_, cube, h), (_, tab, th) = [x for x in hdus if x[0] in (ext, ext + "_T")]
+        info = summary["streams"][name]
+        assert h["STREAM"] == name and th["STREAM"] == name
+        assert h["MISSED"] == info["missed"] and h["METARACE"] == info["meta_races"]
+        assert [th[f"COL{i}"] for i in range(4)] == list(COLUMNS)
+        assert cube.shape == (N_RECORDED,) + shape and cube.dtype == dtype
+        assert tab.shape == (N_RECORDED, 4) and tab.dtype == np.int64
+        cnt0, cnt1, atime, wtime = tab.T
+        # untorn frames that match their own cnt0
+        flat = cube.reshape(N_RECORDED, -1).astype(np.int64)
+        assert (flat == cnt0[:, None]).all(), f"{name}: a frame does not match its cnt0"
+        assert 1 <= cnt0[0] and cnt0[-1] <= written.value
+        gaps = np.diff(cnt0)
+        assert (gaps >= 1).all()
+        assert gaps.sum() - (N_RECORDED - 1) == info["missed"]
+        if info["missed"] == 0:
+            np.testing.assert_array_equal(cnt0, np.arange(cnt0[0], cnt0[0] + N_RECORDED))
+        assert (np.diff(wtime) >= 0).all() and (np.diff(atime) >= 0).all()
+        assert (atime <= wtime).all()
+        assert t0 - 1 <= wtime[0] / 1e9 and wtime[-1] / 1e9 <= t1 + 1
+        if info["meta_races"] == 0:
+            assert (np.diff(wtime) > 0).all()
+    # camA has a circular buffer: its cnt1 and timestamps come from the frame's own record
+    assert summary["streams"]["camA"]["meta_races"] == 0
+    cam_t = hdus[2][1]
+    np.testing.assert_array_equal(cam_t[:, 1], 1000 + cam_t[:, 0])
+    dm_t = hdus[4][1]
+    assert (dm_t[:, 1] >= 2 * dm_t[:, 0]).all()  # from the header: maybe a newer frame's
+    assert (dm_t[:, 3] - dm_t[:, 2] >= 50_000).sum() >= N_RECORDED - summary["streams"]["dm_cmd"]["meta_races"]
+    # the stream's keywords that FITS can hold
+    cam_h = hdus[1][2]
+    assert cam_h["EXPTIME"] == 0.001 and cam_h["MODE"] == "fast"
+    assert "TOOLONGNAME" not in cam_h and cam_h["DTYPE"] == "float32"
+    # the readers gave their semaphores back
+    for name in ("camA", "dm_cmd"):
+        with Stream.open(name) as s:
+            assert s.reader_pids() == []
+
+
+class _ThreadWriter:
+    """Writes frames k = 1, 2, ... (value k) to streams at ~1 kHz until stopped."""
+
+    def __init__(self, streams, n=None):
+        self.streams = streams
+        self.n = n
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        try:
+            _wait_for_readers(self.streams, 5)
+        except RuntimeError:
+            return
+        frames = [np.empty(s.shape, s.dtype) for s in self.streams]
+        k = 0
+        while not self.stop.is_set() and (self.n is None or k < self.n):
+            k += 1
+            for s, f in zip(self.streams, frames):
+                f.fill(k)
+                s.write(f)
+            time.sleep(PERIOD_S)
+
+    def close(self):
+        self.stop.set()
+        self.thread.join(5)
+
+
+def test_record_complex_and_half_streams_from_a_writer_thread(shm_dir, tmp_path):
+    cx = Stream.create("cx", (2, 2), np.complex64)
+    half = Stream.create("half", (3,), np.float16)
+    w = _ThreadWriter([cx, half], n=80)
+    try:
+        summary = record(["cx", "half"], 20, tmp_path / "t.fits", timeout_s=5.0)
+    finally:
+        w.close()
+    hdus = {name: (data, h) for name, data, h in read_fits(tmp_path / "t.fits")}
+    cube, h = hdus["CX"]
+    assert cube.shape == (20, 2, 2, 2) and cube.dtype == np.float32 and h["DTYPE"] == "complex64"
+    cnt0 = hdus["CX_T"][0][:, 0]
+    np.testing.assert_array_equal(cube[..., 0], np.broadcast_to(cnt0[:, None, None], (20, 2, 2)))
+    assert (cube[..., 1] == 0).all()
+    cube, h = hdus["HALF"]
+    assert cube.dtype == np.float32 and h["DTYPE"] == "float16"
+    np.testing.assert_array_equal(cube, np.broadcast_to(hdus["HALF_T"][0][:, :1], (20, 3)))
+    assert summary["streams"]["half"]["dtype"] == "float16"
+    cx.close()
+    half.close()
+
+
+def test_missing_stream_raises_and_writes_nothing(shm_dir, tmp_path):
+    s = Stream.create("exists", (4,), np.float32)
+    out = tmp_path / "none.fits"
+    with pytest.raises(TelemetryError, match="'nope'.*no such stream") as info:
+        record(["exists", "nope"], 10, out)
+    assert info.value.stream == "nope"
+    assert os.listdir(tmp_path) == []
+    assert s.reader_pids() == []  # the reader opened on 'exists' was closed
+    s.close()
+
+
+def test_timeout_raises_naming_the_stream_and_writes_nothing(shm_dir, tmp_path):
+    live = Stream.create("live", (4, 4), np.int32)
+    idle = Stream.create("idle", (4,), np.float64)
+    w = _ThreadWriter([live])
+    out = tmp_path / "none.fits"
+    t0 = time.monotonic()
+    try:
+        with pytest.raises(TelemetryError, match="'idle'.*no new frame within 0.3 s") as info:
+            record(["live", "idle"], 100_000, out, timeout_s=0.3)
+    finally:
+        w.close()
+    assert info.value.stream == "idle"
+    assert time.monotonic() - t0 < 3  # the live stream's thread stopped early too
+    assert os.listdir(tmp_path) == []
+    assert live.reader_pids() == [] and idle.reader_pids() == []
+    live.close()
+    idle.close()
+
+
+@pytest.mark.parametrize("args, match", [
+    (("camA", 10), "list of names"),
+    (([], 10), "empty"),
+    ((["a", "a"], 10), "duplicates"),
+    ((["a"], 0), "positive"),
+    ((["a"], 2.5), "positive"),
+])
+def test_bad_arguments(shm_dir, tmp_path, args, match):
+    with pytest.raises(ValueError, match=match):
+        record(*args, tmp_path / "x.fits")
+
+
+def test_names_that_clash_or_do_not_fit_fits(shm_dir, tmp_path):
+    for name in ("wfs", "WFS"):
+        Stream.create(name, (2,), np.float32).close()
+    with pytest.raises(TelemetryError, match="clash"):
+        record(["wfs", "WFS"], 1, tmp_path / "x.fits")
+    with pytest.raises(TelemetryError, match="cannot be stored"):
+        record(["x" * 70], 1, tmp_path / "x.fits")
+    assert os.listdir(tmp_path) == []
+
+
+def test_missing_output_directory(shm_dir, tmp_path):
+    Stream.create("s", (2,), np.float32).close()
+    with pytest.raises(FileNotFoundError):
+        record(["s"], 1, tmp_path / "no" / "x.fits")
