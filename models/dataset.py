@@ -1,0 +1,255 @@
+"""Reading training data: chunked ``.npz`` files of WFS frames and coefficients.
+
+A dataset is a directory of chunk files (sorted by name), each holding
+
+``frames``
+    (n, H, W) uint16 or float32, camera counts.
+``coeffs``
+    (n, n_modes) float32, applied modal coefficients in nm.
+``flux``
+    scalar or (n,) float, photons per frame at the training flux (the
+    magnitude-0 reference of the photon-noise option).
+``seed``
+    integer, the seed the chunk was generated with (provenance only).
+``geometry``
+    JSON string: ``frame_shape`` and optionally ``crop_centres`` (4 (row,
+    col)), ``pupil_separation_px``, ``pupil_diameter_px``, ``basis``,
+    ``m2c_sha256``.
+
+Chunks written uncompressed (``np.savez``) are memory-mapped; compressed ones
+are read whole on first use and a few are kept in memory. Numpy only.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+import struct
+import zipfile
+from collections import OrderedDict
+
+import numpy as np
+
+__all__ = ["ChunkedDataset", "split_indices", "photon_noise", "magnitude_to_flux_scale"]
+
+_LOCAL_HEADER = struct.Struct("<4s5H3L2H")  # zip local file header, 30 bytes
+
+
+def _member_memmap(path: str, info: zipfile.ZipInfo) -> np.ndarray:
+    """Memory-map an uncompressed .npy member of a zip archive."""
+    with open(path, "rb") as f:
+        f.seek(info.header_offset)
+        fields = _LOCAL_HEADER.unpack(f.read(_LOCAL_HEADER.size))
+        if fields[0] != b"PK\x03\x04":
+            raise ValueError(f"{path}: bad zip local header for {info.filename}")
+        name_len, extra_len = fields[-2], fields[-1]
+        f.seek(info.header_offset + _LOCAL_HEADER.size + name_len + extra_len)
+        version = np.lib.format.read_magic(f)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+        else:
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+        offset = f.tell()
+    if dtype.hasobject:
+        raise ValueError(f"{path}: {info.filename} holds Python objects")
+    return np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=shape,
+                     order="F" if fortran else "C")
+
+
+def _member_header(zf: zipfile.ZipFile, name: str):
+    with zf.open(name) as f:
+        version = np.lib.format.read_magic(f)
+        if version == (1, 0):
+            return np.lib.format.read_array_header_1_0(f)
+        return np.lib.format.read_array_header_2_0(f)
+
+
+class ChunkedDataset:
+    """All chunk files of a directory seen as one indexable dataset.
+
+    Parameters
+    ----------
+    directory : str or PathLike
+        Folder of ``*.npz`` chunks.
+    cache_chunks : int
+        How many compressed chunks to keep in memory.
+
+    Raises
+    ------
+    FileNotFoundError
+        If the directory has no chunk.
+    ValueError
+        If a chunk lacks a key or disagrees with the others (frame shape,
+        number of modes, geometry), naming the file.
+    """
+
+    def __init__(self, directory, cache_chunks: int = 4):
+        directory = os.fspath(directory)
+        files = sorted(glob.glob(os.path.join(directory, "*.npz")))
+        if not files:
+            raise FileNotFoundError(f"no *.npz chunk in {directory}")
+        self.directory = directory
+        self.files = files
+        self._cache: OrderedDict[int, dict] = OrderedDict()
+        self._cache_size = max(1, int(cache_chunks))
+        self._frames: list[np.ndarray | None] = []
+        self._coeffs: list[np.ndarray] = []
+        self._flux: list[np.ndarray] = []
+        counts = []
+        frame_shape = n_modes = geometry = None
+        for path in files:
+            n, shape, modes, flux, geom, frames_map = self._scan(path)
+            if frame_shape is None:
+                frame_shape, n_modes, geometry = shape, modes, geom
+            elif shape != frame_shape or modes != n_modes:
+                raise ValueError(f"{path}: frames {shape} x {modes} modes differ from "
+                                 f"{files[0]}: {frame_shape} x {n_modes} modes")
+            elif geom != geometry:
+                raise ValueError(f"{path}: geometry {geom} differs from {files[0]}: {geometry}")
+            counts.append(n)
+            self._frames.append(frames_map)
+            self._flux.append(np.broadcast_to(flux, (n,)))
+        self.frame_shape = frame_shape
+        self.n_modes = n_modes
+        self.geometry = geometry
+        self._starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self.n_frames = int(self._starts[-1])
+        self.coeffs = np.concatenate(self._coeffs).astype(np.float32, copy=False)
+        self.flux = np.concatenate(self._flux).astype(np.float64)
+
+    def _scan(self, path: str):
+        try:
+            with zipfile.ZipFile(path) as zf:
+                names = set(zf.namelist())
+                missing = [k for k in ("frames", "coeffs", "flux", "geometry")
+                           if k + ".npy" not in names]
+                if missing:
+                    raise ValueError(f"{path}: chunk lacks {missing}")
+                shape, _, dtype = _member_header(zf, "frames.npy")
+                info = zf.getinfo("frames.npy")
+                stored = info.compress_type == zipfile.ZIP_STORED
+        except zipfile.BadZipFile as exc:
+            raise ValueError(f"{path}: not a readable .npz chunk ({exc})") from None
+        if len(shape) != 3:
+            raise ValueError(f"{path}: frames must be (n, H, W), got {shape}")
+        if dtype not in (np.dtype(np.uint16), np.dtype(np.float32), np.dtype(np.float64)):
+            raise ValueError(f"{path}: frames dtype {dtype} (expected uint16 or float32)")
+        with np.load(path, allow_pickle=False) as z:
+            coeffs = np.asarray(z["coeffs"], dtype=np.float32)
+            flux = np.asarray(z["flux"], dtype=np.float64)
+            geometry = json.loads(str(z["geometry"]))
+        n = shape[0]
+        if coeffs.ndim != 2 or coeffs.shape[0] != n:
+            raise ValueError(f"{path}: coeffs shape {coeffs.shape} does not match {n} frames")
+        if flux.shape not in ((), (n,)):
+            raise ValueError(f"{path}: flux must be a scalar or ({n},), got {flux.shape}")
+        self._coeffs.append(coeffs)
+        frames_map = _member_memmap(path, info) if stored else None
+        return n, tuple(shape[1:]), coeffs.shape[1], flux, geometry, frames_map
+
+    def __len__(self) -> int:
+        return self.n_frames
+
+    def locate(self, index: int) -> tuple[int, int]:
+        """(chunk number, index inside the chunk) of a global frame index."""
+        if not 0 <= index < self.n_frames:
+            raise IndexError(f"frame index {index} outside 0..{self.n_frames - 1}")
+        k = int(np.searchsorted(self._starts, index, side="right") - 1)
+        return k, int(index - self._starts[k])
+
+    def _chunk_frames(self, k: int) -> np.ndarray:
+        if self._frames[k] is not None:
+            return self._frames[k]
+        if k in self._cache:
+            self._cache.move_to_end(k)
+            return self._cache[k]
+        with np.load(self.files[k], allow_pickle=False) as z:
+            frames = z["frames"]
+        self._cache[k] = frames
+        while len(self._cache) > self._cache_size:
+            self._cache.popitem(last=False)
+        return frames
+
+    def frame(self, index: int) -> np.ndarray:
+        """Frame ``index`` (H, W) in camera counts (a read-only view)."""
+        k, j = self.locate(int(index))
+        return self._chunk_frames(k)[j]
+
+    def frames(self, indices) -> np.ndarray:
+        """Stack of frames (len(indices), H, W), in the stored dtype."""
+        return np.stack([self.frame(i) for i in indices])
+
+    def crop_centres(self):
+        """Pupil centres from the geometry (``crop_centres`` or the separation)."""
+        from .preprocess import make_crop_centres
+        g = self.geometry
+        if "crop_centres" in g:
+            return [tuple(c) for c in g["crop_centres"]]
+        if "pupil_separation_px" in g:
+            return make_crop_centres(self.frame_shape, float(g["pupil_separation_px"]))
+        raise ValueError(f"{self.directory}: geometry has neither crop_centres nor "
+                         "pupil_separation_px; give the centres explicitly")
+
+
+def split_indices(n: int, seed: int = 0, fractions=(0.60, 0.15, 0.25)):
+    """Seeded random split of ``range(n)`` into train, validation and test.
+
+    Returns
+    -------
+    train, val, test : ndarray of int64
+        Each sorted (for locality of memory-mapped reads); sizes
+        ``round(0.60 n)``, ``round(0.15 n)`` and the rest.
+    """
+    if len(fractions) != 3 or abs(sum(fractions) - 1.0) > 1e-9 or min(fractions) < 0:
+        raise ValueError(f"fractions must be 3 values >= 0 adding up to 1, got {fractions}")
+    perm = np.random.default_rng(seed).permutation(n)
+    n_train = int(round(fractions[0] * n))
+    n_val = int(round(fractions[1] * n))
+    return (np.sort(perm[:n_train]), np.sort(perm[n_train:n_train + n_val]),
+            np.sort(perm[n_train + n_val:]))
+
+
+def magnitude_to_flux_scale(magnitude: float) -> float:
+    """Flux relative to the training flux (magnitude 0): ``10 ** (-0.4 m)``."""
+    return 10.0 ** (-0.4 * magnitude)
+
+
+def photon_noise(frame: np.ndarray, flux_photons: float, flux_scale: float,
+                 rng: np.random.Generator, dark: np.ndarray | None = None) -> np.ndarray:
+    """A noisy copy of a frame as seen at ``flux_scale`` times the training flux.
+
+    The dark-subtracted frame is scaled to expected photons so that its
+    total is ``flux_photons * flux_scale``, Poisson noise is drawn, and the
+    result is brought back to the frame's count scale (plus the dark), so it
+    goes through the usual preprocessing unchanged. Read noise is ignored
+    (photon noise dominates for EMCCDs), as in the paper.
+
+    Parameters
+    ----------
+    frame : ndarray (H, W)
+        Noise-free (or high-flux) frame in camera counts.
+    flux_photons : float
+        Photons per frame at the training flux (magnitude 0).
+    flux_scale : float
+        Relative flux, e.g. :func:`magnitude_to_flux_scale`.
+    rng : numpy.random.Generator
+    dark : ndarray (H, W), optional
+        Dark frame in counts included in ``frame``.
+
+    Returns
+    -------
+    ndarray (H, W) float32
+    """
+    signal = np.asarray(frame, dtype=np.float64)
+    if dark is not None:
+        signal = signal - dark
+    signal = np.clip(signal, 0.0, None)
+    total = signal.sum()
+    if not total > 0:
+        raise ValueError("frame has no signal to add photon noise to")
+    photons_per_count = flux_photons * flux_scale / total
+    noisy = rng.poisson(signal * photons_per_count) / photons_per_count
+    if dark is not None:
+        noisy = noisy + dark
+    return noisy.astype(np.float32)

@@ -1,0 +1,524 @@
+"""Train the CNN reconstructor on a chunked dataset (single process or DDP).
+
+Usage::
+
+    python -m models.train --data DIR --out DIR --epochs 30
+    torchrun --nproc_per_node=2 -m models.train --data DIR --out DIR ...   # DDP
+    python -m models.train --data DIR --out DIR --resume                  # continue
+    python -m models.train --data DIR --out FAINT --init RUN/model.pt \\
+        --magnitude-range 0 10                                            # "faint" model
+
+Training follows the paper: relative loss (eps 2 nm), Adam lr 0.003 decayed
+by 0.96 per epoch, batch 32, L2 1e-5 on the weights of the final (fully
+connected) layer as an explicit penalty ``l2 * sum(W**2)`` added to the loss,
+60/15/25 split by a seeded permutation.
+
+Photon noise (``--magnitude-range MIN MAX``): for every sample a magnitude m
+is drawn uniformly in [MIN, MAX] and the frame is replaced by a Poisson draw
+at ``10**(-0.4 m)`` times the training flux (the chunks' ``flux``, photons per
+frame, is magnitude 0); see :func:`models.dataset.photon_noise`. The draw
+is seeded by (seed, epoch, sample), so a resumed run sees the same noise.
+
+Files written to ``--out`` (rank 0 only):
+
+``checkpoint.pt``
+    model, optimizer, scheduler, epoch, batch within the epoch, RNG states
+    of every rank, history; written every ``--checkpoint-every`` batches and
+    at the end of each epoch. ``--resume`` continues from it, also in the
+    middle of an epoch.
+``model.pt``
+    the model with the lowest validation loss so far (:func:`models.cnn.load_model`).
+``history.json``, ``losses.png``
+    loss curves (PNG when matplotlib is installed).
+``test.json``
+    test-set loss and RMS of ``model.pt``.
+``model.onnx``
+    the exported model with its metadata (unless ``--no-export``).
+
+Under ``torchrun`` each process trains on its ``DistributedSampler`` share
+with ``--batch-size`` samples per step (gloo on CPU, nccl with CUDA).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import random
+import signal
+import sys
+import time
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader, Dataset
+from torch.utils.data.distributed import DistributedSampler
+
+from .cnn import UNetReconstructor, load_model, relative_loss, save_model
+from .dataset import ChunkedDataset, magnitude_to_flux_scale, photon_noise, split_indices
+from .metadata import mode_description, utc_now
+from .preprocess import (PreprocessParams, Preprocessor, pupil_mask_from_images,
+                         suggest_norm_constant)
+
+CHECKPOINT_FORMAT = "rtcd.train-checkpoint"
+CHECKPOINT_VERSION = 1
+
+# Arguments that define the run: on --resume the checkpoint's values are used.
+_RUN_ARGS = ("batch_size", "lr", "lr_decay", "l2_last", "eps_nm", "seed", "split_seed",
+             "magnitude_range", "channels", "all_pixels")
+
+
+# --------------------------------------------------------------------- data
+class FrameDataset(Dataset):
+    """(image4, coeffs) pairs of a subset of a :class:`ChunkedDataset`.
+
+    Images come from the one :class:`models.preprocess.Preprocessor`; with a
+    magnitude range, photon noise is drawn first with a generator seeded by
+    (seed, epoch, frame index).
+    """
+
+    def __init__(self, data: ChunkedDataset, indices, params: PreprocessParams,
+                 magnitude_range=None, seed: int = 0):
+        self.data = data
+        self.indices = np.asarray(indices, dtype=np.int64)
+        self.preprocessor = Preprocessor(params, data.frame_shape)
+        self.dark = params.dark
+        self.magnitude_range = magnitude_range
+        self.seed = int(seed)
+        self.epoch = 0
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i):
+        index = int(self.indices[i])
+        frame = self.data.frame(index)
+        if self.magnitude_range is not None:
+            rng = np.random.default_rng([self.seed, self.epoch, index])
+            magnitude = rng.uniform(*self.magnitude_range)
+            frame = photon_noise(frame, self.data.flux[index], magnitude_to_flux_scale(magnitude),
+                                 rng, dark=self.dark)
+        image = self.preprocessor(frame)
+        return torch.from_numpy(image), torch.from_numpy(self.data.coeffs[index].copy())
+
+
+# ---------------------------------------------------------------- arguments
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m models.train", description=__doc__.split("\n")[0])
+    p.add_argument("--data", required=True, help="directory of *.npz chunks")
+    p.add_argument("--out", required=True, help="output directory (checkpoints, model, curves)")
+    p.add_argument("--epochs", type=int, default=30, help="total number of epochs (default 30)")
+    p.add_argument("--batch-size", type=int, default=32, help="samples per step per process")
+    p.add_argument("--lr", type=float, default=3e-3, help="initial Adam learning rate")
+    p.add_argument("--lr-decay", type=float, default=0.96, help="lr factor per epoch")
+    p.add_argument("--l2-last", type=float, default=1e-5,
+                   help="L2 penalty on the final layer's weights")
+    p.add_argument("--eps-nm", type=float, default=2.0, help="epsilon of the relative loss, nm")
+    p.add_argument("--seed", type=int, default=0, help="seed of init, shuffling and noise")
+    p.add_argument("--split-seed", type=int, default=0, help="seed of the 60/15/25 split")
+    p.add_argument("--channels", type=int, nargs=3, default=[8, 16, 32], metavar="C",
+                   help="U-net channels at the three levels (default 8 16 32)")
+    p.add_argument("--all-pixels", action="store_true",
+                   help="feed every crop pixel to the final layer, not only pupil pixels")
+    p.add_argument("--crop-size", type=int, default=64, help="crop side in pixels")
+    p.add_argument("--crop-centres", type=float, nargs=8, metavar="RC",
+                   help="4 pupil centres r c ... (default: from the data's geometry)")
+    p.add_argument("--norm-constant", type=float,
+                   help="normalisation constant (default: from the training frames)")
+    p.add_argument("--magnitude-range", type=float, nargs=2, metavar=("MIN", "MAX"),
+                   help="add photon noise at magnitudes uniform in [MIN, MAX] "
+                        "(0 = training flux)")
+    p.add_argument("--init", help="model.pt to start from (transfer learning)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    p.add_argument("--checkpoint-every", type=int, default=500, metavar="K",
+                   help="also checkpoint every K batches (default 500)")
+    p.add_argument("--stop-after-batches", type=int, metavar="K",
+                   help="checkpoint and stop after K batches in this run (tests, time slots)")
+    p.add_argument("--log-every", type=int, default=50, metavar="N",
+                   help="progress line every N batches")
+    p.add_argument("--num-workers", type=int, default=0, help="DataLoader worker processes")
+    p.add_argument("--threads", type=int, help="torch intra-op threads per process")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    p.add_argument("--basis", help="mode basis name (default: from the data's geometry)")
+    p.add_argument("--m2c", help=".npy mode-to-command matrix whose sha256 goes in the model")
+    p.add_argument("--no-export", action="store_true", help="do not write model.onnx")
+    return p
+
+
+# ------------------------------------------------------------- distributed
+class _Dist:
+    """Rank, world size and collective helpers; trivial in a single process."""
+
+    def __init__(self, device_arg: str):
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+        use_cuda = torch.cuda.is_available() if device_arg == "auto" else device_arg == "cuda"
+        if use_cuda and not torch.cuda.is_available():
+            raise SystemExit("--device cuda: CUDA is not available")
+        if use_cuda:
+            torch.cuda.set_device(self.local_rank)
+            self.device = torch.device("cuda", self.local_rank)
+        else:
+            self.device = torch.device("cpu")
+        self.enabled = self.world > 1
+        if self.enabled:
+            dist.init_process_group(backend="nccl" if use_cuda else "gloo")
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def sum(self, values: list[float]) -> list[float]:
+        if not self.enabled:
+            return values
+        t = torch.tensor(values, dtype=torch.float64, device=self.device)
+        dist.all_reduce(t)
+        return t.tolist()
+
+    def gather(self, obj):
+        if not self.enabled:
+            return [obj]
+        out = [None] * self.world
+        dist.all_gather_object(out, obj)
+        return out
+
+    def barrier(self) -> None:
+        if self.enabled:
+            dist.barrier()
+
+    def close(self) -> None:
+        if self.enabled:
+            dist.destroy_process_group()
+
+
+def _log(d: _Dist, msg: str) -> None:
+    if d.main:
+        print(msg, flush=True)
+
+
+# ------------------------------------------------------------------ states
+def _rng_state() -> dict:
+    state = {"torch": torch.get_rng_state(), "python": random.getstate(),
+             "numpy": [v.tolist() if isinstance(v, np.ndarray) else v
+                       for v in np.random.get_state()]}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    py = state["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    npy = state["numpy"]
+    np.random.set_state((npy[0], np.asarray(npy[1], dtype=np.uint32), *npy[2:]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _atomic_save(obj, path: str) -> None:
+    tmp = path + ".tmp"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _write_history(out_dir: str, history: dict) -> None:
+    with open(os.path.join(out_dir, "history.json.tmp"), "w") as f:
+        json.dump(history, f, indent=1)
+    os.replace(os.path.join(out_dir, "history.json.tmp"), os.path.join(out_dir, "history.json"))
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    fig, ax = plt.subplots(figsize=(6, 4))
+    epochs = np.arange(1, len(history["train_loss"]) + 1)
+    ax.plot(epochs, history["train_loss"], "o-", label="train")
+    ax.plot(epochs, history["val_loss"], "s-", label="validation")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel(f"relative loss (eps {history['eps_nm']} nm)")
+    ax.set_yscale("log")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "losses.png"), dpi=100)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------- training
+def _evaluate(model, dataset: FrameDataset, d: _Dist, args, batch: int = 256):
+    """Mean relative loss and RMS residual (nm) over a dataset, shared by ranks."""
+    module = model.module if hasattr(model, "module") else model
+    module.eval()
+    shard = list(range(d.rank, len(dataset), d.world))
+    loss_sum = sq_sum = 0.0
+    with torch.no_grad():
+        for start in range(0, len(shard), batch):
+            items = [dataset[i] for i in shard[start:start + batch]]
+            x = torch.stack([it[0] for it in items]).to(d.device)
+            y = torch.stack([it[1] for it in items]).to(d.device)
+            pred = module(x)
+            loss_sum += relative_loss(y, pred, args.eps_nm).item() * len(items)
+            sq_sum += torch.sum((y - pred) ** 2).item()
+    loss_sum, sq_sum = d.sum([loss_sum, sq_sum])
+    n = max(1, len(dataset))
+    return loss_sum / n, math.sqrt(sq_sum / n)
+
+
+def _setup(args, d: _Dist, data: ChunkedDataset, train_idx, checkpoint):
+    """Preprocessing params, model, modes, training info for a new or resumed run."""
+    if checkpoint is not None:
+        dark = checkpoint.get("dark")
+        params = PreprocessParams.from_dict(checkpoint["preprocess"],
+                                            dark=None if dark is None else dark.numpy())
+        model = UNetReconstructor.from_config(checkpoint["model_config"],
+                                              checkpoint["state_dict"])
+        return params, model, checkpoint["modes"]
+    geometry = data.geometry
+    basis = args.basis or geometry.get("basis", "unknown")
+    m2c = np.load(args.m2c) if args.m2c else None
+    modes = mode_description(basis, data.n_modes, m2c=m2c,
+                             m2c_sha256=geometry.get("m2c_sha256"))
+    if args.init:
+        model, info = load_model(args.init)
+        params = info["preprocess_params"]
+        if model.n_modes != data.n_modes:
+            raise SystemExit(f"--init {args.init}: model has {model.n_modes} modes, the data "
+                             f"{data.n_modes}")
+        return params, model, info["modes"]
+    centres = (list(zip(args.crop_centres[0::2], args.crop_centres[1::2]))
+               if args.crop_centres else data.crop_centres())
+    sample = train_idx[:256]
+    frames = data.frames(sample)
+    norm = args.norm_constant or suggest_norm_constant(frames, centres, args.crop_size)
+    params = PreprocessParams(crop_centres=centres, crop_size=args.crop_size, norm_constant=norm)
+    images = Preprocessor(params, data.frame_shape).batch(frames)
+    mask = None if args.all_pixels else pupil_mask_from_images(images, rel_threshold=0.05)
+    std = data.coeffs[train_idx].astype(np.float64).std(axis=0)
+    std = np.maximum(std, 1e-3 * max(std.mean(), 1e-6))
+    torch.manual_seed(args.seed)
+    model = UNetReconstructor(data.n_modes, args.crop_size, args.channels, valid_mask=mask,
+                              output_scale=std)
+    return params, model, modes
+
+
+def train(argv=None) -> int:
+    """Run the training CLI; returns the process exit status."""
+    args = build_parser().parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    d = _Dist(args.device)
+    try:
+        return _train(args, d)
+    finally:
+        d.close()
+
+
+def _train(args, d: _Dist) -> int:
+    os.makedirs(args.out, exist_ok=True)
+    ckpt_path = os.path.join(args.out, "checkpoint.pt")
+    checkpoint = None
+    if args.resume:
+        if os.path.exists(ckpt_path):
+            checkpoint = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+            if checkpoint.get("format") != CHECKPOINT_FORMAT:
+                raise SystemExit(f"{ckpt_path}: not an rtcd training checkpoint")
+            for key in _RUN_ARGS:
+                saved = checkpoint["args"][key]
+                if getattr(args, key) != saved:
+                    _log(d, f"resume: using the checkpoint's {key}={saved!r} "
+                            f"(command line {getattr(args, key)!r})")
+                setattr(args, key, saved)
+        else:
+            _log(d, f"resume: no checkpoint in {args.out}, starting from scratch")
+    data = ChunkedDataset(args.data)
+    train_idx, val_idx, test_idx = split_indices(len(data), seed=args.split_seed)
+    if checkpoint is not None and checkpoint["data"]["n_frames"] != len(data):
+        raise SystemExit(f"resume: checkpoint was made on {checkpoint['data']['n_frames']} "
+                         f"frames, {args.data} has {len(data)}")
+    params, model, modes = _setup(args, d, data, train_idx, checkpoint)
+    magnitudes = tuple(args.magnitude_range) if args.magnitude_range else None
+    train_set = FrameDataset(data, train_idx, params, magnitudes, seed=args.seed)
+    val_set = FrameDataset(data, val_idx, params, magnitudes, seed=args.seed + 1)
+    test_set = FrameDataset(data, test_idx, params, magnitudes, seed=args.seed + 2)
+
+    model.to(d.device)
+    net = (torch.nn.parallel.DistributedDataParallel(
+        model, device_ids=[d.local_rank] if d.device.type == "cuda" else None)
+        if d.enabled else model)
+    optimizer = torch.optim.Adam(model.parameters(), lr=args.lr)
+    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=args.lr_decay)
+    epoch, batch_start, step = 0, 0, 0
+    history = {"epoch": [], "train_loss": [], "val_loss": [], "val_rms_nm": [], "lr": [],
+               "eps_nm": args.eps_nm}
+    best = math.inf
+    partial = [0.0, 0]  # this rank's loss sum and sample count in the current epoch
+    if checkpoint is not None:
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        scheduler.load_state_dict(checkpoint["scheduler"])
+        epoch, batch_start, step = checkpoint["epoch"], checkpoint["batch"], checkpoint["step"]
+        history, best = checkpoint["history"], checkpoint["best_val_loss"]
+        states = checkpoint["ranks"]
+        if len(states) == d.world:
+            _set_rng_state(states[d.rank]["rng"])
+            partial = list(states[d.rank]["partial"])
+        else:
+            _log(d, f"resume: checkpoint from {len(states)} processes, running {d.world}: "
+                    "RNG streams restart")
+            torch.manual_seed(args.seed + 1000 * d.rank + step)
+        _log(d, f"resumed from {ckpt_path}: epoch {epoch + 1}, batch {batch_start}, "
+                f"step {step}")
+    else:
+        torch.manual_seed(args.seed + 1000 * d.rank)
+    training_info = {"data": os.path.abspath(args.data), "n_train": len(train_set),
+                     "n_val": len(val_set), "n_test": len(test_set),
+                     "training_flux_photons": float(np.mean(data.flux)),
+                     "magnitude_range": list(magnitudes) if magnitudes else None,
+                     "init": args.init, "world_size": d.world,
+                     "args": {k: getattr(args, k) for k in _RUN_ARGS}}
+    if d.main:
+        with open(os.path.join(args.out, "config.json"), "w") as f:
+            json.dump({"preprocess": params.to_dict(), "modes": modes,
+                       "model": model.config, "training": training_info}, f, indent=1)
+
+    stop = {"signal": False}
+
+    def _on_signal(signum, frame):  # checkpoint at the next batch boundary
+        stop["signal"] = True
+
+    previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+
+    def save_checkpoint(next_epoch, next_batch, loss_partial):
+        states = d.gather({"rng": _rng_state(), "partial": loss_partial})
+        if d.main:
+            _atomic_save({
+                "format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION,
+                "model_config": model.config,
+                "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+                "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                "epoch": next_epoch, "batch": next_batch, "step": step,
+                "history": history, "best_val_loss": best, "ranks": states,
+                "args": {k: getattr(args, k) for k in _RUN_ARGS},
+                "preprocess": params.to_dict(),
+                "dark": None if params.dark is None else torch.from_numpy(params.dark),
+                "modes": modes, "data": {"n_frames": len(data)}, "saved": utc_now(),
+            }, ckpt_path)
+        d.barrier()
+
+    batches_run = 0
+    try:
+        while epoch < args.epochs:
+            sampler = DistributedSampler(train_set, num_replicas=d.world, rank=d.rank,
+                                         shuffle=True, seed=args.seed, drop_last=False)
+            sampler.set_epoch(epoch)
+            train_set.epoch = epoch
+            order = list(sampler)
+            batches = [order[i:i + args.batch_size]
+                       for i in range(0, len(order), args.batch_size)]
+            # own generator: creating the iterator must not draw from the global
+            # RNG, or a resumed run would diverge from an uninterrupted one
+            loader = DataLoader(train_set, batch_sampler=batches[batch_start:],
+                                num_workers=args.num_workers,
+                                generator=torch.Generator().manual_seed(args.seed + epoch))
+            net.train()
+            loss_sum, loss_n = partial
+            partial = [0.0, 0]
+            t0 = time.perf_counter()
+            for b, (x, y) in enumerate(loader, start=batch_start):
+                x, y = x.to(d.device), y.to(d.device)
+                optimizer.zero_grad(set_to_none=True)
+                loss = relative_loss(y, net(x), args.eps_nm)
+                total = loss + args.l2_last * torch.sum(model.fc.weight ** 2)
+                total.backward()
+                optimizer.step()
+                step += 1
+                batches_run += 1
+                loss_sum += loss.item() * len(x)
+                loss_n += len(x)
+                if d.main and ((b + 1) % args.log_every == 0 or b + 1 == len(batches)):
+                    rate = (time.perf_counter() - t0) / max(1, b + 1 - batch_start)
+                    print(f"epoch {epoch + 1}/{args.epochs} batch {b + 1}/{len(batches)} "
+                          f"loss {loss.item():.4f} lr {scheduler.get_last_lr()[0]:.3e} "
+                          f"{1e3 * rate:.1f} ms/batch", flush=True)
+                requested = (args.stop_after_batches is not None
+                             and batches_run >= args.stop_after_batches)
+                interrupted = d.sum([1.0 if stop["signal"] else 0.0])[0] > 0
+                if b + 1 < len(batches) and (requested or interrupted
+                                             or (b + 1) % args.checkpoint_every == 0):
+                    save_checkpoint(epoch, b + 1, [loss_sum, loss_n])
+                    if requested or interrupted:
+                        why = "signal" if interrupted else f"--stop-after-batches {batches_run}"
+                        _log(d, f"stopped at epoch {epoch + 1} batch {b + 1} ({why}); "
+                                f"checkpoint {ckpt_path}; continue with --resume")
+                        return 0
+            train_loss = d.sum([loss_sum, loss_n])
+            train_loss = train_loss[0] / max(1.0, train_loss[1])
+            val_loss, val_rms = _evaluate(net, val_set, d, args)
+            history["epoch"].append(epoch + 1)
+            history["train_loss"].append(train_loss)
+            history["val_loss"].append(val_loss)
+            history["val_rms_nm"].append(val_rms)
+            history["lr"].append(scheduler.get_last_lr()[0])
+            _log(d, f"epoch {epoch + 1}/{args.epochs} done: train loss {train_loss:.4f} "
+                    f"val loss {val_loss:.4f} val RMS {val_rms:.2f} nm")
+            if val_loss < best and d.main:
+                save_model(os.path.join(args.out, "model.pt"), model, params, modes,
+                           dict(training_info, epoch=epoch + 1, val_loss=val_loss,
+                                val_rms_nm=val_rms))
+            best = min(best, val_loss)
+            scheduler.step()
+            epoch += 1
+            batch_start = 0
+            save_checkpoint(epoch, 0, [0.0, 0])
+            if d.main:
+                _write_history(args.out, history)
+            if (args.stop_after_batches is not None and batches_run >= args.stop_after_batches
+                    and epoch < args.epochs):
+                _log(d, f"stopped after epoch {epoch} (--stop-after-batches); "
+                        "continue with --resume")
+                return 0
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+    _finish(args, d, test_set, modes, training_info)
+    return 0
+
+
+def _finish(args, d: _Dist, test_set: FrameDataset, modes: dict, training_info: dict) -> None:
+    """Test-set score of the best model and its ONNX export."""
+    best_path = os.path.join(args.out, "model.pt")
+    d.barrier()
+    model, info = load_model(best_path, map_location=d.device)
+    test_loss, test_rms = _evaluate(model, test_set, d, args)
+    _log(d, f"test: loss {test_loss:.4f} RMS {test_rms:.2f} nm ({len(test_set)} samples, "
+            f"best epoch {info['training'].get('epoch')})")
+    if not d.main:
+        return
+    with open(os.path.join(args.out, "test.json"), "w") as f:
+        json.dump({"test_loss": test_loss, "test_rms_nm": test_rms,
+                   "n_test": len(test_set), "model": best_path,
+                   "epoch": info["training"].get("epoch")}, f, indent=1)
+    if not args.no_export:
+        from .export import export_onnx
+        magnitudes = training_info["magnitude_range"]
+        path = export_onnx(model.cpu(), os.path.join(args.out, "model.onnx"),
+                           info["preprocess_params"], {
+                               "basis": modes["basis"], "m2c_sha256": modes.get("m2c_sha256"),
+                               "training_flux_photons": training_info["training_flux_photons"],
+                               "training_magnitude_range": magnitudes,
+                               "frame_shape": test_set.data.frame_shape,
+                               "extra": {"test_loss": test_loss, "test_rms_nm": test_rms,
+                                         "init": args.init}})
+        print(f"exported {path}", flush=True)
+
+
+def main() -> None:
+    sys.exit(train())
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,77 @@
+"""Chunked dataset reading, the seeded split and the photon-noise hook."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from models.dataset import ChunkedDataset, magnitude_to_flux_scale, photon_noise, split_indices
+from models_synthetic import write_dataset
+
+
+def test_chunks_read_back_memory_mapped(tmp_path):
+    wfs, coeffs = write_dataset(tmp_path, 250, n_modes=4, chunk=100)
+    data = ChunkedDataset(tmp_path)
+    assert len(data) == 250 and data.frame_shape == (120, 120) and data.n_modes == 4
+    assert [len(f) for f in data._frames] == [100, 100, 50]
+    assert isinstance(data._frames[0], np.memmap)
+    np.testing.assert_array_equal(data.coeffs, coeffs)
+    np.testing.assert_array_equal(data.frame(137), wfs.frames(coeffs[137:138])[0])
+    assert data.locate(137) == (1, 37) and data.locate(249) == (2, 49)
+    assert data.flux[0] == wfs.flux
+    assert data.crop_centres()[0] == (29.5, 29.5)
+    with pytest.raises(IndexError, match="250"):
+        data.frame(250)
+
+
+def test_compressed_chunks_are_read_too(tmp_path):
+    frames = np.arange(3 * 120 * 120, dtype=np.uint16).reshape(3, 120, 120)
+    np.savez_compressed(tmp_path / "c.npz", frames=frames, coeffs=np.ones((3, 2), np.float32),
+                        flux=np.array([1e5, 2e5, 3e5]), seed=np.int64(1),
+                        geometry=np.array(json.dumps({"pupil_separation_px": 60})))
+    data = ChunkedDataset(tmp_path)
+    np.testing.assert_array_equal(data.frames([2, 0]), frames[[2, 0]])
+    np.testing.assert_array_equal(data.flux, [1e5, 2e5, 3e5])
+    assert data.crop_centres()[3] == (89.5, 89.5)
+
+
+def test_inconsistent_or_missing_chunks_are_named(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no \\*.npz chunk"):
+        ChunkedDataset(tmp_path)
+    write_dataset(tmp_path, 100, n_modes=4, chunk=100)
+    np.savez(tmp_path / "chunk_9999.npz", frames=np.zeros((2, 120, 120), np.float32),
+             coeffs=np.zeros((2, 5), np.float32), flux=1.0, seed=0,
+             geometry=np.array("{}"))
+    with pytest.raises(ValueError, match="chunk_9999.npz.* 5 modes"):
+        ChunkedDataset(tmp_path)
+    os.remove(tmp_path / "chunk_9999.npz")
+    np.savez(tmp_path / "chunk_9999.npz", frames=np.zeros((2, 120, 120), np.float32))
+    with pytest.raises(ValueError, match="chunk_9999.npz: chunk lacks"):
+        ChunkedDataset(tmp_path)
+
+
+def test_split_is_60_15_25_disjoint_and_seeded():
+    train, val, test = split_indices(1000, seed=3)
+    assert (len(train), len(val), len(test)) == (600, 150, 250)
+    assert len(np.union1d(np.union1d(train, val), test)) == 1000
+    again = split_indices(1000, seed=3)
+    assert all(np.array_equal(a, b) for a, b in zip((train, val, test), again))
+    assert not np.array_equal(train, split_indices(1000, seed=4)[0])
+
+
+def test_photon_noise_has_poisson_statistics_at_the_scaled_flux():
+    frame = np.full((100, 100), 50.0, dtype=np.float32)  # 10,000 px
+    flux = 1.0e6  # photons per frame at magnitude 0: 100 photons per pixel
+    scale = magnitude_to_flux_scale(5.0)  # 1/100: 1 photon per pixel
+    assert scale == pytest.approx(0.01)
+    noisy = photon_noise(frame, flux, scale, np.random.default_rng(0))
+    photons = noisy / 50.0  # back to photons: counts per photon = 50 / 1
+    assert photons.mean() == pytest.approx(1.0, rel=0.03)
+    assert photons.var() == pytest.approx(1.0, rel=0.05)
+    np.testing.assert_allclose(photons, np.round(photons), atol=1e-4)  # integer photons
+    bright = photon_noise(frame, flux, 1.0, np.random.default_rng(0))
+    assert (bright / 0.5).var() == pytest.approx(100.0, rel=0.05)  # 100 photons/px
+    dark = np.full((100, 100), 7.0)
+    with_dark = photon_noise(frame + 7.0, flux, scale, np.random.default_rng(0), dark=dark)
+    np.testing.assert_allclose(with_dark - 7.0, noisy, rtol=1e-5)

@@ -1,0 +1,131 @@
+"""Training CLI: end to end, resume after an interruption, transfer learning, DDP."""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from conftest import REPO_ROOT  # noqa: E402
+from models.cnn import load_model  # noqa: E402
+from models.dataset import ChunkedDataset  # noqa: E402
+from models.onnx_backend import load_reconstructor  # noqa: E402
+from models.preprocess import Preprocessor  # noqa: E402
+from models.train import train  # noqa: E402
+from models_synthetic import write_dataset  # noqa: E402
+
+TINY = ["--channels", "4", "8", "8", "--threads", "1", "--log-every", "2"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("data")
+    write_dataset(directory, 300, n_modes=6, chunk=100, dtype=np.uint16)
+    return str(directory)
+
+
+def _run(data, out, *extra):
+    return train(["--data", data, "--out", str(out), *TINY, *extra])
+
+
+def test_train_export_load_run(dataset, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert _run(dataset, out, "--epochs", "3") == 0
+    text = capsys.readouterr().out
+    assert "epoch 3/3 done" in text and "exported" in text
+    for name in ("checkpoint.pt", "model.pt", "model.onnx", "history.json", "losses.png",
+                 "test.json", "config.json"):
+        assert (out / name).exists(), name
+    history = json.loads((out / "history.json").read_text())
+    assert len(history["val_loss"]) == 3 and history["lr"][1] == pytest.approx(3e-3 * 0.96)
+    assert history["val_loss"][-1] < history["val_loss"][0]  # it learns something
+    # the exported model runs on a real frame through its own preprocessing
+    data = ChunkedDataset(dataset)
+    rec = load_reconstructor(out / "model.onnx")
+    assert rec.kind == "onnx" and rec.n_modes == 6
+    assert rec.metadata["training_flux_photons"] == pytest.approx(data.flux[0])
+    assert rec.metadata["frame_shape"] == [120, 120]
+    assert rec.modes["basis"] == "synthetic"
+    image = Preprocessor(rec.preprocess_params, data.frame_shape)(data.frame(5))
+    modes = rec.apply(image)
+    model, info = load_model(out / "model.pt")
+    with torch.no_grad():
+        expected = model(torch.from_numpy(image[None]))[0].numpy()
+    np.testing.assert_allclose(modes, expected, rtol=1e-4, atol=1e-4 * np.abs(expected).max())
+    test = json.loads((out / "test.json").read_text())
+    assert test["n_test"] == 75 and np.isfinite(test["test_rms_nm"])
+
+    # transfer learning: --init keeps the preprocessing and records the magnitudes
+    faint = tmp_path / "faint"
+    assert _run(dataset, faint, "--epochs", "1", "--init", str(out / "model.pt"),
+                "--magnitude-range", "0", "10") == 0
+    faint_rec = load_reconstructor(faint / "model.onnx")
+    assert faint_rec.metadata["training_magnitude_range"] == [0.0, 10.0]
+    assert faint_rec.preprocess_params.same_as(rec.preprocess_params)
+
+
+def _final_state(out):
+    ckpt = torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=False)
+    return ckpt
+
+
+def test_resume_after_an_interrupted_epoch_matches_an_uninterrupted_run(dataset, tmp_path,
+                                                                          capsys):
+    common = ["--epochs", "2", "--no-export", "--magnitude-range", "0", "3"]
+    straight, broken = tmp_path / "straight", tmp_path / "broken"
+    assert _run(dataset, straight, *common) == 0
+    # 180 training samples = 6 batches per epoch: stop inside epoch 1
+    assert _run(dataset, broken, *common, "--stop-after-batches", "4") == 0
+    assert "stopped at epoch 1 batch 4" in capsys.readouterr().out
+    ckpt = _final_state(broken)
+    assert (ckpt["epoch"], ckpt["batch"]) == (0, 4)
+    assert not (broken / "model.pt").exists()
+    # second interruption in epoch 2, then run to the end
+    assert _run(dataset, broken, *common, "--resume", "--stop-after-batches", "5") == 0
+    assert (_final_state(broken)["epoch"], _final_state(broken)["batch"]) == (1, 3)
+    assert _run(dataset, broken, *common, "--resume") == 0
+    text = capsys.readouterr().out
+    assert "resumed from" in text and "epoch 2/2 done" in text
+    a, b = _final_state(straight), _final_state(broken)
+    assert (b["epoch"], b["batch"], b["step"]) == (2, 0, 12)
+    for key, value in a["state_dict"].items():
+        assert torch.equal(value, b["state_dict"][key]), key
+    assert a["history"]["train_loss"] == pytest.approx(b["history"]["train_loss"], rel=1e-6)
+    assert a["history"]["val_loss"] == b["history"]["val_loss"]
+
+
+def test_resume_without_checkpoint_starts_fresh(dataset, tmp_path, capsys):
+    assert _run(dataset, tmp_path / "r", "--epochs", "1", "--no-export", "--resume") == 0
+    assert "no checkpoint" in capsys.readouterr().out
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_ddp_two_cpu_processes_on_gloo(dataset, tmp_path):
+    out = tmp_path / "ddp"
+    env = dict(os.environ, PYTHONPATH=REPO_ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes=1", "--nproc_per_node=2",
+           "--master_addr=127.0.0.1", f"--master_port={_free_port()}",
+           "-m", "models.train", "--data", dataset, "--out", str(out), "--epochs", "2",
+           "--batch-size", "16", *TINY]
+    res = subprocess.run(cmd, cwd=REPO_ROOT, env=env, capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    # only rank 0 prints progress and writes files
+    assert res.stdout.count("epoch 2/2 done") == 1, res.stdout
+    ckpt = torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=False)
+    assert len(ckpt["ranks"]) == 2
+    # each rank saw half of the 180 samples: 6 batches of 16 per epoch
+    assert ckpt["step"] == 12
+    assert (out / "model.onnx").exists()
+    assert not list(out.glob("*.tmp"))
