@@ -1,0 +1,134 @@
+"""The unmodulated pyramid: geometry of the reference image, tip/tilt signs, fast path."""
+
+import numpy as np
+import pytest
+
+from drivers.bench.bench import Bench, BenchConfig
+from drivers.bench.optics import PyramidOptics, pupil_centres_px
+
+QUADRANTS = {  # (rows, columns) of each pupil's 60 x 60 quadrant of the frame
+    "top_left": (slice(0, 60), slice(0, 60)),
+    "top_right": (slice(0, 60), slice(60, 120)),
+    "bottom_left": (slice(60, 120), slice(0, 60)),
+    "bottom_right": (slice(60, 120), slice(60, 120)),
+}
+
+
+@pytest.fixture(scope="module")
+def bench():
+    return Bench(BenchConfig(photon_noise=False, seed=2))
+
+
+@pytest.fixture(scope="module")
+def reference(bench):
+    return bench.reference_frame().astype(np.float64)
+
+
+def quadrant_fluxes(image):
+    return {name: image[rows, cols].sum() for name, (rows, cols) in QUADRANTS.items()}
+
+
+def test_flat_wavefront_gives_four_pupils_of_equal_flux(reference):
+    fluxes = np.array(list(quadrant_fluxes(reference).values()))
+    assert np.all(np.abs(fluxes / fluxes.mean() - 1) < 0.02)
+    # Almost all the light is inside the four 56-pixel pupils, little between them.
+    assert fluxes.sum() == pytest.approx(reference.sum(), rel=1e-9)
+
+
+def test_flat_reference_pupils_are_not_uniform_but_mirror_balanced(reference):
+    # The unmodulated pyramid's flat-wavefront pupils are brighter towards
+    # the frame centre (the pyramid edges diffract); their flux centroids sit
+    # symmetrically about the frame centre.
+    rows, cols = np.mgrid[:120, :120]
+    centroids = []
+    for rs, cs in QUADRANTS.values():
+        image = reference[rs, cs]
+        centroids.append((np.sum(rows[rs, cs] * image) / image.sum(),
+                          np.sum(cols[rs, cs] * image) / image.sum()))
+    offsets = np.abs(np.array(centroids) - 59.5)
+    assert np.allclose(offsets, offsets.mean(), atol=0.3)
+
+
+def modulated_reference(bench, radius_lambda_over_d=10.0, steps=24):
+    """Flat wavefront averaged over a circle of tilts: each pupil becomes a copy of the aperture."""
+    grid = bench.pupil_grid
+    x, y = grid.x.reshape(grid.shape), grid.y.reshape(grid.shape)
+    tilt = radius_lambda_over_d * bench.config.wavelength_wfs / 6.5
+    image = 0
+    for angle in np.linspace(0, 2 * np.pi, steps, endpoint=False):
+        opd = (tilt * (np.cos(angle) * x + np.sin(angle) * y)).astype(np.float32)
+        image = image + bench.wfs_intensity(opd).astype(np.float64)
+    return image / steps
+
+
+def test_pupils_are_56_px_across_and_centred_30_px_from_the_frame_centre(bench, aperture):
+    image = modulated_reference(bench)
+    for (rs, cs), centre in zip(QUADRANTS.values(), pupil_centres_px()):
+        pupil = image[rs, cs]
+        lit = pupil > 0.5 * np.median(pupil[pupil > 0.1 * pupil.max()])
+        cols = np.flatnonzero(lit.any(axis=0)) + cs.start
+        rows = np.flatnonzero(lit.any(axis=1)) + rs.start
+        assert cols[-1] - cols[0] + 1 == 56
+        assert rows[-1] - rows[0] + 1 == 56
+        assert ((rows[0] + rows[-1]) / 2, (cols[0] + cols[-1]) / 2) == pytest.approx(tuple(centre))
+        assert np.allclose(np.abs(np.array(centre) - 59.5), 30.0)
+        # Each pupil is an image of the aperture, rotated by 180 degrees
+        # (two Fraunhofer transforms), spiders and central obscuration included.
+        match = np.corrcoef(pupil.ravel(), aperture[::-1, ::-1].ravel())[0, 1]
+        assert match > 0.95
+
+
+def tip_opd(bench, lambda_over_d, axis):
+    """OPD in metres of a tilt of the wavefront by ``lambda_over_d`` (lambda/D at the WFS)."""
+    grid = bench.pupil_grid
+    coordinate = (grid.x if axis == "x" else grid.y).reshape(grid.shape)
+    return (lambda_over_d * bench.config.wavelength_wfs / 6.5 * coordinate).astype(np.float32)
+
+
+def left_minus_right(image):
+    f = quadrant_fluxes(image)
+    return (f["top_left"] + f["bottom_left"] - f["top_right"] - f["bottom_right"]) / image.sum()
+
+
+def top_minus_bottom(image):
+    f = quadrant_fluxes(image)
+    return (f["top_left"] + f["top_right"] - f["bottom_left"] - f["bottom_right"]) / image.sum()
+
+
+def test_positive_tip_moves_flux_to_the_left_pupils(bench):
+    plus = bench.wfs_intensity(tip_opd(bench, 0.5, "x"))
+    minus = bench.wfs_intensity(tip_opd(bench, -0.5, "x"))
+    assert left_minus_right(plus) > 0.3
+    assert left_minus_right(minus) == pytest.approx(-left_minus_right(plus), abs=0.01)
+    # A tip does not unbalance top and bottom.
+    assert abs(top_minus_bottom(plus)) < 0.01
+
+
+def test_positive_tilt_moves_flux_to_the_top_pupils(bench):
+    plus = bench.wfs_intensity(tip_opd(bench, 0.5, "y"))
+    minus = bench.wfs_intensity(tip_opd(bench, -0.5, "y"))
+    assert top_minus_bottom(plus) > 0.3
+    assert top_minus_bottom(minus) == pytest.approx(-top_minus_bottom(plus), abs=0.01)
+    assert abs(left_minus_right(plus)) < 0.01
+
+
+def test_tip_through_the_tweeter_has_the_same_sign(bench):
+    x = (np.arange(50) - 24.5) / 24.0  # +-1 at the pupil edge
+    ramp = np.tile(x, (50, 1)) * 0.02  # um of surface: a small positive tip
+    frame = bench.step(np.zeros((11, 11)), ramp).wfs
+    assert left_minus_right(frame) > 0.05
+    frame = bench.step(np.zeros((11, 11)), -ramp).wfs
+    assert left_minus_right(frame) < -0.05
+
+
+@pytest.mark.parametrize("field_stop", ["square", "circular"])
+def test_fast_pyramid_matches_hcipy(pupil_grid, aperture, field_stop):
+    optics = PyramidOptics(pupil_grid, 842e-9, q=2, field_stop=field_stop)
+    x = pupil_grid.x.reshape(pupil_grid.shape)
+    y = pupil_grid.y.reshape(pupil_grid.shape)
+    phase = 0.8 * np.sin(2 * np.pi * 3 * x / 6.5) + 0.5 * np.cos(2 * np.pi * (7 * x - 4 * y) / 6.5)
+    field = aperture * np.exp(1j * phase)
+    field *= np.sqrt(1e5 / np.sum(np.abs(field) ** 2))
+    fast = optics.intensity(field.astype(np.complex64))
+    slow = optics.reference_intensity(field)
+    assert np.max(np.abs(fast - slow)) < 1e-5 * slow.max()
