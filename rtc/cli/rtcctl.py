@@ -1,0 +1,187 @@
+"""rtcctl: steer a running rtcd, and inspect streams.
+
+Exit codes: 0 success, 1 transport error (no daemon, no reply), 2 usage
+error, 3 the daemon refused the command or it failed. ``--json`` prints the
+daemon's result as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import sys
+
+import numpy as np
+
+from . import streams_cmd
+
+
+def _instance_default(runtime_dir: str | None) -> str:
+    if os.environ.get("RTCD_INSTANCE"):
+        return os.environ["RTCD_INSTANCE"]
+    from ..paths import runtime_dir as resolve
+    socks = glob.glob(os.path.join(str(resolve(runtime_dir)), "*.ctl"))
+    if len(socks) == 1:
+        return os.path.basename(socks[0])[:-4]
+    return "rtcd"
+
+
+def parse_blocks(spec: str, n_modes: int) -> np.ndarray:
+    """Per-block modal gains: ``"0:100=1.0,100:500=0.8,500:=0.5"`` -> (n_modes,) gains.
+
+    Modes not covered keep gain 1. Raises ValueError naming the bad block.
+    """
+    g = np.ones(n_modes)
+    for part in spec.split(","):
+        part = part.strip()
+        try:
+            rng, val = part.split("=")
+            lo, hi = rng.split(":")
+            lo = int(lo) if lo else 0
+            hi = int(hi) if hi else n_modes
+            val = float(val)
+        except ValueError:
+            raise ValueError(f"block {part!r}: expected START:END=GAIN") from None
+        if not 0 <= lo < hi <= n_modes:
+            raise ValueError(f"block {part!r}: modes {lo}..{hi} outside 0..{n_modes}")
+        g[lo:hi] = val
+    return g
+
+
+def _print_status(st: dict) -> None:
+    print(f"rtcd {st['instance']}  config {st['config']}"
+          + ("  (simulated)" if st.get("simulated") else ""))
+    rate = st.get("frame_rate_hz")
+    print(f"loop {st['loop']}  gain {st['gain']}  leak {st['leak']}  tt-gain {st['tt_gain']}"
+          f"  frame rate {rate:.1f} Hz" if rate else
+          f"loop {st['loop']}  gain {st['gain']}  leak {st['leak']}  tt-gain {st['tt_gain']}")
+    print(f"reconstructor {st['reconstructor']}")
+    print(f"dropped {st['dropped']}")
+    print(f"{'process':<14} {'state':<9} {'pid':>7} {'frames':>9} {'restarts':>8}  notes")
+    for name, p in st["processes"].items():
+        notes = []
+        for key in ("compute_us", "latency_us"):
+            if isinstance(p.get(key), dict) and p[key].get("n"):
+                notes.append(f"{key} p50 {p[key]['p50']:.0f} p99 {p[key]['p99']:.0f}")
+        if p.get("tripped"):
+            notes.append("SATURATION TRIP")
+        if p.get("error"):
+            notes.append(f"error: {p['error']}")
+        if p.get("exit_code") not in (None, 0):
+            notes.append(f"exit code {p['exit_code']}")
+        print(f"{name:<14} {p['state']:<9} {p.get('pid') or '-':>7} {p.get('frames', 0):>9} "
+              f"{p['restarts']:>8}  {'; '.join(notes)}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="rtcctl", description="steer a running rtcd")
+    ap.add_argument("--instance", help="rtcd instance (default $RTCD_INSTANCE, or the only "
+                                       "one running)")
+    ap.add_argument("--endpoint", help="request endpoint (default the instance's ipc socket)")
+    ap.add_argument("--runtime-dir", help="runtime directory of the sockets")
+    ap.add_argument("--timeout", type=float, default=10.0, help="reply timeout, s")
+    ap.add_argument("--json", action="store_true", help="print results as JSON")
+    sub = ap.add_subparsers(dest="command", required=True)
+    sub.add_parser("status", help="state of every process, loop, gains, model")
+    p = sub.add_parser("loop", help="close or open the loop")
+    p.add_argument("state", choices=("close", "open"))
+    sub.add_parser("zero", help="set the loop commands to zero")
+    for name, text in (("gain", "loop gain"), ("leak", "loop leak"),
+                       ("tt-gain", "tip-tilt loop gain"), ("tt-leak", "tip-tilt leak")):
+        p = sub.add_parser(name, help=f"set the {text}")
+        p.add_argument("value", type=float)
+    p = sub.add_parser("modal-gains", help="per-mode gains from a .npy file or blocks")
+    p.add_argument("file", nargs="?", help=".npy file of n_modes gains")
+    p.add_argument("--blocks", help="START:END=GAIN,... (others 1)")
+    p.add_argument("--n-modes", type=int, help="number of modes for --blocks (default: from "
+                                               "status)")
+    p = sub.add_parser("swap-reconstructor", help="load a new reconstructor (.npz or .onnx)")
+    p.add_argument("file")
+    p = sub.add_parser("record", help="record telemetry of streams to FITS")
+    p.add_argument("frames", type=int)
+    p.add_argument("--out", required=True, help="FITS file")
+    p.add_argument("--streams", help="comma-separated stream names (default camera, modes, "
+                                     "tweeter loop channel)")
+    p = sub.add_parser("restart", help="restart one process")
+    p.add_argument("name")
+    sub.add_parser("reset-stats", help="clear the timing statistics")
+    sub.add_parser("stop", help="stop rtcd")
+    streams_cmd.add_parsers(sub)
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    if getattr(args, "local", False):
+        return args.func(args)
+    from ..client import Client, TransportError
+    from ..protocol import CommandError
+    instance = args.instance or _instance_default(args.runtime_dir)
+    client = Client(args.endpoint, instance=instance, runtime_dir=args.runtime_dir,
+                    timeout_s=args.timeout)
+    cmd = args.command
+    try:
+        if cmd == "status":
+            res = client.call("status")
+        elif cmd == "loop":
+            res = client.call("loop", state=args.state)
+        elif cmd in ("gain", "leak", "tt-gain", "tt-leak"):
+            res = client.call(cmd.replace("-", "_"), value=args.value)
+        elif cmd == "zero":
+            res = client.call("zero")
+        elif cmd == "modal-gains":
+            if bool(args.file) == bool(args.blocks):
+                print("rtcctl: modal-gains needs a FILE or --blocks, not both", file=sys.stderr)
+                return 2
+            if args.file:
+                try:
+                    gains = np.load(args.file, allow_pickle=False)
+                except (OSError, ValueError) as exc:
+                    print(f"rtcctl: cannot read {args.file}: {exc}", file=sys.stderr)
+                    return 2
+            else:
+                n = args.n_modes
+                if n is None:
+                    st = client.call("status")
+                    n = st["processes"].get("reconstructor", {}).get("n_modes")
+                try:
+                    gains = parse_blocks(args.blocks, int(n))
+                except (TypeError, ValueError) as exc:
+                    print(f"rtcctl: --blocks: {exc}", file=sys.stderr)
+                    return 2
+            res = client.call("modal_gains", gains=[float(v) for v in np.ravel(gains)])
+        elif cmd == "swap-reconstructor":
+            res = client.call("swap", timeout_s=max(args.timeout, 90.0),
+                              path=os.path.abspath(args.file))
+        elif cmd == "record":
+            names = args.streams.split(",") if args.streams else None
+            res = client.call("record", timeout_s=max(args.timeout, 30.0 + args.frames / 100),
+                              frames=args.frames, out=os.path.abspath(args.out), streams=names)
+        elif cmd == "restart":
+            res = client.call("restart", name=args.name)
+        elif cmd == "reset-stats":
+            res = client.call("reset_stats")
+        elif cmd == "stop":
+            res = client.call("stop")
+        else:  # pragma: no cover - argparse prevents it
+            ap.error(f"unknown command {cmd}")
+    except TransportError as exc:
+        print(f"rtcctl: {exc}", file=sys.stderr)
+        return 1
+    except CommandError as exc:
+        print(f"rtcctl: {cmd} refused ({exc.code}): {exc}", file=sys.stderr)
+        return 3
+    if args.json:
+        print(json.dumps(res))
+    elif cmd == "status":
+        _print_status(res)
+    else:
+        print(" ".join(f"{k}={v}" for k, v in (res or {}).items()) or "ok")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,85 @@
+"""rtcd: start the controller for an instrument configuration.
+
+    rtcd start --config configs/magaox.yaml [--simulate]
+    rtcd check --config FILE [--simulate]     validate only
+    rtcd schema                               every configuration key
+
+Stays in the foreground (as systemd wants), logs to stderr, stops on SIGTERM,
+SIGINT or ``rtcctl stop``. Exit codes: 0 clean stop, 2 bad usage or bad
+configuration, 1 failure at start.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="rtcd", description="real-time AO controller daemon")
+    sub = ap.add_subparsers(dest="command", required=True)
+    for name, text in (("start", "run the controller"), ("check", "validate a configuration")):
+        p = sub.add_parser(name, help=text)
+        p.add_argument("--config", required=True, help="instrument YAML file")
+        p.add_argument("--simulate", action="store_true",
+                       help="replace every hardware driver by its simulated twin")
+        p.add_argument("--log-level", default="INFO",
+                       choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    sub.add_parser("schema", help="print every configuration key")
+    args = ap.parse_args(argv)
+
+    from ..config import ConfigError, load_config, schema_doc
+    if args.command == "schema":
+        print(schema_doc())
+        return 0
+    logging.basicConfig(level=args.log_level, stream=sys.stderr,
+                        format="%(asctime)s rtcd %(levelname)s %(message)s")
+    try:
+        cfg = load_config(args.config, simulate_hardware=args.simulate)
+    except ConfigError as exc:
+        print(f"rtcd: bad configuration: {exc}", file=sys.stderr)
+        return 2
+    if args.command == "check":
+        print(f"rtcd: {args.config} is valid" + (" (simulated)" if args.simulate else ""))
+        return 0
+    hw = _hardware_check(cfg)
+    if hw:
+        print(f"rtcd: cannot start: {hw}", file=sys.stderr)
+        return 1
+    from ..daemon import Daemon
+    try:
+        return Daemon(cfg).run()
+    except RuntimeError as exc:
+        print(f"rtcd: {exc}", file=sys.stderr)
+        return 1
+
+
+def _hardware_check(cfg: dict) -> str | None:
+    """Fail before starting anything when a hardware SDK is missing."""
+    from drivers.base import DriverUnavailable
+    checks = []
+    if cfg["camera"]["driver"] == "ocam2k":
+        checks.append(("camera.driver", _probe_ocam))
+    if cfg["dms"]["woofer"]["driver"] == "alpao":
+        from drivers.alpao import import_asdk
+        checks.append(("dms.woofer.driver", lambda: import_asdk("dms.woofer.driver")))
+    if cfg["dms"]["tweeter"]["driver"] == "bmc":
+        from drivers.bmc import import_bmc
+        checks.append(("dms.tweeter.driver", lambda: import_bmc("dms.tweeter.driver")))
+    problems = []
+    for key, probe in checks:
+        try:
+            probe()
+        except DriverUnavailable as exc:
+            problems.append(str(exc))
+    return "; ".join(problems) or None
+
+
+def _probe_ocam():
+    from drivers.ocam2k import PdvChannel
+    PdvChannel(config_key="camera.driver")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,360 @@
+"""The instrument configuration: schema, loading, semantic checks, --simulate.
+
+One YAML file per instrument. :data:`SCHEMA` is the single definition of
+every key (type, default, unit); :func:`load_config` validates a file against
+it and then checks what depends on several keys or on files (the model's
+crops inside the camera frame, the mode-to-command matrix against the model
+and the tweeter). Every error is a :class:`ConfigError` naming the key, the
+value and what was expected.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from .schema import ConfigError, Field, Section, describe, validate
+
+CAMERA_DRIVERS = ("replay", "stream", "sim", "ocam2k")
+DM_DRIVERS = ("sim", "stream", "alpao", "bmc")
+HARDWARE_TWIN = {"ocam2k": "sim", "alpao": "sim", "bmc": "sim"}
+
+
+def _process_section(doc: str) -> Section:
+    return Section({
+        "cpus": Field("cpus", None, "CPU affinity of the process (list of CPU numbers)",
+                      nullable=True),
+        "rt_priority": Field("int", 0, "SCHED_FIFO priority 1..99; 0 keeps the normal "
+                             "scheduler", minimum=0, maximum=99),
+        "threads": Field("int", 1, "BLAS / onnxruntime intra-op threads", minimum=1,
+                         maximum=64),
+        "mlock": Field("bool", False, "lock the process memory (mlockall)"),
+        "spin_us": Field("float", 0.0, "poll the input stream this long before blocking, "
+                         "microseconds (0: block at once)", minimum=0, maximum=10000),
+    }, doc=doc)
+
+
+def _positive_shape_2d(v):
+    return None if len(v) == 2 else "a 2-D shape [rows, cols]"
+
+
+SCHEMA = Section({
+    "instance": Field("str", "rtcd", "name of this controller (sockets, logs)"),
+    "loop": Field("str", "aol1", "loop name: prefix of the loop streams (<loop>_modevalWFS)"),
+    "stream_dir": Field("path", None, "stream directory (default $MILK_SHM_DIR, /milk/shm, "
+                        "/tmp)", nullable=True),
+    "runtime_dir": Field("path", None, "directory of the command sockets (default "
+                         "$RTCD_RUNTIME_DIR, $XDG_RUNTIME_DIR/rtcd, /tmp/rtcd-<uid>)",
+                         nullable=True),
+    "keep_streams": Field("bool", False, "leave the streams rtcd created in place on stop"),
+    "stream_mode": Field("int", 0o660, "permission bits of the stream files rtcd creates",
+                         minimum=0, maximum=0o777),
+    "command": Section({
+        "endpoint": Field("str", None, "request endpoint; default ipc://<runtime_dir>/"
+                          "<instance>.ctl; tcp:// only when set here", nullable=True),
+        "publish": Field("str", None, "status/event publish endpoint; default ipc://"
+                         "<runtime_dir>/<instance>.pub", nullable=True),
+    }, doc="the ZeroMQ command channel"),
+    "camera": Section({
+        "driver": Field("choice", "replay", "camera driver", choices=CAMERA_DRIVERS),
+        "stream": Field("str", "camwfs", "WFS camera stream written (or, for driver "
+                        "'stream', read)"),
+        "shape": Field("shape", [120, 120], "frame shape [rows, cols], pixels",
+                       check=_positive_shape_2d),
+        "dtype": Field("choice", "uint16", "frame datatype",
+                       choices=("uint16", "int16", "uint32", "float32")),
+        "rate_hz": Field("float", 1000.0, "frame rate of replay / simulated cameras, Hz",
+                         minimum=0.1, maximum=100000),
+        "cbsize": Field("int", 0, "circular-buffer frames of the camera stream", minimum=0),
+        "replay": Section({
+            "file": Field("path", None, "cube of frames (.npy or .fits), (n, rows, cols)",
+                          nullable=True),
+        }, doc="replay driver", optional=True),
+        "ocam2k": Section({}, doc="OCAM2K driver options (unit, channel, descrambling_file, "
+                          "binning, fps, em_gain)", optional=True, open_keys=True),
+        "sim": Section({}, doc="simulated bench options", optional=True, open_keys=True),
+        "process": _process_section("camera process"),
+    }, doc="wavefront sensor camera"),
+    "reconstructor": Section({
+        "model": Field("path", None, "reconstructor file: linear .npz or ONNX .onnx"),
+        "input": Field("str", None, "input stream (default: camera.stream)", nullable=True),
+        "output": Field("str", None, "modal output stream (default <loop>_modevalWFS)",
+                        nullable=True),
+        "providers": Field("list", ["cpu"], "onnxruntime execution providers, in order: "
+                           "cpu, cuda, tensorrt",
+                           check=lambda v: None if v and all(p in ("cpu", "cuda", "tensorrt")
+                                                             for p in v)
+                           else "a non-empty list of 'cpu', 'cuda', 'tensorrt'"),
+        "dark": Field("path", None, "dark frame file (.npy), camera counts", nullable=True),
+        "timeout_s": Field("float", 1.0, "wait on the input stream before reporting a stall, s",
+                           minimum=0.001),
+        "process": _process_section("reconstructor process"),
+    }, doc="the reconstructor process"),
+    "controller": Section({
+        "gain": Field("float", 0.4, "loop gain of the leaky integrator", minimum=0, maximum=2),
+        "leak": Field("float", 0.01, "leak: c <- (1 - leak) c + gain g y", minimum=0,
+                      maximum=1),
+        "modal_gains": Field("path", None, "per-mode gain file (.npy, n_modes)", nullable=True),
+        "mode_limit_nm": Field("float", 2000.0, "clip of each modal command, nm RMS",
+                               minimum=0),
+        "m2c": Field("path", None, "mode-to-command matrix (.npy, n_modes x tweeter "
+                     "actuators), micrometres of surface per nm of mode"),
+        "closed_at_start": Field("bool", False, "close the loop when rtcd starts"),
+        "tweeter_channel": Field("int", 3, "tweeter DM channel the loop writes", minimum=0,
+                                 maximum=11),
+        "tip_tilt": Section({
+            "enabled": Field("bool", True, "run the tip-tilt loop on the woofer"),
+            "gain": Field("float", 0.2, "tip-tilt loop gain", minimum=0, maximum=2),
+            "leak": Field("float", 0.01, "tip-tilt leak", minimum=0, maximum=1),
+            "matrix": Field("list", [[1.0, 0.0], [0.0, 1.0]], "2x2: normalised pupil-flux "
+                            "differences (tip, tilt) -> woofer tip/tilt coefficients, um",
+                            check=lambda v: None if np.shape(v) == (2, 2) else "a 2x2 matrix"),
+            "woofer_modes": Field("path", None, "woofer tip/tilt shapes (.npy, 2 x woofer "
+                                  "actuators), um per coefficient; default linear ramps",
+                                  nullable=True),
+            "limit_um": Field("float", 5.0, "clip of each tip/tilt coefficient, um",
+                              minimum=0),
+            "woofer_channel": Field("int", 3, "woofer DM channel the tip-tilt loop writes",
+                                    minimum=0, maximum=11),
+        }, doc="tip-tilt loop from the four pupils' fluxes"),
+        "process": _process_section("controller process"),
+    }, doc="the leaky-integrator controller"),
+    "dms": Section({
+        "woofer": Section({
+            "driver": Field("choice", "sim", "woofer DM driver", choices=DM_DRIVERS),
+            "name": Field("str", "dm00", "stream prefix: <name>disp, <name>disp00..11"),
+            "shape": Field("shape", [11, 11], "actuator grid", check=_positive_shape_2d),
+            "target": Field("str", None, "stream driver: the foreign stream to write",
+                            nullable=True),
+            "alpao": Section({}, optional=True, open_keys=True,
+                             doc="ALPAO options (serial, max_stroke, volume_factor)"),
+            "process": _process_section("woofer combiner/driver process"),
+        }, doc="the woofer DM"),
+        "tweeter": Section({
+            "driver": Field("choice", "sim", "tweeter DM driver", choices=DM_DRIVERS),
+            "name": Field("str", "dm01", "stream prefix: <name>disp, <name>disp00..11"),
+            "shape": Field("shape", [50, 50], "actuator grid", check=_positive_shape_2d),
+            "target": Field("str", None, "stream driver: the foreign stream to write",
+                            nullable=True),
+            "bmc": Section({}, optional=True, open_keys=True,
+                           doc="BMC options (serial, volume_factor, act_gain, map_file)"),
+            "process": _process_section("tweeter combiner/driver process"),
+        }, doc="the tweeter DM"),
+        "channels": Field("int", 12, "channels per DM (CACAO: 12)", minimum=1, maximum=32),
+    }, doc="deformable mirrors"),
+    "supervision": Section({
+        "restart": Field("choice", "never", "restart a crashed process",
+                         choices=("never", "on-failure")),
+        "max_restarts": Field("int", 3, "restarts allowed per process", minimum=0),
+        "heartbeat_s": Field("float", 0.5, "status report period of each process, s",
+                             minimum=0.05, maximum=10),
+        "start_timeout_s": Field("float", 30.0, "time a process may take to report ready, s",
+                                 minimum=1),
+    }, doc="process supervision"),
+}, doc="rtcd instrument configuration")
+
+
+def schema_doc() -> str:
+    """Every configuration key with its type, default and meaning."""
+    return "\n".join(describe(SCHEMA))
+
+
+def _resolve(base: Path, p):
+    if p is None:
+        return None
+    q = Path(os.path.expandvars(os.path.expanduser(p)))
+    return str(q if q.is_absolute() else (base / q).resolve())
+
+
+def simulate(cfg: dict) -> dict:
+    """The same instrument with every hardware driver replaced by its simulated twin."""
+    cfg = copy.deepcopy(cfg)
+    cam = cfg["camera"]
+    if cam["driver"] in HARDWARE_TWIN:
+        cam["driver"] = HARDWARE_TWIN[cam["driver"]]
+    for dm in ("woofer", "tweeter"):
+        d = cfg["dms"][dm]
+        if d["driver"] in HARDWARE_TWIN:
+            d["driver"] = HARDWARE_TWIN[d["driver"]]
+    cfg["simulated"] = True
+    return cfg
+
+
+def load_config(path, simulate_hardware: bool = False, overrides: dict | None = None) -> dict:
+    """Read, validate and check a configuration file.
+
+    Parameters
+    ----------
+    path : path
+        YAML file.
+    simulate_hardware : bool
+        Replace every hardware driver by its simulated twin (``--simulate``).
+    overrides : dict, optional
+        Values merged over the file before validation (nested dicts).
+
+    Returns
+    -------
+    dict
+        The validated configuration with defaults filled and paths absolute.
+
+    Raises
+    ------
+    ConfigError
+        Naming the key, the value and what was expected.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError("<file>", str(path), f"a readable YAML file ({exc.strerror})") from None
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError("<file>", str(path), f"valid YAML ({exc})") from None
+    if overrides:
+        raw = _merge(raw or {}, overrides)
+    cfg = validate(raw, SCHEMA, source=str(path))
+    base = path.resolve().parent
+    _resolve_paths(cfg, base)
+    cfg["config_file"] = str(path.resolve())
+    cfg["simulated"] = False
+    if simulate_hardware:
+        cfg = simulate(cfg)
+    check_config(cfg)
+    return cfg
+
+
+def _merge(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _resolve_paths(cfg: dict, base: Path) -> None:
+    cam = cfg["camera"]
+    if cam["replay"]:
+        cam["replay"]["file"] = _resolve(base, cam["replay"]["file"])
+    rec = cfg["reconstructor"]
+    rec["model"] = _resolve(base, rec["model"])
+    rec["dark"] = _resolve(base, rec["dark"])
+    ctl = cfg["controller"]
+    ctl["m2c"] = _resolve(base, ctl["m2c"])
+    ctl["modal_gains"] = _resolve(base, ctl["modal_gains"])
+    ctl["tip_tilt"]["woofer_modes"] = _resolve(base, ctl["tip_tilt"]["woofer_modes"])
+    for key in ("stream_dir", "runtime_dir"):
+        cfg[key] = _resolve(base, cfg[key])
+    sim = cam.get("sim") or {}
+    for k, v in list(sim.items()):
+        if k.endswith("_file") and isinstance(v, str):
+            sim[k] = _resolve(base, v)
+
+
+def _need_file(key: str, p) -> None:
+    if p is None:
+        return
+    if not os.path.isfile(p):
+        raise ConfigError(key, p, "an existing file (not found)")
+
+
+def _load_npy(key: str, p) -> np.ndarray:
+    _need_file(key, p)
+    try:
+        return np.load(p, allow_pickle=False)
+    except Exception as exc:  # noqa: BLE001 - any unreadable file is a config error
+        raise ConfigError(key, p, f"a readable .npy array ({exc})") from None
+
+
+def loop_streams(cfg: dict) -> dict:
+    """Names of the streams the loop uses."""
+    loop = cfg["loop"]
+    rec = cfg["reconstructor"]
+    ctl = cfg["controller"]
+    tw = cfg["dms"]["tweeter"]
+    wf = cfg["dms"]["woofer"]
+    return {
+        "camera": cfg["camera"]["stream"],
+        "input": rec["input"] or cfg["camera"]["stream"],
+        "modes": rec["output"] or f"{loop}_modevalWFS",
+        "tip_tilt": f"{loop}_ttWFS",
+        "tweeter_loop": f"{tw['name']}disp{ctl['tweeter_channel']:02d}",
+        "woofer_loop": f"{wf['name']}disp{ctl['tip_tilt']['woofer_channel']:02d}",
+        "tweeter": f"{tw['name']}disp",
+        "woofer": f"{wf['name']}disp",
+    }
+
+
+def check_config(cfg: dict) -> None:
+    """Checks that involve several keys or the files they name."""
+    cam = cfg["camera"]
+    if cam["driver"] == "replay":
+        f = (cam["replay"] or {}).get("file")
+        if f is None:
+            raise ConfigError("camera.replay.file", None, "a frame cube file for the replay "
+                                                          "driver")
+        _need_file("camera.replay.file", f)
+    for dm in ("woofer", "tweeter"):
+        d = cfg["dms"][dm]
+        if d["driver"] == "stream" and not d["target"]:
+            raise ConfigError(f"dms.{dm}.target", None, "the name of the foreign stream the "
+                                                        "'stream' driver writes")
+    _need_file("reconstructor.model", cfg["reconstructor"]["model"])
+    m2c = _load_npy("controller.m2c", cfg["controller"]["m2c"])
+    n_act = int(np.prod(cfg["dms"]["tweeter"]["shape"]))
+    if m2c.ndim != 2 or m2c.shape[1] != n_act:
+        raise ConfigError("controller.m2c", cfg["controller"]["m2c"],
+                          f"a 2-D matrix (n_modes, {n_act}) for the "
+                          f"{cfg['dms']['tweeter']['shape']} tweeter, got shape {m2c.shape}")
+    if not np.all(np.isfinite(m2c)):
+        raise ConfigError("controller.m2c", cfg["controller"]["m2c"], "finite values")
+    if cfg["controller"]["modal_gains"]:
+        g = _load_npy("controller.modal_gains", cfg["controller"]["modal_gains"])
+        if g.shape != (m2c.shape[0],) or not np.all(np.isfinite(g)) or np.any(g < 0):
+            raise ConfigError("controller.modal_gains", cfg["controller"]["modal_gains"],
+                              f"{m2c.shape[0]} finite gains >= 0, got shape {g.shape}")
+    tt = cfg["controller"]["tip_tilt"]
+    if tt["woofer_modes"]:
+        w = _load_npy("controller.tip_tilt.woofer_modes", tt["woofer_modes"])
+        n_w = int(np.prod(cfg["dms"]["woofer"]["shape"]))
+        if w.shape != (2, n_w):
+            raise ConfigError("controller.tip_tilt.woofer_modes", tt["woofer_modes"],
+                              f"shape (2, {n_w}), got {w.shape}")
+    if cfg["reconstructor"]["dark"]:
+        dark = _load_npy("reconstructor.dark", cfg["reconstructor"]["dark"])
+        if list(dark.shape) != cam["shape"]:
+            raise ConfigError("reconstructor.dark", cfg["reconstructor"]["dark"],
+                              f"a frame of shape {cam['shape']}, got {dark.shape}")
+    check_model_fits(cfg, cfg["reconstructor"]["model"], m2c.shape[0])
+    ep = cfg["command"]["endpoint"]
+    if ep is not None and not ep.startswith(("ipc://", "tcp://")):
+        raise ConfigError("command.endpoint", ep, "an ipc:// or tcp:// endpoint")
+
+
+def check_model_fits(cfg: dict, model_path: str, n_modes: int | None,
+                     key: str = "reconstructor.model"):
+    """Load a reconstructor and check it against the camera and the controller.
+
+    Returns the loaded model. Raises ConfigError naming ``key``.
+    """
+    from models.errors import ModelError
+    from models.onnx_backend import load_reconstructor
+    from models.preprocess import Preprocessor
+
+    try:
+        model = load_reconstructor(model_path, providers=tuple(cfg["reconstructor"]["providers"]))
+    except ModelError as exc:
+        raise ConfigError(key, model_path, f"a valid reconstructor file ({exc})") from None
+    shape = tuple(cfg["camera"]["shape"])
+    try:
+        Preprocessor(model.preprocess_params, shape)
+    except ValueError as exc:
+        raise ConfigError(key, model_path, f"crops inside the {shape} camera frame ({exc})") \
+            from None
+    if n_modes is not None and model.n_modes != n_modes:
+        raise ConfigError(key, model_path, f"{n_modes} modes (the rows of controller.m2c), "
+                                           f"got a model with {model.n_modes}")
+    return model

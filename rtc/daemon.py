@@ -1,0 +1,402 @@
+"""The rtcd daemon: command channel, supervision, shutdown.
+
+One thread, one ZeroMQ poll loop over three sockets:
+
+- the request ROUTER (clients: rtcctl), which decodes, validates, and either
+  answers at once (status), forwards to the process concerned (gain, swap,
+  ...), or runs a job in a thread (record);
+- the workers ROUTER, over which each process reports status, readiness and
+  the replies to forwarded commands;
+- the PUB socket, on which status and events (process exited, loop opened)
+  are published.
+
+Commands (``cmd`` on the wire; ``args``):
+    status                      -> state of every process, loop, gains, model
+    loop {state: close|open}    -> forwarded to the controller
+    zero | gain | leak | tt_gain | tt_leak {value} | modal_gains {gains}
+    swap {path}                 -> forwarded to the reconstructor
+    record {frames, out, streams?}
+    restart {name}
+    reset_stats
+    stop
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import signal
+import threading
+import time
+import uuid
+
+import numpy as np
+import zmq
+
+from streams import Stream, StreamError, stream_path
+
+from . import protocol
+from .config import loop_streams
+from .paths import endpoints, ipc_path
+from .supervisor import Supervisor, child_specs
+
+log = logging.getLogger("rtcd")
+
+CONTROLLER_CMDS = {"loop", "zero", "gain", "leak", "tt_gain", "tt_leak", "modal_gains"}
+FORWARD_TIMEOUT_S = {"swap": 60.0}
+
+
+class Daemon:
+    """A running controller for one configuration."""
+
+    def __init__(self, cfg: dict):
+        self.cfg = cfg
+        if cfg["stream_dir"]:
+            os.makedirs(cfg["stream_dir"], exist_ok=True)
+            os.environ["MILK_SHM_DIR"] = cfg["stream_dir"]
+        cmd = cfg["command"]
+        self.ep = endpoints(cfg["instance"], cfg["runtime_dir"], cmd["endpoint"], cmd["publish"])
+        self.sup = Supervisor(child_specs(cfg, self.ep), self.ep["runtime_dir"], cfg["instance"],
+                              cfg["supervision"]["restart"], cfg["supervision"]["max_restarts"])
+        self.streams = loop_streams(cfg)
+        self._stop = threading.Event()
+        self._pending = {}   # forwarded request id -> (client identity, client request id, deadline)
+        self._jobs: queue.Queue = queue.Queue()
+        self.events = []
+        self.started = time.time()
+
+    # ------------------------------------------------------------------ sockets
+    def _bind(self):
+        ctx = zmq.Context.instance()
+        for key in ("request", "publish", "workers"):
+            path = ipc_path(self.ep[key])
+            if path and os.path.exists(path):
+                if self._socket_in_use(self.ep["request"]) and key == "request":
+                    raise RuntimeError(f"another rtcd is already running at {self.ep['request']}")
+                os.unlink(path)
+        self.req = ctx.socket(zmq.ROUTER)
+        self.req.setsockopt(zmq.LINGER, 0)
+        self.req.bind(self.ep["request"])
+        self.pub = ctx.socket(zmq.PUB)
+        self.pub.setsockopt(zmq.LINGER, 0)
+        self.pub.bind(self.ep["publish"])
+        self.wk = ctx.socket(zmq.ROUTER)
+        self.wk.setsockopt(zmq.LINGER, 0)
+        self.wk.bind(self.ep["workers"])
+        for key in ("request", "publish", "workers"):
+            path = ipc_path(self.ep[key])
+            if path:
+                os.chmod(path, 0o600)
+
+    @staticmethod
+    def _socket_in_use(endpoint: str) -> bool:
+        from .client import Client, TransportError
+        try:
+            Client(endpoint, timeout_s=0.5).call("ping")
+            return True
+        except TransportError:
+            return False
+        except protocol.CommandError:
+            return True
+
+    def _close_sockets(self):
+        for s in (getattr(self, "req", None), getattr(self, "pub", None),
+                  getattr(self, "wk", None)):
+            if s is not None:
+                s.close()
+        for key in ("request", "publish", "workers"):
+            path = ipc_path(self.ep[key])
+            if path and os.path.exists(path):
+                os.unlink(path)
+
+    def event(self, kind: str, **fields) -> None:
+        msg = {"v": protocol.VERSION, "event": kind, "time": time.time(), **fields}
+        self.events.append(msg)
+        del self.events[:-50]
+        log.info("event %s %s", kind, fields)
+        self.pub.send_multipart([b"event", protocol.encode(msg)])
+
+    # ------------------------------------------------------------------ run
+    def run(self) -> int:
+        """Start everything, serve until stopped, clean up. Returns the exit code."""
+        signal.signal(signal.SIGTERM, lambda *a: self._stop.set())
+        signal.signal(signal.SIGINT, lambda *a: self._stop.set())
+        self._bind()
+        log.info("rtcd %s: requests on %s", self.cfg["instance"], self.ep["request"])
+        try:
+            for child in self.sup.children.values():
+                self.sup.spawn(child)
+            self._serve()
+        finally:
+            self._shutdown()
+        return 0
+
+    def _serve(self) -> None:
+        poller = zmq.Poller()
+        poller.register(self.req, zmq.POLLIN)
+        poller.register(self.wk, zmq.POLLIN)
+        next_pub = 0.0
+        while not self._stop.is_set():
+            for sock, _ in poller.poll(20):
+                if sock is self.req:
+                    self._on_request(*self.req.recv_multipart())
+                else:
+                    frames = self.wk.recv_multipart()
+                    try:
+                        self._on_worker(*frames)
+                    except Exception:  # noqa: BLE001 - one bad message must not stop rtcd
+                        log.exception("handling a message from %s failed", frames[0])
+            self._finish_jobs()
+            self._check_children()
+            self._expire_pending()
+            now = time.monotonic()
+            if now >= next_pub:
+                self.pub.send_multipart([b"status", protocol.encode(self._status())])
+                next_pub = now + 1.0
+
+    # ------------------------------------------------------------------ requests
+    def _reply(self, ident: bytes, msg: dict) -> None:
+        self.req.send_multipart([ident, b"", protocol.encode(msg)])
+
+    def _on_request(self, ident: bytes, *frames) -> None:
+        try:
+            msg = protocol.decode(frames[-1])
+        except protocol.ProtocolError as exc:
+            self._reply(ident, protocol.reply_error(None, "bad_request", str(exc)))
+            return
+        req_id, cmd, args = msg.get("id"), msg.get("cmd"), msg.get("args") or {}
+        if not isinstance(cmd, str) or not isinstance(args, dict):
+            self._reply(ident, protocol.reply_error(req_id, "bad_request",
+                                                    "a request needs 'cmd' (str) and 'args' "
+                                                    "(object)"))
+            return
+        try:
+            result = self._dispatch(ident, req_id, cmd, args)
+        except protocol.CommandError as exc:
+            self._reply(ident, protocol.reply_error(req_id, exc.code, str(exc)))
+            return
+        except Exception as exc:  # noqa: BLE001 - the daemon must keep serving
+            log.exception("command %s failed", cmd)
+            self._reply(ident, protocol.reply_error(req_id, "failed", f"{type(exc).__name__}: "
+                                                                      f"{exc}"))
+            return
+        if result is not _DEFERRED:
+            self._reply(ident, protocol.reply_ok(req_id, result))
+
+    def _dispatch(self, ident, req_id, cmd: str, args: dict):
+        if cmd == "ping":
+            return {"pong": True}
+        if cmd == "status":
+            return self._status()
+        if cmd in CONTROLLER_CMDS:
+            return self._forward("controller", ident, req_id, cmd, args)
+        if cmd == "swap":
+            path = args.get("path")
+            if not isinstance(path, str):
+                raise protocol.CommandError("bad_value", "swap needs 'path', a file name")
+            args = {"path": os.path.abspath(path)}
+            return self._forward("reconstructor", ident, req_id, cmd, args)
+        if cmd == "reset_stats":
+            for name in ("reconstructor", "controller"):
+                c = self.sup.children.get(name)
+                if c is not None and c.alive():
+                    self._send_worker(name, {"v": 1, "id": uuid.uuid4().hex, "cmd": cmd})
+            return {"reset": True}
+        if cmd == "record":
+            return self._record(ident, req_id, args)
+        if cmd == "restart":
+            name = args.get("name")
+            c = self.sup.children.get(name)
+            if c is None:
+                raise protocol.CommandError("bad_value", f"no process {name!r}; processes: "
+                                            + ", ".join(self.sup.children))
+            if c.alive():
+                self.sup.terminate(c)
+            c.restarts += 1
+            self.sup.spawn(c)
+            self.event("process_restarted", name=name, pid=c.pid)
+            return {"restarted": name, "pid": c.pid}
+        if cmd == "stop":
+            self._stop.set()
+            return {"stopping": True}
+        raise protocol.CommandError("bad_request", f"unknown command {cmd!r}")
+
+    def _send_worker(self, name: str, msg: dict) -> None:
+        self.wk.send_multipart([name.encode(), protocol.encode(msg)])
+
+    def _forward(self, name: str, ident, req_id, cmd: str, args: dict):
+        c = self.sup.children.get(name)
+        if c is None or c.state != "running" or not c.alive():
+            state = c.state if c else "absent"
+            raise protocol.CommandError("not_ready", f"the {name} process is {state}")
+        wid = uuid.uuid4().hex
+        deadline = time.monotonic() + FORWARD_TIMEOUT_S.get(cmd, 10.0)
+        self._pending[wid] = (ident, req_id, deadline, name, cmd)
+        self._send_worker(name, {"v": protocol.VERSION, "id": wid, "cmd": cmd, "args": args})
+        return _DEFERRED
+
+    def _expire_pending(self) -> None:
+        now = time.monotonic()
+        for wid, (ident, req_id, deadline, name, cmd) in list(self._pending.items()):
+            if now > deadline:
+                del self._pending[wid]
+                self._reply(ident, protocol.reply_error(req_id, "timeout",
+                                                        f"the {name} process did not answer "
+                                                        f"'{cmd}' in time"))
+
+    # ------------------------------------------------------------------ workers
+    def _on_worker(self, ident: bytes, data: bytes) -> None:
+        name = ident.decode(errors="replace")
+        try:
+            msg = protocol.decode(data)
+        except protocol.ProtocolError as exc:
+            log.warning("bad message from %s: %s", name, exc)
+            return
+        c = self.sup.children.get(name)
+        if c is None:
+            return
+        c.last_seen = time.monotonic()
+        kind = msg.get("type")
+        if kind == "ready":
+            c.state = "running"
+            self.event("process_ready", name=name, pid=c.pid)
+            return
+        if kind in ("status", "exit"):
+            c.last_status = msg
+            if msg.get("tripped") and c.role == "dm":
+                self._open_loop(f"saturation trip on the {name}")
+            return
+        if "staged" in msg:
+            return
+        wid = msg.get("id")
+        pending = self._pending.pop(wid, None)
+        if pending is None:
+            return
+        ident_c, req_id = pending[0], pending[1]
+        msg["id"] = req_id
+        self._reply(ident_c, msg)
+
+    def _open_loop(self, reason: str) -> None:
+        ctl = self.sup.children.get("controller")
+        st = ctl.last_status if ctl else {}
+        if ctl is not None and ctl.alive() and st.get("loop") == "closed":
+            self._send_worker("controller", {"v": 1, "id": uuid.uuid4().hex, "cmd": "loop",
+                                             "args": {"state": "open"}})
+            ctl.last_status["loop"] = "open"
+            self.event("loop_opened", reason=reason)
+
+    def _check_children(self) -> None:
+        for c, code in self.sup.poll():
+            self.event("process_exited", name=c.name, code=code, state=c.state)
+            for wid, p in list(self._pending.items()):
+                if p[3] == c.name:
+                    del self._pending[wid]
+                    self._reply(p[0], protocol.reply_error(p[1], "failed",
+                                                           f"the {c.name} process exited"))
+            if c.name != "controller":
+                self._open_loop(f"the {c.name} process exited with code {code}")
+            if c.state == "crashed" and self.sup.may_restart(c):
+                c.restarts += 1
+                self.sup.spawn(c)
+                self.event("process_restarted", name=c.name, pid=c.pid, policy="on-failure")
+        now = time.monotonic()
+        limit = self.cfg["supervision"]["start_timeout_s"]
+        for c in self.sup.children.values():
+            if c.state == "starting" and now - c.started_at > limit + 5:
+                log.error("%s did not report ready in %.0f s", c.name, limit)
+                c.state = "stalled"
+
+    # ------------------------------------------------------------------ record
+    def _record(self, ident, req_id, args):
+        from .telemetry import record
+        n = args.get("frames")
+        out = args.get("out")
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise protocol.CommandError("bad_value", f"record needs frames >= 1, got {n!r}")
+        if not isinstance(out, str):
+            raise protocol.CommandError("bad_value", "record needs 'out', a FITS file name")
+        names = args.get("streams") or [self.streams["input"], self.streams["modes"],
+                                        self.streams["tweeter_loop"]]
+        for s in names:
+            if not stream_path(s).exists():
+                raise protocol.CommandError("bad_value", f"no stream {s!r} to record")
+
+        def job():
+            try:
+                res = record(names, n, os.path.abspath(out), timeout_s=5.0)
+                return protocol.reply_ok(req_id, res)
+            except Exception as exc:  # noqa: BLE001 - reported to the client
+                return protocol.reply_error(req_id, "failed", f"record: {exc}")
+
+        threading.Thread(target=lambda: self._jobs.put((ident, job())), daemon=True).start()
+        return _DEFERRED
+
+    def _finish_jobs(self) -> None:
+        while True:
+            try:
+                ident, msg = self._jobs.get_nowait()
+            except queue.Empty:
+                return
+            self._reply(ident, msg)
+
+    # ------------------------------------------------------------------ status
+    def _status(self) -> dict:
+        procs = {}
+        for c in self.sup.children.values():
+            st = {k: v for k, v in c.last_status.items() if k not in ("v", "type", "name")}
+            procs[c.name] = {"state": c.state, "pid": c.pid, "exit_code": c.exit_code,
+                             "restarts": c.restarts, **st}
+        ctl = procs.get("controller", {})
+        rec = procs.get("reconstructor", {})
+        cam = procs.get("camera", {})
+        up = max(time.time() - self.started, 1e-9)
+        return {"instance": self.cfg["instance"], "config": self.cfg["config_file"],
+                "simulated": self.cfg.get("simulated", False), "uptime_s": up,
+                "loop": ctl.get("loop", "unknown"), "gain": ctl.get("gain"),
+                "leak": ctl.get("leak"), "tt_gain": ctl.get("tt_gain"),
+                "reconstructor": rec.get("model"),
+                "frame_rate_hz": (cam.get("frames", 0) / cam["uptime_s"]
+                                  if cam.get("uptime_s") else None),
+                "dropped": {"reconstructor": rec.get("missed"),
+                            "controller": ctl.get("missed"),
+                            "camera_skipped": cam.get("skipped")},
+                "processes": procs, "streams": self.streams, "events": self.events[-10:]}
+
+    # ------------------------------------------------------------------ shutdown
+    def _shutdown(self) -> None:
+        log.info("stopping")
+        self.sup.terminate_all(["camera", "reconstructor", "controller", "tweeter", "woofer"])
+        if not self.cfg["keep_streams"]:
+            self._remove_streams()
+        for c in self.sup.children.values():
+            spec = os.path.join(self.ep["runtime_dir"], f"{self.cfg['instance']}.{c.name}.json")
+            if os.path.exists(spec):
+                os.unlink(spec)
+        self._close_sockets()
+        log.info("stopped")
+
+    def _remove_streams(self) -> None:
+        """Delete the stream files our processes created (never foreign ones)."""
+        ours = self.sup.all_pids()
+        names = set(self.streams.values())
+        for which in ("woofer", "tweeter"):
+            prefix = self.cfg["dms"][which]["name"]
+            names.add(f"{prefix}disp")
+            names.update(f"{prefix}disp{k:02d}" for k in range(self.cfg["dms"]["channels"]))
+        for name in sorted(names):
+            try:
+                s = Stream.open(name)
+            except StreamError:
+                continue
+            if int(s.header["creatorPID"]) in ours:
+                s.destroy()
+            else:
+                s.close()
+
+
+_DEFERRED = object()
+
+
+def _unused(x):  # keep numpy imported for status math in subclasses
+    return np.asarray(x)

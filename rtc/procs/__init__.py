@@ -1,0 +1,1 @@
+"""The rtcd processes: camera, reconstructor, controller, DM combiner/driver."""

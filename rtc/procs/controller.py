@@ -1,0 +1,202 @@
+"""The controller process: leaky integrator per mode and the tip-tilt loop.
+
+Waits on ``<loop>_modevalWFS``; with the loop closed it integrates the
+residual (:func:`rtc.control.integrate`), projects it through the
+mode-to-command matrix to the tweeter loop channel, and runs the tip-tilt
+loop from ``<loop>_ttWFS`` onto the woofer loop channel. With the loop open
+the commands are frozen; ``zero`` sets them to 0.
+
+Every parameter change is staged and applied between two frames; the reply
+says after which camera frame it took effect (``applied_after_frame``).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from streams import Reader, Stream, StreamTimeout
+
+from .. import protocol
+from ..config import loop_streams
+from ..control import integrate, project, woofer_ramps
+from ..worker import TimingRing, Worker
+
+log = logging.getLogger("rtcd.controller")
+
+
+def _open_when_ready(name: str, timeout: float) -> Stream:
+    r = Reader.wait_for(name, timeout)
+    s = r.stream
+    r._owns_stream = False
+    r.close()
+    return s
+
+
+class ControllerWorker(Worker):
+    role = "controller"
+
+    def setup(self) -> None:
+        cfg = self.cfg
+        ctl = cfg["controller"]
+        self.names = loop_streams(cfg)
+        t_start = cfg["supervision"]["start_timeout_s"]
+        self.m2c = np.ascontiguousarray(np.load(ctl["m2c"]), dtype=np.float32)
+        n_modes = self.m2c.shape[0]
+        self.reader = Reader.wait_for(self.names["modes"], t_start)
+        self.reader.spin_s = self.spec["process"]["spin_us"] * 1e-6
+        if self.reader.stream.shape != (n_modes,):
+            raise RuntimeError(f"stream {self.names['modes']} has shape "
+                               f"{self.reader.stream.shape}, controller.m2c has {n_modes} modes")
+        self.tt_stream = _open_when_ready(self.names["tip_tilt"], t_start)
+        self.tweeter = _open_when_ready(self.names["tweeter_loop"], t_start)
+        if self.tweeter.layout.nelement != self.m2c.shape[1]:
+            raise RuntimeError(f"stream {self.names['tweeter_loop']} has "
+                               f"{self.tweeter.layout.nelement} actuators, controller.m2c "
+                               f"has {self.m2c.shape[1]}")
+        tt = ctl["tip_tilt"]
+        self.tt_enabled = tt["enabled"]
+        if self.tt_enabled:
+            self.woofer = _open_when_ready(self.names["woofer_loop"], t_start)
+            w = np.load(tt["woofer_modes"]) if tt["woofer_modes"] else \
+                woofer_ramps(self.woofer.shape)
+            self.tt_modes = np.ascontiguousarray(w, dtype=np.float32)
+            self.tt_matrix = np.asarray(tt["matrix"], np.float32)
+        # state, all preallocated
+        self.y = np.empty(n_modes, np.float32)
+        self.c = np.zeros(n_modes, np.float32)
+        self.scratch = np.empty(n_modes, np.float32)
+        self.cmd = np.zeros(self.m2c.shape[1], np.float32)
+        self.cmd_view = self.cmd.reshape(self.tweeter.shape)
+        self.tt_sig = np.zeros(2, np.float32)
+        self.tt_c = np.zeros(2, np.float32)
+        self.tt_s = np.zeros(2, np.float32)
+        self.tt_scratch = np.zeros(2, np.float32)
+        if self.tt_enabled:
+            self.w_cmd = np.zeros(self.tt_modes.shape[1], np.float32)
+            self.w_view = self.w_cmd.reshape(self.woofer.shape)
+        self.modal_gains = (np.load(ctl["modal_gains"]).astype(np.float32)
+                            if ctl["modal_gains"] else np.ones(n_modes, np.float32))
+        self.gain = ctl["gain"]
+        self.leak = ctl["leak"]
+        self.tt_gain = tt["gain"]
+        self.tt_leak = tt["leak"]
+        self.limit = ctl["mode_limit_nm"]
+        self.tt_limit = tt["limit_um"]
+        self.closed = ctl["closed_at_start"]
+        self._recompute()
+        self.latency_us = TimingRing()
+        self.compute_us = TimingRing()
+        self.last_frame = 0
+
+    def _recompute(self) -> None:
+        self.gy = (np.float32(self.gain) * self.modal_gains).astype(np.float32)
+        self.keep = 1.0 - self.leak
+        self.tt_gy = np.full(2, self.tt_gain, np.float32)
+        self.tt_keep = 1.0 - self.tt_leak
+
+    # ---------------------------------------------------------------- commands
+    def _number(self, args, key, lo, hi) -> float:
+        v = args.get("value")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) \
+                or not lo <= v <= hi:
+            raise protocol.CommandError("bad_value", f"{key} must be a number in [{lo}, {hi}], "
+                                                     f"got {v!r}")
+        return float(v)
+
+    def command(self, cmd: str, args: dict):
+        if cmd in ("gain", "leak", "tt_gain", "tt_leak"):
+            hi = 2.0 if cmd.endswith("gain") else 1.0
+            v = self._number(args, cmd, 0.0, hi)
+            return self.stage(lambda: self._set(cmd, v))
+        if cmd == "modal_gains":
+            g = np.asarray(args.get("gains"), dtype=np.float64)
+            n = self.m2c.shape[0]
+            if g.shape != (n,) or not np.all(np.isfinite(g)) or np.any(g < 0) or np.any(g > 10):
+                raise protocol.CommandError("bad_value", f"modal gains must be {n} finite "
+                                                         f"values in [0, 10], got shape {g.shape}")
+            g = g.astype(np.float32)
+            return self.stage(lambda: self._set("modal_gains", g))
+        if cmd == "loop":
+            state = args.get("state")
+            if state not in ("close", "open"):
+                raise protocol.CommandError("bad_value", f"loop state must be 'close' or "
+                                                         f"'open', got {state!r}")
+            return self.stage(lambda: self._set("closed", state == "close"))
+        if cmd == "zero":
+            return self.stage(self._zero)
+        if cmd == "reset_stats":
+            self.latency_us.reset()
+            self.compute_us.reset()
+            return {}
+        return super().command(cmd, args)
+
+    def _set(self, what: str, value):
+        setattr(self, what, value)
+        self._recompute()
+        log.info("%s = %s after frame %d", what,
+                 value if np.ndim(value) == 0 else f"<{len(value)} values>", self.last_frame)
+        shown = value if np.ndim(value) == 0 else [float(v) for v in value[:8]]
+        return {what: shown, "applied_after_frame": self.last_frame}
+
+    def _zero(self):
+        self.c[:] = 0
+        self.tt_c[:] = 0
+        self.cmd[:] = 0
+        self.tweeter.write(self.cmd_view)
+        if self.tt_enabled:
+            self.w_cmd[:] = 0
+            self.woofer.write(self.w_view)
+        return {"zeroed": True, "applied_after_frame": self.last_frame}
+
+    # ---------------------------------------------------------------- hot loop
+    def step(self) -> None:
+        try:
+            self.reader.wait(1.0)
+        except StreamTimeout:
+            self.stalls += 1
+            return
+        t0 = time.perf_counter()
+        s = self.reader.stream
+        s.copy_frame(self.y)
+        frame = s.cnt1
+        atime = s.atime_ns
+        self.last_frame = frame
+        self.frames += 1
+        if not self.closed:
+            return
+        integrate(self.c, self.y, self.gy, self.keep, self.limit, self.scratch)
+        project(self.c, self.m2c, self.cmd)
+        self.tweeter.write(self.cmd_view, atime_ns=atime, cnt1=frame)
+        if self.tt_enabled:
+            self.tt_stream.copy_frame(self.tt_sig)
+            np.dot(self.tt_matrix, self.tt_sig, out=self.tt_s)
+            integrate(self.tt_c, self.tt_s, self.tt_gy, self.tt_keep, self.tt_limit,
+                      self.tt_scratch)
+            project(self.tt_c, self.tt_modes, self.w_cmd)
+            self.woofer.write(self.w_view, atime_ns=atime, cnt1=frame)
+        now = time.clock_gettime_ns(time.CLOCK_REALTIME)
+        self.compute_us.add((time.perf_counter() - t0) * 1e6)
+        self.latency_us.add((now - atime) / 1e3)
+
+    def teardown(self) -> None:
+        r = getattr(self, "reader", None)
+        if r is not None:
+            r.close()
+        for attr in ("tt_stream", "tweeter", "woofer"):
+            s = getattr(self, attr, None)
+            if s is not None:
+                s.close()
+
+    def status(self) -> dict:
+        if not hasattr(self, "latency_us"):
+            return {}
+        return {"loop": "closed" if self.closed else "open", "gain": self.gain,
+                "leak": self.leak, "tt_gain": self.tt_gain, "tt_leak": self.tt_leak,
+                "modal_gains_mean": float(self.modal_gains.mean()),
+                "missed": self.reader.missed_total, "last_frame": self.last_frame,
+                "command_rms_nm": float(np.sqrt(np.mean(self.c ** 2))),
+                "latency_us": self.latency_us.summary(),
+                "controller_us": self.compute_us.summary()}

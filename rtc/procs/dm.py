@@ -1,0 +1,128 @@
+"""The DM process: combines the 12 channels and drives one mirror.
+
+Creates (or attaches to) ``<name>disp00`` .. ``<name>disp11``; whenever a
+channel changes it writes their sum to ``<name>disp`` (CACAO's DM
+combination) and sends it to the driver. It blocks on the loop channel's
+semaphore, so a loop command goes out at once, and checks the other channels
+(calibration pokes, turbulence, flat) every millisecond.
+
+A command with NaN or Inf is refused by the driver and the mirror holds its
+last good shape; persistent saturation trips the driver, which the daemon
+turns into an open loop.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from drivers.base import DriverError, SimDMDriver
+from streams import Reader, Stream, StreamError
+
+from ..worker import TimingRing, Worker
+
+log = logging.getLogger("rtcd.dm")
+
+
+def make_dm_driver(cfg: dict, which: str):
+    """The driver named by ``dms.<which>.driver``."""
+    d = cfg["dms"][which]
+    kind = d["driver"]
+    shape = tuple(d["shape"])
+    key = f"dms.{which}.driver"
+    if kind == "sim":
+        return SimDMDriver(shape)
+    if kind == "stream":
+        from drivers.foreign import StreamDM
+        return StreamDM(d["target"], shape)
+    if kind == "alpao":
+        from drivers.alpao import AlpaoDM
+        opts = dict(d.get("alpao") or {})
+        return AlpaoDM(config_key=key, **opts)
+    if kind == "bmc":
+        from drivers.bmc import BmcDM
+        opts = dict(d.get("bmc") or {})
+        if "map_file" in opts:
+            opts["actuator_map"] = np.load(opts.pop("map_file"))
+        return BmcDM(config_key=key, **opts)
+    raise DriverError(f"{key}: unknown DM driver {kind!r}")
+
+
+class DMWorker(Worker):
+    role = "dm"
+
+    def setup(self) -> None:
+        self.which = self.spec["dm"]
+        d = self.cfg["dms"][self.which]
+        self.shape = tuple(d["shape"])
+        self.driver = make_dm_driver(self.cfg, self.which)
+        self.driver.open()
+        mode = self.cfg["stream_mode"]
+        n = self.cfg["dms"]["channels"]
+        self.channels = []
+        for k in range(n):
+            name = f"{d['name']}disp{k:02d}"
+            try:
+                s = Stream.open(name)
+                if s.shape != self.shape or s.dtype != np.float32:
+                    raise DriverError(f"existing channel {name} has shape {s.shape} "
+                                      f"{s.dtype}, expected {self.shape} float32")
+            except StreamError:
+                s = Stream.create(name, self.shape, np.float32, mode=mode)
+            self.channels.append(s)
+        self.loop_index = (self.cfg["controller"]["tweeter_channel"] if self.which == "tweeter"
+                           else self.cfg["controller"]["tip_tilt"]["woofer_channel"])
+        self.loop_reader = Reader(self.channels[self.loop_index])
+        self.seen = [s.cnt0 for s in self.channels]
+        self.out = Stream.create(f"{d['name']}disp", self.shape, np.float32, mode=mode)
+        self.sum = np.zeros(self.shape, np.float32)
+        self.sum64 = np.zeros(self.shape, np.float64)
+        self.combine_us = TimingRing()
+        self.updates = 0
+        self._combine(time.clock_gettime_ns(time.CLOCK_REALTIME), 0)
+
+    def _combine(self, atime_ns: int, cnt1: int) -> None:
+        t0 = time.perf_counter()
+        acc = self.sum
+        np.copyto(acc, self.channels[0].data)
+        for s in self.channels[1:]:
+            np.add(acc, s.data, out=acc)
+        np.copyto(self.sum64, acc)
+        self.driver.send(self.sum64)
+        self.out.write(acc, atime_ns=atime_ns, cnt1=cnt1)
+        self.updates += 1
+        self.combine_us.add((time.perf_counter() - t0) * 1e6)
+
+    def step(self) -> None:
+        loop = self.channels[self.loop_index]
+        woke = loop.sems.timedwait(self.loop_reader.index, 0.001)
+        changed = False
+        for k, s in enumerate(self.channels):
+            c = s._cnt0[0]
+            if c != self.seen[k]:
+                self.seen[k] = int(c)
+                changed = True
+        if changed:
+            if woke:
+                self._combine(loop.atime_ns, loop.cnt1)
+            else:
+                self._combine(time.clock_gettime_ns(time.CLOCK_REALTIME), 0)
+            self.frames += 1
+
+    def teardown(self) -> None:
+        if getattr(self, "loop_reader", None) is not None:
+            self.loop_reader.close()
+        for s in getattr(self, "channels", []):
+            s.close()
+        if getattr(self, "out", None) is not None:
+            self.out.close()
+        if getattr(self, "driver", None) is not None:
+            self.driver.close()
+
+    def status(self) -> dict:
+        if not hasattr(self, "driver"):
+            return {}
+        return {"dm": self.which, "updates": self.updates, "driver": self.driver.status(),
+                "tripped": bool(self.driver.tripped), "combine_us": self.combine_us.summary()}

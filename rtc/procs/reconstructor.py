@@ -1,0 +1,157 @@
+"""The reconstructor process: camera frame -> preprocess -> modal coefficients (nm).
+
+Per frame: wait on the input stream, copy the frame (untorn), preprocess
+(dark, the four crops, flux normalisation), reconstruct with the current
+model, write the modal coefficients to ``<loop>_modevalWFS`` and the
+tip/tilt flux signals to ``<loop>_ttWFS``. Both carry the camera frame's
+acquisition time (``atime``) and its cnt0 (``cnt1``), so the controller and
+telemetry can tie every output to its frame.
+
+A swap (``swap`` command) loads, validates and warms the new model in the
+control thread, off the hot path, then stages it: the hot loop switches
+between two frames. A bad file is refused and the old model keeps running.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+
+import numpy as np
+
+from models.errors import ModelError
+from models.onnx_backend import check_output, load_reconstructor
+from models.preprocess import Preprocessor, pupil_fluxes
+from streams import Reader, Stream, StreamTimeout
+
+from .. import protocol
+from ..config import loop_streams
+from ..worker import TimingRing, Worker
+
+log = logging.getLogger("rtcd.reconstructor")
+
+
+class ReconstructorWorker(Worker):
+    role = "reconstructor"
+
+    def setup(self) -> None:
+        rec = self.cfg["reconstructor"]
+        self.names = loop_streams(self.cfg)
+        self.threads = self.spec["process"]["threads"]
+        model = self._load(rec["model"])
+        self.reader = Reader.wait_for(self.names["input"], self.cfg["supervision"]["start_timeout_s"])
+        self.reader.spin_s = self.spec["process"]["spin_us"] * 1e-6
+        in_stream = self.reader.stream
+        self.frame_shape = in_stream.shape
+        self.frame = np.empty(in_stream.shape, in_stream.dtype)
+        self.model, self.pre = model, self._preprocessor(model, rec["model"])
+        self.image = np.empty(self.pre.output_shape, np.float32)
+        self.modes = np.empty(model.n_modes, np.float32)
+        self.tt = np.zeros(2, np.float32)
+        self.fluxes = np.empty(4, np.float32)
+        mode = self.cfg["stream_mode"]
+        self.out = Stream.create(self.names["modes"], (model.n_modes,), np.float32, mode=mode)
+        self.out_tt = Stream.create(self.names["tip_tilt"], (2,), np.float32, mode=mode)
+        self.model_path = rec["model"]
+        self.compute_us = TimingRing()
+        self.total_us = TimingRing()
+        self.swaps = 0
+
+    # ---------------------------------------------------------------- model handling
+    def _load(self, path: str):
+        return load_reconstructor(path, providers=tuple(self.cfg["reconstructor"]["providers"]),
+                                  intra_op_threads=self.spec["process"]["threads"])
+
+    def _preprocessor(self, model, path) -> Preprocessor:
+        params = model.preprocess_params
+        dark_file = self.cfg["reconstructor"]["dark"]
+        if dark_file:
+            params = params.replace(dark=np.load(dark_file))
+        try:
+            return Preprocessor(params, self.frame_shape)
+        except ValueError as exc:
+            raise ModelError(f"{path}: does not fit the {self.frame_shape} camera frame: {exc}")
+
+    def _prepare(self, path: str):
+        """Load, validate and warm a model; raise CommandError('bad_value') when unusable."""
+        if not isinstance(path, str) or not os.path.isfile(path):
+            raise protocol.CommandError("bad_value", f"reconstructor file {path!r} not found")
+        try:
+            model = self._load(path)
+            pre = self._preprocessor(model, path)
+            if model.n_modes != self.model.n_modes:
+                raise ModelError(f"{path}: {model.n_modes} modes, the loop controls "
+                                 f"{self.model.n_modes} (controller.m2c)")
+            frame, _ = self.reader.stream.copy_frame()
+            image = pre(frame)
+            check_output(model, image)     # finite output of the right shape on a real frame
+            model.warmup(20)
+        except ModelError as exc:
+            raise protocol.CommandError("bad_value", f"refused {path}: {exc}") from None
+        except Exception as exc:  # noqa: BLE001 - any failure refuses the model
+            raise protocol.CommandError("bad_value", f"refused {path}: "
+                                                     f"{type(exc).__name__}: {exc}") from None
+        return model, pre
+
+    def command(self, cmd: str, args: dict):
+        if cmd == "swap":
+            path = args.get("path")
+            model, pre = self._prepare(path)
+
+            def apply():
+                self.model, self.pre = model, pre
+                self.model_path = path
+                self.swaps += 1
+                log.info("reconstructor swapped to %s at frame %d", path, self.reader.last_cnt0)
+                return {"model": path, "kind": model.kind,
+                        "applied_at_frame": self.reader.last_cnt0 + 1}
+            return self.stage(apply)
+        if cmd == "reset_stats":
+            self.compute_us.reset()
+            self.total_us.reset()
+            return {}
+        return super().command(cmd, args)
+
+    # ---------------------------------------------------------------- hot loop
+    def step(self) -> None:
+        try:
+            c = self.reader.wait(self.cfg["reconstructor"]["timeout_s"])
+        except StreamTimeout:
+            self.stalls += 1
+            return
+        t0 = time.perf_counter()
+        s = self.reader.stream
+        _, c = s.copy_frame(self.frame)
+        atime = s.atime_ns
+        self.pre(self.frame, out=self.image)
+        t1 = time.perf_counter()
+        self.model.apply(self.image, out=self.modes)
+        t2 = time.perf_counter()
+        pupil_fluxes(self.image, out=self.fluxes)
+        f = self.fluxes
+        self.tt[0] = f[0] + f[1] - f[2] - f[3]
+        self.tt[1] = f[0] + f[2] - f[1] - f[3]
+        self.out_tt.write(self.tt, atime_ns=atime, cnt1=c)
+        self.out.write(self.modes, atime_ns=atime, cnt1=c)
+        self.compute_us.add((t2 - t1) * 1e6)
+        self.total_us.add((time.perf_counter() - t0) * 1e6)
+        self.frames += 1
+
+    def teardown(self) -> None:
+        for attr in ("reader",):
+            r = getattr(self, attr, None)
+            if r is not None:
+                r.close()
+        for attr in ("out", "out_tt"):
+            s = getattr(self, attr, None)
+            if s is not None:
+                s.close()
+
+    def status(self) -> dict:
+        if not hasattr(self, "reader"):
+            return {}
+        return {"model": self.model_path, "kind": self.model.kind, "n_modes": self.model.n_modes,
+                "missed": self.reader.missed_total, "swaps": self.swaps,
+                "compute_us": self.compute_us.summary(), "process_us": self.total_us.summary(),
+                "input": self.names["input"], "output": self.names["modes"]}

@@ -1,0 +1,143 @@
+"""Starting, watching and stopping the rtcd processes."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+log = logging.getLogger("rtcd.supervisor")
+
+
+@dataclass
+class Child:
+    """One supervised process."""
+
+    name: str
+    role: str
+    spec: dict
+    popen: subprocess.Popen | None = None
+    state: str = "new"           # new, starting, running, exited, crashed, stopped
+    restarts: int = 0
+    exit_code: int | None = None
+    last_status: dict = field(default_factory=dict)
+    last_seen: float = 0.0
+    started_at: float = 0.0
+    pids: list = field(default_factory=list)
+
+    @property
+    def pid(self):
+        return self.popen.pid if self.popen else None
+
+    def alive(self) -> bool:
+        return self.popen is not None and self.popen.poll() is None
+
+
+def child_specs(cfg: dict, ep: dict) -> list:
+    """The processes of a configuration, in start order (DMs first, camera last)."""
+    common = {"config": cfg, "workers_endpoint": ep["workers"],
+              "heartbeat_s": cfg["supervision"]["heartbeat_s"],
+              "stream_dir": cfg["stream_dir"] or os.environ.get("MILK_SHM_DIR"),
+              "log_level": logging.getLevelName(logging.getLogger("rtcd").getEffectiveLevel())}
+    out = []
+    for which in ("woofer", "tweeter"):
+        out.append({**common, "name": which, "role": "dm", "dm": which,
+                    "process": cfg["dms"][which]["process"]})
+    out.append({**common, "name": "controller", "role": "controller",
+                "process": cfg["controller"]["process"]})
+    out.append({**common, "name": "reconstructor", "role": "reconstructor",
+                "process": cfg["reconstructor"]["process"]})
+    if cfg["camera"]["driver"] != "stream":
+        out.append({**common, "name": "camera", "role": "camera",
+                    "process": cfg["camera"]["process"]})
+    return out
+
+
+class Supervisor:
+    """Starts the children as ``python -m rtc.worker SPEC``, watches, stops them."""
+
+    def __init__(self, specs: list, runtime_dir: str, instance: str, restart_policy: str,
+                 max_restarts: int):
+        self.children = {s["name"]: Child(s["name"], s["role"], s) for s in specs}
+        self.runtime_dir = Path(runtime_dir)
+        self.instance = instance
+        self.restart_policy = restart_policy
+        self.max_restarts = max_restarts
+
+    def spawn(self, child: Child) -> None:
+        spec_path = self.runtime_dir / f"{self.instance}.{child.name}.json"
+        spec_path.write_text(json.dumps(child.spec))
+        env = dict(os.environ)
+        threads = str(child.spec["process"]["threads"])
+        # the child's BLAS pools are sized from the config, before numpy loads there
+        env.update({"OPENBLAS_NUM_THREADS": threads, "OMP_NUM_THREADS": threads,
+                    "MKL_NUM_THREADS": threads})
+        if child.spec.get("stream_dir"):
+            env["MILK_SHM_DIR"] = child.spec["stream_dir"]
+        root = str(Path(__file__).resolve().parent.parent)
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH")
+                                    else "")
+        child.popen = subprocess.Popen([sys.executable, "-m", "rtc.worker", str(spec_path)],
+                                       env=env, stdin=subprocess.DEVNULL)
+        child.pids.append(child.popen.pid)
+        child.state = "starting"
+        child.exit_code = None
+        child.started_at = time.monotonic()
+        log.info("started %s (pid %d)", child.name, child.popen.pid)
+
+    def poll(self) -> list:
+        """Children that exited since the last poll, as (child, code)."""
+        gone = []
+        for c in self.children.values():
+            if c.popen is not None and c.state in ("starting", "running"):
+                code = c.popen.poll()
+                if code is not None:
+                    c.exit_code = code
+                    c.state = "exited" if code == 0 else "crashed"
+                    gone.append((c, code))
+        return gone
+
+    def may_restart(self, child: Child) -> bool:
+        return self.restart_policy == "on-failure" and child.restarts < self.max_restarts
+
+    def terminate(self, child: Child, grace_s: float = 3.0) -> None:
+        p = child.popen
+        if p is None or p.poll() is not None:
+            return
+        p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(grace_s)
+        except subprocess.TimeoutExpired:
+            log.warning("%s did not stop in %.1f s: killing it", child.name, grace_s)
+            p.kill()
+            p.wait(2)
+        child.exit_code = p.returncode
+        child.state = "stopped"
+
+    def terminate_all(self, order: list, grace_s: float = 3.0) -> None:
+        """SIGTERM every child (in ``order``), then wait for all; kill what is left."""
+        running = [self.children[n] for n in order if n in self.children]
+        for c in running:
+            if c.alive():
+                c.popen.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        for c in running:
+            if c.popen is None:
+                continue
+            try:
+                c.popen.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                log.warning("%s did not stop in %.1f s: killing it", c.name, grace_s)
+                c.popen.kill()
+                c.popen.wait(2)
+            c.exit_code = c.popen.returncode
+            c.state = "stopped"
+
+    def all_pids(self) -> set:
+        return {pid for c in self.children.values() for pid in c.pids}

@@ -1,0 +1,301 @@
+"""The common frame of every rtcd process: real-time setup, control thread, hot loop.
+
+A worker runs one hot loop (``step``: wait on its input stream, compute,
+write its output stream) in the main thread. A control thread owns the
+ZeroMQ socket to the daemon: it reports status every heartbeat, answers
+queries at once, and stages parameter changes, which the hot loop applies
+between two frames (:meth:`Worker.stage`); the reply then names the frame at
+which the change took effect.
+
+Started as ``python -m rtc.worker SPEC.json`` by the daemon.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import logging
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+
+import numpy as np
+import zmq
+
+from . import protocol
+
+log = logging.getLogger("rtcd.worker")
+
+MCL_CURRENT, MCL_FUTURE = 1, 2
+
+
+def apply_realtime(proc: dict) -> dict:
+    """Apply a process section (cpus, rt_priority, threads, mlock); report what was got.
+
+    Nothing here fails: a refused setting is logged as a warning and reported.
+    """
+    got = {"pid": os.getpid()}
+    cpus = proc.get("cpus")
+    if cpus:
+        try:
+            os.sched_setaffinity(0, set(cpus))
+            got["cpus"] = sorted(os.sched_getaffinity(0))
+        except (OSError, ValueError) as exc:
+            log.warning("CPU affinity %s refused: %s", cpus, exc)
+            got["cpus_error"] = str(exc)
+    else:
+        got["cpus"] = sorted(os.sched_getaffinity(0))
+    prio = int(proc.get("rt_priority") or 0)
+    if prio > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            got["scheduler"] = f"SCHED_FIFO {prio}"
+        except (OSError, PermissionError) as exc:
+            log.warning("SCHED_FIFO priority %d refused: %s", prio, exc)
+            got["scheduler"] = f"SCHED_OTHER (SCHED_FIFO {prio} refused: {exc})"
+    else:
+        got["scheduler"] = "SCHED_OTHER"
+    if proc.get("mlock"):
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+            got["mlock"] = True
+        else:
+            err = os.strerror(ctypes.get_errno())
+            log.warning("mlockall refused: %s", err)
+            got["mlock"] = f"refused: {err}"
+    else:
+        got["mlock"] = False
+    threads = int(proc.get("threads") or 1)
+    got["threads"] = threads
+    try:
+        from threadpoolctl import threadpool_limits
+        threadpool_limits(threads)
+        from threadpoolctl import threadpool_info
+        got["blas_threads"] = [i.get("num_threads") for i in threadpool_info()]
+    except ImportError:
+        got["blas_threads"] = "threadpoolctl not installed; set by the environment rtcd gave"
+    return got
+
+
+class TimingRing:
+    """The last ``n`` values of a per-frame timing, microseconds, preallocated."""
+
+    def __init__(self, n: int = 1 << 16):
+        self.values = np.zeros(n, np.float64)
+        self.count = 0
+
+    def add(self, us: float) -> None:
+        self.values[self.count % len(self.values)] = us
+        self.count += 1
+
+    def summary(self) -> dict:
+        n = min(self.count, len(self.values))
+        if n == 0:
+            return {"n": 0}
+        v = self.values[:n]
+        return {"n": int(self.count), "p50": float(np.percentile(v, 50)),
+                "p99": float(np.percentile(v, 99)), "max": float(v.max()),
+                "mean": float(v.mean())}
+
+    def reset(self) -> None:
+        self.count = 0
+
+
+class Worker:
+    """Base of the rtcd processes. Subclasses implement setup, step, teardown."""
+
+    role = "worker"
+
+    def __init__(self, spec: dict):
+        self.spec = spec
+        self.cfg = spec["config"]
+        self.name = spec["name"]
+        self.frames = 0
+        self.stalls = 0
+        self.started = time.time()
+        self._stop = threading.Event()
+        self._staged: list = []
+        self._staged_lock = threading.Lock()
+        self._replies: queue.Queue = queue.Queue()
+        self._last_error = None
+        self._current_req = None
+        self.realtime = {}
+
+    # -------------------------------------------------------------- to override
+    def setup(self) -> None:
+        """Open streams and devices (before the loop; may block until inputs exist)."""
+
+    def step(self) -> None:
+        """One frame: wait on the input, compute, write the output."""
+        raise NotImplementedError
+
+    def teardown(self) -> None:
+        """Release streams and devices."""
+
+    def status(self) -> dict:
+        return {}
+
+    def command(self, cmd: str, args: dict):
+        """Handle a command in the control thread.
+
+        Return a result dict for an immediate reply, or call :meth:`stage`
+        and return :data:`STAGED` to reply once the hot loop applied it.
+        """
+        raise protocol.CommandError("bad_request", f"{self.name}: unknown command {cmd!r}")
+
+    # -------------------------------------------------------------- staging
+    def stage(self, fn) -> object:
+        """Queue ``fn()`` to run between two frames; its return value is the reply.
+
+        Call from :meth:`command` and return what this returns.
+        """
+        with self._staged_lock:
+            self._staged.append((self._current_req, fn))
+        return STAGED
+
+    def apply_staged(self) -> None:
+        """Run the staged changes (called by the hot loop at a frame boundary)."""
+        if not self._staged:
+            return
+        with self._staged_lock:
+            todo, self._staged = self._staged, []
+        for req_id, fn in todo:
+            try:
+                self._replies.put(protocol.reply_ok(req_id, fn()))
+            except protocol.CommandError as exc:
+                self._replies.put(protocol.reply_error(req_id, exc.code, str(exc)))
+            except Exception as exc:  # noqa: BLE001 - reported to the client, loop goes on
+                log.exception("%s: staged change failed", self.name)
+                self._replies.put(protocol.reply_error(req_id, "failed", f"{self.name}: {exc}"))
+
+    # -------------------------------------------------------------- control thread
+    def _control(self, endpoint: str, heartbeat_s: float) -> None:
+        ctx = zmq.Context.instance()
+        sock = ctx.socket(zmq.DEALER)
+        sock.setsockopt(zmq.IDENTITY, self.name.encode())
+        sock.setsockopt(zmq.LINGER, 500)
+        sock.connect(endpoint)
+        next_beat = 0.0
+        try:
+            while not self._stop.is_set():
+                now = time.monotonic()
+                if now >= next_beat:
+                    sock.send(protocol.encode(self._status_message("status")))
+                    next_beat = now + heartbeat_s
+                while True:
+                    try:
+                        sock.send(protocol.encode(self._replies.get_nowait()))
+                    except queue.Empty:
+                        break
+                if not sock.poll(10):
+                    continue
+                try:
+                    msg = protocol.decode(sock.recv())
+                except protocol.ProtocolError as exc:
+                    log.warning("%s: bad control message: %s", self.name, exc)
+                    continue
+                sock.send(protocol.encode(self._handle(msg)))
+        finally:
+            try:
+                while True:
+                    sock.send(protocol.encode(self._replies.get_nowait()))
+            except queue.Empty:
+                pass
+            sock.send(protocol.encode(self._status_message("exit")))
+            sock.close()
+
+    def _handle(self, msg: dict) -> dict:
+        req_id, cmd, args = msg.get("id"), msg.get("cmd"), msg.get("args") or {}
+        self._current_req = req_id
+        try:
+            if cmd == "stop":
+                self._stop.set()
+                return protocol.reply_ok(req_id, {"stopping": self.name})
+            if cmd == "status":
+                return protocol.reply_ok(req_id, self._status_message("status"))
+            result = self.command(cmd, args)
+            if result is STAGED:
+                return {"v": protocol.VERSION, "id": req_id, "staged": True}
+            return protocol.reply_ok(req_id, result)
+        except protocol.CommandError as exc:
+            return protocol.reply_error(req_id, exc.code, str(exc))
+        except Exception as exc:  # noqa: BLE001 - never let a command kill the process
+            log.exception("%s: command %s failed", self.name, cmd)
+            return protocol.reply_error(req_id, "failed", f"{self.name}: {exc}")
+
+    def _status_message(self, kind: str) -> dict:
+        try:
+            st = self.status()
+        except Exception as exc:  # noqa: BLE001
+            st = {"status_error": str(exc)}
+        return {"v": protocol.VERSION, "type": kind, "name": self.name, "role": self.role,
+                "pid": os.getpid(), "frames": self.frames, "stalls": self.stalls,
+                "uptime_s": time.time() - self.started, "realtime": self.realtime,
+                "error": self._last_error, **st}
+
+    # -------------------------------------------------------------- main
+    def run(self) -> int:
+        signal.signal(signal.SIGTERM, lambda *a: self._stop.set())
+        signal.signal(signal.SIGINT, lambda *a: self._stop.set())
+        sys.setswitchinterval(0.0005)
+        self.realtime = apply_realtime(self.spec.get("process") or {})
+        ctl = threading.Thread(target=self._control, name="control", daemon=True,
+                               args=(self.spec["workers_endpoint"], self.spec["heartbeat_s"]))
+        ctl.start()
+        code = 0
+        try:
+            self.setup()
+            self._replies.put({"v": protocol.VERSION, "type": "ready", "name": self.name})
+            while not self._stop.is_set():
+                self.step()
+                self.apply_staged()
+        except Exception as exc:  # noqa: BLE001 - reported, then the process exits non-zero
+            log.exception("%s failed", self.name)
+            self._last_error = f"{type(exc).__name__}: {exc}"
+            code = 1
+        finally:
+            try:
+                self.teardown()
+            except Exception:  # noqa: BLE001
+                log.exception("%s: teardown failed", self.name)
+            self._stop.set()
+            ctl.join(2)
+        return code
+
+
+STAGED = object()
+
+
+def make_worker(spec: dict) -> Worker:
+    role = spec["role"]
+    if role == "camera":
+        from .procs.camera import CameraWorker
+        return CameraWorker(spec)
+    if role == "reconstructor":
+        from .procs.reconstructor import ReconstructorWorker
+        return ReconstructorWorker(spec)
+    if role == "controller":
+        from .procs.controller import ControllerWorker
+        return ControllerWorker(spec)
+    if role == "dm":
+        from .procs.dm import DMWorker
+        return DMWorker(spec)
+    raise ValueError(f"unknown worker role {role!r}")
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    with open(argv[0]) as f:
+        spec = json.load(f)
+    logging.basicConfig(level=spec.get("log_level", "INFO"), stream=sys.stderr,
+                        format=f"%(asctime)s {spec['name']} %(levelname)s %(message)s")
+    if spec.get("stream_dir"):
+        os.environ["MILK_SHM_DIR"] = spec["stream_dir"]
+    return make_worker(spec).run()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
