@@ -25,7 +25,8 @@ from .errors import ModelError
 from .metadata import check_mode_description, to_json, utc_now
 from .preprocess import PreprocessParams
 
-__all__ = ["LinearModel", "fit", "reconstruction_rms", "FORMAT_NAME", "FORMAT_VERSION"]
+__all__ = ["LinearModel", "fit", "estimate_reference", "reconstruction_rms", "FORMAT_NAME",
+           "FORMAT_VERSION"]
 
 FORMAT_NAME = "rtcd.linear"
 FORMAT_VERSION = 1
@@ -280,9 +281,10 @@ def fit(X_images: np.ndarray, Y_modes: np.ndarray, rhos: Sequence[float],
         Preprocessed training images (the paper uses screens under 20 nm RMS).
     Y_modes : ndarray of shape (N, n_modes)
         Applied modal coefficients in nm.
-    rhos : sequence of float
+    rhos : sequence of float or None
         Candidate regularisation values (>= 0), in units of the squared
-        reduced intensities.
+        reduced intensities. None tries ``s_max**2 * 10**k`` for k = -12 to
+        0 in steps of 0.5, with ``s_max`` the largest singular value of X.
     X_val, Y_val : ndarray
         Held-out images and coefficients used to choose rho.
     reference : ndarray of shape (4, S, S)
@@ -311,14 +313,17 @@ def fit(X_images: np.ndarray, Y_modes: np.ndarray, rhos: Sequence[float],
         raise ValueError(f"Y_modes must have shape (N={len(X_images)}, n_modes), got {Y.shape}")
     if Yv.ndim != 2 or len(Yv) != len(X_val) or Yv.shape[1] != Y.shape[1]:
         raise ValueError(f"Y_val must have shape ({len(X_val)}, {Y.shape[1]}), got {Yv.shape}")
-    rhos = [float(r) for r in rhos]
-    if not rhos or any(not (r >= 0) for r in rhos):
-        raise ValueError(f"rhos must be a non-empty list of values >= 0, got {rhos}")
+    if rhos is not None:
+        rhos = [float(r) for r in rhos]
+        if not rhos or any(not (r >= 0) for r in rhos):
+            raise ValueError(f"rhos must be a non-empty list of values >= 0, got {rhos}")
     mask = np.asarray(valid_mask, dtype=bool)
     reference = np.asarray(reference, dtype=np.float32)
     X = _reduce(X_images, reference, mask)
     Xv = _reduce(np.asarray(X_val), reference, mask)
     U, s, Vt = np.linalg.svd(X, full_matrices=False)
+    if rhos is None:
+        rhos = [float(s.max() ** 2 * 10.0 ** k) for k in np.arange(-12.0, 0.25, 0.5)]
     UtY = U.T @ Y
     XvV = Xv @ Vt.T
     tol = s.max() * max(X.shape) * np.finfo(np.float64).eps if s.size else 0.0
@@ -331,7 +336,38 @@ def fit(X_images: np.ndarray, Y_modes: np.ndarray, rhos: Sequence[float],
     filt = np.where(s > tol, s / (s * s + rho), 0.0) if rho == 0 else s / (s * s + rho)
     R = Vt.T @ (filt[:, None] * UtY)
     meta = {"rho": rho, "val_rms_nm": scan[best], "rho_scan": rhos, "val_rms_scan_nm": scan,
+            "rho_at_scan_edge": best in (0, len(rhos) - 1) and len(rhos) > 1,
             "n_train": int(len(X)), "n_val": int(len(Xv)), "created": utc_now()}
     meta.update(metadata or {})
     model = LinearModel(R.astype(np.float32), reference, mask, preprocess_params, modes, meta)
     return model, rho, scan[best]
+
+
+def estimate_reference(images: np.ndarray, coeffs: np.ndarray) -> np.ndarray:
+    """Flat-wavefront image estimated from aberrated ones.
+
+    The intercept of the least-squares affine fit ``image = reference +
+    coeffs @ A`` over the given samples (use small aberrations, where the
+    response is close to linear), for when no frame was taken with a flat
+    wavefront.
+
+    Parameters
+    ----------
+    images : ndarray of shape (N, 4, S, S)
+        Preprocessed images.
+    coeffs : ndarray of shape (N, n_modes)
+        Their modal coefficients in nm (N > n_modes + 1).
+
+    Returns
+    -------
+    ndarray of shape (4, S, S) float32
+    """
+    images = np.asarray(images)
+    coeffs = np.asarray(coeffs, dtype=np.float64)
+    n = len(images)
+    if coeffs.shape[0] != n or n <= coeffs.shape[1] + 1:
+        raise ValueError(f"need more samples ({n}) than modes + 1 ({coeffs.shape[1] + 1}) "
+                         "with matching coefficients")
+    design = np.hstack([np.ones((n, 1)), coeffs])
+    solution, *_ = np.linalg.lstsq(design, images.reshape(n, -1).astype(np.float64), rcond=None)
+    return solution[0].reshape(images.shape[1:]).astype(np.float32)
