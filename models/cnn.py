@@ -2,10 +2,12 @@
 
 Architecture (for the default ``crop_size=64``, ``channels=(8, 16, 32)``)::
 
-    image4 (N,4,64,64) ─ conv s2 ─ e1 (c1,32,32) ─ conv s2 ─ e2 (c2,16,16) ─ conv s2 ─ e3 (c3,8,8)
-                         drop 10%                 drop 10%
-    e3 ─ tconv s2 ─ d3 (c2,16,16) ┬ e2 ─ tconv s2 ─ d2 (c1,32,32) ┬ e1 ─ tconv s2 ─ correction (4,64,64)
-    y = image4 + correction  ─ [valid pixels] ─ drop 30% ─ fully connected ─ x output_scale ─ modes (nm)
+    image4 (N,4,64,64) -conv s2-> e1 (c1,32,32) -conv s2-> e2 (c2,16,16) -conv s2-> e3 (c3,8,8)
+                       (dropout 10%)            (dropout 10%)
+    e3 -tconv s2-> d3 (c2,16,16); [d3, e2] -tconv s2-> d2 (c1,32,32);
+    [d2, e1] -tconv s2-> correction (4,64,64)       ([a, b]: channel concatenation, skip)
+    y = image4 + correction -> [valid pixels] -> dropout 30% -> fully connected
+      -> x output_scale -> modes (nm)
 
 Every layer of the nonlinear part uses a leaky ReLU except the last
 transposed convolution, whose output is the (signed) correction added to

@@ -1,8 +1,6 @@
 """Linear reconstructor: fit, rho choice, runtime MVM, file round trip and bad files."""
 
 import json
-import os
-import zipfile
 
 import numpy as np
 import pytest
@@ -77,7 +75,7 @@ def test_apply_equals_predict_and_allocates_nothing():
         np.testing.assert_allclose(out, model.predict(p["Xv"][i:i + 1])[0], rtol=1e-4,
                                    atol=1e-4)
     tracemalloc.start()
-    for i in range(20):
+    for _ in range(20):
         model.apply(p["Xv"][0], out)
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
