@@ -80,7 +80,7 @@ SCHEMA = Section({
         "process": _process_section("camera process"),
     }, doc="wavefront sensor camera"),
     "reconstructor": Section({
-        "model": Field("path", None, "reconstructor file: linear .npz or ONNX .onnx"),
+        "model": Field("path", doc="reconstructor file: linear .npz or ONNX .onnx"),
         "input": Field("str", None, "input stream (default: camera.stream)", nullable=True),
         "output": Field("str", None, "modal output stream (default <loop>_modevalWFS)",
                         nullable=True),
@@ -90,8 +90,6 @@ SCHEMA = Section({
                                                              for p in v)
                            else "a non-empty list of 'cpu', 'cuda', 'tensorrt'"),
         "dark": Field("path", None, "dark frame file (.npy), camera counts", nullable=True),
-        "timeout_s": Field("float", 1.0, "wait on the input stream before reporting a stall, s",
-                           minimum=0.001),
         "process": _process_section("reconstructor process"),
     }, doc="the reconstructor process"),
     "controller": Section({
@@ -101,7 +99,7 @@ SCHEMA = Section({
         "modal_gains": Field("path", None, "per-mode gain file (.npy, n_modes)", nullable=True),
         "mode_limit_nm": Field("float", 2000.0, "clip of each modal command, nm RMS",
                                minimum=0),
-        "m2c": Field("path", None, "mode-to-command matrix (.npy, n_modes x tweeter "
+        "m2c": Field("path", doc="mode-to-command matrix (.npy, n_modes x tweeter "
                      "actuators), micrometres of surface per nm of mode"),
         "closed_at_start": Field("bool", False, "close the loop when rtcd starts"),
         "tweeter_channel": Field("int", 3, "tweeter DM channel the loop writes", minimum=0,

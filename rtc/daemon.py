@@ -260,6 +260,7 @@ class Daemon:
         kind = msg.get("type")
         if kind == "ready":
             c.state = "running"
+            c.last_status = msg
             self.event("process_ready", name=name, pid=c.pid)
             return
         if kind in ("status", "exit"):

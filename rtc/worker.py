@@ -248,7 +248,7 @@ class Worker:
         code = 0
         try:
             self.setup()
-            self._replies.put({"v": protocol.VERSION, "type": "ready", "name": self.name})
+            self._replies.put(self._status_message("ready"))
             while not self._stop.is_set():
                 self.step()
                 self.apply_staged()

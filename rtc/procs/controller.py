@@ -154,7 +154,7 @@ class ControllerWorker(Worker):
     # ---------------------------------------------------------------- hot loop
     def step(self) -> None:
         try:
-            self.reader.wait(1.0)
+            self.reader.wait(0.1)   # short, so staged changes apply even with no frames
         except StreamTimeout:
             self.stalls += 1
             return

@@ -105,7 +105,7 @@ class ReconstructorWorker(Worker):
                 self.swaps += 1
                 log.info("reconstructor swapped to %s at frame %d", path, self.reader.last_cnt0)
                 return {"model": path, "kind": model.kind,
-                        "applied_at_frame": self.reader.last_cnt0 + 1}
+                        "applied_after_frame": self.reader.last_cnt0}
             return self.stage(apply)
         if cmd == "reset_stats":
             self.compute_us.reset()
@@ -116,7 +116,7 @@ class ReconstructorWorker(Worker):
     # ---------------------------------------------------------------- hot loop
     def step(self) -> None:
         try:
-            c = self.reader.wait(self.cfg["reconstructor"]["timeout_s"])
+            c = self.reader.wait(0.1)   # short, so staged swaps apply even with no frames
         except StreamTimeout:
             self.stalls += 1
             return

@@ -1,0 +1,121 @@
+"""Configuration validation: every error names the key, the value and the expectation."""
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import yaml
+
+from rtc.config import ConfigError, load_config, schema_doc
+
+from conftest import write_config
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def _cfg(tmp_path, assets, **sections):
+    return write_config(tmp_path / "c.yaml", assets, **sections)
+
+
+def test_valid_config_fills_defaults_and_resolves_paths(tmp_path, assets):
+    cfg = load_config(_cfg(tmp_path, assets))
+    assert cfg["controller"]["gain"] == 0.4
+    assert cfg["controller"]["leak"] == 0.01
+    assert cfg["controller"]["tip_tilt"]["gain"] == 0.2
+    assert cfg["dms"]["tweeter"]["shape"] == [50, 50]
+    assert os.path.isabs(cfg["reconstructor"]["model"])
+
+
+@pytest.mark.parametrize("sections, key, fragment", [
+    ({"controller": {"gain": -0.4}}, "controller.gain", "a number >= 0"),
+    ({"camera": {"driver": "webcam"}}, "camera.driver", "one of 'replay'"),
+    ({"camera": {"shape": [120]}}, "camera.shape", "a 2-D shape"),
+    ({"camera": {"rate_hz": "fast"}}, "camera.rate_hz", "a number"),
+    ({"dms": {"tweeter": {"driver": "mems"}}}, "dms.tweeter.driver", "one of 'sim'"),
+    ({"controller": {"gian": 0.4}}, "controller.gian", "no such key"),
+    ({"reconstructor": {"model": "/nonexistent/model.onnx"}}, "reconstructor.model",
+     "an existing file"),
+    ({"camera": {"driver": "replay", "replay": {"file": None}}}, "camera.replay.file",
+     "a frame cube file"),
+    ({"dms": {"woofer": {"driver": "stream"}}}, "dms.woofer.target", "foreign stream"),
+    ({"controller": {"tip_tilt": {"matrix": [[1, 0]]}}}, "controller.tip_tilt.matrix",
+     "a 2x2 matrix"),
+])
+def test_bad_values_name_key_value_and_expectation(tmp_path, assets, sections, key, fragment):
+    with pytest.raises(ConfigError) as e:
+        load_config(_cfg(tmp_path, assets, **sections))
+    assert e.value.key == key
+    assert fragment in str(e.value)
+    assert f"config key '{key}'" in str(e.value)
+
+
+def test_missing_required_key(tmp_path, assets):
+    p = tmp_path / "c.yaml"
+    p.write_text(yaml.safe_dump({"camera": {"replay": {"file": assets["cube"]}},
+                                 "controller": {"m2c": assets["m2c"]}}))
+    with pytest.raises(ConfigError, match="'reconstructor.model'.*required"):
+        load_config(p)
+
+
+def test_m2c_shape_against_tweeter_and_model(tmp_path, assets):
+    bad = tmp_path / "m2c_bad.npy"
+    np.save(bad, np.zeros((20, 100), np.float32))
+    with pytest.raises(ConfigError, match=r"controller.m2c.*\(n_modes, 2500\).*\(20, 100\)"):
+        load_config(_cfg(tmp_path, assets, controller={"m2c": str(bad)}))
+    wrong_modes = tmp_path / "m2c_modes.npy"
+    np.save(wrong_modes, np.zeros((30, 2500), np.float32))
+    with pytest.raises(ConfigError, match="30 modes .* got a model with 20"):
+        load_config(_cfg(tmp_path, assets, controller={"m2c": str(wrong_modes)}))
+
+
+def test_crop_outside_the_frame(tmp_path, assets):
+    with pytest.raises(ConfigError, match="reconstructor.model.*crops inside the .*camera frame"):
+        load_config(_cfg(tmp_path, assets, camera={"shape": [40, 40]}))
+
+
+def test_unreadable_yaml_and_missing_file(tmp_path):
+    p = tmp_path / "broken.yaml"
+    p.write_text("camera: [unclosed")
+    with pytest.raises(ConfigError, match="valid YAML"):
+        load_config(p)
+    with pytest.raises(ConfigError, match="a readable YAML file"):
+        load_config(tmp_path / "nope.yaml")
+
+
+def test_simulate_replaces_hardware_drivers(tmp_path, assets):
+    cfg = load_config(_cfg(tmp_path, assets, dms={"woofer": {"driver": "alpao"},
+                                                  "tweeter": {"driver": "bmc"}}),
+                      simulate_hardware=True)
+    assert cfg["dms"]["woofer"]["driver"] == "sim"
+    assert cfg["dms"]["tweeter"]["driver"] == "sim"
+    assert cfg["dms"]["tweeter"]["name"] == "dm01"   # same stream names
+    assert cfg["simulated"] is True
+
+
+def test_schema_doc_lists_every_key():
+    doc = schema_doc()
+    for key in ("controller.gain", "controller.tip_tilt.gain", "camera.driver",
+                "dms.tweeter.shape", "reconstructor.process.threads"):
+        assert key in doc
+
+
+def _rtcd(*args, env=None):
+    return subprocess.run([sys.executable, "-m", "rtc.cli.rtcd", *args], capture_output=True,
+                          text=True, timeout=60, env=env)
+
+
+def test_rtcd_start_with_bad_config_exits_2_and_leaves_nothing(tmp_path, assets, rtc_env):
+    cfg = _cfg(tmp_path, assets, controller={"gain": -1})
+    r = _rtcd("start", "--config", cfg)
+    assert r.returncode == 2
+    assert "config key 'controller.gain': value -1" in r.stderr
+    assert os.listdir(rtc_env["shm"]) == [] and os.listdir(rtc_env["run"]) == []
+
+
+def test_rtcctl_without_daemon_says_so(rtc_env):
+    r = subprocess.run([sys.executable, "-m", "rtc.cli.rtcctl", "status"], capture_output=True,
+                       text=True, timeout=30)
+    assert r.returncode == 1
+    assert "no rtcd running" in r.stderr

@@ -1,0 +1,183 @@
+"""rtcd end to end on a replay cube: loop, gain, swap, checked frame by frame."""
+
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from models.linear import LinearModel
+from models.preprocess import Preprocessor
+from rtc.control import integrate, project
+from rtc.fits import read_fits
+from rtc.protocol import CommandError
+
+from conftest import write_config
+
+
+def _second_model(assets, path):
+    m = LinearModel.load(assets["model"])
+    m2 = LinearModel(m.R * np.float32(0.5), m.reference, m.valid_mask, m.preprocess_params,
+                     m.modes, metadata={"note": "half the first model"})
+    m2.save(path)
+    return str(path)
+
+
+def test_loop_gain_swap_match_numpy_reference_frame_by_frame(rtcd_factory, rtc_env, assets,
+                                                              tmp_path):
+    cfg = write_config(tmp_path / "rtcd.yaml", assets, controller={
+        "m2c": assets["m2c"], "gain": 0.4, "leak": 0.01, "tip_tilt": {"enabled": True}})
+    model2 = _second_model(assets, tmp_path / "linear2.npz")
+    d = rtcd_factory(cfg)
+    st = d.wait_running()
+    assert st["loop"] == "open"
+    out = str(tmp_path / "telemetry.fits")
+    n_rec = 120
+    result = {}
+    rec = threading.Thread(target=lambda: result.update(d.client.call(
+        "record", timeout_s=60, frames=n_rec, out=out,
+        streams=["aol1_modevalWFS", "dm01disp03"])))
+    rec.start()
+    time.sleep(0.3)
+    closed = d.call("loop", state="close")
+    time.sleep(0.3)
+    gain = d.call("gain", value=0.25)
+    time.sleep(0.3)
+    swap = d.call("swap", path=model2)
+    rec.join(60)
+    assert result.get("frames") == n_rec, result
+    st = d.call("status")
+    assert st["loop"] == "closed" and st["gain"] == 0.25
+    assert st["reconstructor"] == model2
+
+    hdus = {name: (data, hdr) for name, data, hdr in read_fits(out)}
+    dm, dm_t = hdus["DM01DISP03"][0], hdus["DM01DISP03_T"][0]
+    modes, modes_t = hdus["AOL1_MODEVALWFS"][0], hdus["AOL1_MODEVALWFS_T"][0]
+    # the recorder saw every DM command from the first one on
+    assert list(dm_t[:, 0]) == list(range(1, n_rec + 1))
+    src = dm_t[:, 1]                            # camera frame behind each command
+    assert src[0] == closed["applied_after_frame"] + 1
+    assert np.all(np.diff(src) == 1), "the controller skipped a frame"
+
+    cube = np.load(assets["cube"])
+    m1, m2 = LinearModel.load(assets["model"]), LinearModel.load(model2)
+    pre = Preprocessor(m1.preprocess_params, cube.shape[1:])
+    m2c = np.load(assets["m2c"]).astype(np.float32)
+
+    def y_of(frame, model):
+        return model.apply(pre(cube[(frame - 1) % len(cube)].astype(cube.dtype)).copy())
+
+    # the reconstructor's output equals the model applied to the replayed frame
+    for k in range(len(modes)):
+        f = int(modes_t[k, 1])
+        model = m1 if f <= swap["applied_after_frame"] else m2
+        np.testing.assert_allclose(modes[k], y_of(f, model), rtol=1e-4, atol=1e-3)
+
+    c = np.zeros(m1.n_modes, np.float32)
+    scratch = np.empty_like(c)
+    cmd = np.empty(m2c.shape[1], np.float32)
+    ones = np.ones(m1.n_modes, np.float32)
+    changed_gain = swapped = False
+    for j, f in enumerate(src):
+        g = 0.4 if f <= gain["applied_after_frame"] else 0.25
+        model = m1 if f <= swap["applied_after_frame"] else m2
+        changed_gain |= g == 0.25
+        swapped |= model is m2
+        integrate(c, y_of(int(f), model), (np.float32(g) * ones).astype(np.float32), 0.99,
+                  2000.0, scratch)
+        project(c, m2c, cmd)
+        np.testing.assert_allclose(dm[j].ravel(), cmd, rtol=1e-4,
+                                   atol=1e-5 * float(np.abs(cmd).max()),
+                                   err_msg=f"DM command {j} (camera frame {f})")
+    assert changed_gain and swapped, "the recording did not cover the gain change and the swap"
+
+
+def test_status_reports_every_process(rtcd_factory, assets, tmp_path):
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    st = d.wait_running()
+    assert set(st["processes"]) == {"camera", "reconstructor", "controller", "woofer",
+                                    "tweeter"}
+    time.sleep(0.5)
+    st = d.call("status")
+    assert st["frame_rate_hz"] == pytest.approx(100, rel=0.3)
+    assert st["reconstructor"] == assets["model"]
+    rec = st["processes"]["reconstructor"]
+    assert rec["n_modes"] == 20 and rec["realtime"]["threads"] == 1
+    assert st["processes"]["tweeter"]["driver"]["driver"] == "SimDMDriver"
+
+
+def test_bad_model_refused_on_swap_and_loop_keeps_running(rtcd_factory, assets, tmp_path):
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    d.wait_running()
+    d.call("loop", state="close")
+    garbage = tmp_path / "garbage.onnx"
+    garbage.write_bytes(b"not a model at all")
+    with pytest.raises(CommandError, match="refused .*garbage.onnx") as e:
+        d.call("swap", path=str(garbage))
+    assert e.value.code == "bad_value"
+    with pytest.raises(CommandError, match="not found"):
+        d.call("swap", path=str(tmp_path / "missing.npz"))
+    # a valid file with the wrong number of modes
+    from rtc.demo import make_assets
+    other = make_assets(str(tmp_path / "other"), n_modes=7, n_frames=4, seed=1)
+    with pytest.raises(CommandError, match="7 modes, the loop controls 20"):
+        d.call("swap", path=other["model"])
+    before = d.call("status")["processes"]["controller"]["frames"]
+    time.sleep(0.3)
+    st = d.call("status")
+    assert st["reconstructor"] == assets["model"]
+    assert st["loop"] == "closed"
+    assert st["processes"]["controller"]["frames"] > before
+
+
+def test_bad_commands_are_refused_with_reasons(rtcd_factory, assets, tmp_path):
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    d.wait_running()
+    with pytest.raises(CommandError, match=r"gain must be a number in \[0.0, 2.0\]"):
+        d.call("gain", value=-0.4)
+    with pytest.raises(CommandError, match="loop state must be 'close' or 'open'"):
+        d.call("loop", state="sideways")
+    with pytest.raises(CommandError, match="modal gains must be 20"):
+        d.call("modal_gains", gains=[1.0, 2.0])
+    with pytest.raises(CommandError, match="unknown command 'dance'"):
+        d.call("dance")
+    assert d.call("status")["gain"] == 0.4
+
+
+def test_killed_child_is_reported_loop_opened_and_restarted(rtcd_factory, assets, tmp_path):
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    st = d.wait_running()
+    d.call("loop", state="close")
+    time.sleep(0.3)
+    pid = st["processes"]["reconstructor"]["pid"]
+    os.kill(pid, signal.SIGKILL)
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline:
+        st = d.call("status")
+        if st["processes"]["reconstructor"]["state"] == "crashed":
+            break
+        time.sleep(0.05)
+    assert st["processes"]["reconstructor"]["state"] == "crashed"
+    assert st["processes"]["reconstructor"]["exit_code"] == -signal.SIGKILL
+    time.sleep(0.3)
+    st = d.call("status")
+    assert st["loop"] == "open"
+    assert any(e["event"] == "loop_opened" for e in st["events"])
+    res = d.call("restart", name="reconstructor")
+    assert res["pid"] != pid
+    st = d.wait_running()
+    assert st["processes"]["reconstructor"]["restarts"] == 1
+
+
+def test_restart_policy_on_failure(rtcd_factory, assets, tmp_path):
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets,
+                                  supervision={"heartbeat_s": 0.1, "restart": "on-failure"}))
+    st = d.wait_running()
+    pid = st["processes"]["camera"]["pid"]
+    os.kill(pid, signal.SIGKILL)
+    time.sleep(0.5)
+    st = d.wait_running()
+    assert st["processes"]["camera"]["pid"] != pid
+    assert st["processes"]["camera"]["restarts"] == 1
