@@ -29,10 +29,3 @@ def mirrors(pupil_grid):
 def modes1000(mirrors, aperture):
     return make_fourier_modes(1000, mirrors, aperture)
 
-
-def weighted_rms(values, weights):
-    """RMS of ``values`` about their weighted mean, weights = aperture transmission."""
-    values = np.ravel(values).astype(np.float64)
-    weights = np.ravel(weights)
-    mean = weights @ values / weights.sum()
-    return float(np.sqrt(weights @ (values - mean) ** 2 / weights.sum()))
