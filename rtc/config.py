@@ -279,6 +279,7 @@ def loop_streams(cfg: dict) -> dict:
         "input": rec["input"] or cfg["camera"]["stream"],
         "modes": rec["output"] or f"{loop}_modevalWFS",
         "tip_tilt": f"{loop}_ttWFS",
+        "recon_time": f"{loop}_recontime",
         "tweeter_loop": f"{tw['name']}disp{ctl['tweeter_channel']:02d}",
         "woofer_loop": f"{wf['name']}disp{ctl['tip_tilt']['woofer_channel']:02d}",
         "tweeter": f"{tw['name']}disp",

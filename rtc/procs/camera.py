@@ -73,4 +73,5 @@ class CameraWorker(Worker):
     def status(self) -> dict:
         d = getattr(self, "driver", None)
         return {"stream": self.cfg["camera"]["stream"], "skipped": getattr(self, "skipped", 0),
+                "write_us": self.write_us.summary() if hasattr(self, "write_us") else None,
                 "driver": d.status() if d is not None else None}

@@ -51,6 +51,8 @@ class ControllerWorker(Worker):
             raise RuntimeError(f"stream {self.names['modes']} has shape "
                                f"{self.reader.stream.shape}, controller.m2c has {n_modes} modes")
         self.tt_stream = _open_when_ready(self.names["tip_tilt"], t_start)
+        self.time_stream = _open_when_ready(self.names["recon_time"], t_start)
+        self.recon_us = np.zeros(1, np.float32)
         self.tweeter = _open_when_ready(self.names["tweeter_loop"], t_start)
         if self.tweeter.layout.nelement != self.m2c.shape[1]:
             raise RuntimeError(f"stream {self.names['tweeter_loop']} has "
@@ -89,6 +91,7 @@ class ControllerWorker(Worker):
         self._recompute()
         self.latency_us = TimingRing()
         self.compute_us = TimingRing()
+        self.overhead_us = TimingRing()
         self.last_frame = 0
 
     def _recompute(self) -> None:
@@ -128,9 +131,7 @@ class ControllerWorker(Worker):
         if cmd == "zero":
             return self.stage(self._zero)
         if cmd == "reset_stats":
-            self.latency_us.reset()
-            self.compute_us.reset()
-            return {}
+            return self.stage(self._reset_stats)
         return super().command(cmd, args)
 
     def _set(self, what: str, value):
@@ -150,6 +151,14 @@ class ControllerWorker(Worker):
             self.w_cmd[:] = 0
             self.woofer.write(self.w_view)
         return {"zeroed": True, "applied_after_frame": self.last_frame}
+
+    def _reset_stats(self):
+        self.latency_us.reset()
+        self.compute_us.reset()
+        self.overhead_us.reset()
+        self.reader.missed_total = 0
+        self.frames = 0
+        return {"reset_after_frame": self.last_frame}
 
     # ---------------------------------------------------------------- hot loop
     def step(self) -> None:
@@ -178,14 +187,17 @@ class ControllerWorker(Worker):
             project(self.tt_c, self.tt_modes, self.w_cmd)
             self.woofer.write(self.w_view, atime_ns=atime, cnt1=frame)
         now = time.clock_gettime_ns(time.CLOCK_REALTIME)
+        self.time_stream.copy_frame(self.recon_us)
+        latency = (now - atime) / 1e3
         self.compute_us.add((time.perf_counter() - t0) * 1e6)
-        self.latency_us.add((now - atime) / 1e3)
+        self.latency_us.add(latency)
+        self.overhead_us.add(latency - float(self.recon_us[0]))
 
     def teardown(self) -> None:
         r = getattr(self, "reader", None)
         if r is not None:
             r.close()
-        for attr in ("tt_stream", "tweeter", "woofer"):
+        for attr in ("tt_stream", "time_stream", "tweeter", "woofer"):
             s = getattr(self, attr, None)
             if s is not None:
                 s.close()
@@ -199,4 +211,5 @@ class ControllerWorker(Worker):
                 "missed": self.reader.missed_total, "last_frame": self.last_frame,
                 "command_rms_nm": float(np.sqrt(np.mean(self.c ** 2))),
                 "latency_us": self.latency_us.summary(),
+                "overhead_us": self.overhead_us.summary(),
                 "controller_us": self.compute_us.summary()}

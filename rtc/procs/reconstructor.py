@@ -53,6 +53,8 @@ class ReconstructorWorker(Worker):
         mode = self.cfg["stream_mode"]
         self.out = Stream.create(self.names["modes"], (model.n_modes,), np.float32, mode=mode)
         self.out_tt = Stream.create(self.names["tip_tilt"], (2,), np.float32, mode=mode)
+        self.out_time = Stream.create(self.names["recon_time"], (1,), np.float32, mode=mode)
+        self.time_us = np.zeros(1, np.float32)
         self.model_path = rec["model"]
         self.compute_us = TimingRing()
         self.total_us = TimingRing()
@@ -108,10 +110,15 @@ class ReconstructorWorker(Worker):
                         "applied_after_frame": self.reader.last_cnt0}
             return self.stage(apply)
         if cmd == "reset_stats":
-            self.compute_us.reset()
-            self.total_us.reset()
-            return {}
+            return self.stage(self._reset_stats)
         return super().command(cmd, args)
+
+    def _reset_stats(self):
+        self.compute_us.reset()
+        self.total_us.reset()
+        self.reader.missed_total = 0
+        self.frames = 0
+        return {"reset_after_frame": self.reader.last_cnt0}
 
     # ---------------------------------------------------------------- hot loop
     def step(self) -> None:
@@ -132,9 +139,11 @@ class ReconstructorWorker(Worker):
         f = self.fluxes
         self.tt[0] = f[0] + f[1] - f[2] - f[3]
         self.tt[1] = f[0] + f[2] - f[1] - f[3]
+        self.time_us[0] = (t2 - t1) * 1e6
+        self.out_time.write(self.time_us, atime_ns=atime, cnt1=c)
         self.out_tt.write(self.tt, atime_ns=atime, cnt1=c)
         self.out.write(self.modes, atime_ns=atime, cnt1=c)
-        self.compute_us.add((t2 - t1) * 1e6)
+        self.compute_us.add(self.time_us[0])
         self.total_us.add((time.perf_counter() - t0) * 1e6)
         self.frames += 1
 
@@ -143,7 +152,7 @@ class ReconstructorWorker(Worker):
             r = getattr(self, attr, None)
             if r is not None:
                 r.close()
-        for attr in ("out", "out_tt"):
+        for attr in ("out", "out_tt", "out_time"):
             s = getattr(self, attr, None)
             if s is not None:
                 s.close()

@@ -1,0 +1,30 @@
+# rtcd: the two set-up commands of the README.
+PYTHON ?= python3
+PIP ?= $(PYTHON) -m pip
+
+.PHONY: install install-test run test demo-assets bench clean
+
+# torch first, pinned: this exact version installs a CPU build without a download
+install:
+	$(PIP) install torch==2.13.0
+	$(PIP) install -e ".[bench,train,test]"
+
+install-test: install
+
+demo-assets: build/demo/assets.json
+
+build/demo/assets.json:
+	$(PYTHON) -m rtc.demo build/demo --modes 50 --frames 400
+
+run: install demo-assets
+	rtcd start --config configs/demo.yaml
+
+test: install-test
+	$(PYTHON) -m pytest -q tests
+
+bench:
+	$(PYTHON) benchmarks/stream_latency.py
+	$(PYTHON) benchmarks/loop_latency.py
+
+clean:
+	rm -rf build .pytest_cache

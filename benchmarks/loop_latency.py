@@ -1,0 +1,134 @@
+"""Loop latency of the running daemon: camera frame written -> DM command written.
+
+Starts rtcd on a replay camera with a 1000-mode linear reconstructor over the
+MagAO-X pupils (four 56 px annular pupils in a 120x120 frame, ~9,000 valid
+pixels; a random matrix: only the timing matters), closes the loop, clears
+the statistics, runs for ``--seconds`` at each rate, and reads the per-frame
+timings the processes keep:
+
+- latency: CLOCK_REALTIME at the tweeter command write minus the camera
+  frame's acquisition time (the replay driver stamps it just before writing
+  ``camwfs``);
+- compute: the reconstruction itself (model.apply: the MVM);
+- overhead: latency minus compute (stream hops, copy, preprocessing,
+  controller, writes).
+
+Prints one JSON object per rate:
+``{"rate_hz", "frames", "dropped", "latency_us": {"p50","p99","max"}, "compute_us": {...},
+"overhead_us": {...}}``.
+
+    python benchmarks/loop_latency.py [--rates 500 1000] [--seconds 60] [--modes 1000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+import yaml
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+from rtc.client import Client, TransportError  # noqa: E402
+
+
+def _pick(summary: dict) -> dict:
+    return {k: round(summary[k], 1) for k in ("p50", "p99", "max") if k in summary}
+
+
+def run_rate(workdir: str, assets: dict, rate: float, seconds: float, threads: int,
+             spin_us: float) -> dict:
+    shm = os.path.join(workdir, f"shm{int(rate)}")
+    run = os.path.join(workdir, f"run{int(rate)}")
+    os.makedirs(shm)
+    os.makedirs(run)
+    cfg = {
+        "instance": "bench",
+        "stream_dir": shm,
+        "runtime_dir": run,
+        "camera": {"driver": "replay", "rate_hz": rate, "replay": {"file": assets["cube"]}},
+        "reconstructor": {"model": assets["model"],
+                          "process": {"threads": threads, "spin_us": spin_us}},
+        "controller": {"m2c": assets["m2c"], "gain": 0.01,
+                       "process": {"spin_us": spin_us}},
+        "supervision": {"heartbeat_s": 0.5},
+    }
+    path = os.path.join(workdir, f"bench{int(rate)}.yaml")
+    with open(path, "w") as f:
+        yaml.safe_dump(cfg, f)
+    env = dict(os.environ, MILK_SHM_DIR=shm)
+    log = open(os.path.join(workdir, f"rtcd{int(rate)}.log"), "w")
+    proc = subprocess.Popen([sys.executable, "-m", "rtc.cli.rtcd", "start", "--config", path],
+                            stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
+    client = Client(instance="bench", runtime_dir=run, timeout_s=10)
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                st = client.call("status", timeout_s=2)
+                if all(p["state"] == "running" for p in st["processes"].values()):
+                    break
+            except TransportError:
+                pass
+            if time.monotonic() > deadline or proc.poll() is not None:
+                raise RuntimeError(f"rtcd did not start; see {log.name}")
+            time.sleep(0.2)
+        client.call("loop", state="close")
+        time.sleep(2.0)                       # warm up
+        client.call("reset_stats")
+        time.sleep(0.5)
+        st0 = client.call("status")
+        cam0 = st0["processes"]["camera"]["frames"]
+        time.sleep(seconds)
+        st = client.call("status")
+    finally:
+        try:
+            client.call("stop", timeout_s=5)
+        except Exception:  # noqa: BLE001
+            proc.terminate()
+        proc.wait(30)
+        log.close()
+    procs = st["processes"]
+    ctl, rec, cam = procs["controller"], procs["reconstructor"], procs["camera"]
+    frames = cam["frames"] - cam0
+    dropped = int(rec["missed"] or 0) + int(ctl["missed"] or 0)
+    return {"rate_hz": rate, "frames": frames, "dropped": dropped,
+            "dropped_by": {"reconstructor": rec["missed"], "controller": ctl["missed"],
+                           "camera_late": cam["driver"].get("late")},
+            "seconds": seconds,
+            "latency_us": _pick(ctl["latency_us"]), "compute_us": _pick(rec["compute_us"]),
+            "overhead_us": _pick(ctl["overhead_us"]),
+            "n_modes": rec["n_modes"], "reconstructor_threads": threads, "spin_us": spin_us}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rates", type=float, nargs="+", default=[500.0, 1000.0])
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--modes", type=int, default=1000)
+    ap.add_argument("--threads", type=int, default=1, help="reconstructor BLAS threads")
+    ap.add_argument("--spin-us", type=float, default=0.0,
+                    help="processes poll their input this long before blocking")
+    args = ap.parse_args(argv)
+    workdir = tempfile.mkdtemp(prefix="rtcd-loopbench-",
+                               dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
+    try:
+        from rtc.demo import make_assets
+        assets = make_assets(os.path.join(workdir, "assets"), n_modes=args.modes, n_frames=100,
+                             seed=0, fit_model=False)
+        for rate in args.rates:
+            print(json.dumps(run_rate(workdir, assets, rate, args.seconds, args.threads,
+                                      args.spin_us)), flush=True)
+    finally:
+        shutil.rmtree(workdir, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
