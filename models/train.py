@@ -268,7 +268,7 @@ def _evaluate(model, dataset: FrameDataset, d: _Dist, args, batch: int = 256):
     return loss_sum / n, math.sqrt(sq_sum / n)
 
 
-def _setup(args, d: _Dist, data: ChunkedDataset, train_idx, checkpoint):
+def _setup(args, data: ChunkedDataset, train_idx, checkpoint):
     """Preprocessing params, model, modes, training info for a new or resumed run."""
     if checkpoint is not None:
         dark = checkpoint.get("dark")
@@ -339,7 +339,7 @@ def _train(args, d: _Dist) -> int:
     if checkpoint is not None and checkpoint["data"]["n_frames"] != len(data):
         raise SystemExit(f"resume: checkpoint was made on {checkpoint['data']['n_frames']} "
                          f"frames, {args.data} has {len(data)}")
-    params, model, modes = _setup(args, d, data, train_idx, checkpoint)
+    params, model, modes = _setup(args, data, train_idx, checkpoint)
     magnitudes = tuple(args.magnitude_range) if args.magnitude_range else None
     train_set = FrameDataset(data, train_idx, params, magnitudes, seed=args.seed)
     val_set = FrameDataset(data, val_idx, params, magnitudes, seed=args.seed + 1)

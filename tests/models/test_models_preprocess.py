@@ -173,7 +173,8 @@ def test_hot_path_allocates_no_array():
 
 def test_runtime_modules_import_without_torch():
     code = ("import sys; sys.modules['torch'] = None\n"
-            "import models.preprocess, models.linear, models.onnx_backend\n"
+            "import models.preprocess, models.linear, models.onnx_backend, models.dataset\n"
+            "import models.fit_linear, models.latency, models.metadata\n"
             "print('ok')")
     res = subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, capture_output=True,
                          text=True, timeout=60)
