@@ -284,6 +284,9 @@ def loop_streams(cfg: dict) -> dict:
         "woofer_loop": f"{wf['name']}disp{ctl['tip_tilt']['woofer_channel']:02d}",
         "tweeter": f"{tw['name']}disp",
         "woofer": f"{wf['name']}disp",
+        "tweeter_sources": f"{tw['name']}disp_src",
+        "woofer_sources": f"{wf['name']}disp_src",
+        "ack": f"{loop}_loopack",
     }
 
 

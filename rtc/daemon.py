@@ -384,6 +384,7 @@ class Daemon:
         for which in ("woofer", "tweeter"):
             prefix = self.cfg["dms"][which]["name"]
             names.add(f"{prefix}disp")
+            names.add(f"{prefix}disp_src")
             names.update(f"{prefix}disp{k:02d}" for k in range(self.cfg["dms"]["channels"]))
         for name in sorted(names):
             try:

@@ -52,6 +52,9 @@ class ControllerWorker(Worker):
                                f"{self.reader.stream.shape}, controller.m2c has {n_modes} modes")
         self.tt_stream = _open_when_ready(self.names["tip_tilt"], t_start)
         self.time_stream = _open_when_ready(self.names["recon_time"], t_start)
+        # after each frame: [camera frame, tweeter loop channel cnt0, woofer loop channel cnt0]
+        self.ack = Stream.create(self.names["ack"], (3,), np.int64, mode=cfg["stream_mode"])
+        self.ack_v = np.zeros(3, np.int64)
         self.recon_us = np.zeros(1, np.float32)
         self.tweeter = _open_when_ready(self.names["tweeter_loop"], t_start)
         if self.tweeter.layout.nelement != self.m2c.shape[1]:
@@ -175,6 +178,7 @@ class ControllerWorker(Worker):
         self.last_frame = frame
         self.frames += 1
         if not self.closed:
+            self._acknowledge(frame, atime)
             return
         integrate(self.c, self.y, self.gy, self.keep, self.limit, self.scratch)
         project(self.c, self.m2c, self.cmd)
@@ -186,6 +190,7 @@ class ControllerWorker(Worker):
                       self.tt_scratch)
             project(self.tt_c, self.tt_modes, self.w_cmd)
             self.woofer.write(self.w_view, atime_ns=atime, cnt1=frame)
+        self._acknowledge(frame, atime)
         now = time.clock_gettime_ns(time.CLOCK_REALTIME)
         self.time_stream.copy_frame(self.recon_us)
         latency = (now - atime) / 1e3
@@ -193,11 +198,18 @@ class ControllerWorker(Worker):
         self.latency_us.add(latency)
         self.overhead_us.add(latency - float(self.recon_us[0]))
 
+    def _acknowledge(self, frame: int, atime: int) -> None:
+        a = self.ack_v
+        a[0] = frame
+        a[1] = self.tweeter.cnt0
+        a[2] = self.woofer.cnt0 if self.tt_enabled else 0
+        self.ack.write(a, atime_ns=atime, cnt1=frame)
+
     def teardown(self) -> None:
         r = getattr(self, "reader", None)
         if r is not None:
             r.close()
-        for attr in ("tt_stream", "time_stream", "tweeter", "woofer"):
+        for attr in ("tt_stream", "time_stream", "tweeter", "woofer", "ack"):
             s = getattr(self, attr, None)
             if s is not None:
                 s.close()

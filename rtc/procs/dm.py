@@ -4,7 +4,9 @@ Creates (or attaches to) ``<name>disp00`` .. ``<name>disp11``; whenever a
 channel changes it writes their sum to ``<name>disp`` (CACAO's DM
 combination) and sends it to the driver. It blocks on the loop channel's
 semaphore, so a loop command goes out at once, and checks the other channels
-(calibration pokes, turbulence, flat) every millisecond.
+(calibration pokes, turbulence, flat) every millisecond (every 0.25 ms with the
+simulated bench). Before each sum it writes ``<name>disp_src``: the cnt0 of
+every channel the sum contains.
 
 A command with NaN or Inf is refused by the driver and the mirror holds its
 last good shape; persistent saturation trips the driver, which the daemon
@@ -77,27 +79,35 @@ class DMWorker(Worker):
         self.loop_reader = Reader(self.channels[self.loop_index])
         self.seen = [s.cnt0 for s in self.channels]
         self.out = Stream.create(f"{d['name']}disp", self.shape, np.float32, mode=mode)
+        # cnt0 of every channel that went into the last sum, written just before the sum:
+        # lets a lockstep simulation know which commands the mirror shape contains
+        self.sources = Stream.create(f"{d['name']}disp_src", (n,), np.uint64, mode=mode)
+        self.src = np.zeros(n, np.uint64)
         self.sum = np.zeros(self.shape, np.float32)
         self.sum64 = np.zeros(self.shape, np.float64)
         self.combine_us = TimingRing()
+        self.poll_s = 0.00025 if self.cfg["camera"]["driver"] == "sim" else 0.001
         self.updates = 0
         self._combine(time.clock_gettime_ns(time.CLOCK_REALTIME), 0)
 
     def _combine(self, atime_ns: int, cnt1: int) -> None:
         t0 = time.perf_counter()
+        for k, s in enumerate(self.channels):
+            self.src[k] = s._cnt0[0]
         acc = self.sum
         np.copyto(acc, self.channels[0].data)
         for s in self.channels[1:]:
             np.add(acc, s.data, out=acc)
         np.copyto(self.sum64, acc)
         self.driver.send(self.sum64)
+        self.sources.write(self.src, atime_ns=atime_ns, cnt1=cnt1)
         self.out.write(acc, atime_ns=atime_ns, cnt1=cnt1)
         self.updates += 1
         self.combine_us.add((time.perf_counter() - t0) * 1e6)
 
     def step(self) -> None:
         loop = self.channels[self.loop_index]
-        woke = loop.sems.timedwait(self.loop_reader.index, 0.001)
+        woke = loop.sems.timedwait(self.loop_reader.index, self.poll_s)
         changed = False
         for k, s in enumerate(self.channels):
             c = s._cnt0[0]
@@ -116,8 +126,9 @@ class DMWorker(Worker):
             self.loop_reader.close()
         for s in getattr(self, "channels", []):
             s.close()
-        if getattr(self, "out", None) is not None:
-            self.out.close()
+        for attr in ("out", "sources"):
+            if getattr(self, attr, None) is not None:
+                getattr(self, attr).close()
         if getattr(self, "driver", None) is not None:
             self.driver.close()
 
