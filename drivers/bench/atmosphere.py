@@ -24,8 +24,8 @@ Two ways to put it on the bench:
   screen lacks, with von Karman amplitudes. Frozen flow of a sinusoid is a
   phase rotation of its coefficient, so a frame costs the rotations
   (7 x ~1000 complex exponentials) and one separable 50 x 47 x 47 synthesis
-  on the actuator grid: about 0.1 ms instead of 5-8 ms, and exact at any
-  time. Trade-offs: each layer is periodic over one pupil, so the pupil
+  on the actuator grid: about 0.2 ms instead of 5-8 ms, and exact at any
+  time (no accumulated error, any frame can be computed directly). Trade-offs: each layer is periodic over one pupil, so the pupil
   sees the same 6.5 m x 6.5 m patch of each layer again after 6.5 m of wind
   (0.36 s at 18 m/s; the seven layers move in different directions at
   different speeds, so the sum does not repeat); spatial frequencies

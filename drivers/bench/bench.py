@@ -73,7 +73,9 @@ class BenchConfig:
     seed : int
         Seed of every random element.
     threads : int
-        BLAS threads for the bench's matrix products (threadpoolctl).
+        BLAS threads for the bench's matrix products, applied with
+        threadpoolctl around construction and each step (ignored when
+        threadpoolctl is not installed).
     wfs_dtype : str
         'float32' (photo-electrons) or 'uint16' (rounded, clipped).
     field_stop : str
@@ -81,6 +83,9 @@ class BenchConfig:
     lab_modes : int
         Raw Fourier modes in the lab turbulence (2000: 1000 more than the
         loop's 1000).
+    lab_subharmonics : bool
+        Add the sub-pupil spatial frequencies (tip/tilt and low-order power)
+        to the lab turbulence.
     """
 
     magnitude: float = 0.0
@@ -101,6 +106,7 @@ class BenchConfig:
     wfs_dtype: str = "float32"
     field_stop: str = "square"
     lab_modes: int = 2000
+    lab_subharmonics: bool = True
 
     def __post_init__(self):
         def require(ok, key, expected):
@@ -160,14 +166,16 @@ class _BlasThreads:
     """Limit BLAS threads around the bench's work (threadpoolctl, when installed).
 
     The controller is built once (0.25 ms); entering a limit costs ~10 us.
-    Nothing is changed process-wide outside the ``with`` blocks.
+    Nothing is changed process-wide outside the ``with`` blocks, and no
+    environment variable is touched. Without threadpoolctl (an optional
+    dependency) the limit is silently not applied.
     """
 
     def __init__(self, threads: int):
         self.threads = int(threads)
         try:
             from threadpoolctl import ThreadpoolController
-        except ImportError:  # pragma: no cover - threadpoolctl comes with scipy
+        except ImportError:  # pragma: no cover - threadpoolctl is optional
             self._controller = None
         else:
             self._controller = ThreadpoolController()
@@ -235,7 +243,8 @@ class Bench:
                                          cfg.frame_rate_hz, turbulence_seed)
         elif cfg.turbulence_mode == "lab":
             self.lab_turbulence = LabTurbulence(cfg.seeing_arcsec, cfg.wind_mps, cfg.frame_rate_hz,
-                                                turbulence_seed, n_modes=cfg.lab_modes)
+                                                turbulence_seed, n_modes=cfg.lab_modes,
+                                                subharmonics=cfg.lab_subharmonics)
         self.static_opd_m = self._make_static_aberration(static_seed)
         self._woofer_zero = np.zeros((WOOFER_ACTUATORS, WOOFER_ACTUATORS), dtype=np.float32)
         self._tweeter_zero = np.zeros((TWEETER_ACTUATORS, TWEETER_ACTUATORS), dtype=np.float32)
@@ -389,9 +398,12 @@ def time_components(n: int = 200, config: BenchConfig | None = None) -> dict:
     Returns
     -------
     dict
-        Median milliseconds per call for 'lab_turbulence', 'dm_opd',
-        'wfs_propagation', 'wfs_noise', 'science_psf', 'strehl' and 'step'
-        (the whole frame), and 'frames_per_s' = 1000 / step.
+        Median milliseconds per call for 'lab_turbulence' (the lab-mode
+        command), 'pupil_opd' (DM surfaces as one sparse product, plus the
+        static aberration and, in 'atmosphere' mode, the 7 HCIPy layers),
+        'wfs_propagation' (pyramid), 'wfs_noise' (photon, EMCCD and read
+        noise), 'science_psf' (875 nm field and PSF), 'strehl' (both ratios)
+        and 'step' (the whole frame), and 'frames_per_s' = 1000 / step.
     """
     if config is None:
         config = BenchConfig(turbulence_mode="lab", emccd_gain=100.0, read_noise_e=0.3)
@@ -412,7 +424,7 @@ def time_components(n: int = 200, config: BenchConfig | None = None) -> dict:
 
     parts = {
         "lab_turbulence": bench.lab_turbulence_command,
-        "dm_opd": lambda: bench.opd_m(woofer, tweeter),
+        "pupil_opd": lambda: bench.opd_m(woofer, tweeter),
         "wfs_propagation": lambda: bench.wfs_intensity(opd),
         "wfs_noise": lambda: bench.camera.read(intensity),
         "science_psf": lambda: bench.science.psf(bench.science.pupil_field(opd)),

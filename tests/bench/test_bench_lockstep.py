@@ -70,7 +70,7 @@ def test_config_errors_name_the_key_and_the_expectation():
 
 def test_time_components_reports_every_part():
     result = time_components(n=5)
-    for key in ("lab_turbulence", "dm_opd", "wfs_propagation", "wfs_noise", "science_psf",
+    for key in ("lab_turbulence", "pupil_opd", "wfs_propagation", "wfs_noise", "science_psf",
                 "strehl", "step"):
         assert result[key] > 0
     assert result["frames_per_s"] == pytest.approx(1e3 / result["step"])
