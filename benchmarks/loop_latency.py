@@ -13,7 +13,8 @@ timings the processes keep:
 - overhead: latency minus compute (stream hops, copy, preprocessing,
   controller, writes).
 
-Prints one JSON object per rate:
+Runs the float32 MVM (the baseline) and the int8 one in the same invocation.
+Prints one JSON object per rate and precision:
 ``{"rate_hz", "frames", "dropped", "latency_us": {"p50","p99","max"}, "compute_us": {...},
 "overhead_us": {...}}``.
 
@@ -44,9 +45,10 @@ def _pick(summary: dict) -> dict:
 
 
 def run_rate(workdir: str, assets: dict, rate: float, seconds: float, threads: int,
-             spin_us: float) -> dict:
-    shm = os.path.join(workdir, f"shm{int(rate)}")
-    run = os.path.join(workdir, f"run{int(rate)}")
+             spin_us: float, precision: str) -> dict:
+    tag = f"{int(rate)}{precision}"
+    shm = os.path.join(workdir, f"shm{tag}")
+    run = os.path.join(workdir, f"run{tag}")
     os.makedirs(shm)
     os.makedirs(run)
     cfg = {
@@ -54,17 +56,17 @@ def run_rate(workdir: str, assets: dict, rate: float, seconds: float, threads: i
         "stream_dir": shm,
         "runtime_dir": run,
         "camera": {"driver": "replay", "rate_hz": rate, "replay": {"file": assets["cube"]}},
-        "reconstructor": {"model": assets["model"],
+        "reconstructor": {"model": assets["model"], "precision": precision,
                           "process": {"threads": threads, "spin_us": spin_us}},
         "controller": {"m2c": assets["m2c"], "gain": 0.01,
                        "process": {"spin_us": spin_us}},
         "supervision": {"heartbeat_s": 0.5},
     }
-    path = os.path.join(workdir, f"bench{int(rate)}.yaml")
+    path = os.path.join(workdir, f"bench{tag}.yaml")
     with open(path, "w") as f:
         yaml.safe_dump(cfg, f)
     env = dict(os.environ, MILK_SHM_DIR=shm)
-    log = open(os.path.join(workdir, f"rtcd{int(rate)}.log"), "w")
+    log = open(os.path.join(workdir, f"rtcd{tag}.log"), "w")
     proc = subprocess.Popen([sys.executable, "-m", "rtc.cli.rtcd", "start", "--config", path],
                             stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
     client = Client(instance="bench", runtime_dir=run, timeout_s=10)
@@ -105,7 +107,8 @@ def run_rate(workdir: str, assets: dict, rate: float, seconds: float, threads: i
             "seconds": seconds,
             "latency_us": _pick(ctl["latency_us"]), "compute_us": _pick(rec["compute_us"]),
             "overhead_us": _pick(ctl["overhead_us"]),
-            "n_modes": rec["n_modes"], "reconstructor_threads": threads, "spin_us": spin_us}
+            "n_modes": rec["n_modes"], "precision": precision,
+            "reconstructor_threads": threads, "spin_us": spin_us}
 
 
 def main(argv=None):
@@ -114,6 +117,8 @@ def main(argv=None):
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--modes", type=int, default=1000)
     ap.add_argument("--threads", type=int, default=1, help="reconstructor BLAS threads")
+    ap.add_argument("--precision", nargs="+", default=["float32", "int8"],
+                    choices=("float32", "int8"), help="linear MVM precisions to run")
     ap.add_argument("--spin-us", type=float, default=0.0,
                     help="processes poll their input this long before blocking")
     args = ap.parse_args(argv)
@@ -123,9 +128,10 @@ def main(argv=None):
         from rtc.demo import make_assets
         assets = make_assets(os.path.join(workdir, "assets"), n_modes=args.modes, n_frames=100,
                              seed=0, fit_model=False)
-        for rate in args.rates:
-            print(json.dumps(run_rate(workdir, assets, rate, args.seconds, args.threads,
-                                      args.spin_us)), flush=True)
+        for precision in args.precision:
+            for rate in args.rates:
+                print(json.dumps(run_rate(workdir, assets, rate, args.seconds, args.threads,
+                                          args.spin_us, precision)), flush=True)
     finally:
         shutil.rmtree(workdir, ignore_errors=True)
 

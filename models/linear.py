@@ -107,6 +107,8 @@ class LinearModel:
         self._reference_valid = self.reference.reshape(-1)[self._indices]
         self._R_t = np.ascontiguousarray(self.R.T)  # (n_modes, n_valid): rows contiguous
         self._reduced = np.empty(n_valid, dtype=np.float32)
+        self._int8 = None
+        self.precision = "float32"
         self._image_shape = shape
         self.path: str | None = None  # set by load()
 
@@ -145,8 +147,29 @@ class LinearModel:
             out = np.empty(self.n_modes, dtype=np.float32)
         np.take(image4.reshape(-1), self._indices, out=self._reduced, mode="clip")
         np.subtract(self._reduced, self._reference_valid, out=self._reduced)
+        if self._int8 is not None:
+            return self._int8.run(out)      # self._reduced is its bound input
         np.dot(self._R_t, self._reduced, out=out)
         return out
+
+    def set_precision(self, precision: str, threads: int = 1) -> None:
+        """Run the MVM in 'float32' (numpy) or 'int8' (:mod:`models.quantized`).
+
+        Raises
+        ------
+        ValueError
+            Unknown precision.
+        """
+        if precision == "float32":
+            self._int8 = None
+            self._reduced = np.empty(self.n_valid_pixels, dtype=np.float32)
+        elif precision == "int8":
+            from .quantized import Int8MatVec
+            self._int8 = Int8MatVec(self.R, threads)
+            self._reduced = self._int8.input
+        else:
+            raise ValueError(f"precision must be 'float32' or 'int8', got {precision!r}")
+        self.precision = precision
 
     def reduced_intensities(self, images: np.ndarray) -> np.ndarray:
         """Valid pixels minus reference for a stack (N, 4, S, S) -> (N, n_valid) float64."""
@@ -174,6 +197,7 @@ class LinearModel:
             "path": self.path,
             "n_modes": self.n_modes,
             "n_valid_pixels": self.n_valid_pixels,
+            "precision": self.precision,
             "preprocess": self.preprocess_params.to_dict(),
             "dark": self.preprocess_params.dark is not None,
             "modes": dict(self.modes),

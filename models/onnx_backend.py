@@ -55,7 +55,8 @@ METADATA_KEYS = {
     "extra": False,             # free-form dict
 }
 
-_OPTION_NAMES = ("providers", "intra_op_threads", "inter_op_threads", "provider_options")
+_OPTION_NAMES = ("providers", "intra_op_threads", "inter_op_threads", "provider_options",
+                 "precision")
 
 
 def _ort():
@@ -302,9 +303,18 @@ def load_reconstructor(path, **opts):
         raise TypeError(f"unknown reconstructor option(s) {unknown}; known: {list(_OPTION_NAMES)}")
     path = os.fspath(path)
     ext = os.path.splitext(path)[1].lower()
+    precision = opts.pop("precision", "float32")
     if ext == ".npz":
-        return LinearModel.load(path)
+        model = LinearModel.load(path)
+        try:
+            model.set_precision(precision, int(opts.get("intra_op_threads", 1)))
+        except ValueError as exc:
+            raise ModelError(f"{path}: {exc}") from None
+        return model
     if ext == ".onnx":
+        if precision != "float32":
+            raise ModelError(f"{path}: precision {precision!r} applies to linear models; an "
+                             "ONNX model runs at the precision it was exported with")
         return OnnxReconstructor(path, **opts)
     raise ModelError(f"{path}: unknown reconstructor file type {ext!r}, expected .npz "
                      "(linear) or .onnx (CNN)")

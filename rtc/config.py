@@ -89,6 +89,8 @@ SCHEMA = Section({
                            check=lambda v: None if v and all(p in ("cpu", "cuda", "tensorrt")
                                                              for p in v)
                            else "a non-empty list of 'cpu', 'cuda', 'tensorrt'"),
+        "precision": Field("choice", "float32", "MVM precision of a linear model: float32, or "
+                           "int8 (3x faster, ~1% relative error)", choices=("float32", "int8")),
         "dark": Field("path", None, "dark frame file (.npy), camera counts", nullable=True),
         "process": _process_section("reconstructor process"),
     }, doc="the reconstructor process"),
@@ -347,7 +349,8 @@ def check_model_fits(cfg: dict, model_path: str, n_modes: int | None,
     from models.preprocess import Preprocessor
 
     try:
-        model = load_reconstructor(model_path, providers=tuple(cfg["reconstructor"]["providers"]))
+        model = load_reconstructor(model_path, providers=tuple(cfg["reconstructor"]["providers"]),
+                                   precision=cfg["reconstructor"]["precision"])
     except ModelError as exc:
         raise ConfigError(key, model_path, f"a valid reconstructor file ({exc})") from None
     shape = tuple(cfg["camera"]["shape"])

@@ -62,7 +62,9 @@ class ReconstructorWorker(Worker):
 
     # ---------------------------------------------------------------- model handling
     def _load(self, path: str):
-        return load_reconstructor(path, providers=tuple(self.cfg["reconstructor"]["providers"]),
+        rec = self.cfg["reconstructor"]
+        precision = rec["precision"] if path.endswith(".npz") else "float32"
+        return load_reconstructor(path, providers=tuple(rec["providers"]), precision=precision,
                                   intra_op_threads=self.spec["process"]["threads"])
 
     def _preprocessor(self, model, path) -> Preprocessor:

@@ -1,0 +1,85 @@
+"""An int8 matrix-vector product for the linear reconstructor (onnxruntime).
+
+The float32 reconstruction matrix of 1000 modes over the ~9,000 pupil pixels
+is 36 MB: at batch 1 its product is bound by memory bandwidth (about 1.4 ms
+on one core here). Stored as int8 with one scale per mode, and with the
+input vector quantised per frame (dynamic, asymmetric uint8: the scale
+follows each frame's range, so small residuals keep their resolution), the
+matrix is 9 MB and the product about 3x faster. The relative error of the
+output is about 1% for a Gaussian input (``benchmarks/inference.py`` and the
+tests measure it): far below the loop's noise, and the loop integrates it
+away with the residual.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import ModelError
+
+
+def quantize_columns(R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """int8 matrix and per-column (per-mode) float32 scales with ``R ~ Rq * scale``."""
+    R = np.asarray(R, dtype=np.float32)
+    scale = np.abs(R).max(axis=0) / 127.0
+    scale[scale == 0] = 1.0
+    Rq = np.clip(np.round(R / scale), -127, 127).astype(np.int8)
+    return Rq, scale.astype(np.float32)
+
+
+class Int8MatVec:
+    """``out = x @ R`` with R stored as int8, run by onnxruntime with bound buffers.
+
+    Parameters
+    ----------
+    R : ndarray (n_in, n_out) float32
+        The matrix.
+    threads : int
+        onnxruntime intra-op threads.
+
+    Attributes
+    ----------
+    input : ndarray (n_in,) float32
+        Write the vector here, then call :meth:`run` (no copy, no allocation).
+    """
+
+    def __init__(self, R: np.ndarray, threads: int = 1):
+        try:
+            import onnxruntime as ort
+            from onnx import TensorProto, helper, numpy_helper
+        except ImportError as exc:  # pragma: no cover - both are dependencies
+            raise ModelError(f"int8 reconstruction needs onnx and onnxruntime ({exc})") from None
+        n_in, n_out = R.shape
+        Rq, scale = quantize_columns(R)
+        nodes = [
+            helper.make_node("DynamicQuantizeLinear", ["x"], ["xq", "xs", "xz"]),
+            helper.make_node("MatMulInteger", ["xq", "Rq", "xz"], ["acc"]),
+            helper.make_node("Cast", ["acc"], ["accf"], to=TensorProto.FLOAT),
+            helper.make_node("Mul", ["xs", "ws"], ["s"]),
+            helper.make_node("Mul", ["accf", "s"], ["y"]),
+        ]
+        graph = helper.make_graph(
+            nodes, "rtcd_int8_mvm",
+            [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, n_in])],
+            [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, n_out])],
+            [numpy_helper.from_array(Rq, "Rq"), numpy_helper.from_array(scale, "ws")])
+        model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = int(threads)
+        so.inter_op_num_threads = 1
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        self._session = ort.InferenceSession(model.SerializeToString(), so,
+                                             providers=["CPUExecutionProvider"])
+        self._x = np.zeros((1, n_in), np.float32)
+        self._y = np.zeros((1, n_out), np.float32)
+        self.input = self._x[0]
+        self.output = self._y[0]
+        self._binding = self._session.io_binding()
+        self._binding.bind_ortvalue_input("x", ort.OrtValue.ortvalue_from_numpy(self._x))
+        self._binding.bind_ortvalue_output("y", ort.OrtValue.ortvalue_from_numpy(self._y))
+
+    def run(self, out: np.ndarray) -> np.ndarray:
+        """Compute ``input @ R`` into ``out`` (n_out,) float32."""
+        self._session.run_with_iobinding(self._binding)
+        np.copyto(out, self.output)
+        return out
