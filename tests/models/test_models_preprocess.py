@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import REPO_ROOT
+REPO_ROOT = str(__import__("pathlib").Path(__file__).resolve().parents[2])
 from models.preprocess import (PreprocessParams, Preprocessor, make_crop_centres,
                                preprocess_batch, pupil_fluxes, pupil_mask_from_images,
                                suggest_norm_constant, tip_tilt_signals)

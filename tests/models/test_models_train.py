@@ -11,7 +11,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from conftest import REPO_ROOT  # noqa: E402
+REPO_ROOT = str(__import__("pathlib").Path(__file__).resolve().parents[2])
 from models.cnn import load_model  # noqa: E402
 from models.dataset import ChunkedDataset  # noqa: E402
 from models.onnx_backend import load_reconstructor  # noqa: E402

@@ -10,7 +10,7 @@ import yaml
 
 from rtc.config import ConfigError, load_config, schema_doc
 
-from conftest import write_config
+from rtc_helpers import write_config
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 

@@ -14,7 +14,7 @@ from rtc.control import integrate, project
 from rtc.fits import read_fits
 from rtc.protocol import CommandError
 
-from conftest import write_config
+from rtc_helpers import write_config
 
 
 def _second_model(assets, path):
