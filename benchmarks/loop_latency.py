@@ -10,8 +10,9 @@ timings the processes keep:
   frame's acquisition time (the replay driver stamps it just before writing
   ``camwfs``);
 - compute: the reconstruction itself (model.apply: the MVM);
-- overhead: latency minus compute (stream hops, copy, preprocessing,
-  controller, writes).
+- projection: the controller's modal-to-actuator MVM (1000 x 2500 float32);
+- overhead: latency minus those two matrix products (stream hops, frame copy,
+  preprocessing, integrator, writes).
 
 Runs the float32 MVM (the baseline) and the int8 one in the same invocation.
 Prints one JSON object per rate and precision:
@@ -106,7 +107,10 @@ def run_rate(workdir: str, assets: dict, rate: float, seconds: float, threads: i
                            "camera_late": cam["driver"].get("late")},
             "seconds": seconds,
             "latency_us": _pick(ctl["latency_us"]), "compute_us": _pick(rec["compute_us"]),
+            "projection_us": _pick(ctl["projection_us"]),
             "overhead_us": _pick(ctl["overhead_us"]),
+            "reconstructor_process_us": _pick(rec["process_us"]),
+            "controller_process_us": _pick(ctl["controller_us"]),
             "n_modes": rec["n_modes"], "precision": precision,
             "reconstructor_threads": threads, "spin_us": spin_us}
 

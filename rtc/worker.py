@@ -86,10 +86,12 @@ class TimingRing:
     def __init__(self, n: int = 1 << 16):
         self.values = np.zeros(n, np.float64)
         self.count = 0
+        self.last = 0.0
 
     def add(self, us: float) -> None:
         self.values[self.count % len(self.values)] = us
         self.count += 1
+        self.last = us
 
     def summary(self) -> dict:
         n = min(self.count, len(self.values))

@@ -95,6 +95,7 @@ class ControllerWorker(Worker):
         self.latency_us = TimingRing()
         self.compute_us = TimingRing()
         self.overhead_us = TimingRing()
+        self.project_us = TimingRing()
         self.last_frame = 0
 
     def _recompute(self) -> None:
@@ -159,6 +160,7 @@ class ControllerWorker(Worker):
         self.latency_us.reset()
         self.compute_us.reset()
         self.overhead_us.reset()
+        self.project_us.reset()
         self.reader.missed_total = 0
         self.frames = 0
         return {"reset_after_frame": self.last_frame}
@@ -181,7 +183,9 @@ class ControllerWorker(Worker):
             self._acknowledge(frame, atime)
             return
         integrate(self.c, self.y, self.gy, self.keep, self.limit, self.scratch)
+        t1 = time.perf_counter()
         project(self.c, self.m2c, self.cmd)
+        self.project_us.add((time.perf_counter() - t1) * 1e6)
         self.tweeter.write(self.cmd_view, atime_ns=atime, cnt1=frame)
         if self.tt_enabled:
             self.tt_stream.copy_frame(self.tt_sig)
@@ -196,7 +200,7 @@ class ControllerWorker(Worker):
         latency = (now - atime) / 1e3
         self.compute_us.add((time.perf_counter() - t0) * 1e6)
         self.latency_us.add(latency)
-        self.overhead_us.add(latency - float(self.recon_us[0]))
+        self.overhead_us.add(latency - float(self.recon_us[0]) - self.project_us.last)
 
     def _acknowledge(self, frame: int, atime: int) -> None:
         a = self.ack_v
@@ -224,4 +228,5 @@ class ControllerWorker(Worker):
                 "command_rms_nm": float(np.sqrt(np.mean(self.c ** 2))),
                 "latency_us": self.latency_us.summary(),
                 "overhead_us": self.overhead_us.summary(),
+                "projection_us": self.project_us.summary(),
                 "controller_us": self.compute_us.summary()}
