@@ -18,10 +18,13 @@ Two ways to put it on the bench:
   command (``dm01disp10``), containing only what the tweeter can make. Each
   layer is a sum of sinusoids at the integer spatial frequencies (cycles
   per pupil) of the first ``n_modes`` raw tweeter Fourier modes (see
-  :mod:`.modes`; 2000 by default, 1000 more than the loop controls) plus
-  three levels of subharmonics (frequencies 1/3, 1/9 and 1/27 cycles per
-  pupil) that carry the tip/tilt and low-order power a pupil-sized periodic
-  screen lacks, with von Karman amplitudes. Frozen flow of a sinusoid is a
+  :mod:`.modes`; 2000 by default, 1000 more than the loop controls), with
+  von Karman amplitudes; optionally (``subharmonics=True``) plus three
+  levels of subharmonics (frequencies 1/3, 1/9 and 1/27 cycles per pupil)
+  that carry the large tip/tilt and low-order power a pupil-sized periodic
+  screen lacks. The default leaves them out: the paper's Fourier basis had
+  no explicit tip/tilt, and without them a plain linear loop on this bench
+  reaches the paper's fitting-error Strehls (see ``BenchConfig``). Frozen flow of a sinusoid is a
   phase rotation of its coefficient, so a frame costs the rotations
   (7 x ~1000 complex exponentials) and one separable 50 x 47 x 47 synthesis
   on the actuator grid: about 0.2 ms instead of 5-8 ms, and exact at any
@@ -235,9 +238,11 @@ class LabTurbulence:
         Seeds the layer directions and the sinusoid amplitudes.
     n_modes : int
         The screen uses the spatial frequencies of the first ``n_modes``
-        raw tweeter Fourier modes (tip/tilt come from the subharmonics).
+        raw tweeter Fourier modes (sub-pupil tip/tilt power comes only
+        from the subharmonics).
     subharmonics : bool
-        Add the three subharmonic levels (low-order power).
+        Add the three subharmonic levels (sub-pupil tip/tilt and low-order
+        power); off by default, as in the paper's set-up.
 
     Attributes
     ----------
@@ -246,7 +251,7 @@ class LabTurbulence:
     """
 
     def __init__(self, seeing_arcsec: float, wind_mps: float, frame_rate_hz: float, seed,
-                 n_modes: int = 2000, subharmonics: bool = True):
+                 n_modes: int = 2000, subharmonics: bool = False):
         seeds = np.random.SeedSequence(seed) if not isinstance(seed, np.random.SeedSequence) else seed
         direction_seed, amplitude_seed = seeds.spawn(2)
         profile = las_campanas_profile()

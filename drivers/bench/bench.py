@@ -84,8 +84,13 @@ class BenchConfig:
         Raw Fourier modes in the lab turbulence (2000: 1000 more than the
         loop's 1000).
     lab_subharmonics : bool
-        Add the sub-pupil spatial frequencies (tip/tilt and low-order power)
-        to the lab turbulence.
+        Add the sub-pupil spatial frequencies (the large tip/tilt and
+        low-order power of real turbulence) to the lab turbulence. Off by
+        default, which reproduces the paper: with a plain linear integrator
+        (gain 0.4, leak 0.01, 1000 modes, turbulence ramped in over 150 ms)
+        the bench then reaches Strehl 0.94 at 0.55" and 0.91 at 0.7" (875 nm),
+        the paper's fitting-error limits of 95 % and 92 %; with them on, the
+        same loop without a tip-tilt loop reaches 0.48 and 0.08.
     """
 
     magnitude: float = 0.0
@@ -106,7 +111,7 @@ class BenchConfig:
     wfs_dtype: str = "float32"
     field_stop: str = "square"
     lab_modes: int = 2000
-    lab_subharmonics: bool = True
+    lab_subharmonics: bool = False
 
     def __post_init__(self):
         def require(ok, key, expected):

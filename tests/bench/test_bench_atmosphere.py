@@ -74,3 +74,16 @@ def test_lab_command_is_zero_outside_the_active_actuators():
     assert command.shape == (50, 50) and command.dtype == np.float32
     assert not np.any(command[~tweeter_active_mask()])
     assert command[tweeter_active_mask()].mean() == pytest.approx(0.0, abs=1e-6)
+
+
+def test_subharmonics_add_tip_tilt_power(mirrors, modes1000):
+    def tip_tilt_rms(subharmonics):
+        values = []
+        for seed in range(6):
+            command = LabTurbulence(0.7, 18.0, 2000, seed=seed, subharmonics=subharmonics).command_at(0.0)
+            opd_nm = 1e9 * mirrors.opd_m(np.zeros((11, 11)), command).ravel().astype(float)
+            values.append(np.linalg.norm(modes1000.project(opd_nm)[:2]))
+        return np.sqrt(np.mean(np.square(values)))
+
+    # About 460 nm without them (the 1 cycle/pupil sinusoids carry tilt), 600 nm with.
+    assert tip_tilt_rms(True) > 1.15 * tip_tilt_rms(False)
