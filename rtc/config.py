@@ -80,7 +80,8 @@ SCHEMA = Section({
         "process": _process_section("camera process"),
     }, doc="wavefront sensor camera"),
     "reconstructor": Section({
-        "model": Field("path", doc="reconstructor file: linear .npz or ONNX .onnx"),
+        "model": Field("path", doc="reconstructor file: linear .npz or ONNX .onnx; null runs "
+                       "only the camera and the DMs (for calibration)", nullable=True),
         "input": Field("str", None, "input stream (default: camera.stream)", nullable=True),
         "output": Field("str", None, "modal output stream (default <loop>_modevalWFS)",
                         nullable=True),
@@ -102,7 +103,8 @@ SCHEMA = Section({
         "mode_limit_nm": Field("float", 2000.0, "clip of each modal command, nm RMS",
                                minimum=0),
         "m2c": Field("path", doc="mode-to-command matrix (.npy, n_modes x tweeter "
-                     "actuators), micrometres of surface per nm of mode"),
+                     "actuators), micrometres of surface per nm of mode; may be null only "
+                     "with reconstructor.model null", nullable=True),
         "closed_at_start": Field("bool", False, "close the loop when rtcd starts"),
         "tweeter_channel": Field("int", 3, "tweeter DM channel the loop writes", minimum=0,
                                  maximum=11),
@@ -306,7 +308,15 @@ def check_config(cfg: dict) -> None:
         if d["driver"] == "stream" and not d["target"]:
             raise ConfigError(f"dms.{dm}.target", None, "the name of the foreign stream the "
                                                         "'stream' driver writes")
+    ep = cfg["command"]["endpoint"]
+    if ep is not None and not ep.startswith(("ipc://", "tcp://")):
+        raise ConfigError("command.endpoint", ep, "an ipc:// or tcp:// endpoint")
+    if cfg["reconstructor"]["model"] is None:
+        return   # camera and DMs only: no loop to check
     _need_file("reconstructor.model", cfg["reconstructor"]["model"])
+    if cfg["controller"]["m2c"] is None:
+        raise ConfigError("controller.m2c", None, "a mode-to-command matrix file (.npy) for "
+                                                  "the loop")
     m2c = _load_npy("controller.m2c", cfg["controller"]["m2c"])
     n_act = int(np.prod(cfg["dms"]["tweeter"]["shape"]))
     if m2c.ndim != 2 or m2c.shape[1] != n_act:
@@ -333,9 +343,6 @@ def check_config(cfg: dict) -> None:
             raise ConfigError("reconstructor.dark", cfg["reconstructor"]["dark"],
                               f"a frame of shape {cam['shape']}, got {dark.shape}")
     check_model_fits(cfg, cfg["reconstructor"]["model"], m2c.shape[0])
-    ep = cfg["command"]["endpoint"]
-    if ep is not None and not ep.startswith(("ipc://", "tcp://")):
-        raise ConfigError("command.endpoint", ep, "an ipc:// or tcp:// endpoint")
 
 
 def check_model_fits(cfg: dict, model_path: str, n_modes: int | None,

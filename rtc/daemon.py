@@ -227,8 +227,11 @@ class Daemon:
 
     def _forward(self, name: str, ident, req_id, cmd: str, args: dict):
         c = self.sup.children.get(name)
-        if c is None or c.state != "running" or not c.alive():
-            state = c.state if c else "absent"
+        if c is None:
+            raise protocol.CommandError("not_ready", f"no {name} process: the configuration "
+                                                     "has no reconstructor.model (no loop)")
+        if c.state != "running" or not c.alive():
+            state = c.state
             raise protocol.CommandError("not_ready", f"the {name} process is {state}")
         wid = uuid.uuid4().hex
         deadline = time.monotonic() + FORWARD_TIMEOUT_S.get(cmd, 10.0)

@@ -49,10 +49,11 @@ def child_specs(cfg: dict, ep: dict) -> list:
     for which in ("woofer", "tweeter"):
         out.append({**common, "name": which, "role": "dm", "dm": which,
                     "process": cfg["dms"][which]["process"]})
-    out.append({**common, "name": "controller", "role": "controller",
-                "process": cfg["controller"]["process"]})
-    out.append({**common, "name": "reconstructor", "role": "reconstructor",
-                "process": cfg["reconstructor"]["process"]})
+    if cfg["reconstructor"]["model"] is not None:   # null: camera and DMs only
+        out.append({**common, "name": "controller", "role": "controller",
+                    "process": cfg["controller"]["process"]})
+        out.append({**common, "name": "reconstructor", "role": "reconstructor",
+                    "process": cfg["reconstructor"]["process"]})
     if cfg["camera"]["driver"] != "stream":
         out.append({**common, "name": "camera", "role": "camera",
                     "process": cfg["camera"]["process"]})

@@ -108,8 +108,47 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name")
     sub.add_parser("reset-stats", help="clear the timing statistics")
     sub.add_parser("stop", help="stop rtcd")
+    p = sub.add_parser("calibrate", help="reference, modes, interaction matrix, linear model "
+                                         "(pokes the DM test channel 02)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--modes", type=int, default=1000)
+    p.add_argument("--amplitude-nm", type=float, default=20.0, help="push-pull amplitude, nm RMS")
+    p.add_argument("--settle", type=int, default=2, help="frames skipped after each poke")
+    p.add_argument("--average", type=int, default=5, help="frames averaged per poke")
+    p.add_argument("--validation", type=int, default=200,
+                   help="held-out random screens for choosing rho")
+    p.add_argument("--camera", default="camwfs")
+    p.add_argument("--tweeter", default="dm01")
+    p.add_argument("--woofer", default="dm00")
+    p.set_defaults(func=cmd_calibrate, local=True)
     streams_cmd.add_parsers(sub)
     return ap
+
+
+def cmd_calibrate(args) -> int:
+    """Calibrate through the streams; refuses while a running loop is closed."""
+    from ..calibrate import calibrate
+    from ..client import Client, TransportError
+    try:
+        st = Client(args.endpoint, instance=args.instance or _instance_default(args.runtime_dir),
+                    runtime_dir=args.runtime_dir, timeout_s=2).call("status")
+        if st.get("loop") == "closed":
+            print("rtcctl: calibrate: open the loop first (rtcctl loop open)", file=sys.stderr)
+            return 3
+    except (TransportError, Exception):  # noqa: BLE001 - no daemon: the streams may be foreign
+        pass
+    try:
+        res = calibrate(args.out, n_modes=args.modes, amplitude_nm=args.amplitude_nm,
+                        settle=args.settle, average=args.average, validation=args.validation,
+                        camera=args.camera, tweeter=args.tweeter, woofer=args.woofer)
+    except (TimeoutError, OSError, ValueError) as exc:
+        print(f"rtcctl: calibrate failed: {exc}", file=sys.stderr)
+        return 3
+    print(json.dumps(res) if args.json else
+          f"calibrated {res['n_modes']} modes in {res['seconds']} s: rho {res['rho']:.3g}, "
+          f"validation residual {res['validation_rms_nm']:.2f} nm RMS for "
+          f"{res['validation_input_rms_nm']} nm in; files in {args.out}")
+    return 0
 
 
 def main(argv=None) -> int:

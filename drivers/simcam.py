@@ -1,0 +1,264 @@
+"""The simulated MagAO-X bench as a camera driver.
+
+Like the real optics, it reads the combined DM shapes ``dm00disp`` and
+``dm01disp`` and produces the WFS frame; it also writes the science camera
+(``camsci``: the 875 nm PSF) and the Strehl ratio (``strehl``: exact and as
+measured). In lab mode the turbulence goes in through the tweeter's
+turbulence channel ``dm01disp10``, as on the bench in the paper.
+
+Time:
+
+- lockstep (default): each frame advances simulated time by one frame
+  period. Before frame k the camera waits until the loop has answered frame
+  ``k - loop_delay`` (the controller's ``<loop>_loopack``) and until the
+  mirror shapes contain those commands and this frame's turbulence (the
+  combiners' ``<name>disp_src`` counters). Results then do not depend on how
+  fast the machine is. A stage that does not answer within
+  ``lockstep_timeout_s`` (no controller yet, loop stalled) is waited for no
+  longer: the frame goes ahead and ``lockstep_timeouts`` counts it.
+- free-run: frames are paced by the wall clock at the frame rate; the DMs
+  are read as they are.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+
+import numpy as np
+
+from streams import Stream, StreamError
+
+from .base import CameraDriver, CameraFrame, DriverError
+
+log = logging.getLogger("rtcd.simcam")
+
+SIM_KEYS = ("lockstep", "loop_delay", "lockstep_timeout_s", "turbulence_channel")
+
+
+def bench_config_from(sim: dict, rate_hz: float):
+    """BenchConfig from the ``camera.sim`` section (unknown keys are an error)."""
+    from .bench.bench import BenchConfig
+    names = {f.name for f in dataclasses.fields(BenchConfig)}
+    opts = {k: v for k, v in (sim or {}).items() if k not in SIM_KEYS}
+    unknown = sorted(set(opts) - names)
+    if unknown:
+        raise DriverError(f"camera.sim: unknown key(s) {unknown}; known: "
+                          f"{sorted(names | set(SIM_KEYS))}")
+    opts.setdefault("frame_rate_hz", rate_hz)
+    opts.setdefault("wfs_dtype", "uint16")
+    try:
+        return BenchConfig(**opts)
+    except (TypeError, ValueError) as exc:
+        raise DriverError(f"camera.sim: {exc}") from None
+
+
+class _Wait:
+    """Poll a condition on shared memory until true or a deadline (busy-ish wait)."""
+
+    @staticmethod
+    def until(cond, timeout_s: float) -> bool:
+        end = time.perf_counter() + timeout_s
+        spins = 0
+        while not cond():
+            if time.perf_counter() > end:
+                return False
+            spins += 1
+            if spins > 200:
+                time.sleep(20e-6)
+        return True
+
+
+class SimCamera(CameraDriver):
+    """The bench, reading the DM streams and returning WFS frames.
+
+    Parameters
+    ----------
+    bench_config : drivers.bench.bench.BenchConfig
+        Physics of the bench.
+    names : dict
+        Stream names (``rtc.config.loop_streams``): woofer, tweeter, their
+        ``_src`` counters, the loop ack.
+    tweeter_name : str
+        Prefix of the tweeter channels (``dm01``).
+    loop_channels : (int, int)
+        Tweeter and woofer channels the loop writes.
+    lockstep : bool
+        Lockstep (True) or free-run.
+    loop_delay : int
+        Frames between a camera frame and the frame whose DM state contains
+        the loop's answer to it (>= 1).
+    """
+
+    def __init__(self, bench_config, names: dict, tweeter_name: str, loop_channels=(3, 3),
+                 lockstep: bool = True, loop_delay: int = 1, lockstep_timeout_s: float = 1.0,
+                 turbulence_channel: int = 10, stream_mode: int = 0o660):
+        if int(loop_delay) < 1:
+            raise DriverError(f"camera.sim.loop_delay must be >= 1 frame, got {loop_delay}")
+        self.bench_config = bench_config
+        self.names = names
+        self.tweeter_name = tweeter_name
+        self.loop_channels = loop_channels
+        self.lockstep = bool(lockstep)
+        self.loop_delay = int(loop_delay)
+        self.timeout_s = float(lockstep_timeout_s)
+        self.turbulence_channel = int(turbulence_channel)
+        self.stream_mode = stream_mode
+        self.shape = (120, 120)
+        self.dtype = np.dtype(bench_config.wfs_dtype)
+        self.frame_number = 0
+        self.lockstep_timeouts = 0
+        self.late = 0
+        self.bench = None
+
+    # ------------------------------------------------------------------ lifetime
+    def open(self) -> None:
+        from .bench.bench import Bench
+        self.bench = Bench(self.bench_config)
+        # the lab turbulence goes through the tweeter's turbulence channel: take it out of
+        # the bench (which would add it to the tweeter itself) and drive it from here
+        self.turbulence, self.bench.lab_turbulence = self.bench.lab_turbulence, None
+        self.woofer = self._open(self.names["woofer"])
+        self.tweeter = self._open(self.names["tweeter"])
+        self.woofer_src = self._open(self.names["woofer_sources"])
+        self.tweeter_src = self._open(self.names["tweeter_sources"])
+        self.turb = self._open(f"{self.tweeter_name}disp{self.turbulence_channel:02d}")
+        self.ack = None
+        self.w_buf = np.zeros(self.woofer.shape, np.float32)
+        self.t_buf = np.zeros(self.tweeter.shape, np.float32)
+        self.turb_buf = np.zeros(self.tweeter.shape, np.float32)
+        self.psf_stream = Stream.create("camsci", (64, 64), np.float32, mode=self.stream_mode)
+        self.strehl_stream = Stream.create("strehl", (2,), np.float32, mode=self.stream_mode)
+        self.strehl = np.zeros(2, np.float32)
+        self.period_s = 1.0 / self.bench_config.frame_rate_hz
+        self._next = time.perf_counter()
+
+    def _open(self, name: str, timeout_s: float = 30.0) -> Stream:
+        end = time.monotonic() + timeout_s
+        while True:
+            try:
+                return Stream.open(name)
+            except StreamError as exc:
+                if time.monotonic() > end:
+                    raise DriverError(f"simulated bench: stream {name} did not appear "
+                                      f"({exc})") from None
+                time.sleep(0.02)
+
+    def close(self) -> None:
+        for attr in ("woofer", "tweeter", "woofer_src", "tweeter_src", "turb", "ack"):
+            s = getattr(self, attr, None)
+            if s is not None:
+                s.close()
+        for attr in ("psf_stream", "strehl_stream"):
+            s = getattr(self, attr, None)
+            if s is not None:
+                s.close()
+
+    # ------------------------------------------------------------------ lockstep
+    def _loop_ack(self):
+        if self.ack is None:
+            try:
+                self.ack = Stream.open(self.names["ack"])
+            except StreamError:
+                return None
+        if self.ack.is_stale():
+            self.ack.close()
+            self.ack = None
+            return None
+        return self.ack
+
+    def _wait_for_loop(self, k: int, turb_cnt0: int | None) -> None:
+        """Wait until the mirrors hold the answer to frame k - delay and frame k's turbulence."""
+        ch_t, ch_w = self.loop_channels
+        need_t = need_w = 0
+        target = k - self.loop_delay
+        ack = self._loop_ack() if target >= 1 else None
+        if ack is not None:
+            a = ack.data
+            if not _Wait.until(lambda: int(a[0]) >= target, self.timeout_s):
+                self._timed_out(f"the loop's answer to frame {target}")
+                return
+            need_t, need_w = int(a[1]), int(a[2])
+        ts, ws = self.tweeter_src.data, self.woofer_src.data
+        turb_ch = self.turbulence_channel
+
+        def mirrors_ready():
+            return (int(ts[ch_t]) >= need_t and int(ws[ch_w]) >= need_w
+                    and (turb_cnt0 is None or int(ts[turb_ch]) >= turb_cnt0))
+        if not _Wait.until(mirrors_ready, self.timeout_s):
+            self._timed_out("the DM combiners")
+
+    def _timed_out(self, what: str) -> None:
+        self.lockstep_timeouts += 1
+        if self.lockstep_timeouts in (1, 10, 100) or self.lockstep_timeouts % 1000 == 0:
+            log.warning("lockstep: no answer from %s within %.1f s (%d times); going on",
+                        what, self.timeout_s, self.lockstep_timeouts)
+
+    # ------------------------------------------------------------------ frames
+    def read(self, timeout_s: float) -> CameraFrame:
+        k = self.frame_number + 1
+        turb = (self.turbulence.command_at(self.bench.time_s) if self.turbulence is not None
+                else None)
+        turb_cnt0 = None
+        if turb is not None:
+            np.copyto(self.turb_buf, turb, casting="same_kind")
+            turb_cnt0 = self.turb.write(self.turb_buf, cnt1=k)
+        if self.lockstep:
+            self._wait_for_loop(k, turb_cnt0)
+        else:
+            self._pace()
+        self.woofer.copy_frame(self.w_buf)
+        self.tweeter.copy_frame(self.t_buf)
+        frame = self.bench.step(self.w_buf, self.t_buf)
+        now = time.clock_gettime_ns(time.CLOCK_REALTIME)
+        self.frame_number = k
+        self.psf_stream.write(frame.psf, atime_ns=now, cnt1=k)
+        self.strehl[0] = frame.strehl_exact
+        self.strehl[1] = frame.strehl_measured
+        self.strehl_stream.write(self.strehl, atime_ns=now, cnt1=k)
+        image = frame.wfs if frame.wfs.dtype == self.dtype else frame.wfs.astype(self.dtype)
+        return CameraFrame(image, now, k, 0)
+
+    def _pace(self) -> None:
+        now = time.perf_counter()
+        if self._next - now > 0.0003:
+            time.sleep(self._next - now - 0.0002)
+        while time.perf_counter() < self._next:
+            pass
+        now = time.perf_counter()
+        if now - self._next > self.period_s:
+            self.late += 1
+            self._next = now + self.period_s
+        else:
+            self._next += self.period_s
+
+    def status(self) -> dict:
+        return {"driver": "sim", "mode": "lockstep" if self.lockstep else "free-run",
+                "frames": self.frame_number, "loop_delay": self.loop_delay,
+                "lockstep_timeouts": self.lockstep_timeouts, "late": self.late,
+                "sim_time_s": self.frame_number * self.period_s if self.bench else 0.0,
+                "turbulence": self.bench_config.turbulence_mode,
+                "photons_per_frame": float(self.bench.photons_per_frame) if self.bench else None}
+
+
+def make_sim_camera(cfg: dict) -> SimCamera:
+    """The simulated bench camera for an rtcd configuration."""
+    from rtc.config import loop_streams
+    cam = cfg["camera"]
+    sim = dict(cam.get("sim") or {})
+    if list(cam["shape"]) != [120, 120]:
+        raise DriverError(f"camera.shape {cam['shape']}: the simulated bench makes 120x120 "
+                          "frames (OCAM2K 2x2 binning)")
+    if list(cfg["dms"]["tweeter"]["shape"]) != [50, 50] or \
+            list(cfg["dms"]["woofer"]["shape"]) != [11, 11]:
+        raise DriverError("the simulated bench has an 11x11 woofer and a 50x50 tweeter "
+                          "(dms.woofer.shape, dms.tweeter.shape)")
+    bc = bench_config_from(sim, cam["rate_hz"])
+    ctl = cfg["controller"]
+    return SimCamera(bc, loop_streams(cfg), cfg["dms"]["tweeter"]["name"],
+                     loop_channels=(ctl["tweeter_channel"], ctl["tip_tilt"]["woofer_channel"]),
+                     lockstep=sim.get("lockstep", True), loop_delay=sim.get("loop_delay", 1),
+                     lockstep_timeout_s=sim.get("lockstep_timeout_s", 1.0),
+                     turbulence_channel=sim.get("turbulence_channel", 10),
+                     stream_mode=cfg["stream_mode"])

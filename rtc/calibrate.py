@@ -1,0 +1,225 @@
+"""Calibration through the streams: reference, modes, interaction matrix, linear model.
+
+Works the same on the simulated bench and on the instrument: it pokes the
+tweeter through its test channel (``dm01disp02``), waits until the combined
+shape holds the poke (``dm01disp_src``) and the camera has produced
+``settle`` more frames, then averages ``average`` frames of ``camwfs``.
+
+Steps (each with a progress bar):
+
+1. reference: the mean frame with the test channel at zero;
+2. modes: the Fourier basis on the tweeter (mode-to-command matrix, um of
+   surface per nm RMS of wavefront) from the instrument's geometry model;
+3. interaction matrix: push-pull of each mode at ``amplitude_nm``, reduced
+   intensities (preprocessed frame minus reference, pupil pixels);
+4. linear reconstructor: regularised least squares (the paper's eq. 2) on
+   the push-pull measurements, rho chosen on held-out random combinations of
+   modes measured the same way (``validation`` of them, RMS ``validation_nm``);
+5. tip-tilt: pushes of the woofer's tip and tilt shapes on its test channel
+   give the 2x2 matrix from pupil-flux signals to woofer coefficients.
+
+Writes ``m2c.npy``, ``linear.npz``, ``reference.npy``, ``interaction.npy``,
+``tt_matrix.json`` and ``calibration.json`` (what was done, with the figures)
+to the output folder.
+
+    rtcctl calibrate --out DIR [--modes 1000] [--amplitude-nm 20] [--settle 2] [--average 5]
+
+Averaging matters: at the ND2 flux (about 2e5 photons a frame) a push-pull
+matrix from single frames carries enough photon noise to double the
+reconstruction error of a 10 nm wavefront; 5 frames a poke bring it close to
+the single-frame noise floor.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+from models.linear import fit
+from models.metadata import mode_description
+from models.preprocess import (PreprocessParams, Preprocessor, make_crop_centres,
+                               pupil_fluxes, pupil_mask_from_images, suggest_norm_constant,
+                               tip_tilt_signals)
+from streams import Reader, Stream
+
+from .control import woofer_ramps
+
+
+class Progress:
+    """A one-line progress bar on stderr."""
+
+    def __init__(self, label: str, total: int, stream=sys.stderr):
+        self.label, self.total, self.stream = label, max(int(total), 1), stream
+        self.t0 = time.monotonic()
+        self.done = 0
+        self._last = 0.0
+
+    def update(self, n: int = 1) -> None:
+        self.done += n
+        now = time.monotonic()
+        if now - self._last > 0.2 or self.done >= self.total:
+            self._last = now
+            frac = self.done / self.total
+            bar = "#" * int(30 * frac)
+            el = now - self.t0
+            eta = el / frac - el if frac > 0 else 0
+            self.stream.write(f"\r{self.label:<22} [{bar:<30}] {self.done}/{self.total} "
+                              f"{el:5.1f}s eta {eta:5.1f}s")
+            if self.done >= self.total:
+                self.stream.write("\n")
+            self.stream.flush()
+
+
+class Poker:
+    """Applies shapes on DM test channels and collects the camera's answer."""
+
+    def __init__(self, camera: str, tweeter: str, woofer: str, channel: int = 2,
+                 settle: int = 2, average: int = 1, timeout_s: float = 10.0):
+        self.cam = Reader.wait_for(camera, timeout_s)
+        self.t_ch = Stream.open(f"{tweeter}disp{channel:02d}")
+        self.w_ch = Stream.open(f"{woofer}disp{channel:02d}")
+        self.t_src = Stream.open(f"{tweeter}disp_src")
+        self.w_src = Stream.open(f"{woofer}disp_src")
+        self.channel = channel
+        self.settle = int(settle)
+        self.average = int(average)
+        self.timeout_s = timeout_s
+        self.frame = np.empty(self.cam.stream.shape, np.float64)
+        self.buf = np.empty(self.cam.stream.shape, self.cam.stream.dtype)
+        self.frames_used = 0
+
+    def _apply(self, ch: Stream, src: Stream, shape_um: np.ndarray) -> None:
+        cnt = ch.write(np.ascontiguousarray(shape_um, dtype=np.float32).reshape(ch.shape))
+        end = time.monotonic() + self.timeout_s
+        while int(src.data[self.channel]) < cnt:
+            if time.monotonic() > end:
+                raise TimeoutError(f"the DM combiner did not take the poke on {ch.name}")
+            time.sleep(50e-6)
+
+    def measure(self, tweeter_um=None, woofer_um=None) -> np.ndarray:
+        """Mean camera frame (float64) with these test-channel shapes applied."""
+        if tweeter_um is not None:
+            self._apply(self.t_ch, self.t_src, tweeter_um)
+        if woofer_um is not None:
+            self._apply(self.w_ch, self.w_src, woofer_um)
+        start = self.cam.stream.cnt0
+        # frames up to start + 1 may have been exposed before the poke reached the mirror
+        while self.cam.last_cnt0 < start + self.settle:
+            self.cam.wait(self.timeout_s)
+        self.frame[:] = 0
+        for _ in range(self.average):
+            self.frame += self.cam.read(self.timeout_s, out=self.buf)
+        self.frames_used += self.settle + self.average
+        return self.frame / self.average
+
+    def clear(self) -> None:
+        self._apply(self.t_ch, self.t_src, np.zeros(self.t_ch.shape))
+        self._apply(self.w_ch, self.w_src, np.zeros(self.w_ch.shape))
+
+    def close(self) -> None:
+        try:
+            self.clear()
+        finally:
+            self.cam.close()
+            for s in (self.t_ch, self.w_ch, self.t_src, self.w_src):
+                s.close()
+
+
+def calibrate(out_dir: str, n_modes: int = 1000, amplitude_nm: float = 20.0, settle: int = 2,
+              average: int = 5, reference_frames: int = 50, validation: int = 200,
+              validation_nm: float = 10.0, camera: str = "camwfs", tweeter: str = "dm01",
+              woofer: str = "dm00", pupil_separation_px: float = 60.0, seed: int = 0,
+              tt_amplitude_um: float = 0.05, rhos=None) -> dict:
+    """Run the whole calibration; return the summary written to calibration.json."""
+    from drivers.bench.modes import make_fourier_modes
+    os.makedirs(out_dir, exist_ok=True)
+    t_start = time.monotonic()
+    poker = Poker(camera, tweeter, woofer, settle=settle, average=average)
+    summary = {"n_modes": n_modes, "amplitude_nm": amplitude_nm, "settle": settle,
+               "average": average, "camera": camera, "tweeter": tweeter, "woofer": woofer}
+    try:
+        poker.clear()
+        # 1. reference
+        bar = Progress("reference", reference_frames)
+        frames = []
+        for _ in range(reference_frames):
+            frames.append(poker.measure().copy())
+            bar.update()
+        frames = np.array(frames)
+        ref_frame = frames.mean(axis=0)
+        shape = ref_frame.shape
+        centres = make_crop_centres(shape, pupil_separation_px)
+        norm = suggest_norm_constant(frames.astype(np.float32), centres)
+        params = PreprocessParams(crop_centres=centres, crop_size=64, norm_constant=norm)
+        pre = Preprocessor(params, shape)
+        reference = pre(ref_frame.astype(np.float32)).copy()
+        mask = pupil_mask_from_images(reference)
+        np.save(os.path.join(out_dir, "reference.npy"), ref_frame.astype(np.float32))
+        # 2. modes
+        t0 = time.monotonic()
+        basis = make_fourier_modes(n_modes)
+        m2c = basis.m2c.astype(np.float32)
+        np.save(os.path.join(out_dir, "m2c.npy"), m2c)
+        summary["modes_s"] = round(time.monotonic() - t0, 2)
+        t_shape = poker.t_ch.shape
+        # 3. push-pull interaction matrix (as preprocessed images)
+        bar = Progress("interaction matrix", n_modes)
+        push_pull = np.empty((n_modes,) + reference.shape, np.float32)
+        for k in range(n_modes):
+            cmd = (amplitude_nm * m2c[k]).reshape(t_shape)
+            plus = pre(poker.measure(cmd).astype(np.float32)).copy()
+            minus = pre(poker.measure(-cmd).astype(np.float32)).copy()
+            push_pull[k] = (plus - minus) / (2.0 * amplitude_nm)
+            bar.update()
+        poker.clear()
+        np.save(os.path.join(out_dir, "interaction.npy"), push_pull[:, mask])
+        # 4. linear reconstructor: training set = +-amplitude pokes as images, rho on held-out
+        x_train = np.concatenate([reference + amplitude_nm * push_pull,
+                                  reference - amplitude_nm * push_pull])
+        y_train = np.concatenate([amplitude_nm * np.eye(n_modes, dtype=np.float32),
+                                  -amplitude_nm * np.eye(n_modes, dtype=np.float32)])
+        rng = np.random.default_rng(seed)
+        bar = Progress("validation screens", validation)
+        x_val = np.empty((validation,) + reference.shape, np.float32)
+        y_val = rng.standard_normal((validation, n_modes)).astype(np.float32)
+        y_val *= validation_nm / np.sqrt(np.mean(y_val ** 2, axis=1, keepdims=True) * n_modes)
+        for i in range(validation):
+            x_val[i] = pre(poker.measure((y_val[i] @ m2c).reshape(t_shape)).astype(np.float32))
+            bar.update()
+        poker.clear()
+        modes = mode_description("fourier", n_modes, m2c=m2c)
+        model, rho, val_rms = fit(x_train, y_train, rhos, x_val, y_val, reference=reference,
+                                  valid_mask=mask, preprocess_params=params, modes=modes,
+                                  metadata={"calibration": "push-pull",
+                                            "amplitude_nm": amplitude_nm})
+        model.save(os.path.join(out_dir, "linear.npz"))
+        summary.update({"rho": float(rho), "validation_rms_nm": float(val_rms),
+                        "validation_input_rms_nm": validation_nm,
+                        "n_valid_pixels": int(mask.sum()), "norm_constant": norm})
+        # 5. tip-tilt: woofer ramps -> pupil-flux signals
+        w_modes = woofer_ramps(poker.w_ch.shape)
+        sig = np.empty((2, 2))
+        for j in range(2):
+            s = []
+            for sign in (1.0, -1.0):
+                img = pre(poker.measure(woofer_um=(sign * tt_amplitude_um * w_modes[j])
+                                        .reshape(poker.w_ch.shape)).astype(np.float32))
+                s.append(np.array(tip_tilt_signals(pupil_fluxes(img))))
+            sig[:, j] = (s[0] - s[1]) / (2 * tt_amplitude_um)   # signal per um of shape j
+        poker.clear()
+        tt_matrix = np.linalg.pinv(sig)   # signals -> woofer coefficients (um)
+        with open(os.path.join(out_dir, "tt_matrix.json"), "w") as f:
+            json.dump({"matrix": tt_matrix.tolist(), "signals_per_um": sig.tolist()}, f,
+                      indent=1)
+        summary["tt_matrix"] = tt_matrix.tolist()
+    finally:
+        summary["frames_used"] = poker.frames_used
+        poker.close()
+    summary["seconds"] = round(time.monotonic() - t_start, 1)
+    with open(os.path.join(out_dir, "calibration.json"), "w") as f:
+        json.dump(summary, f, indent=1)
+    return summary
