@@ -2,7 +2,7 @@
 PYTHON ?= python3
 PIP ?= $(PYTHON) -m pip
 
-.PHONY: install install-test run test demo-assets bench clean
+.PHONY: install install-test run run-demo test demo-assets calibrate-sim bench clean
 
 # torch first, pinned: this exact version installs a CPU build without a download
 install:
@@ -16,7 +16,18 @@ demo-assets: build/demo/assets.json
 build/demo/assets.json:
 	$(PYTHON) -m rtc.demo build/demo --modes 50 --frames 400
 
-run: install demo-assets
+# the main job: MagAO-X with every hardware driver replaced by its simulated twin
+run: install calibrate-sim
+	rtcd start --config configs/magaox.yaml --simulate
+
+# the simulated twin's calibration (about a minute): m2c, linear model, tip-tilt matrix
+calibrate-sim: build/sim/calibration.json
+
+build/sim/calibration.json:
+	rtcd calibrate --config configs/magaox.yaml --simulate --out build/sim
+
+# a loop that needs no optics at all: replayed synthetic frames
+run-demo: install demo-assets
 	rtcd start --config configs/demo.yaml
 
 test: install-test

@@ -18,18 +18,27 @@ camera:
     descrambling_file: /opt/MagAOX/calib/ocam2k/ocam2k_descrambling_2x2.txt
     fps: 2000
     em_gain: 1
+  sim:                     # the simulated twin (rtcd start --simulate): see drivers/bench
+    turbulence_mode: lab   # the paper's turbulence, through the tweeter channel dm01disp10
+    seeing_arcsec: 0.7
+    wind_mps: 18
+    magnitude: 0.0
+    nd: 2
+    lockstep: true
+    loop_delay: 1
   process: {cpus: [1], rt_priority: 60, threads: 1, mlock: true}
 reconstructor:
-  model: ../models/shipped/magaox_linear.npz
+  model: /opt/MagAOX/calib/rtcd/linear.npz     # from rtcd calibrate on the instrument
   providers: [cpu]
   process: {cpus: [2], rt_priority: 59, threads: 1, mlock: true}
 controller:
-  m2c: ../models/shipped/magaox_m2c.npy
+  m2c: /opt/MagAOX/calib/rtcd/m2c.npy
+  tip_tilt: {enabled: true, gain: 0.2, leak: 0.01, woofer_channel: 3,
+             matrix_file: /opt/MagAOX/calib/rtcd/tt_matrix.json}
   gain: 0.4
   leak: 0.01
   mode_limit_nm: 2000
   tweeter_channel: 3
-  tip_tilt: {enabled: true, gain: 0.2, leak: 0.01, woofer_channel: 3}
   process: {cpus: [3], rt_priority: 58, threads: 1, mlock: true}
 dms:
   channels: 12
@@ -47,3 +56,19 @@ dms:
     bmc: {serial: 25CW012#060, act_gain_um: 1.0, volume_factor: 1.0}
     process: {cpus: [5], rt_priority: 57, mlock: true}
 supervision: {restart: on-failure, max_restarts: 3}
+# with --simulate: the simulated twin's own calibration (made by `make calibrate-sim`, i.e.
+# rtcd calibrate --config configs/magaox.yaml --simulate --out build/sim) and no real-time
+# settings, so it runs on any machine
+simulation:
+  reconstructor:
+    model: ../build/sim/linear.npz
+    process: {cpus: null, rt_priority: 0, mlock: false}
+  controller:
+    m2c: ../build/sim/m2c.npy
+    tip_tilt: {matrix_file: ../build/sim/tt_matrix.json}
+    process: {cpus: null, rt_priority: 0, mlock: false}
+  camera:
+    process: {cpus: null, rt_priority: 0, mlock: false}
+  dms:
+    woofer: {process: {cpus: null, rt_priority: 0, mlock: false}}
+    tweeter: {process: {cpus: null, rt_priority: 0, mlock: false}}

@@ -135,15 +135,10 @@ class SimCamera(CameraDriver):
         self._next = time.perf_counter()
 
     def _open(self, name: str, timeout_s: float = 30.0) -> Stream:
-        end = time.monotonic() + timeout_s
-        while True:
-            try:
-                return Stream.open(name)
-            except StreamError as exc:
-                if time.monotonic() > end:
-                    raise DriverError(f"simulated bench: stream {name} did not appear "
-                                      f"({exc})") from None
-                time.sleep(0.02)
+        try:
+            return Stream.wait_open(name, timeout_s)
+        except StreamError as exc:
+            raise DriverError(f"simulated bench: {exc}") from None
 
     def close(self) -> None:
         for attr in ("woofer", "tweeter", "woofer_src", "tweeter_src", "turb", "ack"):

@@ -57,10 +57,20 @@ class Progress:
         self.t0 = time.monotonic()
         self.done = 0
         self._last = 0.0
+        self._tty = hasattr(stream, "isatty") and stream.isatty()
+        self._next_pct = 0
 
     def update(self, n: int = 1) -> None:
         self.done += n
         now = time.monotonic()
+        if not self._tty:   # a log file: one line every 25%
+            pct = 100 * self.done // self.total
+            if pct >= self._next_pct:
+                self._next_pct = pct - pct % 25 + 25
+                self.stream.write(f"{self.label}: {self.done}/{self.total} "
+                                  f"({now - self.t0:.1f} s)\n")
+                self.stream.flush()
+            return
         if now - self._last > 0.2 or self.done >= self.total:
             self._last = now
             frac = self.done / self.total
@@ -79,11 +89,11 @@ class Poker:
 
     def __init__(self, camera: str, tweeter: str, woofer: str, channel: int = 2,
                  settle: int = 2, average: int = 1, timeout_s: float = 10.0):
-        self.cam = Reader.wait_for(camera, timeout_s)
-        self.t_ch = Stream.open(f"{tweeter}disp{channel:02d}")
-        self.w_ch = Stream.open(f"{woofer}disp{channel:02d}")
-        self.t_src = Stream.open(f"{tweeter}disp_src")
-        self.w_src = Stream.open(f"{woofer}disp_src")
+        self.cam = Reader.wait_for(camera, 60.0)     # a simulated bench takes seconds to build
+        self.t_ch = Stream.wait_open(f"{tweeter}disp{channel:02d}", 60.0)
+        self.w_ch = Stream.wait_open(f"{woofer}disp{channel:02d}", 60.0)
+        self.t_src = Stream.wait_open(f"{tweeter}disp_src", 60.0)
+        self.w_src = Stream.wait_open(f"{woofer}disp_src", 60.0)
         self.channel = channel
         self.settle = int(settle)
         self.average = int(average)

@@ -11,6 +11,7 @@ value and what was expected.
 from __future__ import annotations
 
 import copy
+import json
 import os
 from pathlib import Path
 
@@ -51,6 +52,8 @@ SCHEMA = Section({
                          "$RTCD_RUNTIME_DIR, $XDG_RUNTIME_DIR/rtcd, /tmp/rtcd-<uid>)",
                          nullable=True),
     "keep_streams": Field("bool", False, "leave the streams rtcd created in place on stop"),
+    "simulation": Field("map", None, "values merged over this file when started with "
+                       "--simulate (e.g. the simulated twin's calibration files)", nullable=True),
     "stream_mode": Field("int", 0o660, "permission bits of the stream files rtcd creates",
                          minimum=0, maximum=0o777),
     "command": Section({
@@ -115,6 +118,8 @@ SCHEMA = Section({
             "matrix": Field("list", [[1.0, 0.0], [0.0, 1.0]], "2x2: normalised pupil-flux "
                             "differences (tip, tilt) -> woofer tip/tilt coefficients, um",
                             check=lambda v: None if np.shape(v) == (2, 2) else "a 2x2 matrix"),
+            "matrix_file": Field("path", None, "tt_matrix.json from rtcd calibrate; replaces "
+                                 "matrix", nullable=True),
             "woofer_modes": Field("path", None, "woofer tip/tilt shapes (.npy, 2 x woofer "
                                   "actuators), um per coefficient; default linear ramps",
                                   nullable=True),
@@ -217,6 +222,8 @@ def load_config(path, simulate_hardware: bool = False, overrides: dict | None = 
         raw = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise ConfigError("<file>", str(path), f"valid YAML ({exc})") from None
+    if simulate_hardware and isinstance(raw, dict) and isinstance(raw.get("simulation"), dict):
+        raw = _merge(raw, raw["simulation"])
     if overrides:
         raw = _merge(raw or {}, overrides)
     cfg = validate(raw, SCHEMA, source=str(path))
@@ -248,6 +255,7 @@ def _resolve_paths(cfg: dict, base: Path) -> None:
     ctl["m2c"] = _resolve(base, ctl["m2c"])
     ctl["modal_gains"] = _resolve(base, ctl["modal_gains"])
     ctl["tip_tilt"]["woofer_modes"] = _resolve(base, ctl["tip_tilt"]["woofer_modes"])
+    ctl["tip_tilt"]["matrix_file"] = _resolve(base, ctl["tip_tilt"]["matrix_file"])
     for key in ("stream_dir", "runtime_dir"):
         cfg[key] = _resolve(base, cfg[key])
     sim = cam.get("sim") or {}
@@ -331,6 +339,18 @@ def check_config(cfg: dict) -> None:
             raise ConfigError("controller.modal_gains", cfg["controller"]["modal_gains"],
                               f"{m2c.shape[0]} finite gains >= 0, got shape {g.shape}")
     tt = cfg["controller"]["tip_tilt"]
+    if tt["matrix_file"]:
+        _need_file("controller.tip_tilt.matrix_file", tt["matrix_file"])
+        try:
+            with open(tt["matrix_file"]) as f:
+                m = json.load(f)["matrix"]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise ConfigError("controller.tip_tilt.matrix_file", tt["matrix_file"],
+                              f"a JSON file with a 2x2 'matrix' ({exc})") from None
+        if np.shape(m) != (2, 2) or not np.all(np.isfinite(m)):
+            raise ConfigError("controller.tip_tilt.matrix_file", tt["matrix_file"],
+                              f"a finite 2x2 'matrix', got {m!r}")
+        tt["matrix"] = m
     if tt["woofer_modes"]:
         w = _load_npy("controller.tip_tilt.woofer_modes", tt["woofer_modes"])
         n_w = int(np.prod(cfg["dms"]["woofer"]["shape"]))

@@ -65,6 +65,11 @@ class Daemon:
         self._jobs: queue.Queue = queue.Queue()
         self.events = []
         self.started = time.time()
+        self.install_signals = True
+
+    def stop(self) -> None:
+        """Ask the serving loop to stop (from another thread)."""
+        self._stop.set()
 
     # ------------------------------------------------------------------ sockets
     def _bind(self):
@@ -120,8 +125,9 @@ class Daemon:
     # ------------------------------------------------------------------ run
     def run(self) -> int:
         """Start everything, serve until stopped, clean up. Returns the exit code."""
-        signal.signal(signal.SIGTERM, lambda *a: self._stop.set())
-        signal.signal(signal.SIGINT, lambda *a: self._stop.set())
+        if self.install_signals:
+            signal.signal(signal.SIGTERM, lambda *a: self._stop.set())
+            signal.signal(signal.SIGINT, lambda *a: self._stop.set())
         self._bind()
         log.info("rtcd %s: requests on %s", self.cfg["instance"], self.ep["request"])
         try:

@@ -215,6 +215,26 @@ class Stream:
             raise
         return cls(path, fd, mm, lay, name)
 
+    @classmethod
+    def wait_open(cls, name: str, timeout: float, directory=None, poll_s: float = 0.01) -> "Stream":
+        """:meth:`open`, waiting up to ``timeout`` seconds for the stream to appear.
+
+        Raises
+        ------
+        StreamTimeout
+            It did not appear (or stayed malformed) in time.
+        """
+        from .errors import StreamTimeout
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                return cls.open(name, directory)
+            except (StreamNotFound, StreamFormatError) as exc:
+                if time.monotonic() >= deadline:
+                    raise StreamTimeout(name, f"stream did not appear within {timeout:g} s "
+                                              f"({exc.problem})") from None
+            time.sleep(poll_s)
+
     @staticmethod
     def _map_checked(name: str, path: Path, fd: int):
         st = os.fstat(fd)

@@ -2,6 +2,9 @@
 
     rtcd start --config configs/magaox.yaml [--simulate]
     rtcd check --config FILE [--simulate]     validate only
+    rtcd calibrate --config FILE [--simulate] --out DIR [--modes N]
+                                              start the camera and DMs only, calibrate
+                                              through the DM test channel, stop
     rtcd schema                               every configuration key
 
 Stays in the foreground (as systemd wants), logs to stderr, stops on SIGTERM,
@@ -26,6 +29,15 @@ def main(argv=None) -> int:
                        help="replace every hardware driver by its simulated twin")
         p.add_argument("--log-level", default="INFO",
                        choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    p = sub.add_parser("calibrate", help="calibrate (camera and DMs only, then stop)")
+    p.add_argument("--config", required=True)
+    p.add_argument("--simulate", action="store_true")
+    p.add_argument("--out", required=True, help="output folder for m2c.npy, linear.npz, ...")
+    p.add_argument("--modes", type=int, default=1000)
+    p.add_argument("--average", type=int, default=5)
+    p.add_argument("--validation", type=int, default=200)
+    p.add_argument("--log-level", default="WARNING",
+                   choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     sub.add_parser("schema", help="print every configuration key")
     args = ap.parse_args(argv)
 
@@ -35,8 +47,13 @@ def main(argv=None) -> int:
         return 0
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
                         format="%(asctime)s rtcd %(levelname)s %(message)s")
+    overrides = None
+    if args.command == "calibrate":   # no loop while calibrating
+        overrides = {"reconstructor": {"model": None}, "controller": {"m2c": None}}
+        if args.simulate:             # and no turbulence on the simulated bench
+            overrides["camera"] = {"sim": {"turbulence_mode": "none"}}
     try:
-        cfg = load_config(args.config, simulate_hardware=args.simulate)
+        cfg = load_config(args.config, simulate_hardware=args.simulate, overrides=overrides)
     except ConfigError as exc:
         print(f"rtcd: bad configuration: {exc}", file=sys.stderr)
         return 2
@@ -48,11 +65,39 @@ def main(argv=None) -> int:
         print(f"rtcd: cannot start: {hw}", file=sys.stderr)
         return 1
     from ..daemon import Daemon
+    if args.command == "calibrate":
+        return _calibrate(cfg, args)
     try:
         return Daemon(cfg).run()
     except RuntimeError as exc:
         print(f"rtcd: {exc}", file=sys.stderr)
         return 1
+
+
+def _calibrate(cfg: dict, args) -> int:
+    """Run the daemon (camera and DMs) in a thread, calibrate, stop it."""
+    import threading
+
+    from ..calibrate import calibrate
+    from ..daemon import Daemon
+    d = Daemon(cfg)
+    d.install_signals = False
+    t = threading.Thread(target=d.run, daemon=True)
+    t.start()
+    try:
+        res = calibrate(args.out, n_modes=args.modes, average=args.average,
+                        validation=args.validation, camera=cfg["camera"]["stream"],
+                        tweeter=cfg["dms"]["tweeter"]["name"],
+                        woofer=cfg["dms"]["woofer"]["name"])
+    except (TimeoutError, OSError, ValueError) as exc:
+        print(f"rtcd: calibration failed: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        d.stop()
+        t.join(30)
+    import json
+    print(json.dumps(res))
+    return 0
 
 
 def _hardware_check(cfg: dict) -> str | None:

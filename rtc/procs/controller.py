@@ -27,14 +27,6 @@ from ..worker import TimingRing, Worker
 log = logging.getLogger("rtcd.controller")
 
 
-def _open_when_ready(name: str, timeout: float) -> Stream:
-    r = Reader.wait_for(name, timeout)
-    s = r.stream
-    r._owns_stream = False
-    r.close()
-    return s
-
-
 class ControllerWorker(Worker):
     role = "controller"
 
@@ -50,13 +42,13 @@ class ControllerWorker(Worker):
         if self.reader.stream.shape != (n_modes,):
             raise RuntimeError(f"stream {self.names['modes']} has shape "
                                f"{self.reader.stream.shape}, controller.m2c has {n_modes} modes")
-        self.tt_stream = _open_when_ready(self.names["tip_tilt"], t_start)
-        self.time_stream = _open_when_ready(self.names["recon_time"], t_start)
+        self.tt_stream = Stream.wait_open(self.names["tip_tilt"], t_start)
+        self.time_stream = Stream.wait_open(self.names["recon_time"], t_start)
         # after each frame: [camera frame, tweeter loop channel cnt0, woofer loop channel cnt0]
         self.ack = Stream.create(self.names["ack"], (3,), np.int64, mode=cfg["stream_mode"])
         self.ack_v = np.zeros(3, np.int64)
         self.recon_us = np.zeros(1, np.float32)
-        self.tweeter = _open_when_ready(self.names["tweeter_loop"], t_start)
+        self.tweeter = Stream.wait_open(self.names["tweeter_loop"], t_start)
         if self.tweeter.layout.nelement != self.m2c.shape[1]:
             raise RuntimeError(f"stream {self.names['tweeter_loop']} has "
                                f"{self.tweeter.layout.nelement} actuators, controller.m2c "
@@ -64,7 +56,7 @@ class ControllerWorker(Worker):
         tt = ctl["tip_tilt"]
         self.tt_enabled = tt["enabled"]
         if self.tt_enabled:
-            self.woofer = _open_when_ready(self.names["woofer_loop"], t_start)
+            self.woofer = Stream.wait_open(self.names["woofer_loop"], t_start)
             w = np.load(tt["woofer_modes"]) if tt["woofer_modes"] else \
                 woofer_ramps(self.woofer.shape)
             self.tt_modes = np.ascontiguousarray(w, dtype=np.float32)
