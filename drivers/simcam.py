@@ -128,8 +128,10 @@ class SimCamera(CameraDriver):
         self.w_buf = np.zeros(self.woofer.shape, np.float32)
         self.t_buf = np.zeros(self.tweeter.shape, np.float32)
         self.turb_buf = np.zeros(self.tweeter.shape, np.float32)
-        self.psf_stream = Stream.create("camsci", (64, 64), np.float32, mode=self.stream_mode)
-        self.strehl_stream = Stream.create("strehl", (2,), np.float32, mode=self.stream_mode)
+        self.psf_stream = Stream.create(self.names["science"], (64, 64), np.float32,
+                                        mode=self.stream_mode)
+        self.strehl_stream = Stream.create(self.names["strehl"], (2,), np.float32,
+                                           mode=self.stream_mode)
         self.strehl = np.zeros(2, np.float32)
         self.period_s = 1.0 / self.bench_config.frame_rate_hz
         self._next = time.perf_counter()

@@ -299,6 +299,8 @@ def loop_streams(cfg: dict) -> dict:
         "tweeter_sources": f"{tw['name']}disp_src",
         "woofer_sources": f"{wf['name']}disp_src",
         "ack": f"{loop}_loopack",
+        "science": "camsci",
+        "strehl": "strehl",
     }
 
 

@@ -50,10 +50,14 @@ def main(argv=None) -> int:
     overrides = None
     if args.command == "calibrate":   # no loop while calibrating
         overrides = {"reconstructor": {"model": None}, "controller": {"m2c": None}}
-        if args.simulate:             # and no turbulence on the simulated bench
-            overrides["camera"] = {"sim": {"turbulence_mode": "none"}}
+
     try:
         cfg = load_config(args.config, simulate_hardware=args.simulate, overrides=overrides)
+        if args.command == "calibrate" and cfg["camera"]["driver"] == "sim":
+            # the simulated bench is calibrated perfect, as a bench is after its alignment:
+            # no turbulence and no static aberration, so the reference is the flat wavefront
+            cfg["camera"]["sim"] = {**(cfg["camera"]["sim"] or {}), "turbulence_mode": "none",
+                                    "static_aberration_nm_rms": 0.0}
     except ConfigError as exc:
         print(f"rtcd: bad configuration: {exc}", file=sys.stderr)
         return 2
