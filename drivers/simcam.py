@@ -111,6 +111,8 @@ class SimCamera(CameraDriver):
         self.lockstep_timeouts = 0
         self.late = 0
         self.bench = None
+        self._wait_ms = np.zeros(4096)
+        self._step_ms = np.zeros(4096)
 
     # ------------------------------------------------------------------ lifetime
     def open(self) -> None:
@@ -201,13 +203,18 @@ class SimCamera(CameraDriver):
         if turb is not None:
             np.copyto(self.turb_buf, turb, casting="same_kind")
             turb_cnt0 = self.turb.write(self.turb_buf, cnt1=k)
+        t0 = time.perf_counter()
         if self.lockstep:
             self._wait_for_loop(k, turb_cnt0)
         else:
             self._pace()
+        t1 = time.perf_counter()
         self.woofer.copy_frame(self.w_buf)
         self.tweeter.copy_frame(self.t_buf)
         frame = self.bench.step(self.w_buf, self.t_buf)
+        t2 = time.perf_counter()
+        self._wait_ms[k % len(self._wait_ms)] = (t1 - t0) * 1e3
+        self._step_ms[k % len(self._step_ms)] = (t2 - t1) * 1e3
         now = time.clock_gettime_ns(time.CLOCK_REALTIME)
         self.frame_number = k
         self.psf_stream.write(frame.psf, atime_ns=now, cnt1=k)
@@ -236,7 +243,14 @@ class SimCamera(CameraDriver):
                 "lockstep_timeouts": self.lockstep_timeouts, "late": self.late,
                 "sim_time_s": self.frame_number * self.period_s if self.bench else 0.0,
                 "turbulence": self.bench_config.turbulence_mode,
+                "bench_step_ms_p50": self._median(self._step_ms),
+                "lockstep_wait_ms_p50": self._median(self._wait_ms),
                 "photons_per_frame": float(self.bench.photons_per_frame) if self.bench else None}
+
+
+    def _median(self, ring: np.ndarray) -> float | None:
+        n = min(self.frame_number, len(ring))
+        return float(np.median(ring[1:n + 1] if n < len(ring) else ring)) if n else None
 
 
 def make_sim_camera(cfg: dict) -> SimCamera:

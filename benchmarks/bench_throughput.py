@@ -1,0 +1,119 @@
+"""Closed-loop frames per second of rtcd on the simulated bench, in lockstep.
+
+Runs ``rtcd start --config configs/magaox.yaml --simulate`` (the simulated
+MagAO-X: lab turbulence, 1000-mode linear reconstructor, tip-tilt loop), closes
+the loop, and counts camera frames over ``--seconds`` of wall time. In
+lockstep every frame is a full round trip: bench step, reconstructor,
+controller, both DM combiners. Component times are the medians the processes
+report (bench step and the camera's wait for the loop, reconstruction MVM,
+controller work, DM combination); ``bench_components_ms`` is the bench's own
+split (``drivers.bench.bench.time_components``) measured in this process
+before the run.
+
+Needs the simulated twin's calibration in build/sim (``make calibrate-sim``;
+the script runs it when missing). Prints one JSON object
+``{"frames_per_s": .., "components_ms": {...}, ...}``.
+
+    python benchmarks/bench_throughput.py [--seconds 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+from rtc.client import Client, TransportError  # noqa: E402
+
+CONFIG = os.path.join(ROOT, "configs", "magaox.yaml")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=20.0)
+    args = ap.parse_args(argv)
+    work = tempfile.mkdtemp(prefix="rtcd-throughput-",
+                            dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
+    env = dict(os.environ, MILK_SHM_DIR=os.path.join(work, "shm"),
+               RTCD_RUNTIME_DIR=os.path.join(work, "run"))
+    os.makedirs(env["MILK_SHM_DIR"])
+    try:
+        if not os.path.exists(os.path.join(ROOT, "build", "sim", "calibration.json")):
+            subprocess.run([sys.executable, "-m", "rtc.cli.rtcd", "calibrate", "--config", CONFIG,
+                            "--simulate", "--out", os.path.join(ROOT, "build", "sim")],
+                           env=env, cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
+        from drivers.bench.bench import BenchConfig, time_components
+        bench_parts = time_components(200, BenchConfig(turbulence_mode="lab"))
+        log = open(os.path.join(work, "rtcd.log"), "w")
+        proc = subprocess.Popen([sys.executable, "-m", "rtc.cli.rtcd", "start", "--config",
+                                 CONFIG, "--simulate"], env=env, cwd=ROOT, stdout=log,
+                                stderr=subprocess.STDOUT)
+        client = Client(instance="rtcd", runtime_dir=env["RTCD_RUNTIME_DIR"], timeout_s=10)
+        try:
+            deadline = time.monotonic() + 120
+            while True:
+                try:
+                    st = client.call("status", timeout_s=2)
+                    if all(p["state"] == "running" for p in st["processes"].values()):
+                        break
+                except TransportError:
+                    pass
+                if time.monotonic() > deadline or proc.poll() is not None:
+                    raise RuntimeError("rtcd did not start")
+                time.sleep(0.3)
+            client.call("loop", state="close")
+            time.sleep(2.0)
+            client.call("reset_stats")
+            f0 = client.call("status")["processes"]["camera"]["frames"]
+            t0 = time.monotonic()
+            time.sleep(args.seconds)
+            st = client.call("status")
+            dt = time.monotonic() - t0
+        finally:
+            try:
+                client.call("stop", timeout_s=5)
+            except Exception:  # noqa: BLE001
+                proc.terminate()
+            proc.wait(30)
+            log.close()
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    p = st["processes"]
+    cam = p["camera"]["driver"]
+    frames = p["camera"]["frames"] - f0
+
+    def med(d, key):
+        v = d.get(key) or {}
+        return round(v["p50"] / 1e3, 3) if v.get("n") else None
+
+    out = {
+        "frames_per_s": round(frames / dt, 1),
+        "frames": frames,
+        "seconds": round(dt, 1),
+        "components_ms": {
+            "bench_step": round(cam["bench_step_ms_p50"], 3),
+            "camera_wait_for_loop": round(cam["lockstep_wait_ms_p50"], 3),
+            "reconstruction_mvm": med(p["reconstructor"], "compute_us"),
+            "reconstructor_total": med(p["reconstructor"], "process_us"),
+            "controller_total": med(p["controller"], "controller_us"),
+            "tweeter_combine": med(p["tweeter"], "combine_us"),
+            "woofer_combine": med(p["woofer"], "combine_us"),
+        },
+        "bench_components_ms": {k: round(v, 3) for k, v in bench_parts.items()
+                                if k != "frames_per_s"},
+        "loop": st["loop"], "lockstep_timeouts": cam["lockstep_timeouts"],
+        "n_modes": p["reconstructor"].get("n_modes"),
+    }
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
