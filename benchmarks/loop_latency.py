@@ -115,6 +115,43 @@ def run_rate(workdir: str, assets: dict, rate: float, seconds: float, threads: i
             "reconstructor_threads": threads, "spin_us": spin_us}
 
 
+def in_process(assets: dict, precision: str, n: int = 2000) -> dict:
+    """Per-frame work of the reconstructor and controller in one process, no stream hops:
+    the floor the loop's overhead would reach on cores of its own."""
+    import numpy as np
+
+    from models.onnx_backend import load_reconstructor
+    from models.preprocess import Preprocessor, pupil_fluxes
+    from rtc.control import integrate, project
+    model = load_reconstructor(assets["model"], precision=precision)
+    cube = np.load(assets["cube"])
+    m2c = np.load(assets["m2c"]).astype(np.float32)
+    pre = Preprocessor(model.preprocess_params, cube.shape[1:])
+    img = np.empty((4, 64, 64), np.float32)
+    y = np.empty(model.n_modes, np.float32)
+    c = np.zeros_like(y)
+    sc = np.empty_like(y)
+    gy = np.full_like(y, 0.01)
+    cmd = np.empty(m2c.shape[1], np.float32)
+    fl = np.empty(4, np.float32)
+    t = {"preprocess": [], "mvm": [], "integrate": [], "projection": []}
+    for k in range(n):
+        frame = cube[k % len(cube)]
+        t0 = time.perf_counter()
+        pre(frame, out=img)
+        pupil_fluxes(img, out=fl)
+        t1 = time.perf_counter()
+        model.apply(img, out=y)
+        t2 = time.perf_counter()
+        integrate(c, y, gy, 0.99, 2000.0, sc)
+        t3 = time.perf_counter()
+        project(c, m2c, cmd)
+        t4 = time.perf_counter()
+        for key, dt in zip(t, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
+            t[key].append(dt * 1e6)
+    return {k: round(float(np.median(v)), 1) for k, v in t.items()}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rates", type=float, nargs="+", default=[500.0, 1000.0])
@@ -133,6 +170,8 @@ def main(argv=None):
         assets = make_assets(os.path.join(workdir, "assets"), n_modes=args.modes, n_frames=100,
                              seed=0, fit_model=False)
         for precision in args.precision:
+            print(json.dumps({"in_process_median_us": in_process(assets, precision),
+                              "precision": precision, "n_modes": args.modes}), flush=True)
             for rate in args.rates:
                 print(json.dumps(run_rate(workdir, assets, rate, args.seconds, args.threads,
                                           args.spin_us, precision)), flush=True)

@@ -44,8 +44,10 @@ def load_cube(path: str) -> np.ndarray:
 class ReplayCamera(CameraDriver):
     """Plays ``cube`` at ``rate_hz``, looping, as a camera.
 
-    Frames are paced on the monotonic clock: a late frame does not cause a
-    burst of catch-up frames; it is counted in ``late``.
+    Frames are paced on the monotonic clock by sleeping (the OS wakes it up
+    to ~0.1 ms late: the acquisition time is stamped when it does); a frame
+    more than a period late does not cause a burst of catch-up frames, it is
+    counted in ``late``.
 
     Parameters
     ----------
@@ -76,11 +78,9 @@ class ReplayCamera(CameraDriver):
             time.sleep(timeout_s)
             from .base import CameraTimeout
             raise CameraTimeout(f"replay camera: next frame in {wait:.3f} s")
-        if wait > 0.0003:
-            time.sleep(wait - 0.0002)
-        while time.perf_counter() < self._next:
-            pass
-        now = time.perf_counter()
+        if wait > 0:
+            time.sleep(wait)    # no busy-wait: a replay's period jitter matters to no one,
+        now = time.perf_counter()   # and on few cores the spinning would slow the loop
         if now - self._next > self.period_s:
             self.late += 1
             self._next = now + self.period_s

@@ -43,6 +43,7 @@ METADATA_KEYS = {
     "crop_centres": True,       # [[row, col] x 4] frame pixels, pupil order TL TR BL BR
     "crop_size": True,          # int, pixels
     "norm_constant": True,      # float, applied after dividing by total flux
+    "flux_normalise": False,    # bool, default true: divide by the frame's total flux
     "modes": True,              # {"basis", "n_modes", "units": "nm", "m2c_sha256"?}
     "units": True,              # "nm" (of wavefront, for every output)
     "output_scale": False,      # [n_modes] nm, already applied inside the graph
@@ -166,7 +167,8 @@ class OnnxReconstructor:
             dark = decode_array(meta["dark"]) if meta.get("dark") is not None else None
             params = PreprocessParams(crop_centres=[tuple(c) for c in meta["crop_centres"]],
                                       crop_size=meta["crop_size"],
-                                      norm_constant=meta["norm_constant"], dark=dark)
+                                      norm_constant=meta["norm_constant"], dark=dark,
+                                      flux_normalise=bool(meta.get("flux_normalise", True)))
         except (ValueError, TypeError) as exc:
             raise ModelError(f"{path}: bad preprocessing metadata ({exc})") from None
         size = params.crop_size

@@ -75,12 +75,18 @@ class PreprocessParams:
         (see :func:`suggest_norm_constant`).
     dark : ndarray of shape (H, W), optional
         Dark frame in camera counts, subtracted before anything else.
+    flux_normalise : bool
+        Divide by the frame's total flux (True, the paper's preprocessing).
+        False for input that is already normalised, such as CACAO's
+        reference-subtracted ``aol1_imWFS2``, whose total is near zero: the
+        crops are then only multiplied by ``norm_constant``.
     """
 
     crop_centres: Sequence[tuple[float, float]]
     crop_size: int = 64
     norm_constant: float
     dark: np.ndarray | None = None
+    flux_normalise: bool = True
 
     def __post_init__(self) -> None:
         centres = list(self.crop_centres)
@@ -133,6 +139,7 @@ class PreprocessParams:
             "crop_centres": [[r, c] for r, c in self.crop_centres],
             "crop_size": self.crop_size,
             "norm_constant": self.norm_constant,
+            "flux_normalise": bool(self.flux_normalise),
         }
 
     @classmethod
@@ -142,7 +149,8 @@ class PreprocessParams:
         if missing:
             raise ValueError(f"preprocessing parameters lack {sorted(missing)}")
         return cls(crop_centres=[tuple(c) for c in d["crop_centres"]],
-                   crop_size=d["crop_size"], norm_constant=d["norm_constant"], dark=dark)
+                   crop_size=d["crop_size"], norm_constant=d["norm_constant"], dark=dark,
+                   flux_normalise=bool(d.get("flux_normalise", True)))
 
     def same_as(self, other: "PreprocessParams") -> bool:
         """True when both parameter sets prepare a frame identically."""
@@ -239,6 +247,7 @@ class Preprocessor:
             self._dark_padded = np.zeros_like(self._padded)
             self._dark_padded[pad:pad + rows, pad:pad + cols] = params.dark
         self._norm = float(params.norm_constant)
+        self._flux_normalise = bool(params.flux_normalise)
 
     @property
     def output_shape(self) -> tuple[int, int, int]:
@@ -285,6 +294,10 @@ class Preprocessor:
         np.copyto(self._interior, frame, casting="unsafe")
         if self._dark_padded is not None:
             np.subtract(self._padded, self._dark_padded, out=self._padded)
+        if not self._flux_normalise:
+            np.take(self._flat, self._indices, out=out, mode="clip")
+            np.multiply(out, np.float32(self._norm), out=out)
+            return out
         flux = float(np.add.reduce(self._flat))
         if not flux > 0.0 or not math.isfinite(flux):
             raise ValueError(

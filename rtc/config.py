@@ -21,7 +21,7 @@ import yaml
 from .schema import ConfigError, Field, Section, describe, validate
 
 CAMERA_DRIVERS = ("replay", "stream", "sim", "ocam2k")
-DM_DRIVERS = ("sim", "stream", "alpao", "bmc")
+DM_DRIVERS = ("sim", "stream", "alpao", "bmc", "external")
 HARDWARE_TWIN = {"ocam2k": "sim", "alpao": "sim", "bmc": "sim"}
 
 
@@ -99,6 +99,8 @@ SCHEMA = Section({
         "process": _process_section("reconstructor process"),
     }, doc="the reconstructor process"),
     "controller": Section({
+        "enabled": Field("bool", True, "run the controller; false: the reconstructor alone "
+                         "feeds another program's modal filter (CACAO drop-in)"),
         "gain": Field("float", 0.4, "loop gain of the leaky integrator", minimum=0, maximum=2),
         "leak": Field("float", 0.01, "leak: c <- (1 - leak) c + gain g y", minimum=0,
                       maximum=1),
@@ -132,7 +134,9 @@ SCHEMA = Section({
     }, doc="the leaky-integrator controller"),
     "dms": Section({
         "woofer": Section({
-            "driver": Field("choice", "sim", "woofer DM driver", choices=DM_DRIVERS),
+            "driver": Field("choice", "sim", "woofer DM driver; 'external': the channels "
+                            "belong to another program's DM app (MagAO-X), rtcd writes its "
+                            "loop channel only", choices=DM_DRIVERS),
             "name": Field("str", "dm00", "stream prefix: <name>disp, <name>disp00..11"),
             "shape": Field("shape", [11, 11], "actuator grid", check=_positive_shape_2d),
             "target": Field("str", None, "stream driver: the foreign stream to write",
@@ -191,7 +195,8 @@ def simulate(cfg: dict) -> dict:
     return cfg
 
 
-def load_config(path, simulate_hardware: bool = False, overrides: dict | None = None) -> dict:
+def load_config(path, simulate_hardware: bool = False, overrides: dict | None = None,
+                check_files: bool = True) -> dict:
     """Read, validate and check a configuration file.
 
     Parameters
@@ -202,6 +207,9 @@ def load_config(path, simulate_hardware: bool = False, overrides: dict | None = 
         Replace every hardware driver by its simulated twin (``--simulate``).
     overrides : dict, optional
         Values merged over the file before validation (nested dicts).
+    check_files : bool
+        Also run :func:`check_config` (files, shapes, the model against the
+        camera); without, only the schema is checked.
 
     Returns
     -------
@@ -233,7 +241,8 @@ def load_config(path, simulate_hardware: bool = False, overrides: dict | None = 
     cfg["simulated"] = False
     if simulate_hardware:
         cfg = simulate(cfg)
-    check_config(cfg)
+    if check_files:
+        check_config(cfg)
     return cfg
 
 
@@ -323,6 +332,10 @@ def check_config(cfg: dict) -> None:
         raise ConfigError("command.endpoint", ep, "an ipc:// or tcp:// endpoint")
     if cfg["reconstructor"]["model"] is None:
         return   # camera and DMs only: no loop to check
+    if not cfg["controller"]["enabled"]:
+        _need_file("reconstructor.model", cfg["reconstructor"]["model"])
+        check_model_fits(cfg, cfg["reconstructor"]["model"], None)
+        return   # the reconstructor alone
     _need_file("reconstructor.model", cfg["reconstructor"]["model"])
     if cfg["controller"]["m2c"] is None:
         raise ConfigError("controller.m2c", None, "a mode-to-command matrix file (.npy) for "

@@ -47,11 +47,13 @@ def child_specs(cfg: dict, ep: dict) -> list:
               "log_level": logging.getLevelName(logging.getLogger("rtcd").getEffectiveLevel())}
     out = []
     for which in ("woofer", "tweeter"):
-        out.append({**common, "name": which, "role": "dm", "dm": which,
-                    "process": cfg["dms"][which]["process"]})
+        if cfg["dms"][which]["driver"] != "external":   # external: another program's DM app
+            out.append({**common, "name": which, "role": "dm", "dm": which,
+                        "process": cfg["dms"][which]["process"]})
     if cfg["reconstructor"]["model"] is not None:   # null: camera and DMs only
-        out.append({**common, "name": "controller", "role": "controller",
-                    "process": cfg["controller"]["process"]})
+        if cfg["controller"]["enabled"]:
+            out.append({**common, "name": "controller", "role": "controller",
+                        "process": cfg["controller"]["process"]})
         out.append({**common, "name": "reconstructor", "role": "reconstructor",
                     "process": cfg["reconstructor"]["process"]})
     if cfg["camera"]["driver"] != "stream":

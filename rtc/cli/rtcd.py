@@ -51,8 +51,10 @@ def main(argv=None) -> int:
     if args.command == "calibrate":   # no loop while calibrating
         overrides = {"reconstructor": {"model": None}, "controller": {"m2c": None}}
 
+    from ..config import check_config
     try:
-        cfg = load_config(args.config, simulate_hardware=args.simulate, overrides=overrides)
+        cfg = load_config(args.config, simulate_hardware=args.simulate, overrides=overrides,
+                          check_files=False)
         if args.command == "calibrate" and cfg["camera"]["driver"] == "sim":
             # the simulated bench is calibrated perfect, as a bench is after its alignment:
             # no turbulence and no static aberration, so the reference is the flat wavefront
@@ -61,13 +63,18 @@ def main(argv=None) -> int:
     except ConfigError as exc:
         print(f"rtcd: bad configuration: {exc}", file=sys.stderr)
         return 2
-    if args.command == "check":
-        print(f"rtcd: {args.config} is valid" + (" (simulated)" if args.simulate else ""))
-        return 0
-    hw = _hardware_check(cfg)
+    hw = _hardware_check(cfg)   # a missing vendor SDK is the first thing to say
     if hw:
         print(f"rtcd: cannot start: {hw}", file=sys.stderr)
         return 1
+    try:
+        check_config(cfg)
+    except ConfigError as exc:
+        print(f"rtcd: bad configuration: {exc}", file=sys.stderr)
+        return 2
+    if args.command == "check":
+        print(f"rtcd: {args.config} is valid" + (" (simulated)" if args.simulate else ""))
+        return 0
     from ..daemon import Daemon
     if args.command == "calibrate":
         return _calibrate(cfg, args)

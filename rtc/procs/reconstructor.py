@@ -23,13 +23,29 @@ import numpy as np
 from models.errors import ModelError
 from models.onnx_backend import check_output, load_reconstructor
 from models.preprocess import Preprocessor, pupil_fluxes
-from streams import Reader, Stream, StreamTimeout
+from streams import Reader, Stream, StreamError, StreamTimeout
 
 from .. import protocol
 from ..config import loop_streams
 from ..worker import TimingRing, Worker
 
 log = logging.getLogger("rtcd.reconstructor")
+
+
+def attach_or_create(name: str, shape: tuple, dtype, mode: int) -> Stream:
+    """The output stream: an existing one of that shape (another program's, e.g. the
+    stream CACAO's modal filter reads) is written in place; otherwise it is created."""
+    try:
+        s = Stream.open(name)
+    except StreamError:
+        return Stream.create(name, shape, dtype, mode=mode)
+    if s.shape != tuple(shape) or s.dtype != np.dtype(dtype):
+        s.close()
+        raise RuntimeError(f"existing stream {name} has shape {s.shape} {s.dtype}; the "
+                           f"reconstructor writes {tuple(shape)} {np.dtype(dtype)}")
+    log.info("writing the existing stream %s (created by PID %d)", name,
+             int(s.header["creatorPID"]))
+    return s
 
 
 class ReconstructorWorker(Worker):
@@ -51,7 +67,7 @@ class ReconstructorWorker(Worker):
         self.tt = np.zeros(2, np.float32)
         self.fluxes = np.empty(4, np.float32)
         mode = self.cfg["stream_mode"]
-        self.out = Stream.create(self.names["modes"], (model.n_modes,), np.float32, mode=mode)
+        self.out = attach_or_create(self.names["modes"], (model.n_modes,), np.float32, mode)
         self.out_tt = Stream.create(self.names["tip_tilt"], (2,), np.float32, mode=mode)
         self.out_time = Stream.create(self.names["recon_time"], (1,), np.float32, mode=mode)
         self.time_us = np.zeros(1, np.float32)
@@ -59,6 +75,7 @@ class ReconstructorWorker(Worker):
         self.compute_us = TimingRing()
         self.total_us = TimingRing()
         self.swaps = 0
+        self.bad_frames = 0
 
     # ---------------------------------------------------------------- model handling
     def _load(self, path: str):
@@ -133,14 +150,24 @@ class ReconstructorWorker(Worker):
         s = self.reader.stream
         _, c = s.copy_frame(self.frame)
         atime = s.atime_ns
-        self.pre(self.frame, out=self.image)
+        try:
+            self.pre(self.frame, out=self.image)
+        except ValueError as exc:        # e.g. no flux (shutter closed): write nothing
+            self.bad_frames += 1
+            if self.bad_frames in (1, 10, 100) or self.bad_frames % 1000 == 0:
+                log.warning("frame %d skipped (%d so far): %s", c, self.bad_frames, exc)
+            return
         t1 = time.perf_counter()
         self.model.apply(self.image, out=self.modes)
         t2 = time.perf_counter()
-        pupil_fluxes(self.image, out=self.fluxes)
-        f = self.fluxes
-        self.tt[0] = f[0] + f[1] - f[2] - f[3]
-        self.tt[1] = f[0] + f[2] - f[1] - f[3]
+        if self.pre.params.flux_normalise:   # pupil fluxes mean nothing on CACAO's imWFS2
+            try:
+                pupil_fluxes(self.image, out=self.fluxes)
+                f = self.fluxes
+                self.tt[0] = f[0] + f[1] - f[2] - f[3]
+                self.tt[1] = f[0] + f[2] - f[1] - f[3]
+            except ValueError:
+                self.tt[:] = 0
         self.time_us[0] = (t2 - t1) * 1e6
         self.out_time.write(self.time_us, atime_ns=atime, cnt1=c)
         self.out_tt.write(self.tt, atime_ns=atime, cnt1=c)
@@ -164,5 +191,6 @@ class ReconstructorWorker(Worker):
             return {}
         return {"model": self.model_path, "kind": self.model.kind, "n_modes": self.model.n_modes,
                 "missed": self.reader.missed_total, "swaps": self.swaps,
+                "bad_frames": self.bad_frames,
                 "compute_us": self.compute_us.summary(), "process_us": self.total_us.summary(),
                 "input": self.names["input"], "output": self.names["modes"]}
