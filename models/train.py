@@ -496,11 +496,18 @@ def _finish(args, d: _Dist, test_set: FrameDataset, modes: dict, training_info: 
     test_loss, test_rms = _evaluate(model, test_set, d, args)
     _log(d, f"test: loss {test_loss:.4f} RMS {test_rms:.2f} nm ({len(test_set)} samples, "
             f"best epoch {info['training'].get('epoch')})")
-    if not d.main:
-        return
+    if d.main:
+        _write_results(args, model, info, test_set, modes, training_info, test_loss, test_rms)
+    # every rank leaves together: a rank that tears its process group down while rank 0
+    # is still exporting aborts in gloo's threads
+    d.barrier()
+
+
+def _write_results(args, model, info, test_set, modes, training_info, test_loss,
+                   test_rms) -> None:
     with open(os.path.join(args.out, "test.json"), "w") as f:
         json.dump({"test_loss": test_loss, "test_rms_nm": test_rms,
-                   "n_test": len(test_set), "model": best_path,
+                   "n_test": len(test_set), "model": os.path.join(args.out, "model.pt"),
                    "epoch": info["training"].get("epoch")}, f, indent=1)
     if not args.no_export:
         from .export import export_onnx
