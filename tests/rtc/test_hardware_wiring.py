@@ -1,0 +1,76 @@
+"""The daemon drives the ALPAO and BMC drivers (SDK test doubles) and opens the loop
+on the MagAO-X saturation trip."""
+
+import os
+import time
+
+from rtc_helpers import write_config
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+SHIM = '''
+import importlib.util, sys
+_spec = importlib.util.spec_from_file_location("rtcd_sdk_doubles", {doubles!r})
+_d = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(_d)
+globals().update(vars(_d.{factory}()))
+'''
+
+
+def _fake_sdks(tmp_path, monkeypatch):
+    doubles = os.path.join(ROOT, "tests", "drivers", "doubles.py")
+    sdk = tmp_path / "sdk"
+    sdk.mkdir()
+    (sdk / "asdk.py").write_text(SHIM.format(doubles=doubles, factory="make_fake_asdk"))
+    (sdk / "bmc.py").write_text(SHIM.format(doubles=doubles, factory="make_fake_bmc"))
+    monkeypatch.setenv("PYTHONPATH", str(sdk) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+
+
+def test_alpao_and_bmc_drivers_run_under_the_daemon(rtcd_factory, assets, tmp_path,
+                                                     monkeypatch):
+    _fake_sdks(tmp_path, monkeypatch)
+    cfg = write_config(tmp_path / "hw.yaml", assets, controller={"m2c": assets["m2c"],
+                                                                 "gain": 0.01}, dms={
+        "woofer": {"driver": "alpao",
+                   "alpao": {"serial": "BAX000", "max_stroke_um": 30.0, "volume_factor": 1.0}},
+        "tweeter": {"driver": "bmc",
+                    "bmc": {"serial": "FAKE", "act_gain_um": 10.0, "volume_factor": 1.0}}})
+    d = rtcd_factory(cfg)
+    st = d.wait_running()
+    assert st["processes"]["woofer"]["driver"]["driver"] == "AlpaoDM"
+    assert st["processes"]["tweeter"]["driver"]["driver"] == "BmcDM"
+    # the MEMS only pushes: a flat on channel 00 keeps the sum positive, as on MagAO-X
+    import numpy as np
+    from streams import Stream
+    flat = Stream.open("dm01disp00")
+    flat.write(np.full((50, 50), 2.0, np.float32))
+    flat.close()
+    d.call("loop", state="close")
+    time.sleep(1.5)
+    st = d.call("status")
+    assert st["processes"]["woofer"]["driver"]["sent_total"] > 20
+    assert st["processes"]["tweeter"]["driver"]["sent_total"] > 20
+    assert st["loop"] == "closed"
+
+
+def test_saturation_trip_opens_the_loop(rtcd_factory, assets, tmp_path, monkeypatch):
+    _fake_sdks(tmp_path, monkeypatch)
+    # a huge volume factor: every actuator with a negative command clips at 0
+    cfg = write_config(tmp_path / "hw.yaml", assets, controller={"m2c": assets["m2c"]}, dms={
+        "tweeter": {"driver": "bmc",
+                    "bmc": {"serial": "FAKE", "act_gain_um": 1e-6, "volume_factor": 1e6}}})
+    d = rtcd_factory(cfg)
+    d.wait_running()
+    d.call("loop", state="close")
+    seen_closed = False
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline:
+        st = d.call("status")
+        seen_closed |= st["loop"] == "closed"
+        if seen_closed and st["loop"] == "open":
+            break
+        time.sleep(0.1)
+    assert st["loop"] == "open"
+    assert st["processes"]["tweeter"]["tripped"] is True, (
+        [e for e in st["events"] if e["event"] != "process_ready"], st["processes"]["tweeter"])
+    assert any(e["event"] == "loop_opened" and "saturation" in e["reason"]
+               for e in st["events"])
