@@ -10,7 +10,8 @@ timings the processes keep:
   frame's acquisition time (the replay driver stamps it just before writing
   ``camwfs``);
 - compute: the reconstruction itself (model.apply: the MVM);
-- projection: the controller's modal-to-actuator MVM (1000 x 2500 float32);
+- projection: the controller's modal-to-actuator MVM (1000 x 2500), in the same
+  precision as the reconstruction MVM;
 - overhead: latency minus those two matrix products (stream hops, frame copy,
   preprocessing, integrator, writes).
 
@@ -46,7 +47,7 @@ def _pick(summary: dict) -> dict:
 
 
 def run_rate(workdir: str, assets: dict, rate: float, seconds: float, threads: int,
-             spin_us: float, precision: str) -> dict:
+             spin_us: float, precision: str, pin: bool = False) -> dict:
     tag = f"{int(rate)}{precision}"
     shm = os.path.join(workdir, f"shm{tag}")
     run = os.path.join(workdir, f"run{tag}")
@@ -59,10 +60,15 @@ def run_rate(workdir: str, assets: dict, rate: float, seconds: float, threads: i
         "camera": {"driver": "replay", "rate_hz": rate, "replay": {"file": assets["cube"]}},
         "reconstructor": {"model": assets["model"], "precision": precision,
                           "process": {"threads": threads, "spin_us": spin_us}},
-        "controller": {"m2c": assets["m2c"], "gain": 0.01,
+        "controller": {"m2c": assets["m2c"], "gain": 0.01, "precision": precision,
                        "process": {"spin_us": spin_us}},
         "supervision": {"heartbeat_s": 0.5},
     }
+    if pin:   # the reconstructor alone on CPU 1, everything else on CPU 0
+        cfg["reconstructor"]["process"]["cpus"] = [1]
+        for sec in (cfg["controller"], cfg["camera"]):
+            sec.setdefault("process", {})["cpus"] = [0]
+        cfg["dms"] = {w: {"process": {"cpus": [0]}} for w in ("woofer", "tweeter")}
     path = os.path.join(workdir, f"bench{tag}.yaml")
     with open(path, "w") as f:
         yaml.safe_dump(cfg, f)
@@ -111,7 +117,7 @@ def run_rate(workdir: str, assets: dict, rate: float, seconds: float, threads: i
             "overhead_us": _pick(ctl["overhead_us"]),
             "reconstructor_process_us": _pick(rec["process_us"]),
             "controller_process_us": _pick(ctl["controller_us"]),
-            "n_modes": rec["n_modes"], "precision": precision,
+            "n_modes": rec["n_modes"], "precision": precision, "pinned": pin,
             "reconstructor_threads": threads, "spin_us": spin_us}
 
 
@@ -160,6 +166,8 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=1, help="reconstructor BLAS threads")
     ap.add_argument("--precision", nargs="+", default=["float32", "int8"],
                     choices=("float32", "int8"), help="linear MVM precisions to run")
+    ap.add_argument("--pin", action="store_true",
+                    help="reconstructor on CPU 1, the other processes on CPU 0")
     ap.add_argument("--spin-us", type=float, default=0.0,
                     help="processes poll their input this long before blocking")
     args = ap.parse_args(argv)
@@ -174,7 +182,7 @@ def main(argv=None):
                               "precision": precision, "n_modes": args.modes}), flush=True)
             for rate in args.rates:
                 print(json.dumps(run_rate(workdir, assets, rate, args.seconds, args.threads,
-                                          args.spin_us, precision)), flush=True)
+                                          args.spin_us, precision, args.pin)), flush=True)
     finally:
         shutil.rmtree(workdir, ignore_errors=True)
 

@@ -105,6 +105,9 @@ SCHEMA = Section({
         "leak": Field("float", 0.01, "leak: c <- (1 - leak) c + gain g y", minimum=0,
                       maximum=1),
         "modal_gains": Field("path", None, "per-mode gain file (.npy, n_modes)", nullable=True),
+        "precision": Field("choice", "float32", "precision of the modal-to-actuator MVM: "
+                           "float32, or int8 (faster, ~1% relative error on the command)",
+                           choices=("float32", "int8")),
         "mode_limit_nm": Field("float", 2000.0, "clip of each modal command, nm RMS",
                                minimum=0),
         "m2c": Field("path", doc="mode-to-command matrix (.npy, n_modes x tweeter "

@@ -74,6 +74,10 @@ class ControllerWorker(Worker):
         if self.tt_enabled:
             self.w_cmd = np.zeros(self.tt_modes.shape[1], np.float32)
             self.w_view = self.w_cmd.reshape(self.woofer.shape)
+        self.int8 = None
+        if ctl["precision"] == "int8":
+            from models.quantized import Int8MatVec
+            self.int8 = Int8MatVec(self.m2c, self.spec["process"]["threads"])
         self.modal_gains = (np.load(ctl["modal_gains"]).astype(np.float32)
                             if ctl["modal_gains"] else np.ones(n_modes, np.float32))
         self.gain = ctl["gain"]
@@ -176,7 +180,12 @@ class ControllerWorker(Worker):
             return
         integrate(self.c, self.y, self.gy, self.keep, self.limit, self.scratch)
         t1 = time.perf_counter()
-        project(self.c, self.m2c, self.cmd)
+        if self.int8 is None:
+            project(self.c, self.m2c, self.cmd)
+        else:
+            np.copyto(self.int8.input, self.c)
+            self.int8.run(self.cmd)
+            np.negative(self.cmd, out=self.cmd)
         self.project_us.add((time.perf_counter() - t1) * 1e6)
         self.tweeter.write(self.cmd_view, atime_ns=atime, cnt1=frame)
         if self.tt_enabled:

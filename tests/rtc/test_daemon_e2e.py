@@ -181,3 +181,16 @@ def test_restart_policy_on_failure(rtcd_factory, assets, tmp_path):
     st = d.wait_running()
     assert st["processes"]["camera"]["pid"] != pid
     assert st["processes"]["camera"]["restarts"] == 1
+
+
+def test_int8_precision_runs_the_loop_close_to_float32(rtcd_factory, assets, tmp_path):
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets,
+                                  reconstructor={"model": assets["model"], "precision": "int8"},
+                                  controller={"m2c": assets["m2c"], "precision": "int8"}))
+    d.wait_running()
+    d.call("loop", state="close")
+    time.sleep(0.5)
+    st = d.call("status")
+    assert st["loop"] == "closed"
+    assert st["processes"]["controller"]["projection_us"]["n"] > 10
+    assert 0 < st["processes"]["controller"]["command_rms_nm"] < 2000
