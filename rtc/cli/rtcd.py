@@ -38,6 +38,20 @@ def main(argv=None) -> int:
     p.add_argument("--validation", type=int, default=200)
     p.add_argument("--log-level", default="WARNING",
                    choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    p = sub.add_parser("dataset", help="record training data on the simulated bench "
+                                       "(camera and DMs only, then stop)")
+    p.add_argument("--config", required=True)
+    p.add_argument("--simulate", action="store_true")
+    p.add_argument("--out", required=True, help="output folder of the chunks")
+    p.add_argument("--frames", type=int, default=100000)
+    p.add_argument("--modes", type=int, default=1000, help="modes stored as labels")
+    p.add_argument("--controlled-modes", type=int, default=1600,
+                   help="modes the screens are drawn in (the tweeter's controllable ones)")
+    p.add_argument("--workers", type=int, default=1, help="benches in parallel")
+    p.add_argument("--chunk", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--log-level", default="WARNING",
+                   choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     sub.add_parser("schema", help="print every configuration key")
     args = ap.parse_args(argv)
 
@@ -48,14 +62,14 @@ def main(argv=None) -> int:
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
                         format="%(asctime)s rtcd %(levelname)s %(message)s")
     overrides = None
-    if args.command == "calibrate":   # no loop while calibrating
+    if args.command in ("calibrate", "dataset"):   # no loop while poking the test channel
         overrides = {"reconstructor": {"model": None}, "controller": {"m2c": None}}
 
     from ..config import check_config
     try:
         cfg = load_config(args.config, simulate_hardware=args.simulate, overrides=overrides,
                           check_files=False)
-        if args.command == "calibrate" and cfg["camera"]["driver"] == "sim":
+        if args.command in ("calibrate", "dataset") and cfg["camera"]["driver"] == "sim":
             # the simulated bench is calibrated perfect, as a bench is after its alignment:
             # no turbulence and no static aberration, so the reference is the flat wavefront
             cfg["camera"]["sim"] = {**(cfg["camera"]["sim"] or {}), "turbulence_mode": "none",
@@ -78,6 +92,17 @@ def main(argv=None) -> int:
     from ..daemon import Daemon
     if args.command == "calibrate":
         return _calibrate(cfg, args)
+    if args.command == "dataset":
+        if cfg["camera"]["driver"] != "sim":
+            print("rtcd: dataset: the camera is not the simulated bench; on the instrument "
+                  "use `rtcctl dataset` against the running rtcd", file=sys.stderr)
+            return 2
+        from ..dataset import generate
+        import json
+        print(json.dumps(generate(cfg, args.out, args.frames, args.modes,
+                                  args.controlled_modes, args.seed, args.workers,
+                                  args.chunk)))
+        return 0
     try:
         return Daemon(cfg).run()
     except RuntimeError as exc:

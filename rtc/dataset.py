@@ -1,0 +1,173 @@
+"""Training data through the streams: random power-law screens on the tweeter.
+
+Each sample is a phase screen with a power-law spatial PSD (index uniform in
+[-3, -1]) and an RMS log-uniform in [0.2, 600] nm, drawn directly in the
+tweeter's controllable Fourier modes (a mode of spatial frequency k gets a
+coefficient of standard deviation ~ k^(index/2)), applied through the DM test
+channel ``dm01disp02``; the camera frame that sees it is recorded with the
+coefficients on the loop's modes (the first ``n_modes``; the screen also has
+the higher controllable modes the loop does not reconstruct, as turbulence
+does). The same code records from the instrument through a running rtcd.
+
+Chunks of ``chunk`` samples are written as uncompressed ``.npz`` files
+(``frames``, ``coeffs``, ``flux``, ``seed``, ``geometry``: the format of
+:mod:`models.dataset`), each atomically and with a seed derived from (seed,
+worker, chunk index), so an interrupted run resumes where it stopped and
+gives the same data.
+
+    rtcd dataset --config configs/magaox.yaml --simulate --out data/bench \\
+        --frames 100000 --workers 2
+    rtcctl dataset --out DIR --frames N          # through a running rtcd
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import numpy as np
+
+from .calibrate import Poker, Progress
+
+INDEX_RANGE = (-3.0, -1.0)
+RMS_RANGE_NM = (0.2, 600.0)
+
+
+def draw_screens(rng: np.random.Generator, frequencies: np.ndarray, n: int,
+                 index_range=INDEX_RANGE, rms_range_nm=RMS_RANGE_NM):
+    """Modal coefficients (n, n_all) in nm of random power-law screens.
+
+    Parameters
+    ----------
+    frequencies : ndarray (n_all,)
+        Spatial frequency of each mode, cycles per pupil (> 0).
+    """
+    k = np.maximum(np.asarray(frequencies, dtype=np.float64), 1.0)
+    index = rng.uniform(*index_range, size=n)
+    rms = np.exp(rng.uniform(np.log(rms_range_nm[0]), np.log(rms_range_nm[1]), size=n))
+    c = rng.standard_normal((n, k.size)) * k[None, :] ** (index[:, None] / 2.0)
+    c *= (rms / np.sqrt(np.sum(c ** 2, axis=1)))[:, None]   # orthonormal modes: RMS = norm
+    return c.astype(np.float32), index, rms
+
+
+def record(out_dir: str, n_frames: int, m2c_all: np.ndarray, frequencies: np.ndarray,
+           n_modes: int, flux_photons: float, geometry: dict, seed: int = 0, worker: int = 0,
+           workers: int = 1, chunk: int = 1000, settle: int = 2, camera: str = "camwfs",
+           tweeter: str = "dm01", woofer: str = "dm00", progress: bool = True) -> dict:
+    """Record this worker's share of ``n_frames`` samples; skip chunks already on disk.
+
+    Worker ``w`` of ``W`` writes chunks w, w + W, w + 2W, ... of the whole
+    set; a chunk's screens depend only on (seed, chunk index), so any number of
+    workers apply the same screens (the photon noise is each bench's own).
+    """
+    os.makedirs(out_dir, exist_ok=True)
+    n_chunks = -(-n_frames // chunk)
+    mine = [i for i in range(n_chunks) if i % workers == worker]
+    todo = [i for i in mine if not os.path.exists(_chunk_path(out_dir, i))]
+    geometry_json = json.dumps(geometry, sort_keys=True)
+    done = {"written": 0, "skipped": len(mine) - len(todo)}
+    if not todo:
+        return done
+    poker = Poker(camera, tweeter, woofer, settle=settle, average=1)
+    shape = poker.t_ch.shape
+    bar = Progress(f"dataset w{worker}", sum(min(chunk, n_frames - i * chunk) for i in todo)) \
+        if progress else None
+    try:
+        poker.clear()
+        for i in todo:
+            n = min(chunk, n_frames - i * chunk)
+            chunk_seed = int(np.random.SeedSequence([seed, i]).generate_state(1)[0])
+            rng = np.random.default_rng(chunk_seed)
+            coeffs, index, rms = draw_screens(rng, frequencies, n)
+            frames = np.empty((n,) + poker.cam.stream.shape, poker.cam.stream.dtype)
+            for j in range(n):
+                frames[j] = poker.measure((coeffs[j] @ m2c_all).reshape(shape))
+                if bar:
+                    bar.update()
+            path = _chunk_path(out_dir, i)
+            tmp = path + ".tmp.npz"
+            np.savez(tmp, frames=frames, coeffs=coeffs[:, :n_modes], flux=np.float64(flux_photons),
+                     seed=np.int64(chunk_seed), geometry=np.array(geometry_json),
+                     psd_index=index.astype(np.float32), rms_nm=rms.astype(np.float32),
+                     rms_loop_modes_nm=np.sqrt(np.sum(coeffs[:, :n_modes] ** 2, axis=1)))
+            os.replace(tmp, path)
+            done["written"] += 1
+    finally:
+        poker.close()
+    return done
+
+
+def _chunk_path(out_dir: str, i: int) -> str:
+    return os.path.join(out_dir, f"chunk_{i:05d}.npz")
+
+
+def run_worker(cfg: dict, out_dir: str, n_frames: int, n_modes: int, n_controlled: int,
+               seed: int, worker: int, workers: int, chunk: int, stream_root: str) -> dict:
+    """One worker: its own rtcd (camera and DMs only) in its own stream directory."""
+    os.environ["MILK_SHM_DIR"] = os.path.join(stream_root, f"w{worker}")
+    os.makedirs(os.environ["MILK_SHM_DIR"], exist_ok=True)
+    import threading
+
+    from drivers.bench.modes import make_fourier_modes
+    from .daemon import Daemon
+    cfg = json.loads(json.dumps(cfg))
+    cfg["instance"] = f"{cfg['instance']}-dataset{worker}"
+    cfg["stream_dir"] = os.environ["MILK_SHM_DIR"]
+    sim = dict(cfg["camera"].get("sim") or {})
+    sim["seed"] = int(sim.get("seed", 0)) * 1000 + worker     # independent photon noise
+    cfg["camera"]["sim"] = sim
+    basis = make_fourier_modes(n_controlled)
+    frequencies = np.hypot(*basis.frequencies.T)
+    d = Daemon(cfg)
+    d.install_signals = False
+    t = threading.Thread(target=d.run, daemon=True)
+    t.start()
+    try:
+        from drivers.bench.optics import photons_per_frame
+        flux = photons_per_frame(sim.get("magnitude", 0.0), sim.get("nd", 2.0),
+                                 cfg["camera"]["rate_hz"])
+        geometry = {"frame_shape": cfg["camera"]["shape"], "pupil_separation_px": 60.0,
+                    "pupil_diameter_px": 56.0, "basis": "fourier", "n_modes": n_modes,
+                    "n_controlled_modes": n_controlled,
+                    "m2c_sha256": _sha(basis.m2c[:n_modes].astype(np.float32))}
+        return record(out_dir, n_frames, basis.m2c.astype(np.float32), frequencies, n_modes,
+                      flux, geometry, seed=seed, worker=worker, workers=workers, chunk=chunk,
+                      camera=cfg["camera"]["stream"], tweeter=cfg["dms"]["tweeter"]["name"],
+                      woofer=cfg["dms"]["woofer"]["name"])
+    finally:
+        d.stop()
+        t.join(30)
+
+
+def _sha(m: np.ndarray) -> str:
+    from models.metadata import matrix_sha256
+    return matrix_sha256(m)
+
+
+def generate(cfg: dict, out_dir: str, n_frames: int, n_modes: int = 1000,
+             n_controlled: int = 1600, seed: int = 0, workers: int = 1,
+             chunk: int = 1000) -> dict:
+    """Record a dataset on the simulated bench with ``workers`` benches in parallel."""
+    import multiprocessing as mp
+    import tempfile
+    t0 = time.monotonic()
+    root = tempfile.mkdtemp(prefix="rtcd-dataset-",
+                            dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
+    try:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(workers) as pool:
+            results = pool.starmap(run_worker, [(cfg, out_dir, n_frames, n_modes, n_controlled,
+                                                 seed, w, workers, chunk, root)
+                                                for w in range(workers)])
+    finally:
+        import shutil
+        shutil.rmtree(root, ignore_errors=True)
+    summary = {"frames": n_frames, "n_modes": n_modes, "n_controlled_modes": n_controlled,
+               "workers": workers, "chunk": chunk, "seed": seed,
+               "chunks_written": sum(r["written"] for r in results),
+               "chunks_skipped": sum(r["skipped"] for r in results),
+               "seconds": round(time.monotonic() - t0, 1)}
+    with open(os.path.join(out_dir, "dataset.json"), "w") as f:
+        json.dump(summary, f, indent=1)
+    return summary
