@@ -205,19 +205,20 @@ class LinearModel:
         }
 
     # ------------------------------------------------------------------ files
-    def save(self, path: str | os.PathLike) -> None:
+    def save(self, path: str | os.PathLike, matrix_dtype=np.float32) -> None:
         """Write the model to one uncompressed ``.npz`` file (atomically).
 
         Keys: ``format`` ("rtcd.linear"), ``format_version``, ``R``,
         ``reference``, ``valid_mask``, ``preprocess`` (JSON), ``dark``
         (only when a dark frame is part of the preprocessing), ``modes``
-        (JSON), ``metadata`` (JSON).
+        (JSON), ``metadata`` (JSON). ``matrix_dtype=np.float16`` stores R
+        compact (half the size; :meth:`load` reads it back as float32).
         """
         path = os.fspath(path)
         arrays = {
             "format": np.array(FORMAT_NAME),
             "format_version": np.array(FORMAT_VERSION, dtype=np.int64),
-            "R": self.R,
+            "R": self.R.astype(matrix_dtype),
             "reference": self.reference,
             "valid_mask": self.valid_mask,
             "preprocess": np.array(to_json(self.preprocess_params.to_dict())),
@@ -265,6 +266,8 @@ class LinearModel:
         if version != FORMAT_VERSION:
             raise ModelError(f"{path}: format_version {version} is not supported "
                              f"(this code reads {FORMAT_VERSION})")
+        if data["R"].dtype == np.float16:      # stored compact (models.compact)
+            data["R"] = data["R"].astype(np.float32)
         for key, dtype in (("R", np.float32), ("reference", np.float32),
                            ("valid_mask", np.bool_)):
             if data[key].dtype != dtype:

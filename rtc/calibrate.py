@@ -117,7 +117,9 @@ class Poker:
         if woofer_um is not None:
             self._apply(self.w_ch, self.w_src, woofer_um)
         start = self.cam.stream.cnt0
-        # frames up to start + 1 may have been exposed before the poke reached the mirror
+        # the poke is in the mirror's shape now; the frames up to start + settle may have
+        # been exposed before (settle 1: the frame the camera was exposing), so the first
+        # frame used is start + settle + 1
         while self.cam.last_cnt0 < start + self.settle:
             self.cam.wait(self.timeout_s)
         self.frame[:] = 0

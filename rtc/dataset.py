@@ -103,7 +103,8 @@ def _chunk_path(out_dir: str, i: int) -> str:
 
 
 def run_worker(cfg: dict, out_dir: str, n_frames: int, n_modes: int, n_controlled: int,
-               seed: int, worker: int, workers: int, chunk: int, stream_root: str) -> dict:
+               seed: int, worker: int, workers: int, chunk: int, stream_root: str,
+               settle: int = 1) -> dict:
     """One worker: its own rtcd (camera and DMs only) in its own stream directory."""
     os.environ["MILK_SHM_DIR"] = os.path.join(stream_root, f"w{worker}")
     os.makedirs(os.environ["MILK_SHM_DIR"], exist_ok=True)
@@ -133,7 +134,7 @@ def run_worker(cfg: dict, out_dir: str, n_frames: int, n_modes: int, n_controlle
                     "m2c_sha256": _sha(basis.m2c[:n_modes].astype(np.float32))}
         return record(out_dir, n_frames, basis.m2c.astype(np.float32), frequencies, n_modes,
                       flux, geometry, seed=seed, worker=worker, workers=workers, chunk=chunk,
-                      camera=cfg["camera"]["stream"], tweeter=cfg["dms"]["tweeter"]["name"],
+                      settle=settle, camera=cfg["camera"]["stream"], tweeter=cfg["dms"]["tweeter"]["name"],
                       woofer=cfg["dms"]["woofer"]["name"])
     finally:
         d.stop()
@@ -147,7 +148,7 @@ def _sha(m: np.ndarray) -> str:
 
 def generate(cfg: dict, out_dir: str, n_frames: int, n_modes: int = 1000,
              n_controlled: int = 1600, seed: int = 0, workers: int = 1,
-             chunk: int = 1000) -> dict:
+             chunk: int = 1000, settle: int = 1) -> dict:
     """Record a dataset on the simulated bench with ``workers`` benches in parallel."""
     import multiprocessing as mp
     import tempfile
@@ -158,13 +159,13 @@ def generate(cfg: dict, out_dir: str, n_frames: int, n_modes: int = 1000,
         ctx = mp.get_context("spawn")
         with ctx.Pool(workers) as pool:
             results = pool.starmap(run_worker, [(cfg, out_dir, n_frames, n_modes, n_controlled,
-                                                 seed, w, workers, chunk, root)
+                                                 seed, w, workers, chunk, root, settle)
                                                 for w in range(workers)])
     finally:
         import shutil
         shutil.rmtree(root, ignore_errors=True)
     summary = {"frames": n_frames, "n_modes": n_modes, "n_controlled_modes": n_controlled,
-               "workers": workers, "chunk": chunk, "seed": seed,
+               "workers": workers, "chunk": chunk, "seed": seed, "settle": settle,
                "chunks_written": sum(r["written"] for r in results),
                "chunks_skipped": sum(r["skipped"] for r in results),
                "seconds": round(time.monotonic() - t0, 1)}

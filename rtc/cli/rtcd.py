@@ -50,6 +50,9 @@ def main(argv=None) -> int:
     p.add_argument("--workers", type=int, default=1, help="benches in parallel")
     p.add_argument("--chunk", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--settle", type=int, default=1,
+                   help="frames after each screen that may still show the previous one "
+                        "(1 in lockstep on the simulated bench)")
     p.add_argument("--log-level", default="WARNING",
                    choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     sub.add_parser("schema", help="print every configuration key")
@@ -101,7 +104,7 @@ def main(argv=None) -> int:
         import json
         print(json.dumps(generate(cfg, args.out, args.frames, args.modes,
                                   args.controlled_modes, args.seed, args.workers,
-                                  args.chunk)))
+                                  args.chunk, args.settle)))
         return 0
     try:
         return Daemon(cfg).run()

@@ -5,7 +5,7 @@ channel changes it writes their sum to ``<name>disp`` (CACAO's DM
 combination) and sends it to the driver. It blocks on the loop channel's
 semaphore, so a loop command goes out at once, and checks the other channels
 (calibration pokes, turbulence, flat) every millisecond (every 0.25 ms with the
-simulated bench). Before each sum it writes ``<name>disp_src``: the cnt0 of
+simulated bench). After each sum it writes ``<name>disp_src``: the cnt0 of
 every channel the sum contains.
 
 A command with NaN or Inf is refused by the driver and the mirror holds its
@@ -100,8 +100,9 @@ class DMWorker(Worker):
             np.add(acc, s.data, out=acc)
         np.copyto(self.sum64, acc)
         self.driver.send(self.sum64)
-        self.sources.write(self.src, atime_ns=atime_ns, cnt1=cnt1)
         self.out.write(acc, atime_ns=atime_ns, cnt1=cnt1)
+        # after the sum: whoever sees these counters finds them in dm<XX>disp already
+        self.sources.write(self.src, atime_ns=atime_ns, cnt1=cnt1)
         self.updates += 1
         self.combine_us.add((time.perf_counter() - t0) * 1e6)
 

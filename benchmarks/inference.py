@@ -1,0 +1,70 @@
+"""Batch-1 inference latency of the shipped CNN (onnxruntime, CPU) against the linear MVM.
+
+Both models are timed in the same run, interleaved in blocks so that the
+machine's load affects them alike: ``model.apply`` on a preprocessed
+(4, 64, 64) image, one thread each. The linear model is timed in float32 and
+int8 (``reconstructor.precision``).
+
+Prints ``{"cnn_us": {"p50", "p99"}, "linear_us": {"p50", "p99"},
+"linear_int8_us": {...}, ...}``.
+
+    python benchmarks/inference.py [--cnn models/shipped/cnn.onnx]
+        [--linear models/shipped/linear.npz] [--n 3000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+from models.onnx_backend import load_reconstructor  # noqa: E402
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cnn", default=os.path.join(ROOT, "models", "shipped", "cnn.onnx"))
+    ap.add_argument("--linear", default=os.path.join(ROOT, "models", "shipped", "linear.npz"))
+    ap.add_argument("--n", type=int, default=3000)
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args(argv)
+    models = {"cnn": load_reconstructor(args.cnn, intra_op_threads=args.threads),
+              "linear": load_reconstructor(args.linear, intra_op_threads=args.threads),
+              "linear_int8": load_reconstructor(args.linear, precision="int8",
+                                                intra_op_threads=args.threads)}
+    rng = np.random.default_rng(0)
+    image = rng.uniform(0, 1, (4, 64, 64)).astype(np.float32)
+    outs = {k: np.empty(m.n_modes, np.float32) for k, m in models.items()}
+    times = {k: [] for k in models}
+    for m in models.values():
+        m.warmup(200)
+    block = 100
+    for _ in range(max(1, args.n // block)):
+        for k, m in models.items():
+            out = outs[k]
+            for _ in range(block):
+                t0 = time.perf_counter()
+                m.apply(image, out)
+                times[k].append(time.perf_counter() - t0)
+    res = {}
+    for k, t in times.items():
+        us = np.array(t) * 1e6
+        res[f"{k}_us"] = {"p50": round(float(np.median(us)), 1),
+                          "p99": round(float(np.percentile(us, 99)), 1)}
+    res["n"] = len(times["cnn"])
+    res["threads"] = args.threads
+    res["n_modes"] = models["cnn"].n_modes
+    res["cnn_file"] = os.path.relpath(args.cnn, ROOT)
+    res["cnn_file_mb"] = round(os.path.getsize(args.cnn) / 2**20, 1)
+    print(json.dumps(res))
+
+
+if __name__ == "__main__":
+    main()

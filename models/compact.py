@@ -1,0 +1,63 @@
+"""Smaller model files for the repository: large weights stored as float16.
+
+:func:`compact_onnx` rewrites every large float32 initializer of an ONNX file
+as float16 followed by a Cast back to float32 at the start of the graph;
+onnxruntime folds the Cast when it loads the file, so inference runs in
+float32 on the float16-rounded weights (relative change about 5e-4 per
+weight). The CNN's last layer (1000 modes x ~9,900 pupil pixels) goes from
+40 MB to 20 MB. :func:`compact_linear` does the same for a linear model's
+matrix (``LinearModel.load`` reads either).
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from .errors import ModelError
+
+
+def compact_onnx(src: str, dst: str, min_elements: int = 100_000) -> dict:
+    """Write ``dst``: ``src`` with large float32 initializers stored as float16.
+
+    Returns the names converted and the sizes before and after (bytes).
+    """
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+    model = onnx.load(src)
+    graph = model.graph
+    converted = []
+    casts = []
+    for init in list(graph.initializer):
+        if init.data_type != TensorProto.FLOAT:
+            continue
+        arr = numpy_helper.to_array(init)
+        if arr.size < min_elements:
+            continue
+        half = numpy_helper.from_array(arr.astype(np.float16), init.name + "_fp16")
+        graph.initializer.remove(init)
+        graph.initializer.append(half)
+        casts.append(helper.make_node("Cast", [half.name], [init.name], to=TensorProto.FLOAT,
+                                      name=f"rtcd_fp16_cast_{len(casts)}"))
+        converted.append(init.name)
+    for node in reversed(casts):
+        graph.node.insert(0, node)
+    tmp = dst + ".tmp"
+    onnx.save(model, tmp)
+    os.replace(tmp, dst)
+    return {"converted": converted, "bytes_before": os.path.getsize(src),
+            "bytes_after": os.path.getsize(dst)}
+
+
+def compact_linear(src: str, dst: str) -> dict:
+    """Write ``dst``: the linear model ``src`` with its matrix stored as float16."""
+    from .linear import LinearModel
+    model = LinearModel.load(src)
+    model.save(dst, matrix_dtype=np.float16)
+    try:
+        LinearModel.load(dst)
+    except ModelError:
+        os.unlink(dst)
+        raise
+    return {"bytes_before": os.path.getsize(src), "bytes_after": os.path.getsize(dst)}

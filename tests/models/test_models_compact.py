@@ -1,0 +1,45 @@
+"""Compact model files: float16 storage keeps the outputs and the metadata."""
+
+import os
+
+import numpy as np
+import pytest
+
+from models.compact import compact_linear, compact_onnx
+from models.onnx_backend import load_reconstructor
+
+
+def test_compact_onnx_halves_the_file_and_keeps_outputs(tmp_path):
+    torch = pytest.importorskip("torch")
+    from models.cnn import UNetReconstructor
+    from models.export import export_onnx
+    from models.preprocess import PreprocessParams, make_crop_centres
+    torch.manual_seed(0)
+    mask = np.zeros((4, 64, 64), bool)
+    mask[:, 8:56, 8:56] = True
+    model = UNetReconstructor(200, channels=(4, 8, 8), valid_mask=mask,
+                              output_scale=np.full(200, 50.0)).eval()
+    params = PreprocessParams(crop_centres=make_crop_centres(), norm_constant=1e4)
+    src = str(tmp_path / "cnn.onnx")
+    export_onnx(model, src, params, {"basis": "fourier"})
+    dst = str(tmp_path / "cnn16.onnx")
+    info = compact_onnx(src, dst)
+    assert info["converted"], "the fully connected weight should be converted"
+    assert info["bytes_after"] < 0.6 * info["bytes_before"]
+    a, b = load_reconstructor(src), load_reconstructor(dst)
+    assert b.preprocess_params.same_as(a.preprocess_params) and b.n_modes == 200
+    x = np.random.default_rng(1).uniform(0, 1, (4, 64, 64)).astype(np.float32)
+    ya, yb = a.apply(x), b.apply(x)
+    assert np.linalg.norm(yb - ya) / np.linalg.norm(ya) < 2e-3
+
+
+def test_compact_linear_round_trip(tmp_path):
+    from rtc.demo import make_assets
+    a = make_assets(str(tmp_path), n_modes=40, n_frames=4, seed=0)
+    dst = str(tmp_path / "linear16.npz")
+    info = compact_linear(a["model"], dst)
+    assert info["bytes_after"] < 0.6 * info["bytes_before"]
+    m32, m16 = load_reconstructor(a["model"]), load_reconstructor(dst)
+    assert m16.R.dtype == np.float32
+    np.testing.assert_allclose(m16.R, m32.R, rtol=1e-3, atol=1e-3 * np.abs(m32.R).max())
+    assert os.path.exists(dst)

@@ -1,0 +1,54 @@
+"""Open-loop evaluation: curves, crossings, report and figures."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from models import evaluate as ev
+from models.fit_linear import main as fit_linear
+
+from models_synthetic import write_dataset
+
+
+def test_curve_and_summary_on_known_residuals():
+    inp = np.geomspace(0.3, 590, 4000)
+    # improves by 2x above 2 nm, no better than a 1 nm floor below, fails above 200 nm
+    res = np.where(inp > 200, 1.5 * inp, np.maximum(0.5 * inp, 1.0))
+    c = ev.curve(inp, res)
+    s = ev.summarise(c)
+    assert 150 < s["dynamic_range_nm"] < 260
+    assert 0.8 < s["sensitivity_limit_95_nm"] < 1.4     # residual = 0.95 input near 1.05 nm
+    assert s["residual_nm_at_600nm"] == pytest.approx(1.5 * 550, rel=0.1)
+    # monotone improvement everywhere: the dynamic range is the largest input
+    s2 = ev.summarise(ev.curve(inp, 0.1 * inp))
+    assert s2["dynamic_range_nm"] == pytest.approx(c["input_nm"][-1])
+
+
+def test_analytic_limit():
+    # sqrt(1000 / 1e6) / 1.4 rad at 842 nm
+    assert ev.analytic_limit_nm(1000, 1e6) == pytest.approx(0.0316228 / 1.4 * 842 / (2 * np.pi),
+                                                            rel=1e-5)
+
+
+def test_evaluate_writes_report_and_figures(tmp_path):
+    data = tmp_path / "data"
+    write_dataset(str(data), 600, n_modes=6, chunk=200, seed=3)
+    model = str(tmp_path / "linear.npz")
+    assert fit_linear(["--data", str(data), "--out", model, "--max-rms-nm", "20"]) == 0
+    out = tmp_path / "report"
+    rep = ev.evaluate(str(data), {"linear": model}, str(out), n_sweep=100, magnitudes=[0, 8],
+                      faint_models={"linear": model})
+    with open(out / "report.json") as f:
+        on_disk = json.load(f)
+    assert on_disk["linear"]["sensitivity_limit_nm"].keys() == {"0", "8"}
+    assert "linear_faint" in rep and "residual_nm_at_600nm" in rep["linear_faint"]
+    assert rep["n_test"] == 150                    # 25% of 600
+    c = rep["curves"]["linear"]
+    assert len(c["input_nm"]) == len(c["residual_mean_nm"]) > 3
+    # a fitted linear model improves small aberrations of its own synthetic sensor
+    assert min(c["improvement_factor"]) < 0.5
+    pytest.importorskip("matplotlib")
+    for f in ("fig3_accuracy.png", "fig5_magnitude8.png", "fig6_sensitivity.png"):
+        assert os.path.getsize(out / f) > 1000
