@@ -1,0 +1,62 @@
+"""rtcd dataset: screens through the DM test channel, chunk format, resume."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import yaml
+
+pytest.importorskip("hcipy")
+
+from models.dataset import ChunkedDataset  # noqa: E402
+from rtc.dataset import draw_screens  # noqa: E402
+
+
+def test_screens_follow_the_requested_rms_and_power_law():
+    rng = np.random.default_rng(0)
+    k = np.repeat(np.arange(1, 21), 50).astype(float)
+    c, index, rms = draw_screens(rng, k, 2000)
+    assert np.allclose(np.linalg.norm(c, axis=1), rms, rtol=1e-4)
+    assert rms.min() >= 0.2 and rms.max() <= 600 and np.all((-3 <= index) & (index <= -1))
+    steep = index < -2.5
+    # steeper spectra put more of their variance at low spatial frequency
+    low = (c[:, k <= 3] ** 2).sum(1) / (c ** 2).sum(1)
+    assert low[steep].mean() > low[index > -1.5].mean()
+
+
+def test_dataset_records_chunks_and_resumes(rtc_env, tmp_path):
+    cfg = {"instance": "test", "camera": {"driver": "sim", "rate_hz": 2000.0},
+           "reconstructor": {"model": None}, "controller": {"m2c": None}}
+    path = tmp_path / "ds.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    out = tmp_path / "data"
+    cmd = [sys.executable, "-m", "rtc.cli.rtcd", "dataset", "--config", str(path), "--out",
+           str(out), "--frames", "60", "--chunk", "30", "--modes", "50",
+           "--controlled-modes", "80", "--workers", "1"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert summary["chunks_written"] == 2
+    data = ChunkedDataset(str(out))
+    assert len(data) == 60 and data.n_modes == 50 and data.frame_shape == (120, 120)
+    assert data.geometry["basis"] == "fourier"
+    z = np.load(out / "chunk_00000.npz")
+    assert z["frames"].dtype == np.uint16
+    # the frames see the screens: larger screens move the pupil images further from flat
+    frames = z["frames"].astype(float)
+    flat = np.median(frames[z["rms_nm"] < 1.0], axis=0) if (z["rms_nm"] < 1.0).any() \
+        else frames.mean(axis=0)
+    change = np.abs(frames - flat).sum(axis=(1, 2))
+    big, small = z["rms_nm"] > 100, z["rms_nm"] < 5
+    if big.any() and small.any():
+        assert change[big].mean() > change[small].mean()
+    first = os.path.getmtime(out / "chunk_00000.npz")
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    again = json.loads(r.stdout.strip().splitlines()[-1])
+    assert again["chunks_written"] == 0 and again["chunks_skipped"] == 2
+    assert os.path.getmtime(out / "chunk_00000.npz") == first
+    assert os.listdir(rtc_env["shm"]) == [] and os.listdir(rtc_env["run"]) == []
