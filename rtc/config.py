@@ -43,6 +43,20 @@ def _positive_shape_2d(v):
     return None if len(v) == 2 else "a 2-D shape [rows, cols]"
 
 
+def _dm_section(which: str, name: str, shape: list, vendor: str, vendor_doc: str) -> Section:
+    return Section({
+        "driver": Field("choice", "sim", f"{which} DM driver; 'external': the channels belong "
+                        "to another program's DM app (MagAO-X), rtcd writes its loop channel "
+                        "only", choices=DM_DRIVERS),
+        "name": Field("str", name, "stream prefix: <name>disp, <name>disp00..11"),
+        "shape": Field("shape", shape, "actuator grid", check=_positive_shape_2d),
+        "target": Field("str", None, "stream driver: the foreign stream to write",
+                        nullable=True),
+        vendor: Section({}, optional=True, open_keys=True, doc=vendor_doc),
+        "process": _process_section(f"{which} combiner/driver process"),
+    }, doc=f"the {which} DM")
+
+
 SCHEMA = Section({
     "instance": Field("str", "rtcd", "name of this controller (sockets, logs)"),
     "loop": Field("str", "aol1", "loop name: prefix of the loop streams (<loop>_modevalWFS)"),
@@ -136,28 +150,10 @@ SCHEMA = Section({
         "process": _process_section("controller process"),
     }, doc="the leaky-integrator controller"),
     "dms": Section({
-        "woofer": Section({
-            "driver": Field("choice", "sim", "woofer DM driver; 'external': the channels "
-                            "belong to another program's DM app (MagAO-X), rtcd writes its "
-                            "loop channel only", choices=DM_DRIVERS),
-            "name": Field("str", "dm00", "stream prefix: <name>disp, <name>disp00..11"),
-            "shape": Field("shape", [11, 11], "actuator grid", check=_positive_shape_2d),
-            "target": Field("str", None, "stream driver: the foreign stream to write",
-                            nullable=True),
-            "alpao": Section({}, optional=True, open_keys=True,
-                             doc="ALPAO options (serial, max_stroke, volume_factor)"),
-            "process": _process_section("woofer combiner/driver process"),
-        }, doc="the woofer DM"),
-        "tweeter": Section({
-            "driver": Field("choice", "sim", "tweeter DM driver", choices=DM_DRIVERS),
-            "name": Field("str", "dm01", "stream prefix: <name>disp, <name>disp00..11"),
-            "shape": Field("shape", [50, 50], "actuator grid", check=_positive_shape_2d),
-            "target": Field("str", None, "stream driver: the foreign stream to write",
-                            nullable=True),
-            "bmc": Section({}, optional=True, open_keys=True,
-                           doc="BMC options (serial, volume_factor, act_gain, map_file)"),
-            "process": _process_section("tweeter combiner/driver process"),
-        }, doc="the tweeter DM"),
+        "woofer": _dm_section("woofer", "dm00", [11, 11], "alpao",
+                              "ALPAO options (serial, max_stroke_um, volume_factor)"),
+        "tweeter": _dm_section("tweeter", "dm01", [50, 50], "bmc",
+                               "BMC options (serial, act_gain_um, volume_factor, map_file)"),
         "channels": Field("int", 12, "channels per DM (CACAO: 12)", minimum=1, maximum=32),
     }, doc="deformable mirrors"),
     "supervision": Section({
