@@ -31,7 +31,7 @@ import time
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-from rtc.client import Client, TransportError  # noqa: E402
+import _daemon  # noqa: E402
 
 CONFIG = os.path.join(ROOT, "configs", "magaox.yaml")
 
@@ -52,23 +52,10 @@ def main(argv=None):
                            env=env, cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
         from drivers.bench.bench import BenchConfig, time_components
         bench_parts = time_components(200, BenchConfig(turbulence_mode="lab"))
-        log = open(os.path.join(work, "rtcd.log"), "w")
-        proc = subprocess.Popen([sys.executable, "-m", "rtc.cli.rtcd", "start", "--config",
-                                 CONFIG, "--simulate"], env=env, cwd=ROOT, stdout=log,
-                                stderr=subprocess.STDOUT)
-        client = Client(instance="rtcd", runtime_dir=env["RTCD_RUNTIME_DIR"], timeout_s=10)
+        proc, client, log = _daemon.start(["--config", CONFIG, "--simulate"], env, "rtcd",
+                                          env["RTCD_RUNTIME_DIR"],
+                                          os.path.join(work, "rtcd.log"))
         try:
-            deadline = time.monotonic() + 120
-            while True:
-                try:
-                    st = client.call("status", timeout_s=2)
-                    if all(p["state"] == "running" for p in st["processes"].values()):
-                        break
-                except TransportError:
-                    pass
-                if time.monotonic() > deadline or proc.poll() is not None:
-                    raise RuntimeError("rtcd did not start")
-                time.sleep(0.3)
             client.call("loop", state="close")
             time.sleep(2.0)
             client.call("reset_stats")
@@ -78,12 +65,7 @@ def main(argv=None):
             st = client.call("status")
             dt = time.monotonic() - t0
         finally:
-            try:
-                client.call("stop", timeout_s=5)
-            except Exception:  # noqa: BLE001
-                proc.terminate()
-            proc.wait(30)
-            log.close()
+            _daemon.stop(proc, client, log)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     p = st["processes"]

@@ -29,7 +29,6 @@ import argparse
 import json
 import os
 import shutil
-import subprocess
 import sys
 import tempfile
 import time
@@ -39,7 +38,7 @@ import yaml
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-from rtc.client import Client, TransportError  # noqa: E402
+import _daemon  # noqa: E402
 
 
 def _pick(summary: dict) -> dict:
@@ -73,22 +72,9 @@ def run_rate(workdir: str, assets: dict, rate: float, seconds: float, threads: i
     with open(path, "w") as f:
         yaml.safe_dump(cfg, f)
     env = dict(os.environ, MILK_SHM_DIR=shm)
-    log = open(os.path.join(workdir, f"rtcd{tag}.log"), "w")
-    proc = subprocess.Popen([sys.executable, "-m", "rtc.cli.rtcd", "start", "--config", path],
-                            stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
-    client = Client(instance="bench", runtime_dir=run, timeout_s=10)
+    proc, client, log = _daemon.start(["--config", path], env, "bench", run,
+                                      os.path.join(workdir, f"rtcd{tag}.log"), timeout_s=60)
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                st = client.call("status", timeout_s=2)
-                if all(p["state"] == "running" for p in st["processes"].values()):
-                    break
-            except TransportError:
-                pass
-            if time.monotonic() > deadline or proc.poll() is not None:
-                raise RuntimeError(f"rtcd did not start; see {log.name}")
-            time.sleep(0.2)
         client.call("loop", state="close")
         time.sleep(2.0)                       # warm up
         client.call("reset_stats")
@@ -98,12 +84,7 @@ def run_rate(workdir: str, assets: dict, rate: float, seconds: float, threads: i
         time.sleep(seconds)
         st = client.call("status")
     finally:
-        try:
-            client.call("stop", timeout_s=5)
-        except Exception:  # noqa: BLE001
-            proc.terminate()
-        proc.wait(30)
-        log.close()
+        _daemon.stop(proc, client, log)
     procs = st["processes"]
     ctl, rec, cam = procs["controller"], procs["reconstructor"], procs["camera"]
     frames = cam["frames"] - cam0
