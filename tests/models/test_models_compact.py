@@ -43,3 +43,27 @@ def test_compact_linear_round_trip(tmp_path):
     assert m16.R.dtype == np.float32
     np.testing.assert_allclose(m16.R, m32.R, rtol=1e-3, atol=1e-3 * np.abs(m32.R).max())
     assert os.path.exists(dst)
+
+
+def test_quantize_onnx_keeps_metadata_and_outputs(tmp_path):
+    torch = pytest.importorskip("torch")
+    from models.cnn import UNetReconstructor
+    from models.compact import quantize_onnx
+    from models.export import export_onnx
+    from models.preprocess import PreprocessParams, make_crop_centres
+    torch.manual_seed(0)
+    mask = np.zeros((4, 64, 64), bool)
+    mask[:, 8:56, 8:56] = True
+    model = UNetReconstructor(200, channels=(4, 8, 8), valid_mask=mask,
+                              output_scale=np.full(200, 50.0)).eval()
+    params = PreprocessParams(crop_centres=make_crop_centres(), norm_constant=1e4)
+    src = str(tmp_path / "cnn.onnx")
+    export_onnx(model, src, params, {"basis": "fourier"})
+    dst = str(tmp_path / "cnn_int8.onnx")
+    info = quantize_onnx(src, dst)
+    assert info["bytes_after"] < 0.5 * info["bytes_before"]
+    a, b = load_reconstructor(src), load_reconstructor(dst)
+    assert b.preprocess_params.same_as(a.preprocess_params)
+    x = np.random.default_rng(1).uniform(0, 1, (4, 64, 64)).astype(np.float32)
+    ya, yb = a.apply(x), b.apply(x)
+    assert np.linalg.norm(yb - ya) / np.linalg.norm(ya) < 0.05
