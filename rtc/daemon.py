@@ -31,7 +31,6 @@ import threading
 import time
 import uuid
 
-import numpy as np
 import zmq
 
 from streams import Stream, StreamError, stream_path
@@ -408,6 +407,3 @@ class Daemon:
 
 _DEFERRED = object()
 
-
-def _unused(x):  # keep numpy imported for status math in subclasses
-    return np.asarray(x)

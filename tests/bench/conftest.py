@@ -1,6 +1,5 @@
 """Fixtures of the simulated-bench tests: the expensive optics are built once."""
 
-import numpy as np
 import pytest
 
 hcipy = pytest.importorskip("hcipy")

@@ -4,7 +4,6 @@ import os
 import struct
 
 import numpy as np
-import pytest
 
 from streams import Stream, compute_layout
 from streams import layout as L

@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 
 from streams import DATATYPES, Reader, Stream
-from streams import layout as L
 
 SHAPES = [(7,), (5, 6), (3, 4, 5)]
 
