@@ -9,7 +9,8 @@ from models.compact import compact_linear, compact_onnx
 from models.onnx_backend import load_reconstructor
 
 
-def test_compact_onnx_halves_the_file_and_keeps_outputs(tmp_path):
+def _exported_cnn(tmp_path, n_modes=200) -> str:
+    """A small untrained U-net with a 200-mode output, exported to ONNX."""
     torch = pytest.importorskip("torch")
     from models.cnn import UNetReconstructor
     from models.export import export_onnx
@@ -17,11 +18,16 @@ def test_compact_onnx_halves_the_file_and_keeps_outputs(tmp_path):
     torch.manual_seed(0)
     mask = np.zeros((4, 64, 64), bool)
     mask[:, 8:56, 8:56] = True
-    model = UNetReconstructor(200, channels=(4, 8, 8), valid_mask=mask,
-                              output_scale=np.full(200, 50.0)).eval()
+    model = UNetReconstructor(n_modes, channels=(4, 8, 8), valid_mask=mask,
+                              output_scale=np.full(n_modes, 50.0)).eval()
     params = PreprocessParams(crop_centres=make_crop_centres(), norm_constant=1e4)
     src = str(tmp_path / "cnn.onnx")
     export_onnx(model, src, params, {"basis": "fourier"})
+    return src
+
+
+def test_compact_onnx_halves_the_file_and_keeps_outputs(tmp_path):
+    src = _exported_cnn(tmp_path)
     dst = str(tmp_path / "cnn16.onnx")
     info = compact_onnx(src, dst)
     assert info["converted"], "the fully connected weight should be converted"
@@ -46,19 +52,8 @@ def test_compact_linear_round_trip(tmp_path):
 
 
 def test_quantize_onnx_keeps_metadata_and_outputs(tmp_path):
-    torch = pytest.importorskip("torch")
-    from models.cnn import UNetReconstructor
     from models.compact import quantize_onnx
-    from models.export import export_onnx
-    from models.preprocess import PreprocessParams, make_crop_centres
-    torch.manual_seed(0)
-    mask = np.zeros((4, 64, 64), bool)
-    mask[:, 8:56, 8:56] = True
-    model = UNetReconstructor(200, channels=(4, 8, 8), valid_mask=mask,
-                              output_scale=np.full(200, 50.0)).eval()
-    params = PreprocessParams(crop_centres=make_crop_centres(), norm_constant=1e4)
-    src = str(tmp_path / "cnn.onnx")
-    export_onnx(model, src, params, {"basis": "fourier"})
+    src = _exported_cnn(tmp_path)
     dst = str(tmp_path / "cnn_int8.onnx")
     info = quantize_onnx(src, dst)
     assert info["bytes_after"] < 0.5 * info["bytes_before"]
