@@ -372,8 +372,10 @@ class DMDriver(abc.ABC):
                 f"{type(self).__name__}: displacement has shape {displacement.shape}, "
                 f"expected {self.shape}"
             )
-        finite = np.isfinite(displacement)
-        if not finite.all():
+        # one reduction, no temporary array: the sum is finite exactly when every value is
+        # (for displacements far below the float64 overflow)
+        if not math.isfinite(float(np.add.reduce(displacement, axis=None))):
+            finite = np.isfinite(displacement)
             self.refused_total += 1
             self._refused_in_burst += 1
             if self._refused_in_burst == 1:

@@ -226,20 +226,12 @@ def plot(report: dict, out_dir: str) -> list:
     axes[1].set_ylabel("residual / input")
     axes[1].legend()
     fig.suptitle("Reconstruction accuracy on the held-out test set (training flux)")
-    fig.tight_layout()
-    path = os.path.join(out_dir, "fig3_accuracy.png")
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    written.append(path)
+    written.append(_save(plt, fig, out_dir, "fig3_accuracy.png"))
 
     fig, ax = plt.subplots(figsize=(6, 4.5))
     panel(ax, report["curves_magnitude_8"], log=True)
     ax.set_title("I = 8 star")
-    fig.tight_layout()
-    path = os.path.join(out_dir, "fig5_magnitude8.png")
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    written.append(path)
+    written.append(_save(plt, fig, out_dir, "fig5_magnitude8.png"))
 
     fig, ax = plt.subplots(figsize=(6, 4.5))
     for name in [k for k in report if isinstance(report[k], dict)
@@ -254,12 +246,16 @@ def plot(report: dict, out_dir: str) -> list:
     ax.set_xlabel("I magnitude")
     ax.set_ylabel("sensitivity limit (nm RMS)")
     ax.legend()
+    written.append(_save(plt, fig, out_dir, "fig6_sensitivity.png"))
+    return written
+
+
+def _save(plt, fig, out_dir: str, name: str) -> str:
     fig.tight_layout()
-    path = os.path.join(out_dir, "fig6_sensitivity.png")
+    path = os.path.join(out_dir, name)
     fig.savefig(path, dpi=100)
     plt.close(fig)
-    written.append(path)
-    return written
+    return path
 
 
 def main(argv=None) -> int:
