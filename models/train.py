@@ -268,6 +268,15 @@ def _evaluate(model, dataset: FrameDataset, d: _Dist, args, batch: int = 256):
     return loss_sum / n, math.sqrt(sq_sum / n)
 
 
+def _adam(parameters, lr: float):
+    """Adam, with the fused kernel where this torch build has it (3-5x faster on CPU)."""
+    parameters = list(parameters)
+    try:
+        return torch.optim.Adam(parameters, lr=lr, fused=True)
+    except (RuntimeError, TypeError, ValueError):
+        return torch.optim.Adam(parameters, lr=lr)
+
+
 def _setup(args, data: ChunkedDataset, train_idx, checkpoint):
     """Preprocessing params, model, modes, training info for a new or resumed run."""
     if checkpoint is not None:
@@ -349,7 +358,7 @@ def _train(args, d: _Dist) -> int:
     net = (torch.nn.parallel.DistributedDataParallel(
         model, device_ids=[d.local_rank] if d.device.type == "cuda" else None)
         if d.enabled else model)
-    optimizer = torch.optim.Adam(model.parameters(), lr=args.lr)
+    optimizer = _adam(model.parameters(), args.lr)
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=args.lr_decay)
     epoch, batch_start, step = 0, 0, 0
     history = {"epoch": [], "train_loss": [], "val_loss": [], "val_rms_nm": [], "lr": [],
@@ -431,8 +440,12 @@ def _train(args, d: _Dist) -> int:
                 x, y = x.to(d.device), y.to(d.device)
                 optimizer.zero_grad(set_to_none=True)
                 loss = relative_loss(y, net(x), args.eps_nm)
-                total = loss + args.l2_last * torch.sum(model.fc.weight ** 2)
-                total.backward()
+                loss.backward()
+                # L2 penalty l2 * sum(W**2) on the last layer, added as its
+                # gradient 2 * l2 * W in place (the same on every rank, so
+                # after DDP's all-reduce): much cheaper than a 9M-element
+                # term in the autograd graph
+                model.fc.weight.grad.add_(model.fc.weight.detach(), alpha=2.0 * args.l2_last)
                 optimizer.step()
                 step += 1
                 batches_run += 1
