@@ -34,6 +34,8 @@ from .base import CameraDriver, CameraFrame, DriverError
 
 log = logging.getLogger("rtcd.simcam")
 
+SCIENCE_CB_FRAMES = 64     # 1 MiB of 64x64 float32 PSFs
+STREHL_CB_FRAMES = 1024
 SIM_KEYS = ("lockstep", "loop_delay", "lockstep_timeout_s", "turbulence_channel")
 
 
@@ -130,10 +132,11 @@ class SimCamera(CameraDriver):
         self.w_buf = np.zeros(self.woofer.shape, np.float32)
         self.t_buf = np.zeros(self.tweeter.shape, np.float32)
         self.turb_buf = np.zeros(self.tweeter.shape, np.float32)
+        # circular buffers, so a recorder that wakes late still gets every frame
         self.psf_stream = Stream.create(self.names["science"], (64, 64), np.float32,
-                                        mode=self.stream_mode)
+                                        mode=self.stream_mode, cbsize=SCIENCE_CB_FRAMES)
         self.strehl_stream = Stream.create(self.names["strehl"], (2,), np.float32,
-                                           mode=self.stream_mode)
+                                           mode=self.stream_mode, cbsize=STREHL_CB_FRAMES)
         self.strehl = np.zeros(2, np.float32)
         self.period_s = 1.0 / self.bench_config.frame_rate_hz
         self._next = time.perf_counter()

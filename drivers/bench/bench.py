@@ -41,10 +41,12 @@ class BenchConfig:
     Attributes
     ----------
     magnitude : float
-        I-band magnitude of the star.
+        Dimming of the source in magnitudes: with ND2, the I-band magnitude
+        of the star imitated (0: an I = 0 star at 2 kHz, the paper's
+        training flux; see :data:`~drivers.bench.optics.LAMP_GAIN`).
     nd : float
         Optical density of the ND filter: 2 for ND2 (the paper's default,
-        1/100), 5 for ND5 (1/100,000), 0 for none.
+        1/100), 5 for ND5 (1/100,000, a magnitude-7.5 star), 0 for none.
     frame_rate_hz : float
         WFS frame rate; one step is 1 / frame_rate_hz seconds.
     wavelength_wfs : float

@@ -48,8 +48,15 @@ collected by the full 6.5 m aperture, before the ND filter.
 
 Source: the band of the HCIPy MagAO-X pyramid tutorial (as recorded in
 shared/docs/hcipy-notes.md). No further throughput or quantum-efficiency
-factor is applied: the paper's statement that ND2 at 2 kHz is "roughly a
-0th magnitude star" is the calibration this number is meant to match.
+factor is applied. The bench lamp is :data:`LAMP_GAIN` times brighter.
+"""
+
+LAMP_GAIN = 100.0
+"""Brightness of the bench source without ND filter, relative to a magnitude-0 star.
+
+The paper: with ND2 inserted (a factor 100 less) the bench gives "roughly a
+0th magnitude star (I-band) at 2 kHz", so the lamp alone is 100 times a
+magnitude-0 star, and ND5 (1000 times less than ND2) is a magnitude-7.5 star.
 """
 
 SUPERSAMPLING = 4
@@ -109,12 +116,16 @@ def photons_per_frame(magnitude: float, nd: float, frame_rate_hz: float,
                       zero_point_photons_per_s: float = ZERO_POINT_PHOTONS_PER_S) -> float:
     """Return the photons reaching the WFS camera in one frame.
 
-    ``zero_point * 10**(-0.4 * magnitude) * 10**(-nd) / frame_rate_hz``.
+    ``LAMP_GAIN * zero_point * 10**(-0.4 * magnitude) * 10**(-nd) / frame_rate_hz``:
+    with ND2 and ``magnitude`` 0 the flux of an I = 0 star at the frame rate
+    (1.95e7 photons a frame at 2 kHz), as on the paper's bench.
 
     Parameters
     ----------
     magnitude : float
-        I-band magnitude of the star.
+        Dimming of the source in magnitudes; with ND2 it is the I-band
+        magnitude of the star the bench imitates (0: the paper's training
+        flux).
     nd : float
         Optical density of the ND filter (2 for ND2, 5 for ND5).
     frame_rate_hz : float
@@ -130,7 +141,7 @@ def photons_per_frame(magnitude: float, nd: float, frame_rate_hz: float,
     """
     if frame_rate_hz <= 0:
         raise ValueError(f"frame_rate_hz must be > 0, got {frame_rate_hz!r}")
-    flux = zero_point_photons_per_s * 10.0 ** (-0.4 * magnitude) * nd_transmission(nd)
+    flux = LAMP_GAIN * zero_point_photons_per_s * 10.0 ** (-0.4 * magnitude) * nd_transmission(nd)
     return flux / frame_rate_hz
 
 

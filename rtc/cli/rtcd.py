@@ -6,6 +6,8 @@
                                               start the camera and DMs only, calibrate
                                               through the DM test channel, stop
     rtcd schema                               every configuration key
+    rtcd experiment --config FILE --out DIR --reconstructor NAME=FILE ...
+                                              closed-loop runs on the simulated bench
 
 Stays in the foreground (as systemd wants), logs to stderr, stops on SIGTERM,
 SIGINT or ``rtcctl stop``. Exit codes: 0 clean stop, 2 bad usage or bad
@@ -16,12 +18,20 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 
 
 def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["experiment"]:
+        from ..experiment import main as experiment_main
+        return experiment_main(argv[1:])
     ap = argparse.ArgumentParser(prog="rtcd", description="real-time AO controller daemon")
     sub = ap.add_subparsers(dest="command", required=True)
+    sub.add_parser("experiment", add_help=False,
+                   help="closed-loop experiments on the simulated bench "
+                        "(rtcd experiment --help)")
     for name, text in (("start", "run the controller"), ("check", "validate a configuration")):
         p = sub.add_parser(name, help=text)
         p.add_argument("--config", required=True, help="instrument YAML file")
@@ -29,6 +39,9 @@ def main(argv=None) -> int:
                        help="replace every hardware driver by its simulated twin")
         p.add_argument("--log-level", default="INFO",
                        choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+        p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="override one configuration value, e.g. "
+                            "camera.sim.seeing_arcsec=1.1 (VALUE is YAML; repeatable)")
     p = sub.add_parser("calibrate", help="calibrate (camera and DMs only, then stop)")
     p.add_argument("--config", required=True)
     p.add_argument("--simulate", action="store_true")
@@ -67,6 +80,12 @@ def main(argv=None) -> int:
     overrides = None
     if args.command in ("calibrate", "dataset"):   # no loop while poking the test channel
         overrides = {"reconstructor": {"model": None}, "controller": {"m2c": None}}
+    else:
+        try:
+            overrides = parse_overrides(args.set)
+        except ValueError as exc:
+            print(f"rtcd: bad --set: {exc}", file=sys.stderr)
+            return 2
 
     from ..config import check_config
     try:
@@ -111,6 +130,39 @@ def main(argv=None) -> int:
     except RuntimeError as exc:
         print(f"rtcd: {exc}", file=sys.stderr)
         return 1
+
+
+def parse_overrides(items) -> dict | None:
+    """``["a.b.c=VALUE", ...]`` -> nested dict of YAML-parsed values (None when empty)."""
+    import yaml
+    out: dict = {}
+    for item in items or ():
+        key, sep, text = item.partition("=")
+        parts = key.strip().split(".")
+        if not sep or not all(parts):
+            raise ValueError(f"{item!r}: expected KEY=VALUE with a dotted KEY "
+                             "(e.g. controller.gain=0.3)")
+        try:
+            value = yaml.safe_load(text) if text.strip() else None
+        except yaml.YAMLError as exc:
+            raise ValueError(f"{item!r}: VALUE is not valid YAML ({exc})") from None
+        node = out
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ValueError(f"{item!r}: {part} was already given a value")
+        if key.strip() in PATH_KEYS and isinstance(value, str):
+            value = os.path.abspath(os.path.expanduser(value))  # relative to where rtcd runs
+        node[parts[-1]] = value
+    return out or None
+
+
+# keys naming files: a relative path given with --set is relative to the working directory
+# (in the file, relative to the file)
+PATH_KEYS = frozenset({"reconstructor.model", "reconstructor.dark", "controller.m2c",
+                       "controller.modal_gains", "controller.tip_tilt.matrix_file",
+                       "controller.tip_tilt.woofer_modes", "camera.replay.file",
+                       "stream_dir", "runtime_dir"})
 
 
 def _calibrate(cfg: dict, args) -> int:

@@ -8,12 +8,16 @@ from drivers.bench.optics import WfsCamera, nd_transmission, photons_per_frame
 
 
 def test_photons_per_frame_matches_hand_computation():
-    # 3.9e10 photons/s at mag 0, ND2 = 1/100, 2000 frames/s -> 195,000 photons a frame.
-    assert photons_per_frame(0.0, 2, 2000) == pytest.approx(1.95e5, rel=1e-12)
-    # mag 5 is 100x fainter; ND5 is 1/100,000: 3.9e10 / 100 / 1e5 / 2000 = 1.95.
-    assert photons_per_frame(5.0, 5, 2000) == pytest.approx(1.95, rel=1e-12)
+    # The lamp is 100 mag-0 stars (3.9e10 photons/s each); ND2 = 1/100, 2000 frames/s
+    # -> an I = 0 star: 1.95e7 photons a frame (the paper's training flux).
+    assert photons_per_frame(0.0, 2, 2000) == pytest.approx(1.95e7, rel=1e-12)
+    # mag 5 is 100x fainter; ND5 is 1/100,000: 100 * 3.9e10 / 100 / 1e5 / 2000 = 195.
+    assert photons_per_frame(5.0, 5, 2000) == pytest.approx(195.0, rel=1e-12)
+    # ND5 is a magnitude-7.5 star seen through ND2, as the paper says.
+    assert photons_per_frame(0.0, 5, 2000) == pytest.approx(photons_per_frame(7.5, 2, 2000),
+                                                            rel=1e-12)
     # Half the frame rate, twice the photons per frame.
-    assert photons_per_frame(0.0, 2, 1000) == pytest.approx(3.9e5, rel=1e-12)
+    assert photons_per_frame(0.0, 2, 1000) == pytest.approx(3.9e7, rel=1e-12)
 
 
 def test_nd5_is_1000_times_darker_than_nd2_as_in_the_paper():
@@ -31,7 +35,7 @@ def noiseless_bench():
 def test_noiseless_frame_holds_all_the_photons(noiseless_bench):
     bench = noiseless_bench
     frame = bench.step(np.zeros((11, 11)), np.zeros((50, 50))).wfs
-    expected = 3.9e10 * 10 ** -0.4 * 1e-2 / 2000
+    expected = 100 * 3.9e10 * 10 ** -0.4 * 1e-2 / 2000
     assert bench.photons_per_frame == pytest.approx(expected, rel=1e-12)
     # The square field stop loses nothing: the frame sums to the photons in.
     assert frame.sum(dtype=np.float64) == pytest.approx(expected, rel=1e-4)

@@ -1,0 +1,523 @@
+"""Closed-loop experiments on the simulated bench, run through the real daemon.
+
+``rtcd experiment`` reproduces the closed-loop tests of Landman et al. (2024,
+section 4) with the controller a MagAO-X operator runs: for every condition
+(seeing, wind, ND filter, reconstructor) and every turbulence seed it starts
+``rtcd start --simulate`` with the lab turbulence (projected on the tweeter's
+modes and injected through its turbulence channel ``dm01disp10``, as in the
+paper), records a few open-loop frames, closes the loop with ``rtcctl loop
+close`` and records the 875 nm Strehl ratio of every iteration from the
+``strehl`` stream and the PSF from ``camsci``, then stops the daemon. The
+bench runs in lockstep, so an iteration is one 2 kHz frame of simulated time
+whatever the wall clock does.
+
+Outputs in ``--out``:
+
+- ``<name>.json``: a list of records, one per condition and reconstructor,
+  ``{"seeing_arcsec", "wind_mps", "reconstructor", "nd", "repeats",
+  "iterations", "strehl_mean", "strehl_min", "strehl_max", "strehl_std",
+  "fitting_error_strehl", ...}``. "After convergence" is the second half of
+  the closed-loop iterations: ``strehl_mean`` is the mean over the repeats of
+  each repeat's mean Strehl there, ``strehl_min``/``strehl_max`` the lowest
+  and highest repeat means, ``strehl_std`` their standard deviation;
+  ``strehl_final_min`` is the lowest single-iteration Strehl there (a
+  diverging or creeping run shows in it). Strehl is the measured one (energy
+  within 1 lambda/D, relative to the perfect PSF, as the paper measured it);
+  the exact (phase) Strehl is given too.
+- ``<name>_curves.npz``: the Strehl curves (repeats x iterations) per record
+  and the integrated PSFs.
+- ``<name>_strehl.png`` (the paper's Fig. 7 and 9: mean and min-max band over
+  the repeats, a panel per seeing and wind) and, with ``--psf``,
+  ``<name>_psf.png`` (Fig. 8: PSFs integrated after convergence).
+- ``runs/``: one small JSON per run, so an interrupted grid resumes where
+  it stopped (``--resume``).
+
+The fitting-error-limited Strehl of a condition is computed from the same
+turbulence: the lab turbulence of each seed, sampled over the run, with its
+best fit in the controlled modes (least squares on the pupil OPD) removed,
+gives exact Strehl ratios at 875 nm, averaged (the best a perfect loop controlling those
+modes could do; no temporal error, no noise).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .launch import start as start_daemon
+from .launch import stop as stop_daemon
+
+FORMAT_NAME = "rtcd.closed-loop-experiment"
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One cell of the grid: turbulence and flux, and the reconstructor."""
+
+    seeing_arcsec: float
+    wind_mps: float
+    nd: float
+    reconstructor: str      # a name: "linear", "cnn", ...
+    model: str              # its file
+
+    def key(self) -> str:
+        return (f"s{self.seeing_arcsec:g}_w{self.wind_mps:g}_nd{self.nd:g}_"
+                f"{self.reconstructor}")
+
+
+# ---------------------------------------------------------------- recording
+class _Recorder:
+    """Every frame of the ``strehl`` stream and the matching ``camsci`` PSF.
+
+    Both streams have circular buffers (written by the simulated camera), so
+    frames written while this process was not scheduled are fetched from the
+    buffer instead of being lost; ``lost`` counts the ones already overwritten.
+    """
+
+    def __init__(self, directory: str, timeout_s: float = 60.0):
+        from streams import Reader, Stream
+        self.reader = Reader.wait_for("strehl", timeout_s, directory=directory)
+        self.strehl = self.reader.stream
+        self.science = Stream.wait_open("camsci", timeout_s, directory=directory)
+        if self.strehl.cb_records is None or self.science.cb_records is None:
+            raise RuntimeError("the strehl and camsci streams have no circular buffer: "
+                               "is the camera the simulated bench?")
+        self.last = self.strehl.cnt0
+        self.lost = 0
+        self._value = np.empty(2, np.float32)
+        self._psf = np.empty(self.science.shape, np.float32)
+
+    def frames(self, timeout_s: float):
+        """Block for new frames; yield (frame number, exact, measured, psf or None)."""
+        c = self.reader.wait(timeout_s)
+        for k in range(self.last + 1, c + 1):
+            v = self.strehl.copy_cb_frame(k, self._value)
+            if v is None:
+                self.lost += 1
+                continue
+            slot = self.strehl.cb_slot(k)
+            frame_number = int(self.strehl.cb_records[slot]["cnt1"]) if slot is not None else -1
+            psf = self.science.copy_cb_frame(k, self._psf)
+            yield frame_number, float(v[0]), float(v[1]), psf
+        self.last = c
+
+    def close(self) -> None:
+        self.reader.close()
+        self.science.close()
+
+
+def run_once(config: str, condition: Condition, seed: int, iterations: int,
+             open_iterations: int = 10, settings: dict | None = None,
+             keep_log: str | None = None, frame_timeout_s: float = 30.0,
+             work_root: str | None = None) -> dict:
+    """One closed-loop run through a fresh ``rtcd start --simulate``.
+
+    Parameters
+    ----------
+    config : path
+        Instrument configuration (run with ``--simulate``).
+    condition : Condition
+    seed : int
+        Bench seed (turbulence and noise).
+    iterations : int
+        Closed-loop frames recorded after ``loop close``.
+    open_iterations : int
+        Open-loop frames recorded before closing.
+    settings : dict
+        Extra ``--set`` overrides (``{"controller.gain": 0.4}``).
+    keep_log : path, optional
+        Copy the daemon's log there.
+    work_root : path, optional
+        Where the run's private stream and runtime folders go (removed after);
+        default /dev/shm (tmpfs) where it exists.
+
+    Returns
+    -------
+    dict
+        ``strehl_measured``/``strehl_exact`` (float32 arrays, open-loop
+        frames first), ``psf_sum`` (PSFs summed over the second half of the
+        closed-loop frames) and ``psf_frames``, ``lost`` frames, the
+        daemon's lockstep timeouts and its status at the end.
+    """
+    if work_root is None and os.path.isdir("/dev/shm"):
+        work_root = "/dev/shm"
+    work = tempfile.mkdtemp(prefix="rtcd-experiment-", dir=work_root)
+    shm, run = os.path.join(work, "shm"), os.path.join(work, "run")
+    os.makedirs(shm)
+    env = dict(os.environ, MILK_SHM_DIR=shm, RTCD_RUNTIME_DIR=run)
+    sets = {"camera.sim.turbulence_mode": "lab",
+            "camera.sim.seeing_arcsec": condition.seeing_arcsec,
+            "camera.sim.wind_mps": condition.wind_mps,
+            "camera.sim.nd": condition.nd,
+            "camera.sim.seed": int(seed),
+            "camera.sim.lockstep": True,
+            "reconstructor.model": os.path.abspath(condition.model),
+            "instance": "experiment"}
+    sets.update(settings or {})
+    args = ["--config", config, "--simulate", "--log-level", "WARNING"]
+    for k, v in sets.items():
+        args += ["--set", f"{k}={json.dumps(v)}"]
+    log_path = os.path.join(work, "rtcd.log")
+    n_total = open_iterations + iterations
+    measured = np.full(n_total, np.nan, np.float32)
+    exact = np.full(n_total, np.nan, np.float32)
+    psf_sum = None
+    psf_frames = 0
+    try:
+        proc, client, log = start_daemon(args, env, "experiment", run, log_path)
+        recorder = None
+        lost = 0
+        try:
+            recorder = _Recorder(shm)
+            n = 0
+            close_at = None
+            while n < n_total:
+                for _, e, m, psf in recorder.frames(frame_timeout_s):
+                    if n >= n_total:
+                        break
+                    exact[n], measured[n] = e, m
+                    if n >= open_iterations + iterations // 2 and psf is not None:
+                        psf_sum = psf.astype(np.float64) if psf_sum is None else psf_sum + psf
+                        psf_frames += 1
+                    n += 1
+                if n >= open_iterations and close_at is None:
+                    client.call("loop", state="close")
+                    close_at = n
+                    # frames already written before the close took effect are open-loop
+                    recorder.last = recorder.strehl.cnt0
+            status = client.call("status")
+        finally:
+            if recorder is not None:
+                lost = recorder.lost
+                recorder.close()
+            stop_daemon(proc, client, log)
+            if keep_log:
+                shutil.copyfile(log_path, keep_log)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    cam = status["processes"]["camera"]["driver"]
+    return {"strehl_measured": measured, "strehl_exact": exact,
+            "psf_sum": psf_sum, "psf_frames": psf_frames, "lost": lost,
+            "lockstep_timeouts": cam.get("lockstep_timeouts"),
+            "loop": status.get("loop"),
+            "reconstructor_status": status["processes"]["reconstructor"].get("model")}
+
+
+# ------------------------------------------------------------ fitting error
+class FittingError:
+    """Fitting-error-limited Strehl at 875 nm of the lab turbulence, per condition.
+
+    The turbulence command of a seed (the bench's own, so the very screens the
+    run sees) is turned into pupil OPD by the bench's DM model; its least-squares
+    fit by the controlled modes (the columns of the mode-to-command matrix,
+    also through the DM model) is removed, and the exact Strehl of the rest is
+    averaged over ``samples`` times spread over the run.
+    """
+
+    def __init__(self, m2c: np.ndarray):
+        from drivers.bench.dms import DeformableMirrors
+        from drivers.bench.optics import make_magaox_aperture, make_magaox_pupil_grid
+        from drivers.bench.science import ScienceCamera
+        grid = make_magaox_pupil_grid()
+        aperture = make_magaox_aperture(grid)
+        self.shape = aperture.shape
+        self.inside = aperture.ravel() > 0
+        self.mirrors = DeformableMirrors(grid)
+        self.science = ScienceCamera(grid, aperture)
+        self._woofer = np.zeros((11, 11), np.float32)
+        m2c = np.asarray(m2c, dtype=np.float32)   # (modes, actuators), as the controller's
+        basis = np.stack([self._opd(row.reshape(50, 50))[self.inside] for row in m2c], axis=1)
+        self._basis = basis
+        self._pinv = np.linalg.pinv(basis, rcond=1e-6)
+
+    def _opd(self, tweeter_um: np.ndarray) -> np.ndarray:
+        return np.asarray(self.mirrors.opd_m(self._woofer, tweeter_um.astype(np.float32)),
+                          dtype=np.float64).ravel()
+
+    def strehl(self, seeing_arcsec: float, wind_mps: float, seeds, duration_s: float,
+               frame_rate_hz: float = 2000.0, lab_modes: int = 2000, samples: int = 10) -> float:
+        """Mean fitting-error-limited Strehl over ``seeds`` and ``samples`` times."""
+        from drivers.bench.atmosphere import LabTurbulence
+        values = []
+        for seed in seeds:
+            turbulence_seed = np.random.SeedSequence(int(seed)).spawn(4)[1]  # as the bench
+            turb = LabTurbulence(seeing_arcsec, wind_mps, frame_rate_hz, turbulence_seed,
+                                 n_modes=lab_modes)
+            for t in np.linspace(0.0, duration_s, samples):
+                opd = self._opd(turb.command_at(float(t)))
+                opd[self.inside] -= self._basis @ (self._pinv @ opd[self.inside])
+                field = self.science.pupil_field(opd.reshape(self.shape).astype(np.float32))
+                values.append(float(self.science.strehl_exact(field)))
+        return float(np.mean(values))
+
+
+# ------------------------------------------------------------------ summary
+def summarise(condition: Condition, runs: list, iterations: int, open_iterations: int,
+              fitting_strehl: float | None) -> dict:
+    """The JSON record of one condition from its runs (see the module docstring)."""
+    half = open_iterations + iterations // 2
+    means = [float(np.nanmean(r["strehl_measured"][half:])) for r in runs]
+    means_exact = [float(np.nanmean(r["strehl_exact"][half:])) for r in runs]
+    finals = [float(np.nanmin(r["strehl_measured"][half:])) for r in runs]
+    opens = [float(np.nanmean(r["strehl_measured"][:open_iterations])) for r in runs
+             if open_iterations]
+    return {
+        "seeing_arcsec": condition.seeing_arcsec, "wind_mps": condition.wind_mps,
+        "reconstructor": condition.reconstructor, "nd": condition.nd,
+        "model": os.path.basename(condition.model),
+        "repeats": len(runs), "iterations": iterations,
+        "strehl_mean": float(np.mean(means)), "strehl_min": float(np.min(means)),
+        "strehl_max": float(np.max(means)), "strehl_std": float(np.std(means)),
+        "strehl_exact_mean": float(np.mean(means_exact)),
+        "strehl_final_min": float(np.min(finals)),
+        "strehl_open_loop": float(np.mean(opens)) if opens else None,
+        "fitting_error_strehl": fitting_strehl,
+        "converged_from_iteration": iterations // 2,
+        "strehl_definition": "measured (energy within 1 lambda/D at 875 nm, relative to the "
+                             "perfect PSF), mean over the second half of the closed-loop "
+                             "iterations; min/max/std over the repeats' means",
+        "lost_frames": int(sum(r["lost"] for r in runs)),
+        "lockstep_timeouts": int(sum(r["lockstep_timeouts"] or 0 for r in runs)),
+        "seeds": [r["seed"] for r in runs],
+    }
+
+
+# ------------------------------------------------------------------ figures
+def plot_curves(records: list, curves: dict, open_iterations: int, path: str,
+                title: str) -> None:
+    """Fig. 7/9: Strehl against iteration, mean and min-max band, a panel per condition."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    seeings = sorted({r["seeing_arcsec"] for r in records})
+    winds = sorted({r["wind_mps"] for r in records})
+    fig, axes = plt.subplots(len(winds), len(seeings), squeeze=False, sharex=True, sharey=True,
+                             figsize=(4 * len(seeings), 3.2 * len(winds)))
+    colours = {"linear": "tab:blue", "cnn": "tab:red"}
+    for r in records:
+        ax = axes[winds.index(r["wind_mps"])][seeings.index(r["seeing_arcsec"])]
+        c = curves[_record_key(r)]
+        x = np.arange(c.shape[1]) - open_iterations
+        col = colours.get(r["reconstructor"])
+        ax.fill_between(x, np.nanmin(c, 0), np.nanmax(c, 0), alpha=0.25, color=col, lw=0)
+        ax.plot(x, np.nanmean(c, 0), color=col, lw=1,
+                label=f"{r['reconstructor']} ({r['strehl_mean']:.2f})")
+        if r.get("fitting_error_strehl") is not None:
+            ax.axhline(r["fitting_error_strehl"], color="0.4", ls=":", lw=1)
+        ax.set_title(f'{r["seeing_arcsec"]:g}", {r["wind_mps"]:g} m/s, ND{r["nd"]:g}',
+                     fontsize=9)
+        ax.legend(fontsize=7, loc="lower right")
+    for ax in axes[-1]:
+        ax.set_xlabel("iteration after closing")
+    for row in axes:
+        row[0].set_ylabel("Strehl at 875 nm")
+    for row in axes:
+        for ax in row:
+            ax.set_ylim(0, 1)
+            ax.grid(alpha=0.3)
+    fig.suptitle(title + "  (dotted: fitting-error limit)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_psfs(records: list, psfs: dict, path: str, title: str) -> None:
+    """Fig. 8: PSFs integrated after convergence (log scale, normalised to the peak)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    records = [r for r in records if _record_key(r) in psfs]
+    if not records:
+        return
+    fig, axes = plt.subplots(1, len(records), squeeze=False, figsize=(3.2 * len(records), 3.4))
+    half = 8  # lambda/D
+    for ax, r in zip(axes[0], records):
+        psf = psfs[_record_key(r)]
+        img = np.log10(np.maximum(psf / psf.max(), 1e-5))
+        ax.imshow(img, origin="lower", vmin=-4, vmax=0, cmap="inferno",
+                  extent=(-half, half, -half, half))
+        ax.set_title(f'{r["reconstructor"]}, {r["seeing_arcsec"]:g}", {r["wind_mps"]:g} m/s\n'
+                     f'Strehl {r["strehl_mean"]:.2f}', fontsize=8)
+        ax.set_xlabel("lambda/D")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _record_key(r: dict) -> str:
+    return Condition(r["seeing_arcsec"], r["wind_mps"], r["nd"], r["reconstructor"], "").key()
+
+
+# --------------------------------------------------------------------- CLI
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="rtcd experiment", description=__doc__.split("\n")[0])
+    p.add_argument("--config", required=True, help="instrument YAML (run with --simulate)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--name", default="closed_loop", help="file name stem of the outputs")
+    p.add_argument("--reconstructor", action="append", required=True, metavar="NAME=FILE",
+                   help="a reconstructor to compare (linear.npz or ONNX), e.g. "
+                        "linear=models/shipped/linear.npz; repeatable")
+    p.add_argument("--seeing", type=float, nargs="+", default=[0.55, 0.7, 1.1],
+                   help="seeing FWHM at 500 nm, arcsec")
+    p.add_argument("--wind", type=float, nargs="+", default=[18.0, 36.0], help="m/s")
+    p.add_argument("--nd", type=float, default=2.0, help="ND filter (2: the training flux)")
+    p.add_argument("--repeats", type=int, default=5, help="turbulence seeds per condition")
+    p.add_argument("--seed", type=int, default=100, help="first seed")
+    p.add_argument("--iterations", type=int, default=2000, help="closed-loop iterations")
+    p.add_argument("--open-iterations", type=int, default=10,
+                   help="open-loop frames recorded before closing")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="extra configuration override for every run (e.g. controller.gain=0.3)")
+    p.add_argument("--psf", action="store_true", help="also plot the integrated PSFs (Fig. 8)")
+    p.add_argument("--no-fitting-error", action="store_true",
+                   help="skip the fitting-error-limited estimate")
+    p.add_argument("--resume", action="store_true",
+                   help="reuse the runs already in OUT/runs/ with the same settings")
+    p.add_argument("--title", default=None)
+    p.add_argument("--work-dir", default=None,
+                   help="folder for each run's private streams (default /dev/shm)")
+    return p
+
+
+def parse_reconstructors(items) -> list:
+    out = []
+    for item in items:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            raise ValueError(f"--reconstructor {item!r}: expected NAME=FILE")
+        if not os.path.isfile(path):
+            raise ValueError(f"--reconstructor {item!r}: {path} is not a file")
+        out.append((name, os.path.abspath(path)))
+    return out
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    from .cli.rtcd import parse_overrides
+    from .config import ConfigError, load_config
+    try:
+        recons = parse_reconstructors(args.reconstructor)
+        overrides = parse_overrides(args.set) or {}
+    except ValueError as exc:
+        print(f"rtcd experiment: {exc}", file=sys.stderr)
+        return 2
+    if args.repeats < 1 or args.iterations < 2 or args.open_iterations < 0:
+        print("rtcd experiment: --repeats >= 1, --iterations >= 2 and --open-iterations >= 0 "
+              "are needed", file=sys.stderr)
+        return 2
+    try:
+        cfg = load_config(args.config, simulate_hardware=True, overrides=overrides)
+    except ConfigError as exc:
+        print(f"rtcd experiment: bad configuration: {exc}", file=sys.stderr)
+        return 2
+    if cfg["camera"]["driver"] != "sim":
+        print("rtcd experiment: the camera of this configuration is not the simulated bench",
+              file=sys.stderr)
+        return 2
+    import yaml
+    settings = {}
+    for item in args.set:   # already checked by parse_overrides
+        key, _, text = item.partition("=")
+        settings[key.strip()] = yaml.safe_load(text)
+    os.makedirs(os.path.join(args.out, "runs"), exist_ok=True)
+    seeds = [args.seed + i for i in range(args.repeats)]
+    sim = cfg["camera"]["sim"] or {}
+    fitting = None
+    if not args.no_fitting_error:
+        fitting = FittingError(np.load(cfg["controller"]["m2c"]))
+    records, curves, psfs = [], {}, {}
+    t_start = time.monotonic()
+    conditions = [Condition(s, w, args.nd, name, path)
+                  for w in args.wind for s in args.seeing for name, path in recons]
+    n_runs = len(conditions) * len(seeds)
+    done = 0
+    fit_cache = {}
+    for cond in conditions:
+        runs = []
+        for seed in seeds:
+            done += 1
+            run_file = os.path.join(args.out, "runs", f"{cond.key()}_seed{seed}.npz")
+            signature = json.dumps({"model": cond.model, "iterations": args.iterations,
+                                    "open": args.open_iterations, "settings": settings,
+                                    "config": os.path.abspath(args.config)}, sort_keys=True)
+            r = _load_run(run_file, signature) if args.resume else None
+            if r is None:
+                t0 = time.monotonic()
+                r = run_once(args.config, cond, seed, args.iterations, args.open_iterations,
+                             settings, work_root=args.work_dir)
+                r["seed"] = seed
+                _save_run(run_file, r, signature)
+                print(f"[{done}/{n_runs}] {cond.key()} seed {seed}: Strehl "
+                      f"{np.nanmean(r['strehl_measured'][-args.iterations // 2:]):.3f} "
+                      f"({time.monotonic() - t0:.0f} s, lost {r['lost']})", file=sys.stderr,
+                      flush=True)
+            runs.append(r)
+        fkey = (cond.seeing_arcsec, cond.wind_mps)
+        if fitting is not None and fkey not in fit_cache:
+            fit_cache[fkey] = fitting.strehl(
+                cond.seeing_arcsec, cond.wind_mps, seeds,
+                duration_s=(args.open_iterations + args.iterations) / 2000.0,
+                frame_rate_hz=float(sim.get("frame_rate_hz", cfg["camera"]["rate_hz"])),
+                lab_modes=int(sim.get("lab_modes", 2000)))
+        rec = summarise(cond, runs, args.iterations, args.open_iterations, fit_cache.get(fkey))
+        records.append(rec)
+        curves[cond.key()] = np.stack([r["strehl_measured"] for r in runs])
+        sums = [r["psf_sum"] for r in runs if r["psf_sum"] is not None]
+        if sums:
+            psfs[cond.key()] = np.sum(sums, axis=0) / max(1, sum(r["psf_frames"] for r in runs))
+    command = "rtcd experiment " + " ".join(argv if argv is not None else sys.argv[1:])
+    meta = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "command": command,
+            "config": os.path.relpath(os.path.abspath(args.config)),
+            "seconds": round(time.monotonic() - t_start, 1),
+            "gain": cfg["controller"]["gain"], "leak": cfg["controller"]["leak"],
+            "tt_gain": cfg["controller"]["tip_tilt"]["gain"]}
+    with open(os.path.join(args.out, f"{args.name}.json"), "w") as f:
+        json.dump({"meta": meta, "records": records}, f, indent=1)
+    np.savez_compressed(os.path.join(args.out, f"{args.name}_curves.npz"),
+                        **{f"strehl_{k}": v.astype(np.float32) for k, v in curves.items()},
+                        **{f"psf_{k}": v.astype(np.float32) for k, v in psfs.items()})
+    title = args.title or f"{args.name}: {args.repeats} repeats, {args.iterations} iterations"
+    plot_curves(records, curves, args.open_iterations,
+                os.path.join(args.out, f"{args.name}_strehl.png"), title)
+    if args.psf:
+        plot_psfs(records, psfs, os.path.join(args.out, f"{args.name}_psf.png"), title)
+    print(json.dumps(records))
+    return 0
+
+
+def _save_run(path: str, r: dict, signature: str) -> None:
+    tmp = path + ".tmp.npz"
+    np.savez_compressed(tmp, signature=np.array(signature),
+                        strehl_measured=r["strehl_measured"], strehl_exact=r["strehl_exact"],
+                        psf_sum=(r["psf_sum"] if r["psf_sum"] is not None
+                                 else np.zeros((0, 0))),
+                        info=np.array(json.dumps({k: r[k] for k in (
+                            "psf_frames", "lost", "lockstep_timeouts", "loop", "seed")})))
+    os.replace(tmp, path)
+
+
+def _load_run(path: str, signature: str) -> dict | None:
+    if not os.path.exists(path):
+        return None
+    with np.load(path, allow_pickle=False) as z:
+        if str(z["signature"]) != signature:
+            return None
+        r = json.loads(str(z["info"]))
+        r["strehl_measured"] = z["strehl_measured"]
+        r["strehl_exact"] = z["strehl_exact"]
+        r["psf_sum"] = z["psf_sum"] if z["psf_sum"].size else None
+    return r
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,107 @@
+"""rtcd experiment: a short closed-loop run through the daemon raises the Strehl."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import yaml
+
+from rtc.cli.rtcd import parse_overrides
+
+pytest.importorskip("hcipy")
+pytest.importorskip("matplotlib")
+
+
+def test_parse_overrides_nests_and_parses_yaml_values():
+    assert parse_overrides(["controller.gain=0.3", "camera.sim.seed=4",
+                            "camera.sim.lockstep=false", "controller.tip_tilt.enabled=no"]) == {
+        "controller": {"gain": 0.3, "tip_tilt": {"enabled": False}},
+        "camera": {"sim": {"seed": 4, "lockstep": False}}}
+    assert parse_overrides([]) is None
+    assert parse_overrides(["reconstructor.model=x.onnx"])["reconstructor"]["model"] == \
+        os.path.abspath("x.onnx")
+    for bad in ("gain", "=3", "a..b=1", "a.b=[1,"):
+        with pytest.raises(ValueError, match="KEY=VALUE|YAML"):
+            parse_overrides([bad])
+
+
+def test_rtcd_start_set_overrides_are_validated(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "rtc.cli.rtcd", "check", "--config",
+                        "configs/demo.yaml", "--set", "controller.gain=-1"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert "controller.gain" in r.stderr and "-1" in r.stderr
+
+
+def _config(path):
+    cfg = {
+        "instance": "test",
+        "camera": {"driver": "sim", "rate_hz": 2000.0,
+                   "sim": {"seed": 1, "lab_modes": 60}},
+        "reconstructor": {"model": "cal/linear.npz"},
+        "controller": {"m2c": "cal/m2c.npy", "gain": 0.4, "leak": 0.01,
+                       "tip_tilt": {"matrix_file": "cal/tt_matrix.json"}},
+        "supervision": {"heartbeat_s": 0.2},
+    }
+    with open(path, "w") as f:
+        yaml.safe_dump(cfg, f)
+    return str(path)
+
+
+def test_short_closed_loop_experiment_raises_the_strehl_and_writes_its_outputs(
+        rtc_env, tmp_path):
+    cfg = _config(tmp_path / "bench.yaml")
+    r = subprocess.run([sys.executable, "-m", "rtc.cli.rtcd", "calibrate", "--config", cfg,
+                        "--out", str(tmp_path / "cal"), "--modes", "60", "--average", "2",
+                        "--validation", "20"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / "exp"
+    cmd = [sys.executable, "-m", "rtc.cli.rtcd", "experiment", "--config", cfg,
+           "--out", str(out), "--name", "short",
+           "--reconstructor", f"linear={tmp_path / 'cal' / 'linear.npz'}",
+           "--seeing", "0.3", "--wind", "18", "--repeats", "2", "--iterations", "150",
+           "--open-iterations", "10", "--psf", "--work-dir", rtc_env["root"]]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    doc = json.loads((out / "short.json").read_text())
+    assert doc["meta"]["command"].startswith("rtcd experiment ")
+    (rec,) = doc["records"]
+    for key in ("seeing_arcsec", "wind_mps", "reconstructor", "nd", "repeats", "iterations",
+                "strehl_mean", "strehl_min", "strehl_max", "fitting_error_strehl"):
+        assert key in rec
+    assert rec["repeats"] == 2 and rec["iterations"] == 150 and rec["reconstructor"] == "linear"
+    assert rec["seeds"] == [100, 101]
+    assert rec["lost_frames"] == 0
+    # the loop raises the Strehl well above the open-loop one, below the fitting limit
+    assert rec["strehl_mean"] > rec["strehl_open_loop"] + 0.1, rec
+    assert rec["strehl_min"] <= rec["strehl_mean"] <= rec["strehl_max"]
+    assert rec["strehl_max"] < rec["fitting_error_strehl"] + 0.05, rec
+    curves = np.load(out / "short_curves.npz")
+    c = curves["strehl_s0.3_w18_nd2_linear"]
+    assert c.shape == (2, 160) and np.all(np.isfinite(c))
+    assert curves["psf_s0.3_w18_nd2_linear"].shape == (64, 64)
+    for png in ("short_strehl.png", "short_psf.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert len(os.listdir(out / "runs")) == 2
+    # every run cleaned up after itself
+    assert [p for p in os.listdir(rtc_env["root"]) if p.startswith("rtcd-experiment-")] == []
+
+    # --resume reuses the recorded runs: same record, no daemon started
+    r2 = subprocess.run(cmd + ["--resume", "--no-fitting-error"], capture_output=True,
+                        text=True, timeout=120)
+    assert r2.returncode == 0, r2.stderr[-3000:]
+    assert "seed" not in r2.stderr          # no "[k/n] ... seed N" progress line: nothing ran
+    rec2 = json.loads((out / "short.json").read_text())["records"][0]
+    assert rec2["strehl_mean"] == rec["strehl_mean"]
+
+
+def test_experiment_refuses_a_missing_model(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "rtc.cli.rtcd", "experiment", "--config",
+                        "configs/magaox.yaml", "--out", str(tmp_path / "x"),
+                        "--reconstructor", "cnn=/nonexistent.onnx"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert "/nonexistent.onnx" in r.stderr
