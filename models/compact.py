@@ -19,6 +19,7 @@ The rtcd metadata is kept.
 from __future__ import annotations
 
 import os
+import sys
 
 import numpy as np
 
@@ -87,3 +88,28 @@ def quantize_onnx(src: str, dst: str) -> dict:
         raise ModelError(f"{src}: quantisation lost the rtcd metadata")
     os.replace(tmp, dst)
     return {"bytes_before": os.path.getsize(src), "bytes_after": os.path.getsize(dst)}
+
+
+def main(argv=None) -> int:
+    """``python -m models.compact {fp16,int8,linear} SRC DST``: write the compact file."""
+    import argparse
+    import json
+    p = argparse.ArgumentParser(prog="python -m models.compact",
+                                description="smaller and faster model files")
+    p.add_argument("kind", choices=("fp16", "int8", "linear"),
+                   help="fp16: ONNX weights stored as float16; int8: ONNX fully connected "
+                        "layer quantised; linear: a linear model's matrix as float16")
+    p.add_argument("src")
+    p.add_argument("dst")
+    args = p.parse_args(argv)
+    fn = {"fp16": compact_onnx, "int8": quantize_onnx, "linear": compact_linear}[args.kind]
+    try:
+        print(json.dumps(fn(args.src, args.dst)))
+    except (ModelError, OSError) as exc:
+        print(f"models.compact: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
