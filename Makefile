@@ -2,7 +2,8 @@
 PYTHON ?= python3
 PIP ?= $(PYTHON) -m pip
 
-.PHONY: install install-test run run-demo test demo-assets calibrate-sim bench clean
+.PHONY: install install-test run run-demo test demo-assets calibrate-sim bench clean \
+	dataset linear cnn report experiments
 
 # torch first, pinned: this exact version installs a CPU build without a download
 install:
@@ -36,6 +37,35 @@ test: install-test
 bench:
 	$(PYTHON) benchmarks/stream_latency.py
 	$(PYTHON) benchmarks/loop_latency.py
+
+# the reconstructors of models/shipped and their evaluation (README: how long each takes)
+dataset: calibrate-sim
+	rtcd dataset --config configs/magaox.yaml --simulate --out data/bench --frames 100000 --workers 2
+
+linear:
+	$(PYTHON) -m models.fit_linear --data data/bench --out runs/linear_i0.npz \
+		--reference build/sim/reference.npy --n-train 8000
+	$(PYTHON) -m models.compact linear runs/linear_i0.npz models/shipped/linear.npz
+	$(PYTHON) -m models.fit_linear --data data/bench --out runs/linear_i8.npz \
+		--reference build/sim/reference.npy --n-train 8000 --magnitude 8 --max-rms-nm 100
+
+cnn:
+	$(PYTHON) -m models.train --data data/bench --out runs/cnn --m2c build/sim/m2c.npy --threads 2
+	$(PYTHON) -m models.compact int8 runs/cnn/model.onnx models/shipped/cnn.onnx
+
+report:
+	$(PYTHON) -m models.evaluate --data data/bench --cnn models/shipped/cnn.onnx \
+		--linear models/shipped/linear.npz --linear-faint runs/linear_i8.npz --out models/report
+	$(PYTHON) benchmarks/inference.py --cnn models/shipped/cnn.onnx --linear models/shipped/linear.npz
+
+# the closed-loop grid of the paper's section 4 (benchmarks/closed_loop; about 20 s a run here)
+experiments:
+	rtcd experiment --config configs/magaox.yaml --out benchmarks/closed_loop --name nd2 \
+		--reconstructor linear=models/shipped/linear.npz --reconstructor cnn=models/shipped/cnn.onnx \
+		--repeats 5 --iterations 2000 --psf --resume
+	rtcd experiment --config configs/magaox.yaml --out benchmarks/closed_loop --name nd5 --nd 5 \
+		--reconstructor linear=models/shipped/linear.npz --reconstructor cnn=models/shipped/cnn.onnx \
+		--wind 18 --repeats 3 --iterations 2000 --resume
 
 clean:
 	rm -rf build .pytest_cache

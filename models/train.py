@@ -67,7 +67,7 @@ CHECKPOINT_VERSION = 1
 
 # Arguments that define the run: on --resume the checkpoint's values are used.
 _RUN_ARGS = ("batch_size", "lr", "lr_decay", "l2_last", "eps_nm", "seed", "split_seed",
-             "magnitude_range", "channels", "all_pixels")
+             "magnitude_range", "channels", "all_pixels", "init")
 
 
 # --------------------------------------------------------------------- data
@@ -336,7 +336,7 @@ def _train(args, d: _Dist) -> int:
             if checkpoint.get("format") != CHECKPOINT_FORMAT:
                 raise SystemExit(f"{ckpt_path}: not an rtcd training checkpoint")
             for key in _RUN_ARGS:
-                saved = checkpoint["args"][key]
+                saved = checkpoint["args"].get(key, getattr(args, key))
                 if getattr(args, key) != saved:
                     _log(d, f"resume: using the checkpoint's {key}={saved!r} "
                             f"(command line {getattr(args, key)!r})")

@@ -254,6 +254,7 @@ class FittingError:
                                  n_modes=lab_modes)
             for t in np.linspace(0.0, duration_s, samples):
                 opd = self._opd(turb.command_at(float(t)))
+                opd[self.inside] -= opd[self.inside].mean()   # piston: no effect, not fitted
                 opd[self.inside] -= self._basis @ (self._pinv @ opd[self.inside])
                 field = self.science.pupil_field(opd.reshape(self.shape).astype(np.float32))
                 values.append(float(self.science.strehl_exact(field)))
@@ -331,24 +332,33 @@ def plot_curves(records: list, curves: dict, open_iterations: int, path: str,
 
 
 def plot_psfs(records: list, psfs: dict, path: str, title: str) -> None:
-    """Fig. 8: PSFs integrated after convergence (log scale, normalised to the peak)."""
+    """Fig. 8: PSFs integrated after convergence at the lowest wind speed (log scale).
+
+    A row per reconstructor, a column per seeing; each PSF normalised to its peak.
+    """
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     records = [r for r in records if _record_key(r) in psfs]
     if not records:
         return
-    fig, axes = plt.subplots(1, len(records), squeeze=False, figsize=(3.2 * len(records), 3.4))
+    wind = min(r["wind_mps"] for r in records)
+    records = [r for r in records if r["wind_mps"] == wind]
+    recons = list(dict.fromkeys(r["reconstructor"] for r in records))
+    seeings = sorted({r["seeing_arcsec"] for r in records})
+    fig, axes = plt.subplots(len(recons), len(seeings), squeeze=False,
+                             figsize=(3.0 * len(seeings), 3.1 * len(recons)))
     half = 8  # lambda/D
-    for ax, r in zip(axes[0], records):
+    for r in records:
+        ax = axes[recons.index(r["reconstructor"])][seeings.index(r["seeing_arcsec"])]
         psf = psfs[_record_key(r)]
         img = np.log10(np.maximum(psf / psf.max(), 1e-5))
         ax.imshow(img, origin="lower", vmin=-4, vmax=0, cmap="inferno",
                   extent=(-half, half, -half, half))
-        ax.set_title(f'{r["reconstructor"]}, {r["seeing_arcsec"]:g}", {r["wind_mps"]:g} m/s\n'
+        ax.set_title(f'{r["reconstructor"]}, {r["seeing_arcsec"]:g}", {r["wind_mps"]:g} m/s, '
                      f'Strehl {r["strehl_mean"]:.2f}', fontsize=8)
-        ax.set_xlabel("lambda/D")
-    fig.suptitle(title, fontsize=9)
+        ax.set_xlabel("lambda/D", fontsize=8)
+    fig.suptitle(title + " (log10, 4 decades)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -401,8 +411,15 @@ def parse_reconstructors(items) -> list:
     return out
 
 
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    import signal
+    # SIGTERM unwinds like Ctrl-C: the running daemon is stopped and its folders removed
+    signal.signal(signal.SIGTERM, _raise_interrupt)
     from .cli.rtcd import parse_overrides
     from .config import ConfigError, load_config
     try:
