@@ -19,3 +19,18 @@ def write_config(path, assets, **sections):
     with open(path, "w") as f:
         yaml.safe_dump(cfg, f)
     return str(path)
+
+
+def write_bench_config(path, **camera_sim):
+    """The simulated bench as the camera; the loop uses the calibration in ``cal/``."""
+    cfg = {
+        "instance": "test",
+        "camera": {"driver": "sim", "rate_hz": 2000.0, "sim": {"seed": 1, **camera_sim}},
+        "reconstructor": {"model": "cal/linear.npz"},
+        "controller": {"m2c": "cal/m2c.npy", "gain": 0.4, "leak": 0.01,
+                       "tip_tilt": {"matrix_file": "cal/tt_matrix.json"}},
+        "supervision": {"heartbeat_s": 0.2},
+    }
+    with open(path, "w") as f:
+        yaml.safe_dump(cfg, f)
+    return str(path)

@@ -7,26 +7,16 @@ import sys
 import time
 
 import pytest
-import yaml
 
 from streams import Stream
+
+from rtc_helpers import write_bench_config
 
 pytest.importorskip("hcipy")
 
 
 def _config(path, **camera_sim):
-    cfg = {
-        "instance": "test",
-        "camera": {"driver": "sim", "rate_hz": 2000.0,
-                   "sim": {"static_aberration_nm_rms": 40.0, "seed": 1, **camera_sim}},
-        "reconstructor": {"model": "cal/linear.npz"},
-        "controller": {"m2c": "cal/m2c.npy", "gain": 0.4, "leak": 0.01,
-                       "tip_tilt": {"matrix_file": "cal/tt_matrix.json"}},
-        "supervision": {"heartbeat_s": 0.2},
-    }
-    with open(path, "w") as f:
-        yaml.safe_dump(cfg, f)
-    return str(path)
+    return write_bench_config(path, static_aberration_nm_rms=40.0, **camera_sim)
 
 
 def _strehl(timeout=10.0):

@@ -7,9 +7,9 @@ import sys
 
 import numpy as np
 import pytest
-import yaml
 
 from rtc.cli.rtcd import parse_overrides
+from rtc_helpers import write_bench_config
 
 pytest.importorskip("hcipy")
 pytest.importorskip("matplotlib")
@@ -37,18 +37,7 @@ def test_rtcd_start_set_overrides_are_validated(tmp_path):
 
 
 def _config(path):
-    cfg = {
-        "instance": "test",
-        "camera": {"driver": "sim", "rate_hz": 2000.0,
-                   "sim": {"seed": 1, "lab_modes": 60}},
-        "reconstructor": {"model": "cal/linear.npz"},
-        "controller": {"m2c": "cal/m2c.npy", "gain": 0.4, "leak": 0.01,
-                       "tip_tilt": {"matrix_file": "cal/tt_matrix.json"}},
-        "supervision": {"heartbeat_s": 0.2},
-    }
-    with open(path, "w") as f:
-        yaml.safe_dump(cfg, f)
-    return str(path)
+    return write_bench_config(path, lab_modes=60)
 
 
 def test_short_closed_loop_experiment_raises_the_strehl_and_writes_its_outputs(
