@@ -1,0 +1,51 @@
+"""The reconstructors shipped in models/shipped fit the default simulated MagAO-X."""
+
+import os
+
+import numpy as np
+import pytest
+
+from models.onnx_backend import load_reconstructor
+from models.preprocess import Preprocessor, make_crop_centres
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+SHIPPED = os.path.join(ROOT, "models", "shipped")
+
+
+@pytest.fixture(scope="module")
+def bench():
+    pytest.importorskip("hcipy")
+    from drivers.bench.bench import Bench, BenchConfig
+    return Bench(BenchConfig(photon_noise=False, seed=3))
+
+
+@pytest.mark.parametrize("name", ["cnn.onnx", "linear.npz"])
+def test_shipped_model_matches_the_bench_and_reconstructs_a_known_mode(name, bench):
+    model = load_reconstructor(os.path.join(SHIPPED, name))
+    assert model.n_modes == 1000
+    params = model.preprocess_params
+    assert params.crop_size == 64
+    assert np.allclose(params.crop_centres, make_crop_centres((120, 120), 60.0))
+    assert os.path.getsize(os.path.join(SHIPPED, name)) < 25e6
+    pre = Preprocessor(params, (120, 120))
+
+    def reconstruct(frame):
+        return np.array(model.predict(pre(frame)[None])[0], dtype=np.float64)
+
+    # a flat wavefront reconstructs to (almost) nothing
+    flat = reconstruct(bench.reference_frame())
+    assert np.linalg.norm(flat) < 2.0, np.linalg.norm(flat)
+    # 20 nm of one low-order mode through the tweeter comes back as that mode
+    m2c = _modes(bench, 30)
+    k = 7
+    tweeter = (20.0 * m2c[k]).reshape(50, 50).astype(np.float32)
+    opd = bench.opd_m(np.zeros((11, 11), np.float32), tweeter)
+    y = reconstruct(bench.wfs_intensity(opd))
+    assert abs(y[k] - 20.0) < 2.0, y[k]
+    assert np.linalg.norm(np.delete(y, k)) < 4.0, np.linalg.norm(np.delete(y, k))
+
+
+def _modes(bench, n):
+    """The first n Fourier modes of the bench's tweeter as commands (um per nm RMS)."""
+    from drivers.bench.modes import make_fourier_modes
+    return make_fourier_modes(n, bench.mirrors, bench.aperture).m2c
