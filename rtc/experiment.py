@@ -173,7 +173,10 @@ def run_once(config: str, condition: Condition, seed: int, iterations: int,
     psf_sum = None
     psf_frames = 0
     try:
-        proc, client, log = start_daemon(args, env, "experiment", run, log_path)
+        try:
+            proc, client, log = start_daemon(args, env, "experiment", run, log_path)
+        except RuntimeError as exc:
+            raise RuntimeError(str(exc).split(" (see ")[0] + ": " + _log_tail(log_path)) from None
         recorder = None
         lost = 0
         try:
@@ -195,6 +198,10 @@ def run_once(config: str, condition: Condition, seed: int, iterations: int,
                     # frames already written before the close took effect are open-loop
                     recorder.last = recorder.strehl.cnt0
             status = client.call("status")
+        except Exception as exc:  # noqa: BLE001 - any failure of the run: say what and where
+            stop_daemon(proc, client, log)
+            raise RuntimeError(f"{type(exc).__name__}: {exc} (daemon log: "
+                               f"{_log_tail(log_path)})") from exc
         finally:
             if recorder is not None:
                 lost = recorder.lost
@@ -210,6 +217,14 @@ def run_once(config: str, condition: Condition, seed: int, iterations: int,
             "lockstep_timeouts": cam.get("lockstep_timeouts"),
             "loop": status.get("loop"),
             "reconstructor_status": status["processes"]["reconstructor"].get("model")}
+
+
+def _log_tail(path: str, lines: int = 4) -> str:
+    try:
+        with open(path) as f:
+            return " | ".join(line.strip() for line in f.readlines()[-lines:]) or "empty"
+    except OSError:
+        return "none"
 
 
 # ------------------------------------------------------------ fitting error
@@ -470,8 +485,13 @@ def main(argv=None) -> int:
             r = _load_run(run_file, signature) if args.resume else None
             if r is None:
                 t0 = time.monotonic()
-                r = run_once(args.config, cond, seed, args.iterations, args.open_iterations,
-                             settings, work_root=args.work_dir)
+                try:
+                    r = run_once(args.config, cond, seed, args.iterations, args.open_iterations,
+                                 settings, work_root=args.work_dir)
+                except RuntimeError as exc:
+                    print(f"rtcd experiment: {cond.key()} seed {seed} failed: {exc}; the runs "
+                          f"done so far are kept (--resume continues)", file=sys.stderr)
+                    return 1
                 r["seed"] = seed
                 _save_run(run_file, r, signature)
                 print(f"[{done}/{n_runs}] {cond.key()} seed {seed}: Strehl "

@@ -48,6 +48,9 @@ def start(args: list, env: dict, instance: str, runtime_dir: str, log_path: str,
 
 def stop(proc, client, log) -> None:
     """``rtcctl stop``, falling back to SIGTERM and then SIGKILL; close the log."""
+    if proc.poll() is not None:
+        log.close()
+        return
     try:
         client.call("stop", timeout_s=5)
     except Exception:  # noqa: BLE001 - fall back to a signal

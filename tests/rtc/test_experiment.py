@@ -94,3 +94,21 @@ def test_experiment_refuses_a_missing_model(tmp_path):
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
     assert "/nonexistent.onnx" in r.stderr
+
+
+def test_a_failing_run_is_reported_with_the_daemon_log(rtc_env, tmp_path):
+    cfg = tmp_path / "bench.yaml"
+    np.save(tmp_path / "m2c.npy", np.zeros((10, 2500), np.float32))
+    cfg.write_text("instance: test\ncamera: {driver: sim, rate_hz: 2000.0}\n"
+                   "reconstructor: {model: null}\ncontroller: {m2c: m2c.npy}\n")
+    bad = tmp_path / "garbage.onnx"
+    bad.write_bytes(b"not an onnx file")
+    r = subprocess.run([sys.executable, "-m", "rtc.cli.rtcd", "experiment", "--config", str(cfg),
+                        "--out", str(tmp_path / "x"), "--reconstructor", f"cnn={bad}",
+                        "--seeing", "0.3", "--wind", "18", "--repeats", "1", "--iterations", "20",
+                        "--no-fitting-error", "--work-dir", rtc_env["root"]],
+                       capture_output=True, text=True, timeout=180)
+    assert r.returncode == 1, r.stderr[-2000:]
+    assert "s0.3_w18_nd2_cnn seed 100 failed" in r.stderr
+    assert "garbage.onnx" in r.stderr
+    assert [p for p in os.listdir(rtc_env["root"]) if p.startswith("rtcd-experiment-")] == []
