@@ -97,17 +97,14 @@ class _Recorder:
         self._psf = np.empty(self.science.shape, np.float32)
 
     def frames(self, timeout_s: float):
-        """Block for new frames; yield (frame number, exact, measured, psf or None)."""
+        """Block for new frames; yield (exact Strehl, measured Strehl, psf or None) of each."""
         c = self.reader.wait(timeout_s)
         for k in range(self.last + 1, c + 1):
             v = self.strehl.copy_cb_frame(k, self._value)
             if v is None:
                 self.lost += 1
                 continue
-            slot = self.strehl.cb_slot(k)
-            frame_number = int(self.strehl.cb_records[slot]["cnt1"]) if slot is not None else -1
-            psf = self.science.copy_cb_frame(k, self._psf)
-            yield frame_number, float(v[0]), float(v[1]), psf
+            yield float(v[0]), float(v[1]), self.science.copy_cb_frame(k, self._psf)
         self.last = c
 
     def close(self) -> None:
@@ -163,7 +160,7 @@ def run_once(config: str, condition: Condition, seed: int, iterations: int,
             "reconstructor.model": os.path.abspath(condition.model),
             "instance": "experiment"}
     sets.update(settings or {})
-    args = ["--config", config, "--simulate", "--log-level", "WARNING"]
+    args = ["--config", os.path.abspath(config), "--simulate", "--log-level", "WARNING"]
     for k, v in sets.items():
         args += ["--set", f"{k}={json.dumps(v)}"]
     log_path = os.path.join(work, "rtcd.log")
@@ -179,12 +176,13 @@ def run_once(config: str, condition: Condition, seed: int, iterations: int,
             raise RuntimeError(str(exc).split(" (see ")[0] + ": " + _log_tail(log_path)) from None
         recorder = None
         lost = 0
+        failure = None
         try:
             recorder = _Recorder(shm)
             n = 0
             close_at = None
             while n < n_total:
-                for _, e, m, psf in recorder.frames(frame_timeout_s):
+                for e, m, psf in recorder.frames(frame_timeout_s):
                     if n >= n_total:
                         break
                     exact[n], measured[n] = e, m
@@ -199,9 +197,7 @@ def run_once(config: str, condition: Condition, seed: int, iterations: int,
                     recorder.last = recorder.strehl.cnt0
             status = client.call("status")
         except Exception as exc:  # noqa: BLE001 - any failure of the run: say what and where
-            stop_daemon(proc, client, log)
-            raise RuntimeError(f"{type(exc).__name__}: {exc} (daemon log: "
-                               f"{_log_tail(log_path)})") from exc
+            failure = exc
         finally:
             if recorder is not None:
                 lost = recorder.lost
@@ -209,6 +205,9 @@ def run_once(config: str, condition: Condition, seed: int, iterations: int,
             stop_daemon(proc, client, log)
             if keep_log:
                 shutil.copyfile(log_path, keep_log)
+        if failure is not None:
+            raise RuntimeError(f"{type(failure).__name__}: {failure} (daemon log: "
+                               f"{_log_tail(log_path)})") from failure
     finally:
         shutil.rmtree(work, ignore_errors=True)
     cam = status["processes"]["camera"]["driver"]
@@ -336,7 +335,6 @@ def plot_curves(records: list, curves: dict, open_iterations: int, path: str,
         ax.set_xlabel("iteration after closing")
     for row in axes:
         row[0].set_ylabel("Strehl at 875 nm")
-    for row in axes:
         for ax in row:
             ax.set_ylim(0, 1)
             ax.grid(alpha=0.3)
@@ -435,10 +433,11 @@ def main(argv=None) -> int:
     import signal
     # SIGTERM unwinds like Ctrl-C: the running daemon is stopped and its folders removed
     signal.signal(signal.SIGTERM, _raise_interrupt)
-    from .cli.rtcd import parse_overrides
+    from .cli.rtcd import parse_overrides, parse_set_items
     from .config import ConfigError, load_config
     try:
         recons = parse_reconstructors(args.reconstructor)
+        settings = dict(parse_set_items(args.set))
         overrides = parse_overrides(args.set) or {}
     except ValueError as exc:
         print(f"rtcd experiment: {exc}", file=sys.stderr)
@@ -456,14 +455,10 @@ def main(argv=None) -> int:
         print("rtcd experiment: the camera of this configuration is not the simulated bench",
               file=sys.stderr)
         return 2
-    import yaml
-    settings = {}
-    for item in args.set:   # already checked by parse_overrides
-        key, _, text = item.partition("=")
-        settings[key.strip()] = yaml.safe_load(text)
     os.makedirs(os.path.join(args.out, "runs"), exist_ok=True)
     seeds = [args.seed + i for i in range(args.repeats)]
     sim = cfg["camera"]["sim"] or {}
+    frame_rate_hz = float(sim.get("frame_rate_hz", cfg["camera"]["rate_hz"]))
     fitting = None
     if not args.no_fitting_error:
         fitting = FittingError(np.load(cfg["controller"]["m2c"]))
@@ -503,8 +498,8 @@ def main(argv=None) -> int:
         if fitting is not None and fkey not in fit_cache:
             fit_cache[fkey] = fitting.strehl(
                 cond.seeing_arcsec, cond.wind_mps, seeds,
-                duration_s=(args.open_iterations + args.iterations) / 2000.0,
-                frame_rate_hz=float(sim.get("frame_rate_hz", cfg["camera"]["rate_hz"])),
+                duration_s=(args.open_iterations + args.iterations) / frame_rate_hz,
+                frame_rate_hz=frame_rate_hz,
                 lab_modes=int(sim.get("lab_modes", 2000)))
         rec = summarise(cond, runs, args.iterations, args.open_iterations, fit_cache.get(fkey))
         records.append(rec)

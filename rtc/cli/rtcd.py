@@ -132,28 +132,41 @@ def main(argv=None) -> int:
         return 1
 
 
-def parse_overrides(items) -> dict | None:
-    """``["a.b.c=VALUE", ...]`` -> nested dict of YAML-parsed values (None when empty)."""
+def parse_set_items(items) -> list:
+    """``["a.b.c=VALUE", ...]`` -> ``[("a.b.c", value), ...]``, VALUE parsed as YAML.
+
+    A value of a key in :data:`PATH_KEYS` is made absolute against the working
+    directory (the daemon resolves the file's own paths against the file).
+    """
     import yaml
-    out: dict = {}
+    out = []
     for item in items or ():
         key, sep, text = item.partition("=")
-        parts = key.strip().split(".")
-        if not sep or not all(parts):
+        key = key.strip()
+        if not sep or not all(key.split(".")):
             raise ValueError(f"{item!r}: expected KEY=VALUE with a dotted KEY "
                              "(e.g. controller.gain=0.3)")
         try:
             value = yaml.safe_load(text) if text.strip() else None
         except yaml.YAMLError as exc:
             raise ValueError(f"{item!r}: VALUE is not valid YAML ({exc})") from None
+        if key in PATH_KEYS and isinstance(value, str):
+            value = os.path.abspath(os.path.expanduser(value))
+        out.append((key, value))
+    return out
+
+
+def parse_overrides(items) -> dict | None:
+    """``["a.b.c=VALUE", ...]`` -> nested dict of YAML-parsed values (None when empty)."""
+    out: dict = {}
+    for key, value in parse_set_items(items):
+        *parents, leaf = key.split(".")
         node = out
-        for part in parts[:-1]:
+        for part in parents:
             node = node.setdefault(part, {})
             if not isinstance(node, dict):
-                raise ValueError(f"{item!r}: {part} was already given a value")
-        if key.strip() in PATH_KEYS and isinstance(value, str):
-            value = os.path.abspath(os.path.expanduser(value))  # relative to where rtcd runs
-        node[parts[-1]] = value
+                raise ValueError(f"{key}: {part} was already given a value")
+        node[leaf] = value
     return out or None
 
 
