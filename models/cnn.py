@@ -229,3 +229,86 @@ def load_model(path, map_location="cpu"):
     model.eval()
     return model, {"preprocess_params": params, "modes": payload["modes"],
                    "training": payload.get("training", {}), "config": payload["config"]}
+
+
+def load_onnx_model(path):
+    """Rebuild a trainable model from an exported rtcd CNN (``.onnx``).
+
+    The inverse of :func:`models.export.export_onnx`, for fine-tuning a shipped
+    or deployed model (e.g. ``--init models/shipped/cnn.onnx`` on data newly
+    recorded from the instrument). Weights stored as float16
+    (``models.compact fp16``) or int8 (``models.compact int8``: the fully
+    connected layer, dequantised here as ``(q - zero_point) * scale``) come
+    back as float32.
+
+    Returns
+    -------
+    model, info
+        As :func:`load_model`: the model in eval mode and its
+        ``preprocess_params``, ``modes``, ``training`` and ``config``.
+
+    Raises
+    ------
+    ModelError
+        Naming the file when it is not an rtcd CNN or a weight is missing or
+        has the wrong shape.
+    """
+    from .errors import ModelError
+    from .onnx_backend import METADATA_PREFIX, _read_metadata
+    from .preprocess import PreprocessParams
+    from .metadata import decode_array
+    try:
+        import onnx
+        from onnx import numpy_helper
+    except ImportError:
+        raise ModelError(f"{path}: reading an ONNX model for training needs the onnx "
+                         f"package (pip install onnx)") from None
+    path = os.fspath(path)
+    try:
+        graph_model = onnx.load(path)
+    except Exception as exc:  # onnx raises DecodeError and others for a bad file
+        raise ModelError(f"{path}: cannot read ONNX model ({type(exc).__name__}: {exc})") \
+            from None
+    meta = _read_metadata(path, {p.key: p.value for p in graph_model.metadata_props})
+    config = meta.get("architecture")
+    if not isinstance(config, dict) or "channels" not in config:
+        raise ModelError(f"{path}: {METADATA_PREFIX}architecture does not describe an rtcd CNN")
+    weights = {i.name: numpy_helper.to_array(i) for i in graph_model.graph.initializer}
+    for name, arr in list(weights.items()):          # models.compact fp16
+        if name.endswith("_fp16"):
+            weights[name[:-5]] = arr.astype(np.float32)
+    if "fc.weight" not in weights and "fc.weight_Transposed_quantized" in weights:
+        q = weights["fc.weight_Transposed_quantized"].astype(np.float32)
+        zero = weights["fc.weight_Transposed_zero_point"].astype(np.float32)
+        scale = weights["fc.weight_Transposed_scale"].astype(np.float32)
+        weights["fc.weight"] = np.ascontiguousarray(((q - zero) * scale).T)
+    try:
+        dark = decode_array(meta["dark"]) if meta.get("dark") is not None else None
+        params = PreprocessParams(crop_centres=[tuple(c) for c in meta["crop_centres"]],
+                                  crop_size=meta["crop_size"],
+                                  norm_constant=meta["norm_constant"], dark=dark,
+                                  flux_normalise=bool(meta.get("flux_normalise", True)))
+        valid_mask = None
+        if config.get("valid_pixels_only"):
+            s = int(config["crop_size"])
+            valid_mask = np.zeros(4 * s * s, dtype=bool)
+            valid_mask[weights["valid_index"]] = True
+            valid_mask = valid_mask.reshape(4, s, s)
+        model = UNetReconstructor(int(config["n_modes"]), int(config["crop_size"]),
+                                  config["channels"], valid_mask=valid_mask,
+                                  output_scale=weights["output_scale"],
+                                  negative_slope=float(config["negative_slope"]),
+                                  dropout=config["dropout"])
+        state = model.state_dict()
+        missing = [k for k in state if k not in weights and k != "valid_index"]
+        if missing:
+            raise KeyError(f"weights {missing} not in the graph")
+        loaded = {k: torch.from_numpy(np.array(weights[k], dtype=np.float32))
+                  if k != "valid_index" else state[k] for k in state}
+        model.load_state_dict(loaded)
+    except (KeyError, ValueError, RuntimeError, IndexError) as exc:
+        raise ModelError(f"{path}: cannot rebuild the CNN from this ONNX file ({exc})") from None
+    model.eval()
+    config = {k: v for k, v in config.items() if k != "valid_pixels_only"}
+    return model, {"preprocess_params": params, "modes": meta["modes"],
+                   "training": {"extra": meta.get("extra"), "from_onnx": path}, "config": config}

@@ -56,7 +56,8 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset
 from torch.utils.data.distributed import DistributedSampler
 
-from .cnn import UNetReconstructor, load_model, relative_loss, save_model
+from .cnn import UNetReconstructor, load_model, load_onnx_model, relative_loss, save_model
+from .errors import ModelError
 from .dataset import ChunkedDataset, magnitude_to_flux_scale, photon_noise, split_indices
 from .metadata import mode_description, utc_now
 from .preprocess import (PreprocessParams, Preprocessor, pupil_mask_from_images,
@@ -130,7 +131,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--magnitude-range", type=float, nargs=2, metavar=("MIN", "MAX"),
                    help="add photon noise at magnitudes uniform in [MIN, MAX] "
                         "(0 = training flux)")
-    p.add_argument("--init", help="model.pt to start from (transfer learning)")
+    p.add_argument("--init", help="model.pt or exported .onnx (fp32, fp16 or int8) to start "
+                   "from: transfer learning, fine-tuning a shipped model")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     p.add_argument("--checkpoint-every", type=int, default=500, metavar="K",
                    help="also checkpoint every K batches (default 500)")
@@ -292,7 +294,11 @@ def _setup(args, data: ChunkedDataset, train_idx, checkpoint):
     modes = mode_description(basis, data.n_modes, m2c=m2c,
                              m2c_sha256=geometry.get("m2c_sha256"))
     if args.init:
-        model, info = load_model(args.init)
+        loader = load_onnx_model if str(args.init).endswith(".onnx") else load_model
+        try:
+            model, info = loader(args.init)
+        except ModelError as exc:
+            raise SystemExit(f"--init: {exc}") from None
         params = info["preprocess_params"]
         if model.n_modes != data.n_modes:
             raise SystemExit(f"--init {args.init}: model has {model.n_modes} modes, the data "

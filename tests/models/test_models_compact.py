@@ -62,3 +62,42 @@ def test_quantize_onnx_keeps_metadata_and_outputs(tmp_path):
     x = np.random.default_rng(1).uniform(0, 1, (4, 64, 64)).astype(np.float32)
     ya, yb = a.apply(x), b.apply(x)
     assert np.linalg.norm(yb - ya) / np.linalg.norm(ya) < 0.05
+
+
+@pytest.mark.parametrize("kind", ["fp32", "fp16", "int8"])
+def test_onnx_file_back_to_a_trainable_model(tmp_path, kind):
+    """An exported (and compacted) CNN rebuilds as torch with the same outputs."""
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    from models.cnn import load_onnx_model
+    from models.compact import quantize_onnx
+    src = _exported_cnn(tmp_path)
+    path = src
+    if kind != "fp32":
+        path = str(tmp_path / f"cnn_{kind}.onnx")
+        (compact_onnx if kind == "fp16" else quantize_onnx)(src, path)
+    model, info = load_onnx_model(path)
+    ref = load_reconstructor(src)
+    assert info["preprocess_params"].same_as(ref.preprocess_params)
+    assert info["modes"] == ref.modes and info["config"]["channels"] == [4, 8, 8]
+    assert np.array_equal(model.valid_mask(), ref_mask := model.valid_mask()) and ref_mask.sum() == 4 * 48 * 48
+    x = np.random.default_rng(2).uniform(0, 1, (4, 64, 64)).astype(np.float32)
+    with torch.no_grad():
+        y = model(torch.from_numpy(x[None]))[0].numpy()
+    expected = ref.apply(x)
+    tol = {"fp32": 1e-5, "fp16": 2e-3, "int8": 2e-2}[kind]
+    assert np.linalg.norm(y - expected) / np.linalg.norm(expected) < tol
+    model.train()   # trainable: gradients reach every weight
+    model(torch.from_numpy(x[None])).sum().backward()
+    assert all(p.grad is not None for p in model.parameters())
+
+
+def test_onnx_back_to_torch_refuses_a_foreign_file(tmp_path):
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    from models.cnn import load_onnx_model
+    from models.errors import ModelError
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"not a model")
+    with pytest.raises(ModelError, match="bad.onnx"):
+        load_onnx_model(bad)

@@ -68,6 +68,13 @@ def test_train_export_load_run(dataset, tmp_path, capsys):
     assert faint_rec.metadata["training_magnitude_range"] == [0.0, 10.0]
     assert faint_rec.preprocess_params.same_as(rec.preprocess_params)
 
+    # fine-tuning an exported model: --init accepts the .onnx file itself
+    tuned = tmp_path / "tuned"
+    assert _run(dataset, tuned, "--epochs", "1", "--init", str(out / "model.onnx")) == 0
+    tuned_rec = load_reconstructor(tuned / "model.onnx")
+    assert tuned_rec.preprocess_params.same_as(rec.preprocess_params)
+    assert json.loads((tuned / "config.json").read_text())["training"]["init"] == str(out / "model.onnx")
+
 
 def _final_state(out):
     ckpt = torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=False)
