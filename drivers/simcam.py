@@ -36,7 +36,8 @@ log = logging.getLogger("rtcd.simcam")
 
 SCIENCE_CB_FRAMES = 64     # 1 MiB of 64x64 float32 PSFs
 STREHL_CB_FRAMES = 1024
-SIM_KEYS = ("lockstep", "loop_delay", "lockstep_timeout_s", "turbulence_channel")
+SIM_KEYS = ("lockstep", "loop_delay", "lockstep_timeout_s", "turbulence_channel",
+            "turbulence_ramp_s")
 
 
 def bench_config_from(sim: dict, rate_hz: float):
@@ -54,6 +55,13 @@ def bench_config_from(sim: dict, rate_hz: float):
         return BenchConfig(**opts)
     except (TypeError, ValueError) as exc:
         raise DriverError(f"camera.sim: {exc}") from None
+
+
+def ramp_factor(time_s: float, ramp_s: float) -> float:
+    """Turbulence amplitude factor at bench time ``time_s``: linear 0 -> 1 over ``ramp_s``."""
+    if ramp_s <= 0 or time_s >= ramp_s:
+        return 1.0
+    return max(0.0, time_s / ramp_s)
 
 
 class _Wait:
@@ -91,13 +99,27 @@ class SimCamera(CameraDriver):
     loop_delay : int
         Frames between a camera frame and the frame whose DM state contains
         the loop's answer to it (>= 1).
+    turbulence_ramp_s : float
+        Lab turbulence amplitude ramped linearly from 0 to full over this
+        many seconds of bench time (0: full from the first frame). With the
+        loop closed before the ramp ends, a reconstructor is tested on
+        tracking the turbulence rather than on capturing it from an open loop.
     """
 
     def __init__(self, bench_config, names: dict, tweeter_name: str, loop_channels=(3, 3),
                  lockstep: bool = True, loop_delay: int = 1, lockstep_timeout_s: float = 1.0,
-                 turbulence_channel: int = 10, stream_mode: int = 0o660):
+                 turbulence_channel: int = 10, stream_mode: int = 0o660,
+                 turbulence_ramp_s: float = 0.0):
         if int(loop_delay) < 1:
             raise DriverError(f"camera.sim.loop_delay must be >= 1 frame, got {loop_delay}")
+        try:
+            ramp = float(turbulence_ramp_s)
+        except (TypeError, ValueError):
+            ramp = float("nan")
+        if not ramp >= 0 or not np.isfinite(ramp):
+            raise DriverError(f"camera.sim.turbulence_ramp_s must be seconds >= 0, "
+                              f"got {turbulence_ramp_s!r}")
+        self.turbulence_ramp_s = ramp
         self.bench_config = bench_config
         self.names = names
         self.tweeter_name = tweeter_name
@@ -202,6 +224,8 @@ class SimCamera(CameraDriver):
         k = self.frame_number + 1
         turb = (self.turbulence.command_at(self.bench.time_s) if self.turbulence is not None
                 else None)
+        if turb is not None and self.turbulence_ramp_s > 0:
+            turb *= np.float32(ramp_factor(self.bench.time_s, self.turbulence_ramp_s))
         turb_cnt0 = None
         if turb is not None:
             np.copyto(self.turb_buf, turb, casting="same_kind")
@@ -275,4 +299,5 @@ def make_sim_camera(cfg: dict) -> SimCamera:
                      lockstep=sim.get("lockstep", True), loop_delay=sim.get("loop_delay", 1),
                      lockstep_timeout_s=sim.get("lockstep_timeout_s", 1.0),
                      turbulence_channel=sim.get("turbulence_channel", 10),
-                     stream_mode=cfg["stream_mode"])
+                     stream_mode=cfg["stream_mode"],
+                     turbulence_ramp_s=sim.get("turbulence_ramp_s", 0.0))
