@@ -87,6 +87,34 @@ def curve(inp: np.ndarray, res: np.ndarray, bins=BINS_NM) -> dict:
             "residual_95_nm": [lo95, hi95], "improvement_factor": ratio, "count": count}
 
 
+def gain_curve(inp: np.ndarray, pred: np.ndarray, true: np.ndarray, bins=BINS_NM,
+               low_order: int = 10) -> dict:
+    """Apparent modal gain of a reconstructor against input RMS (nm).
+
+    In each bin, ``sum(pred * true) / sum(true * true)``: the fraction of the
+    true wavefront the reconstruction sees, projected on the truth (1 for a
+    perfect reconstructor; for a linear one on the unmodulated pyramid this is
+    the optical gain, which collapses as the aberration grows). Computed over
+    all modes and over the first ``low_order`` (the lowest spatial
+    frequencies of a Fourier basis, where most turbulence power lies).
+    """
+    pred = np.asarray(pred, np.float64)
+    true = np.asarray(true, np.float64)
+    k = min(low_order, true.shape[1])
+    centres, gain, gain_low, count = [], [], [], []
+    for a, b in zip(bins[:-1], bins[1:]):
+        sel = (inp >= a) & (inp < b)
+        if sel.sum() < 5:
+            continue
+        p, t = pred[sel], true[sel]
+        centres.append(math.sqrt(a * b))
+        gain.append(float(np.sum(p * t) / max(np.sum(t * t), 1e-300)))
+        gain_low.append(float(np.sum(p[:, :k] * t[:, :k]) / max(np.sum(t[:, :k] ** 2), 1e-300)))
+        count.append(int(sel.sum()))
+    return {"input_nm": centres, "gain": gain, f"gain_first_{k}_modes": gain_low,
+            "count": count}
+
+
 def _crossing(x, y, level: float, from_top: bool):
     """Input RMS where y crosses ``level``, interpolated in log x; None when it does not."""
     x, y = np.asarray(x), np.asarray(y)
@@ -150,6 +178,7 @@ def evaluate(data_dir: str, models: dict, out_dir: str, n_test: int | None = Non
         res = np.linalg.norm(pred - y[test], axis=1)
         c = curve(inp, res)
         report["curves"][name] = c
+        report.setdefault("modal_gain", {})[name] = gain_curve(inp, pred, y[test])
         report[name] = summarise(c)
     for name, model in faint.items():      # the faint models at the training flux too
         pre = Preprocessor(model.preprocess_params, data.frame_shape)

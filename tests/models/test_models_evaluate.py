@@ -49,6 +49,24 @@ def test_evaluate_writes_report_and_figures(tmp_path):
     assert len(c["input_nm"]) == len(c["residual_mean_nm"]) > 3
     # a fitted linear model improves small aberrations of its own synthetic sensor
     assert min(c["improvement_factor"]) < 0.5
+    g = rep["modal_gain"]["linear"]
+    assert len(g["gain"]) == len(g["input_nm"]) > 3 and "gain_first_6_modes" in g
     pytest.importorskip("matplotlib")
     for f in ("fig3_accuracy.png", "fig5_magnitude8.png", "fig6_sensitivity.png"):
         assert os.path.getsize(out / f) > 1000
+
+
+def test_gain_curve_measures_the_fraction_of_the_wavefront_seen():
+    rng = np.random.default_rng(0)
+    true = rng.standard_normal((3000, 20)) * np.geomspace(0.5, 500, 3000)[:, None] / np.sqrt(20)
+    inp = np.linalg.norm(true, axis=1)
+    perfect = ev.gain_curve(inp, true, true)
+    assert np.allclose(perfect["gain"], 1.0) and np.allclose(perfect["gain_first_10_modes"], 1.0)
+    # sees half of the low-order modes and all of the others, plus uncorrelated noise
+    pred = true.copy()
+    pred[:, :10] *= 0.5
+    pred += 0.3 * rng.standard_normal(pred.shape) * inp[:, None] / np.sqrt(20)
+    g = ev.gain_curve(inp, pred, true)
+    assert np.allclose(g["gain_first_10_modes"], 0.5, atol=0.1)
+    assert np.allclose(g["gain"], 0.75, atol=0.1)
+    assert g["count"] and sum(g["count"]) <= 3000
