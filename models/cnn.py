@@ -254,9 +254,7 @@ def load_onnx_model(path):
         has the wrong shape.
     """
     from .errors import ModelError
-    from .onnx_backend import METADATA_PREFIX, _read_metadata
-    from .preprocess import PreprocessParams
-    from .metadata import decode_array
+    from .onnx_backend import METADATA_PREFIX, _read_metadata, preprocess_params_from
     try:
         import onnx
         from onnx import numpy_helper
@@ -270,6 +268,7 @@ def load_onnx_model(path):
         raise ModelError(f"{path}: cannot read ONNX model ({type(exc).__name__}: {exc})") \
             from None
     meta = _read_metadata(path, {p.key: p.value for p in graph_model.metadata_props})
+    params = preprocess_params_from(path, meta)
     config = meta.get("architecture")
     if not isinstance(config, dict) or "channels" not in config:
         raise ModelError(f"{path}: {METADATA_PREFIX}architecture does not describe an rtcd CNN")
@@ -283,11 +282,6 @@ def load_onnx_model(path):
         scale = weights["fc.weight_Transposed_scale"].astype(np.float32)
         weights["fc.weight"] = np.ascontiguousarray(((q - zero) * scale).T)
     try:
-        dark = decode_array(meta["dark"]) if meta.get("dark") is not None else None
-        params = PreprocessParams(crop_centres=[tuple(c) for c in meta["crop_centres"]],
-                                  crop_size=meta["crop_size"],
-                                  norm_constant=meta["norm_constant"], dark=dark,
-                                  flux_normalise=bool(meta.get("flux_normalise", True)))
         valid_mask = None
         if config.get("valid_pixels_only"):
             s = int(config["crop_size"])

@@ -87,6 +87,18 @@ def _read_metadata(path: str, raw: dict) -> dict:
     return meta
 
 
+def preprocess_params_from(path: str, meta: dict) -> PreprocessParams:
+    """The preprocessing an rtcd ONNX file's metadata (see :func:`_read_metadata`) describes."""
+    try:
+        dark = decode_array(meta["dark"]) if meta.get("dark") is not None else None
+        return PreprocessParams(crop_centres=[tuple(c) for c in meta["crop_centres"]],
+                                crop_size=meta["crop_size"],
+                                norm_constant=meta["norm_constant"], dark=dark,
+                                flux_normalise=bool(meta.get("flux_normalise", True)))
+    except (ValueError, TypeError, KeyError) as exc:
+        raise ModelError(f"{path}: bad preprocessing metadata ({exc})") from None
+
+
 class OnnxReconstructor:
     """An exported CNN reconstructor running in ONNX Runtime.
 
@@ -163,14 +175,7 @@ class OnnxReconstructor:
             raise ModelError(f"{path}: expected 1 input and 1 output, got {len(inputs)} "
                              f"and {len(outputs)}")
         inp, outp = inputs[0], outputs[0]
-        try:
-            dark = decode_array(meta["dark"]) if meta.get("dark") is not None else None
-            params = PreprocessParams(crop_centres=[tuple(c) for c in meta["crop_centres"]],
-                                      crop_size=meta["crop_size"],
-                                      norm_constant=meta["norm_constant"], dark=dark,
-                                      flux_normalise=bool(meta.get("flux_normalise", True)))
-        except (ValueError, TypeError) as exc:
-            raise ModelError(f"{path}: bad preprocessing metadata ({exc})") from None
+        params = preprocess_params_from(path, meta)
         size = params.crop_size
         if inp.type != "tensor(float)" or outp.type != "tensor(float)":
             raise ModelError(f"{path}: input and output must be float32 tensors, got "
