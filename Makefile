@@ -3,7 +3,7 @@ PYTHON ?= python3
 PIP ?= $(PYTHON) -m pip
 
 .PHONY: install install-test run run-demo test demo-assets calibrate-sim bench clean \
-	dataset linear cnn report experiments
+	dataset linear cnn cnn-faint report experiments
 
 # torch first, pinned: this exact version installs a CPU build without a download
 install:
@@ -53,9 +53,15 @@ cnn:
 	$(PYTHON) -m models.train --data data/bench --out runs/cnn --m2c build/sim/m2c.npy --threads 2
 	$(PYTHON) -m models.compact int8 runs/cnn/model.onnx models/shipped/cnn.onnx
 
+# the "faint" CNN: transfer learning from the shipped one on magnitudes 0-10 (8.5 min an epoch here)
+cnn-faint:
+	$(PYTHON) -m models.train --data data/bench --out runs/cnn_faint --init models/shipped/cnn.onnx \
+		--magnitude-range 0 10 --lr 5e-4 --epochs 1 --threads 2
+
 report:
 	$(PYTHON) -m models.evaluate --data data/bench --cnn models/shipped/cnn.onnx \
-		--linear models/shipped/linear.npz --linear-faint runs/linear_i8.npz --out models/report
+		--linear models/shipped/linear.npz --cnn-faint runs/cnn_faint/model.onnx \
+		--linear-faint runs/linear_i8.npz --out models/report
 	$(PYTHON) benchmarks/inference.py --cnn models/shipped/cnn.onnx --linear models/shipped/linear.npz
 
 # the closed-loop grid of the paper's section 4 (benchmarks/closed_loop; about 20 s a run here)
