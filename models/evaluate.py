@@ -276,6 +276,21 @@ def plot(report: dict, out_dir: str) -> list:
     ax.set_ylabel("sensitivity limit (nm RMS)")
     ax.legend()
     written.append(_save(plt, fig, out_dir, "fig6_sensitivity.png"))
+
+    if report.get("modal_gain"):
+        fig, ax = plt.subplots(figsize=(6, 4.5))
+        for name, g in report["modal_gain"].items():
+            low = next(k for k in g if k.startswith("gain_first_"))
+            ax.plot(g["input_nm"], g["gain"], color=colours.get(name), label=f"{name}: all modes")
+            ax.plot(g["input_nm"], g[low], color=colours.get(name), ls="--",
+                    label=f"{name}: {low[len('gain_'):].replace('_', ' ')}")
+        ax.axhline(1.0, color="k", ls=":", lw=1)
+        ax.set_xscale("log")
+        ax.set_xlabel("input RMS (nm)")
+        ax.set_ylabel("apparent modal gain")
+        ax.set_title("Fraction of the wavefront the reconstruction sees")
+        ax.legend()
+        written.append(_save(plt, fig, out_dir, "modal_gain.png"))
     return written
 
 

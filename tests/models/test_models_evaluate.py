@@ -52,7 +52,7 @@ def test_evaluate_writes_report_and_figures(tmp_path):
     g = rep["modal_gain"]["linear"]
     assert len(g["gain"]) == len(g["input_nm"]) > 3 and "gain_first_6_modes" in g
     pytest.importorskip("matplotlib")
-    for f in ("fig3_accuracy.png", "fig5_magnitude8.png", "fig6_sensitivity.png"):
+    for f in ("fig3_accuracy.png", "fig5_magnitude8.png", "fig6_sensitivity.png", "modal_gain.png"):
         assert os.path.getsize(out / f) > 1000
 
 
