@@ -474,9 +474,8 @@ def main(argv=None) -> int:
         for seed in seeds:
             done += 1
             run_file = os.path.join(args.out, "runs", f"{cond.key()}_seed{seed}.npz")
-            signature = json.dumps({"model": cond.model, "iterations": args.iterations,
-                                    "open": args.open_iterations, "settings": settings,
-                                    "config": os.path.abspath(args.config)}, sort_keys=True)
+            signature = run_signature(cond.model, args.iterations, args.open_iterations,
+                                      settings, args.config)
             r = _load_run(run_file, signature) if args.resume else None
             if r is None:
                 t0 = time.monotonic()
@@ -525,6 +524,28 @@ def main(argv=None) -> int:
         plot_psfs(records, psfs, os.path.join(args.out, f"{args.name}_psf.png"), title)
     print(json.dumps(records))
     return 0
+
+
+def _file_sha256(path: str) -> str | None:
+    import hashlib
+    try:
+        with open(path, "rb") as f:
+            return hashlib.file_digest(f, "sha256").hexdigest()
+    except OSError:
+        return None
+
+
+def run_signature(model: str, iterations: int, open_iterations: int, settings, config: str) -> str:
+    """What a cached run must match to be reused by ``--resume``.
+
+    The model and configuration are identified by their contents as well as
+    their paths, so replacing a model file in place (a newly shipped CNN)
+    does not silently reuse the runs of the old one.
+    """
+    return json.dumps({"model": model, "model_sha256": _file_sha256(model),
+                       "iterations": iterations, "open": open_iterations, "settings": settings,
+                       "config": os.path.abspath(config),
+                       "config_sha256": _file_sha256(config)}, sort_keys=True)
 
 
 def _save_run(path: str, r: dict, signature: str) -> None:

@@ -112,3 +112,17 @@ def test_a_failing_run_is_reported_with_the_daemon_log(rtc_env, tmp_path):
     assert "s0.3_w18_nd2_cnn seed 100 failed" in r.stderr
     assert "garbage.onnx" in r.stderr
     assert [p for p in os.listdir(rtc_env["root"]) if p.startswith("rtcd-experiment-")] == []
+
+
+def test_a_model_replaced_in_place_does_not_reuse_cached_runs(tmp_path):
+    from rtc.experiment import run_signature
+    model, config = tmp_path / "cnn.onnx", tmp_path / "bench.yaml"
+    model.write_bytes(b"old model")
+    config.write_text("instance: x\n")
+    before = run_signature(str(model), 2000, 10, {"a": 1}, str(config))
+    assert run_signature(str(model), 2000, 10, {"a": 1}, str(config)) == before
+    model.write_bytes(b"new model")                      # same path, new contents
+    assert run_signature(str(model), 2000, 10, {"a": 1}, str(config)) != before
+    model.write_bytes(b"old model")
+    config.write_text("instance: y\n")
+    assert run_signature(str(model), 2000, 10, {"a": 1}, str(config)) != before
