@@ -529,8 +529,11 @@ def main(argv=None) -> int:
 def _file_sha256(path: str) -> str | None:
     import hashlib
     try:
+        h = hashlib.sha256()
         with open(path, "rb") as f:
-            return hashlib.file_digest(f, "sha256").hexdigest()
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        return h.hexdigest()
     except OSError:
         return None
 
