@@ -59,9 +59,7 @@ def bench_config_from(sim: dict, rate_hz: float):
 
 def ramp_factor(time_s: float, ramp_s: float) -> float:
     """Turbulence amplitude factor at bench time ``time_s``: linear 0 -> 1 over ``ramp_s``."""
-    if ramp_s <= 0 or time_s >= ramp_s:
-        return 1.0
-    return max(0.0, time_s / ramp_s)
+    return 1.0 if time_s >= ramp_s else max(0.0, time_s / ramp_s)
 
 
 class _Wait:
@@ -224,7 +222,7 @@ class SimCamera(CameraDriver):
         k = self.frame_number + 1
         turb = (self.turbulence.command_at(self.bench.time_s) if self.turbulence is not None
                 else None)
-        if turb is not None and self.turbulence_ramp_s > 0:
+        if turb is not None and self.bench.time_s < self.turbulence_ramp_s:   # ramping in
             turb *= np.float32(ramp_factor(self.bench.time_s, self.turbulence_ramp_s))
         turb_cnt0 = None
         if turb is not None:

@@ -35,6 +35,13 @@ MODEL_FORMAT_NAME = "rtcd.cnn"
 MODEL_FORMAT_VERSION = 1
 
 
+def mask_from_index(index, crop_size: int) -> np.ndarray:
+    """The (4, S, S) bool pupil mask whose flat (C-order) indices are ``index``."""
+    mask = np.zeros(4 * crop_size * crop_size, dtype=bool)
+    mask[np.asarray(index)] = True
+    return mask.reshape(4, crop_size, crop_size)
+
+
 class UNetReconstructor(nn.Module):
     """U-net reconstructor: (N, 4, S, S) normalised images -> (N, n_modes) nm.
 
@@ -111,10 +118,7 @@ class UNetReconstructor(nn.Module):
         """The (4, S, S) bool mask of pixels used by the fully connected layer."""
         if self.valid_index is None:
             return None
-        s = self.config["crop_size"]
-        mask = np.zeros(4 * s * s, dtype=bool)
-        mask[self.valid_index.cpu().numpy()] = True
-        return mask.reshape(4, s, s)
+        return mask_from_index(self.valid_index.cpu().numpy(), self.config["crop_size"])
 
     def forward(self, image4: torch.Tensor) -> torch.Tensor:
         """Map (N, 4, S, S) normalised images to (N, n_modes) coefficients in nm."""
@@ -134,10 +138,8 @@ class UNetReconstructor(nn.Module):
         """Rebuild a model from :attr:`config` and, optionally, a state dict."""
         valid_mask = None
         if state_dict is not None and state_dict.get("valid_index") is not None:
-            s = config["crop_size"]
-            mask = np.zeros(4 * s * s, dtype=bool)
-            mask[np.asarray(state_dict["valid_index"].cpu())] = True
-            valid_mask = mask.reshape(4, s, s)
+            valid_mask = mask_from_index(state_dict["valid_index"].cpu().numpy(),
+                                         config["crop_size"])
         model = cls(config["n_modes"], config["crop_size"], config["channels"],
                     valid_mask=valid_mask, negative_slope=config["negative_slope"],
                     dropout=config["dropout"])
@@ -282,12 +284,8 @@ def load_onnx_model(path):
         scale = weights["fc.weight_Transposed_scale"].astype(np.float32)
         weights["fc.weight"] = np.ascontiguousarray(((q - zero) * scale).T)
     try:
-        valid_mask = None
-        if config.get("valid_pixels_only"):
-            s = int(config["crop_size"])
-            valid_mask = np.zeros(4 * s * s, dtype=bool)
-            valid_mask[weights["valid_index"]] = True
-            valid_mask = valid_mask.reshape(4, s, s)
+        valid_mask = (mask_from_index(weights["valid_index"], int(config["crop_size"]))
+                      if config.get("valid_pixels_only") else None)
         model = UNetReconstructor(int(config["n_modes"]), int(config["crop_size"]),
                                   config["channels"], valid_mask=valid_mask,
                                   output_scale=weights["output_scale"],

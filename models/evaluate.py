@@ -67,15 +67,20 @@ def images_of(data: ChunkedDataset, indices, pre: Preprocessor, magnitude=None,
     return out
 
 
+def _bins(inp: np.ndarray, bins):
+    """(geometric centre, selection) of each input-RMS bin holding at least 5 samples."""
+    for a, b in zip(bins[:-1], bins[1:]):
+        sel = (inp >= a) & (inp < b)
+        if sel.sum() >= 5:
+            yield math.sqrt(a * b), sel
+
+
 def curve(inp: np.ndarray, res: np.ndarray, bins=BINS_NM) -> dict:
     """Binned residual statistics against input RMS (nm)."""
     centres, mean, lo68, hi68, lo95, hi95, ratio, count = [], [], [], [], [], [], [], []
-    for a, b in zip(bins[:-1], bins[1:]):
-        sel = (inp >= a) & (inp < b)
-        if sel.sum() < 5:
-            continue
+    for centre, sel in _bins(inp, bins):
         r = res[sel]
-        centres.append(math.sqrt(a * b))
+        centres.append(centre)
         mean.append(float(r.mean()))
         lo68.append(float(np.percentile(r, 16)))
         hi68.append(float(np.percentile(r, 84)))
@@ -102,12 +107,9 @@ def gain_curve(inp: np.ndarray, pred: np.ndarray, true: np.ndarray, bins=BINS_NM
     true = np.asarray(true, np.float64)
     k = min(low_order, true.shape[1])
     centres, gain, gain_low, count = [], [], [], []
-    for a, b in zip(bins[:-1], bins[1:]):
-        sel = (inp >= a) & (inp < b)
-        if sel.sum() < 5:
-            continue
+    for centre, sel in _bins(inp, bins):
         p, t = pred[sel], true[sel]
-        centres.append(math.sqrt(a * b))
+        centres.append(centre)
         gain.append(float(np.sum(p * t) / max(np.sum(t * t), 1e-300)))
         gain_low.append(float(np.sum(p[:, :k] * t[:, :k]) / max(np.sum(t[:, :k] ** 2), 1e-300)))
         count.append(int(sel.sum()))

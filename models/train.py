@@ -57,8 +57,8 @@ from torch.utils.data import DataLoader, Dataset
 from torch.utils.data.distributed import DistributedSampler
 
 from .cnn import UNetReconstructor, load_model, load_onnx_model, relative_loss, save_model
-from .errors import ModelError
 from .dataset import ChunkedDataset, magnitude_to_flux_scale, photon_noise, split_indices
+from .errors import ModelError
 from .metadata import mode_description, utc_now
 from .preprocess import (PreprocessParams, Preprocessor, pupil_mask_from_images,
                          suggest_norm_constant)

@@ -471,11 +471,11 @@ def main(argv=None) -> int:
     fit_cache = {}
     for cond in conditions:
         runs = []
+        signature = run_signature(cond.model, args.iterations, args.open_iterations,
+                                  settings, args.config)   # the same for every seed
         for seed in seeds:
             done += 1
             run_file = os.path.join(args.out, "runs", f"{cond.key()}_seed{seed}.npz")
-            signature = run_signature(cond.model, args.iterations, args.open_iterations,
-                                      settings, args.config)
             r = _load_run(run_file, signature) if args.resume else None
             if r is None:
                 t0 = time.monotonic()

@@ -80,7 +80,9 @@ def test_onnx_file_back_to_a_trainable_model(tmp_path, kind):
     ref = load_reconstructor(src)
     assert info["preprocess_params"].same_as(ref.preprocess_params)
     assert info["modes"] == ref.modes and info["config"]["channels"] == [4, 8, 8]
-    assert np.array_equal(model.valid_mask(), ref_mask := model.valid_mask()) and ref_mask.sum() == 4 * 48 * 48
+    exported_mask = np.zeros((4, 64, 64), bool)      # the mask _exported_cnn gave the model
+    exported_mask[:, 8:56, 8:56] = True
+    assert np.array_equal(model.valid_mask(), exported_mask)
     x = np.random.default_rng(2).uniform(0, 1, (4, 64, 64)).astype(np.float32)
     with torch.no_grad():
         y = model(torch.from_numpy(x[None]))[0].numpy()
