@@ -27,13 +27,8 @@ def _second_model(assets, path):
 
 def test_loop_gain_swap_match_numpy_reference_frame_by_frame(rtcd_factory, rtc_env, assets,
                                                               tmp_path):
-    # 50 Hz, not 100: on a 2-core machine the controller sometimes misses a frame
-    # (a stall of over 10 ms: 2 runs in 8 at 100 Hz, also before this change; 1 in 12
-    # at 50 Hz). A known, unexplained defect of the loop, noted in issue 3's notes;
-    # the slower rate keeps the frame-by-frame check from failing CI on it
     cfg = write_config(tmp_path / "rtcd.yaml", assets, controller={
-        "m2c": assets["m2c"], "gain": 0.4, "leak": 0.01, "tip_tilt": {"enabled": True}},
-        camera={"rate_hz": 50.0})
+        "m2c": assets["m2c"], "gain": 0.4, "leak": 0.01, "tip_tilt": {"enabled": True}})
     model2 = _second_model(assets, tmp_path / "linear2.npz")
     d = rtcd_factory(cfg)
     st = d.wait_running()
