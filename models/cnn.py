@@ -16,6 +16,13 @@ network mimic a linear reconstructor. The output is multiplied by a fixed
 ``output_scale`` buffer (the training set's modal standard deviation, nm), so
 the fully connected layer works with values of order 1.
 
+``channels`` may have any length L >= 1 (the crop side a multiple of
+2**L): each level halves the resolution, so deeper levels see more of the
+pupil (receptive field of the deepest encoder ~ 2**(L+1) px, 15 px for 3
+levels, 63 px for 5) at little cost, since they work on 4x4 or 2x2 pixels.
+:meth:`UNetReconstructor.deepened` adds levels under a trained model without
+changing its output, so a trained model can be grown and fine-tuned.
+
 The fully connected layer dominates the cost: with ``valid_mask`` it reads
 only the pupil pixels (about 9,900 of 16,384 for 56 px pupils).
 """
@@ -51,8 +58,9 @@ class UNetReconstructor(nn.Module):
         Number of modal coefficients.
     crop_size : int
         Side S of each pupil crop in pixels (a multiple of 8).
-    channels : (int, int, int)
-        Feature channels at the three encoder levels.
+    channels : sequence of int
+        Feature channels of the encoder levels, top (64x64 -> 32x32) first;
+        one level per entry (paper-like default: three).
     valid_mask : array of shape (4, S, S) bool, optional
         Pixels fed to the fully connected layer; all pixels when omitted.
     output_scale : float or array of shape (n_modes,)
@@ -68,22 +76,26 @@ class UNetReconstructor(nn.Module):
                  valid_mask=None, output_scale=1.0, negative_slope: float = 0.01,
                  dropout=(0.1, 0.1, 0.3)):
         super().__init__()
-        if crop_size % 8:
-            raise ValueError(f"crop_size must be a multiple of 8, got {crop_size}")
-        if len(channels) != 3 or min(channels) < 1:
-            raise ValueError(f"channels must be 3 positive ints, got {channels!r}")
+        channels = [int(c) for c in channels]
+        if not channels or min(channels) < 1:
+            raise ValueError(f"channels must be one or more positive ints, got {channels!r}")
+        levels = len(channels)
+        if crop_size % (1 << levels):
+            raise ValueError(f"crop_size must be a multiple of {1 << levels} for {levels} "
+                             f"levels, got {crop_size}")
         if n_modes < 1:
             raise ValueError(f"n_modes must be >= 1, got {n_modes}")
-        c1, c2, c3 = (int(c) for c in channels)
         self.config = {"n_modes": int(n_modes), "crop_size": int(crop_size),
-                       "channels": [c1, c2, c3], "negative_slope": float(negative_slope),
+                       "channels": channels, "negative_slope": float(negative_slope),
                        "dropout": [float(d) for d in dropout]}
-        self.enc1 = nn.Conv2d(4, c1, 3, stride=2, padding=1)
-        self.enc2 = nn.Conv2d(c1, c2, 3, stride=2, padding=1)
-        self.enc3 = nn.Conv2d(c2, c3, 3, stride=2, padding=1)
-        self.dec3 = nn.ConvTranspose2d(c3, c2, 4, stride=2, padding=1)
-        self.dec2 = nn.ConvTranspose2d(2 * c2, c1, 4, stride=2, padding=1)
-        self.dec1 = nn.ConvTranspose2d(2 * c1, 4, 4, stride=2, padding=1)
+        self.levels = levels
+        below = [4] + channels[:-1]          # channels entering each encoder level
+        for k in range(1, levels + 1):       # enc1..encL, decL..dec1 (names kept stable)
+            setattr(self, f"enc{k}", nn.Conv2d(below[k - 1], channels[k - 1], 3, stride=2,
+                                               padding=1))
+            c_in = channels[k - 1] * (1 if k == levels else 2)   # [decoded, skip]
+            setattr(self, f"dec{k}", nn.ConvTranspose2d(c_in, below[k - 1], 4, stride=2,
+                                                        padding=1))
         self.act = nn.LeakyReLU(negative_slope)
         self.drop1 = nn.Dropout(dropout[0])
         self.drop2 = nn.Dropout(dropout[1])
@@ -122,16 +134,53 @@ class UNetReconstructor(nn.Module):
 
     def forward(self, image4: torch.Tensor) -> torch.Tensor:
         """Map (N, 4, S, S) normalised images to (N, n_modes) coefficients in nm."""
-        e1 = self.drop1(self.act(self.enc1(image4)))
-        e2 = self.drop2(self.act(self.enc2(e1)))
-        e3 = self.act(self.enc3(e2))
-        d3 = self.act(self.dec3(e3))
-        d2 = self.act(self.dec2(torch.cat([d3, e2], dim=1)))
-        correction = self.dec1(torch.cat([d2, e1], dim=1))
+        skips = []
+        x = image4
+        for k in range(1, self.levels + 1):
+            x = self.act(getattr(self, f"enc{k}")(x))
+            if k <= 2:
+                x = (self.drop1 if k == 1 else self.drop2)(x)
+            skips.append(x)
+        x = skips.pop()
+        for k in range(self.levels, 1, -1):
+            x = self.act(getattr(self, f"dec{k}")(x))
+            x = torch.cat([x, skips.pop()], dim=1)
+        correction = self.dec1(x)
         flat = (image4 + correction).flatten(1)
         if self.valid_index is not None:
             flat = flat.index_select(1, self.valid_index)
         return self.fc(self.drop_fc(flat)) * self.output_scale
+
+    def deepened(self, extra_channels) -> "UNetReconstructor":
+        """A copy with more U-net levels below the current ones, same output at first.
+
+        Every weight of this model is copied; the new levels start from a random
+        init, and the weights by which the old deepest decoder reads the new
+        levels start at zero, so the deepened model computes exactly what this
+        one does until training moves them. Deeper levels see more of the pupil
+        (the receptive field roughly doubles per level) at little cost: they
+        work at 4x4 or 2x2 pixels.
+        """
+        extra = [int(c) for c in extra_channels]
+        if not extra:
+            raise ValueError("extra_channels is empty")
+        cfg = self.config
+        grown = UNetReconstructor(cfg["n_modes"], cfg["crop_size"], cfg["channels"] + extra,
+                                  valid_mask=self.valid_mask(),
+                                  output_scale=self.output_scale.detach().cpu().numpy(),
+                                  negative_slope=cfg["negative_slope"], dropout=cfg["dropout"])
+        state = grown.state_dict()
+        deepest = f"dec{self.levels}.weight"
+        for name, value in self.state_dict().items():
+            if name == deepest:     # (c_in, c_out, 4, 4): new input channels come first
+                w = torch.zeros_like(state[name])
+                w[-value.shape[0]:] = value
+                state[name] = w
+            else:
+                state[name] = value.detach().clone()
+        grown.load_state_dict(state)
+        grown.train(self.training)
+        return grown
 
     @classmethod
     def from_config(cls, config: dict, state_dict: dict | None = None) -> "UNetReconstructor":

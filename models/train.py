@@ -119,8 +119,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eps-nm", type=float, default=2.0, help="epsilon of the relative loss, nm")
     p.add_argument("--seed", type=int, default=0, help="seed of init, shuffling and noise")
     p.add_argument("--split-seed", type=int, default=0, help="seed of the 60/15/25 split")
-    p.add_argument("--channels", type=int, nargs=3, default=[8, 16, 32], metavar="C",
-                   help="U-net channels at the three levels (default 8 16 32)")
+    p.add_argument("--channels", type=int, nargs="+", metavar="C",
+                   help="U-net channels per level, one number per level (default 8 16 32); "
+                        "with --init, a longer list that starts with the initial model's "
+                        "channels adds levels below it (UNetReconstructor.deepened)")
     p.add_argument("--all-pixels", action="store_true",
                    help="feed every crop pixel to the final layer, not only pupil pixels")
     p.add_argument("--crop-size", type=int, default=64, help="crop side in pixels")
@@ -303,6 +305,13 @@ def _setup(args, data: ChunkedDataset, train_idx, checkpoint):
         if model.n_modes != data.n_modes:
             raise SystemExit(f"--init {args.init}: model has {model.n_modes} modes, the data "
                              f"{data.n_modes}")
+        have = model.config["channels"]
+        if args.channels and list(args.channels) != have:
+            if len(args.channels) <= len(have) or list(args.channels[:len(have)]) != have:
+                raise SystemExit(f"--init {args.init} has channels {have}; --channels "
+                                 f"{list(args.channels)} must repeat them and add levels")
+            model = model.deepened(args.channels[len(have):])
+        args.channels = model.config["channels"]
         return params, model, info["modes"]
     centres = (list(zip(args.crop_centres[0::2], args.crop_centres[1::2]))
                if args.crop_centres else data.crop_centres())
@@ -315,6 +324,7 @@ def _setup(args, data: ChunkedDataset, train_idx, checkpoint):
     std = data.coeffs[train_idx].astype(np.float64).std(axis=0)
     std = np.maximum(std, 1e-3 * max(std.mean(), 1e-6))
     torch.manual_seed(args.seed)
+    args.channels = list(args.channels or (8, 16, 32))
     model = UNetReconstructor(data.n_modes, args.crop_size, args.channels, valid_mask=mask,
                               output_scale=std)
     return params, model, modes
@@ -343,7 +353,7 @@ def _train(args, d: _Dist) -> int:
                 raise SystemExit(f"{ckpt_path}: not an rtcd training checkpoint")
             for key in _RUN_ARGS:
                 saved = checkpoint["args"].get(key, getattr(args, key))
-                if getattr(args, key) != saved:
+                if getattr(args, key) not in (None, saved):
                     _log(d, f"resume: using the checkpoint's {key}={saved!r} "
                             f"(command line {getattr(args, key)!r})")
                 setattr(args, key, saved)

@@ -84,10 +84,46 @@ def test_dropout_is_active_only_in_training():
 def test_bad_architecture_arguments():
     with pytest.raises(ValueError, match="multiple of 8"):
         UNetReconstructor(4, crop_size=60)
+    with pytest.raises(ValueError, match="multiple of 32 for 5 levels"):
+        UNetReconstructor(4, crop_size=48, channels=(4, 4, 4, 4, 4))
+    with pytest.raises(ValueError, match="positive ints"):
+        UNetReconstructor(4, channels=())
     with pytest.raises(ValueError, match="valid_mask must have shape"):
         UNetReconstructor(4, valid_mask=np.ones((4, 8, 8), bool))
     with pytest.raises(ValueError, match="output_scale"):
         UNetReconstructor(4, output_scale=0.0)
+
+
+@pytest.mark.parametrize("channels", [(4,), (4, 8), (4, 8, 8, 16, 16)])
+def test_any_number_of_levels(channels):
+    model = _model(channels=channels).eval()
+    x = torch.from_numpy(np.stack([_image(1), _image(2)]))
+    assert model(x).shape == (2, N_MODES)
+    assert model.levels == len(channels)
+    assert model.dec1.out_channels == 4 and model.enc1.in_channels == 4
+
+
+def test_deepened_model_starts_from_the_same_output_and_then_learns():
+    model = _model().eval()
+    grown = model.deepened([16, 16])
+    assert grown.config["channels"] == [4, 8, 8, 16, 16] and not grown.training
+    x = torch.from_numpy(np.stack([_image(1), _image(2)]))
+    torch.testing.assert_close(grown(x), model(x), rtol=0, atol=1e-6)
+    # the zeroed weights that read the new levels get a gradient at once; after one
+    # step the new levels feed the output, so their own weights learn too
+    grown.train()
+    opt = torch.optim.SGD(grown.parameters(), lr=1e-2)
+    grown(x).square().sum().backward()
+    assert grown.dec3.weight.grad[:8].abs().sum() > 0
+    opt.step()
+    opt.zero_grad()
+    grown(x).square().sum().backward()
+    assert grown.enc5.weight.grad.abs().sum() > 0
+    assert grown.dec5.weight.grad.abs().sum() > 0
+    # and the original model is untouched
+    assert model.dec3.weight.shape[0] == 8
+    with pytest.raises(ValueError, match="empty"):
+        model.deepened([])
 
 
 def test_save_load_model_round_trip(tmp_path):

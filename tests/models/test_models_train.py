@@ -75,6 +75,21 @@ def test_train_export_load_run(dataset, tmp_path, capsys):
     assert tuned_rec.preprocess_params.same_as(rec.preprocess_params)
     assert json.loads((tuned / "config.json").read_text())["training"]["init"] == str(out / "model.onnx")
 
+    # deepening: --init with a longer --channels adds U-net levels below the initial model's
+    deep = tmp_path / "deep"
+    assert train(["--data", dataset, "--out", str(deep), "--channels", "4", "8", "8", "16",
+                  "--threads", "1", "--epochs", "1", "--init", str(out / "model.onnx")]) == 0
+    deep_model, deep_info = load_model(deep / "model.pt")
+    assert deep_info["config"]["channels"] == [4, 8, 8, 16]
+    deep_rec = load_reconstructor(deep / "model.onnx")
+    with torch.no_grad():
+        expected = deep_model(torch.from_numpy(image[None]))[0].numpy()
+    np.testing.assert_allclose(deep_rec.apply(image), expected, rtol=1e-4,
+                               atol=1e-4 * np.abs(expected).max())
+    with pytest.raises(SystemExit, match="must repeat them and add levels"):
+        train(["--data", dataset, "--out", str(tmp_path / "bad"), "--channels", "8", "8", "8",
+               "--threads", "1", "--epochs", "1", "--init", str(out / "model.onnx")])
+
 
 def _final_state(out):
     ckpt = torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=False)
