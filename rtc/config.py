@@ -70,6 +70,11 @@ SCHEMA = Section({
                        "--simulate (e.g. the simulated twin's calibration files)", nullable=True),
     "stream_mode": Field("int", 0o660, "permission bits of the stream files rtcd creates",
                          minimum=0, maximum=0o777),
+    "stream_cb_frames": Field("int", 64, "circular-buffer frames of the loop streams rtcd "
+                              "creates (modal output, tip-tilt, timing, acknowledgements, "
+                              "DM channels and sums): a recorder that fell behind takes the "
+                              "frames it missed from there; 0: none", minimum=0,
+                              maximum=4096),
     "command": Section({
         "endpoint": Field("str", None, "request endpoint; default ipc://<runtime_dir>/"
                           "<instance>.ctl; tcp:// only when set here", nullable=True),

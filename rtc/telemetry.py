@@ -11,8 +11,12 @@ frames, so streams running at different rates cover different time spans;
 use the ``atime_ns`` / ``writetime_ns`` columns to line them up.
 
 The collecting loop is Python (a few tens of microseconds per frame): at
-multi-kHz rates, or with many streams on few cores, frames may be skipped;
-the skipped frames are counted (``missed``) and visible as gaps in cnt0.
+multi-kHz rates, or with many streams on few cores, it may fall behind.
+When the stream has a circular buffer (every loop stream rtcd creates has
+``stream_cb_frames`` of them) the frames it fell behind on are taken back
+from there (``recovered``), so nothing is lost unless it lags by more than
+the buffer; frames that are lost anyway are counted (``missed``) and
+visible as gaps in cnt0.
 """
 
 from __future__ import annotations
@@ -41,7 +45,7 @@ _COLUMN_COMMENTS = (
 )
 _MAX_STREAMS = 100  # primary keys STREAM0 .. STREAM99
 _POLL_S = 0.1  # wait slice, so a failing stream stops the others promptly
-_OWN_KEYS = {"STREAM", "DTYPE", "MISSED", "METARACE", "NFRAMES"}
+_OWN_KEYS = {"STREAM", "DTYPE", "MISSED", "CBRECOV", "METARACE", "NFRAMES"}
 
 
 class TelemetryError(RuntimeError):
@@ -84,6 +88,7 @@ class _Collector:
         self.meta = np.zeros((n, len(COLUMNS)), np.int64)
         self.got = 0
         self.missed = 0
+        self.recovered = 0
         self.meta_races = 0
         self.error: TelemetryError | None = None
 
@@ -144,25 +149,49 @@ class _Collector:
 
     def _run(self, stop: threading.Event) -> None:
         r = self.reader
-        missed_at_first = 0
-        for i in range(self.n):
+        with_cb = r.stream.cb_records is not None
+        current = np.empty(self.shape, self.dtype) if with_cb else None
+        # with a circular buffer even the frames published between the start and the first
+        # wake-up are recorded: "the next n frames" from the moment the reader was made
+        i, prev = 0, (r.last_cnt0 if with_cb else None)
+        while i < self.n:
             if stop.is_set():
                 return
-            if not self._read_one(self.frames[i], stop):
+            if not self._read_one(current if with_cb else self.frames[i], stop):
                 return
             s = r.stream
             if tuple(s.shape) != self.shape or np.dtype(s.dtype) != self.dtype:
                 raise TelemetryError(self.name, f"stream re-created with shape {s.shape} "
                                                 f"{s.dtype} (was {self.shape} {self.dtype})")
             c = r.last_cnt0  # the cnt0 of the frame just copied (Reader.read keeps it exact)
-            cnt1, at, wt, exact = self._metadata(c)
-            self.meta[i] = (c, cnt1, at, wt)
-            if not exact:
-                self.meta_races += 1
-            if i == 0:
-                missed_at_first = r.missed_total  # frames before the first are not "missed"
-            self.got = i + 1
-        self.missed = r.missed_total - missed_at_first
+            if with_cb and prev is not None and c > prev + 1:
+                # fell behind: the skipped frames are still in the circular buffer
+                for k in range(prev + 1, c):
+                    if i == self.n:
+                        break
+                    if s.copy_cb_frame(k, out=self.frames[i]) is None:
+                        continue                    # already overwritten: a real miss
+                    self._store(i, k, prev)
+                    prev = k
+                    self.recovered += 1
+                    i += 1
+                if i == self.n:
+                    break
+            if with_cb:
+                np.copyto(self.frames[i], current)
+            self._store(i, c, prev)
+            prev = c
+            i += 1
+
+    def _store(self, i: int, c: int, prev: int | None) -> None:
+        """Record the metadata of frame ``c`` (just copied into slot ``i``)."""
+        cnt1, at, wt, exact = self._metadata(c)
+        self.meta[i] = (c, cnt1, at, wt)
+        if not exact:
+            self.meta_races += 1
+        if i > 0 and c > prev + 1:   # (a re-created stream restarts at 1)
+            self.missed += c - prev - 1
+        self.got = i + 1
 
 
 def _check_args(stream_names, n_frames, timeout_s):
@@ -214,6 +243,7 @@ def _stream_header(col: _Collector) -> dict:
         "DTYPE": (col.dtype.name, "stream dtype (complex: last axis is re, im)"),
         "NFRAMES": (col.n, "frames recorded"),
         "MISSED": (int(col.missed), "frames skipped between the first and last recorded"),
+        "CBRECOV": (int(col.recovered), "frames taken back from the circular buffer"),
         "METARACE": (int(col.meta_races), "frames whose _T values may be of a newer frame"),
     }
     for key, value in col.keywords.items():  # the stream's own keywords, where FITS allows
@@ -257,8 +287,9 @@ def record(stream_names: list, n_frames: int, out_path, directory=None,
       ``(n_frames, *shape)`` (float16 is stored as float32, complex as
       float32/float64 with a last axis of 2: real, imaginary); keys
       ``STREAM`` (the real name), ``DTYPE`` (the stream's dtype),
-      ``NFRAMES``, ``MISSED``, ``METARACE`` and the stream's own keywords
-      whose upper-cased names and values are valid FITS (others skipped);
+      ``NFRAMES``, ``MISSED``, ``CBRECOV``, ``METARACE`` and the stream's own
+      keywords whose upper-cased names and values are valid FITS (others
+      skipped);
     * per stream, an int64 IMAGE extension ``NAME_T`` of numpy shape
       ``(n_frames, 4)`` whose columns are named by keys ``COL0`` .. ``COL3``:
       cnt0, cnt1, atime_ns, writetime_ns (times in ns since 1970-01-01 UTC,
@@ -293,8 +324,9 @@ def record(stream_names: list, n_frames: int, out_path, directory=None,
     -------
     dict
         ``{"path": str, "frames": n_frames, "streams": {name: {"shape":
-        tuple, "dtype": str, "missed": int, "meta_races": int}}}``, where
-        ``missed`` counts frames the writer published between the first and
+        tuple, "dtype": str, "missed": int, "recovered": int, "meta_races":
+        int}}}``, where ``recovered`` counts the frames read back from the
+        stream's circular buffer after the collector fell behind, ``missed`` counts frames the writer published between the first and
         the last recorded frame that were not recorded (cnt0 gaps), and
         ``meta_races`` the frames whose cnt1/timestamps may be a newer
         frame's.
@@ -374,5 +406,6 @@ def record(stream_names: list, n_frames: int, out_path, directory=None,
         "path": str(out_path),
         "frames": n_frames,
         "streams": {c.name: {"shape": c.shape, "dtype": str(c.dtype), "missed": int(c.missed),
-                             "meta_races": int(c.meta_races)} for c in collectors},
+                             "recovered": int(c.recovered), "meta_races": int(c.meta_races)}
+                    for c in collectors},
     }

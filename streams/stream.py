@@ -544,10 +544,18 @@ class Stream:
             return None
         if out is None:
             out = np.empty(self.layout.shape, self.layout.dtype)
+        before, busy_before = int(self._cnt0[0]), int(self._write[0])
         np.copyto(out, self.cb_data[slot])
         if int(self.cb_records[slot]["cnt0"]) != cnt0:
-            return None  # overwritten while copying
-        return out
+            return None  # overwritten
+        # A writer fills the next slot before it publishes that frame's cnt0, so the frame
+        # being written is at most cnt0 + 1: the copy is untorn when that frame does not
+        # go to this slot, or when no write overlapped the copy.
+        after = int(self._cnt0[0])
+        if after + 1 - cnt0 < self.layout.cbsize or \
+                (not busy_before and not self._write[0] and after == before):
+            return out
+        return None
 
     # ------------------------------------------------------------------ lifetime
     def close(self) -> None:

@@ -45,7 +45,8 @@ class ControllerWorker(Worker):
         self.tt_stream = Stream.wait_open(self.names["tip_tilt"], t_start)
         self.time_stream = Stream.wait_open(self.names["recon_time"], t_start)
         # after each frame: [camera frame, tweeter loop channel cnt0, woofer loop channel cnt0]
-        self.ack = Stream.create(self.names["ack"], (3,), np.int64, mode=cfg["stream_mode"])
+        self.ack = Stream.create(self.names["ack"], (3,), np.int64, mode=cfg["stream_mode"],
+                                 cbsize=cfg["stream_cb_frames"])
         self.ack_v = np.zeros(3, np.int64)
         self.recon_us = np.zeros(1, np.float32)
         self.tweeter = Stream.wait_open(self.names["tweeter_loop"], t_start)

@@ -61,7 +61,7 @@ class DMWorker(Worker):
         self.shape = tuple(d["shape"])
         self.driver = make_dm_driver(self.cfg, self.which)
         self.driver.open()
-        mode = self.cfg["stream_mode"]
+        mode, cb = self.cfg["stream_mode"], self.cfg["stream_cb_frames"]
         n = self.cfg["dms"]["channels"]
         self.channels = []
         for k in range(n):
@@ -72,16 +72,18 @@ class DMWorker(Worker):
                     raise DriverError(f"existing channel {name} has shape {s.shape} "
                                       f"{s.dtype}, expected {self.shape} float32")
             except StreamError:
-                s = Stream.create(name, self.shape, np.float32, mode=mode)
+                s = Stream.create(name, self.shape, np.float32, mode=mode, cbsize=cb)
             self.channels.append(s)
         self.loop_index = (self.cfg["controller"]["tweeter_channel"] if self.which == "tweeter"
                            else self.cfg["controller"]["tip_tilt"]["woofer_channel"])
         self.loop_reader = Reader(self.channels[self.loop_index])
         self.seen = [s.cnt0 for s in self.channels]
-        self.out = Stream.create(f"{d['name']}disp", self.shape, np.float32, mode=mode)
+        self.out = Stream.create(f"{d['name']}disp", self.shape, np.float32, mode=mode,
+                                 cbsize=cb)
         # cnt0 of every channel that went into the last sum, written just before the sum:
         # lets a lockstep simulation know which commands the mirror shape contains
-        self.sources = Stream.create(f"{d['name']}disp_src", (n,), np.uint64, mode=mode)
+        self.sources = Stream.create(f"{d['name']}disp_src", (n,), np.uint64, mode=mode,
+                                     cbsize=cb)
         self.src = np.zeros(n, np.uint64)
         self.sum = np.zeros(self.shape, np.float32)
         self.sum64 = np.zeros(self.shape, np.float64)

@@ -32,13 +32,13 @@ from ..worker import TimingRing, Worker
 log = logging.getLogger("rtcd.reconstructor")
 
 
-def attach_or_create(name: str, shape: tuple, dtype, mode: int) -> Stream:
+def attach_or_create(name: str, shape: tuple, dtype, mode: int, cbsize: int = 0) -> Stream:
     """The output stream: an existing one of that shape (another program's, e.g. the
     stream CACAO's modal filter reads) is written in place; otherwise it is created."""
     try:
         s = Stream.open(name)
     except StreamError:
-        return Stream.create(name, shape, dtype, mode=mode)
+        return Stream.create(name, shape, dtype, mode=mode, cbsize=cbsize)
     if s.shape != tuple(shape) or s.dtype != np.dtype(dtype):
         s.close()
         raise RuntimeError(f"existing stream {name} has shape {s.shape} {s.dtype}; the "
@@ -66,10 +66,12 @@ class ReconstructorWorker(Worker):
         self.modes = np.empty(model.n_modes, np.float32)
         self.tt = np.zeros(2, np.float32)
         self.fluxes = np.empty(4, np.float32)
-        mode = self.cfg["stream_mode"]
-        self.out = attach_or_create(self.names["modes"], (model.n_modes,), np.float32, mode)
-        self.out_tt = Stream.create(self.names["tip_tilt"], (2,), np.float32, mode=mode)
-        self.out_time = Stream.create(self.names["recon_time"], (1,), np.float32, mode=mode)
+        mode, cb = self.cfg["stream_mode"], self.cfg["stream_cb_frames"]
+        self.out = attach_or_create(self.names["modes"], (model.n_modes,), np.float32, mode, cb)
+        self.out_tt = Stream.create(self.names["tip_tilt"], (2,), np.float32, mode=mode,
+                                    cbsize=cb)
+        self.out_time = Stream.create(self.names["recon_time"], (1,), np.float32, mode=mode,
+                                      cbsize=cb)
         self.time_us = np.zeros(1, np.float32)
         self.model_path = rec["model"]
         self.compute_us = TimingRing()

@@ -25,11 +25,13 @@ def test_valid_config_fills_defaults_and_resolves_paths(tmp_path, assets):
     assert cfg["controller"]["leak"] == 0.01
     assert cfg["controller"]["tip_tilt"]["gain"] == 0.2
     assert cfg["dms"]["tweeter"]["shape"] == [50, 50]
+    assert cfg["stream_cb_frames"] == 64
     assert os.path.isabs(cfg["reconstructor"]["model"])
 
 
 @pytest.mark.parametrize("sections, key, fragment", [
     ({"controller": {"gain": -0.4}}, "controller.gain", "a number >= 0"),
+    ({"stream_cb_frames": -1}, "stream_cb_frames", ">= 0"),
     ({"camera": {"driver": "webcam"}}, "camera.driver", "one of 'replay'"),
     ({"camera": {"shape": [120]}}, "camera.shape", "a 2-D shape"),
     ({"camera": {"rate_hz": "fast"}}, "camera.rate_hz", "a number"),

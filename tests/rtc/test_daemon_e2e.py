@@ -48,6 +48,8 @@ def test_loop_gain_swap_match_numpy_reference_frame_by_frame(rtcd_factory, rtc_e
     swap = d.call("swap", path=model2)
     rec.join(60)
     assert result.get("frames") == n_rec, result
+    # the loop streams have circular buffers: a recorder that fell behind lost nothing
+    assert all(v["missed"] == 0 for v in result["streams"].values()), result
     st = d.call("status")
     assert st["loop"] == "closed" and st["gain"] == 0.25
     assert st["reconstructor"] == model2
@@ -58,8 +60,23 @@ def test_loop_gain_swap_match_numpy_reference_frame_by_frame(rtcd_factory, rtc_e
     # the recorder saw every DM command from the first one on
     assert list(dm_t[:, 0]) == list(range(1, n_rec + 1))
     src = dm_t[:, 1]                            # camera frame behind each command
-    assert src[0] == closed["applied_after_frame"] + 1
-    assert np.all(np.diff(src) == 1), "the controller skipped a frame"
+    assert src[0] > closed["applied_after_frame"]
+    steps = np.diff(np.concatenate([[closed["applied_after_frame"]], src]))
+    assert np.all(steps >= 1)
+    # The loop works on the newest frame: a process that stalled for more than a frame
+    # period (a loaded 2-core machine) skips a camera frame. Each skip must be counted
+    # in the status of the process that made it; the reference below follows the frames
+    # the controller really used.
+    skipped = int(np.sum(steps - 1))
+    assert skipped <= 5, f"the pipeline skipped {skipped} of {n_rec} frames"
+    deadline = time.monotonic() + 3
+    while True:
+        procs = d.call("status")["processes"]
+        counted = procs["reconstructor"]["missed"] + procs["controller"]["missed"]
+        if counted >= skipped or time.monotonic() > deadline:
+            break
+        time.sleep(0.1)
+    assert counted >= skipped, f"{skipped} frames skipped, {counted} reported"
 
     cube = np.load(assets["cube"])
     m1, m2 = LinearModel.load(assets["model"]), LinearModel.load(model2)

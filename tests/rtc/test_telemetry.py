@@ -243,3 +243,46 @@ def test_missing_output_directory(shm_dir, tmp_path):
     Stream.create("s", (2,), np.float32).close()
     with pytest.raises(FileNotFoundError):
         record(["s"], 1, tmp_path / "no" / "x.fits")
+
+
+def test_frames_the_recorder_fell_behind_on_come_back_from_the_circular_buffer(shm_dir,
+                                                                               tmp_path):
+    # bursts of 20 frames written back to back by a thread of this process: the recorder
+    # (another thread, same GIL) falls behind on nearly every burst, by far less than the
+    # 256 frames of the circular buffer
+    with_cb = Stream.create("with_cb", (8,), np.float32, cbsize=256)
+    without = Stream.create("without_cb", (8,), np.float32)
+    streams = [with_cb, without]
+    stop = threading.Event()
+
+    def bursts():
+        _wait_for_readers(streams, 5)
+        f = np.empty(8, np.float32)
+        k = 0
+        while not stop.is_set() and k < 4000:
+            for _ in range(20):
+                k += 1
+                f.fill(k)
+                for s in streams:
+                    s.write(f)
+            time.sleep(0.005)
+
+    t = threading.Thread(target=bursts, daemon=True)
+    t.start()
+    try:
+        summary = record(["with_cb", "without_cb"], 400, tmp_path / "t.fits", timeout_s=5)
+    finally:
+        stop.set()
+        t.join(5)
+    hdus = {name: (data, h) for name, data, h in read_fits(tmp_path / "t.fits")}
+    got, lost = summary["streams"]["with_cb"], summary["streams"]["without_cb"]
+    assert lost["missed"] > 0 and lost["recovered"] == 0      # it did fall behind
+    assert got["missed"] == 0 and got["recovered"] > 0
+    cube, h = hdus["WITH_CB"]
+    cnt0 = hdus["WITH_CB_T"][0][:, 0]
+    np.testing.assert_array_equal(cnt0, np.arange(cnt0[0], cnt0[0] + 400))
+    assert (cube == cnt0[:, None]).all(), "a recovered frame is not the frame of its cnt0"
+    assert h["CBRECOV"] == got["recovered"] and h["MISSED"] == 0
+    assert hdus["WITHOUT_CB"][1]["CBRECOV"] == 0
+    for s in streams:
+        s.destroy()
