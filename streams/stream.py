@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import mmap
 import os
+import struct
 import time
 from pathlib import Path
 
@@ -46,6 +47,9 @@ def stream_path(name: str, directory=None) -> Path:
 def _check_name(name: str) -> None:
     if not name or "/" in name or len(name.encode()) >= 80:
         raise ValueError(f"invalid stream name {name!r}: 1..79 bytes, no '/'")
+
+
+_CB_RECORD = struct.Struct("<QQqqqq")   # L.CB_RECORD_DTYPE's fields, offsets 0 to 40
 
 
 def _split_ns(ns: int):
@@ -456,11 +460,12 @@ class Stream:
             if slot == 0:
                 self._cbcycle[0] += 1
             np.copyto(self.cb_data[slot], self.data)
-            rec = self.cb_records[slot]
-            rec["cnt0"] = cnt0
-            rec["cnt1"] = self._cnt1[0]
-            rec["atime"] = _split_ns(now if atime_ns is None else atime_ns)
-            rec["writetime"] = _split_ns(now)
+            at_s, at_ns = _split_ns(now if atime_ns is None else atime_ns)
+            wt_s, wt_ns = _split_ns(now)
+            # the record (cnt0, cnt1, atime, writetime) in one call: a few us faster per
+            # frame than setting the structured fields one by one
+            _CB_RECORD.pack_into(self._mm, self.layout.cb_records + slot * L.CB_RECORD_SIZE,
+                                 cnt0, int(self._cnt1[0]), at_s, at_ns, wt_s, wt_ns)
             self._cbindex[0] = slot
         s, ns = divmod(now, 1_000_000_000)
         self._writetime[0] = s
