@@ -68,7 +68,8 @@ CHECKPOINT_VERSION = 1
 
 # Arguments that define the run: on --resume the checkpoint's values are used.
 _RUN_ARGS = ("batch_size", "lr", "lr_decay", "l2_last", "eps_nm", "seed", "split_seed",
-             "magnitude_range", "channels", "all_pixels", "init")
+             "magnitude_range", "channels", "all_pixels", "init", "init_lr_factor",
+             "fresh_params")
 
 
 # --------------------------------------------------------------------- data
@@ -135,7 +136,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "(0 = training flux)")
     p.add_argument("--init", help="model.pt or exported .onnx (fp32, fp16 or int8) to start "
                    "from: transfer learning, fine-tuning a shipped model")
+    p.add_argument("--init-lr-factor", type=float, default=1.0, metavar="F",
+                   help="with --init: the weights taken from the initial model learn at F x "
+                        "--lr, the levels --channels adds (and the decoder that reads them) "
+                        "at --lr; e.g. 0.1 when deepening, so the trained weights stay "
+                        "near their optimum (default 1)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    p.set_defaults(fresh_params=None)     # set by --init (names of the added weights)
     p.add_argument("--checkpoint-every", type=int, default=500, metavar="K",
                    help="also checkpoint every K batches (default 500)")
     p.add_argument("--stop-after-batches", type=int, metavar="K",
@@ -272,6 +279,19 @@ def _evaluate(model, dataset: FrameDataset, d: _Dist, args, batch: int = 256):
     return loss_sum / n, math.sqrt(sq_sum / n)
 
 
+def _param_groups(model, args):
+    """One group at --lr, or, after --init, the fresh weights at --lr and the initial
+    model's at --init-lr-factor x --lr (the same grouping on resume)."""
+    fresh = getattr(args, "fresh_params", None)
+    if fresh is None or args.init_lr_factor == 1.0:
+        return [{"params": list(model.parameters()), "lr": args.lr}]
+    fresh = set(fresh)
+    new = [p for n, p in model.named_parameters() if n in fresh]
+    old = [p for n, p in model.named_parameters() if n not in fresh]
+    return [g for g in ({"params": new, "lr": args.lr},
+                        {"params": old, "lr": args.lr * args.init_lr_factor}) if g["params"]]
+
+
 def _adam(parameters, lr: float):
     """Adam, with the fused kernel where this torch build has it (3-5x faster on CPU)."""
     parameters = list(parameters)
@@ -290,6 +310,7 @@ def _setup(args, data: ChunkedDataset, train_idx, checkpoint):
         model = UNetReconstructor.from_config(checkpoint["model_config"],
                                               checkpoint["state_dict"])
         return params, model, checkpoint["modes"]
+    args.fresh_params = None          # every weight is new: one learning rate
     geometry = data.geometry
     basis = args.basis or geometry.get("basis", "unknown")
     m2c = np.load(args.m2c) if args.m2c else None
@@ -310,7 +331,13 @@ def _setup(args, data: ChunkedDataset, train_idx, checkpoint):
             if len(args.channels) <= len(have) or list(args.channels[:len(have)]) != have:
                 raise SystemExit(f"--init {args.init} has channels {have}; --channels "
                                  f"{list(args.channels)} must repeat them and add levels")
+            old = set(model.state_dict())
+            deepest = f"dec{model.levels}."
             model = model.deepened(args.channels[len(have):])
+            args.fresh_params = sorted(n for n, _ in model.named_parameters()
+                                       if n not in old or n.startswith(deepest))
+        else:
+            args.fresh_params = []
         args.channels = model.config["channels"]
         return params, model, info["modes"]
     centres = (list(zip(args.crop_centres[0::2], args.crop_centres[1::2]))
@@ -374,7 +401,7 @@ def _train(args, d: _Dist) -> int:
     net = (torch.nn.parallel.DistributedDataParallel(
         model, device_ids=[d.local_rank] if d.device.type == "cuda" else None)
         if d.enabled else model)
-    optimizer = _adam(model.parameters(), args.lr)
+    optimizer = _adam(_param_groups(model, args), args.lr)
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=args.lr_decay)
     epoch, batch_start, step = 0, 0, 0
     history = {"epoch": [], "train_loss": [], "val_loss": [], "val_rms_nm": [], "lr": [],

@@ -77,8 +77,17 @@ def test_train_export_load_run(dataset, tmp_path, capsys):
 
     # deepening: --init with a longer --channels adds U-net levels below the initial model's
     deep = tmp_path / "deep"
-    assert train(["--data", dataset, "--out", str(deep), "--channels", "4", "8", "8", "16",
-                  "--threads", "1", "--epochs", "1", "--init", str(out / "model.onnx")]) == 0
+    deep_args = ["--data", dataset, "--out", str(deep), "--channels", "4", "8", "8", "16",
+                 "--threads", "1", "--init", str(out / "model.onnx"), "--init-lr-factor", "0.1",
+                 "--log-every", "2"]
+    assert train(deep_args + ["--epochs", "2", "--stop-after-batches", "3"]) == 0
+    ckpt = torch.load(deep / "checkpoint.pt", map_location="cpu", weights_only=False)
+    groups = ckpt["optimizer"]["param_groups"]
+    assert [g["lr"] for g in groups] == pytest.approx([3e-3, 3e-4])
+    fresh = ckpt["args"]["fresh_params"]
+    assert "enc4.weight" in fresh and "dec3.weight" in fresh and "fc.weight" not in fresh
+    assert len(groups[0]["params"]) == len(fresh)
+    assert train(deep_args + ["--epochs", "1", "--resume"]) == 0     # same groups on resume
     deep_model, deep_info = load_model(deep / "model.pt")
     assert deep_info["config"]["channels"] == [4, 8, 8, 16]
     deep_rec = load_reconstructor(deep / "model.onnx")
