@@ -5,7 +5,6 @@
 instance: rtcd
 loop: aol1
 stream_mode: 0660   # octal: rw for owner and group
-stream_cb_frames: 64   # circular buffer of the loop streams (telemetry recovers from it)
 camera:
   driver: ocam2k
   stream: camwfs
