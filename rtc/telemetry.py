@@ -92,14 +92,19 @@ class _Collector:
         self.meta_races = 0
         self.error: TelemetryError | None = None
 
-    def _read_one(self, out: np.ndarray, stop: threading.Event) -> bool:
-        """Untorn copy of the next frame into ``out``; False when told to stop."""
+    def _read_one(self, out: np.ndarray | None, stop: threading.Event) -> bool:
+        """Wait for the next frame and copy it (untorn) into ``out``, or only wait when
+        ``out`` is None; False when told to stop."""
         deadline = time.monotonic() + self.timeout_s
         r = self.reader
         while True:
             remaining = deadline - time.monotonic()
             try:
-                r.read(max(min(remaining, _POLL_S), 0.0), out=out)
+                limit = max(min(remaining, _POLL_S), 0.0)
+                if out is None:
+                    r.wait(limit)
+                else:
+                    r.read(limit, out=out)
                 return True
             except StreamTimeout:
                 if stop.is_set():
@@ -148,48 +153,74 @@ class _Collector:
             stop.set()
 
     def _run(self, stop: threading.Event) -> None:
+        if self.reader.stream.cb_records is not None:
+            self._run_cb(stop)
+            return
         r = self.reader
-        with_cb = r.stream.cb_records is not None
-        current = np.empty(self.shape, self.dtype) if with_cb else None
-        # with a circular buffer even the frames published between the start and the first
-        # wake-up are recorded: "the next n frames" from the moment the reader was made
-        i, prev = 0, (r.last_cnt0 if with_cb else None)
-        while i < self.n:
-            if stop.is_set():
+        for i in range(self.n):
+            if stop.is_set() or not self._read_one(self.frames[i], stop):
                 return
-            if not self._read_one(current if with_cb else self.frames[i], stop):
+            self._check_shape(r.stream)
+            self._store(i, r.last_cnt0)   # the cnt0 of the copy (Reader.read keeps it exact)
+
+    def _run_cb(self, stop: threading.Event) -> None:
+        """With a circular buffer every frame, and its own record, comes from the buffer:
+        each wake-up collects all frames since the last one collected, so a collector
+        that fell behind (by less than the buffer) loses nothing, and "the next n
+        frames" counts from the moment the reader was made."""
+        r = self.reader
+        i, prev = 0, r.last_cnt0
+        while i < self.n:
+            if stop.is_set() or not self._read_one(None, stop):
                 return
             s = r.stream
-            if tuple(s.shape) != self.shape or np.dtype(s.dtype) != self.dtype:
-                raise TelemetryError(self.name, f"stream re-created with shape {s.shape} "
-                                                f"{s.dtype} (was {self.shape} {self.dtype})")
-            c = r.last_cnt0  # the cnt0 of the frame just copied (Reader.read keeps it exact)
-            if with_cb and prev is not None and c > prev + 1:
-                # fell behind: the skipped frames are still in the circular buffer
-                for k in range(prev + 1, c):
-                    if i == self.n:
-                        break
-                    if s.copy_cb_frame(k, out=self.frames[i]) is None:
-                        continue                    # already overwritten: a real miss
-                    self._store(i, k, prev)
-                    prev = k
-                    self.recovered += 1
-                    i += 1
+            self._check_shape(s)
+            newest = r.last_cnt0
+            if newest <= prev:           # the stream was re-created: its count restarted
+                prev = newest - 1
+            for k in range(prev + 1, newest + 1):
                 if i == self.n:
-                    break
-            if with_cb:
-                np.copyto(self.frames[i], current)
-            self._store(i, c, prev)
-            prev = c
-            i += 1
+                    return
+                meta = self._copy_from_cb(s, k, self.frames[i])
+                if meta is None:
+                    continue                 # overwritten before it was collected: lost
+                self.meta[i] = (k,) + meta
+                if i > 0 and k > prev + 1:
+                    self.missed += k - prev - 1
+                if k < newest:
+                    self.recovered += 1
+                self.got = i + 1
+                prev = k
+                i += 1
+            prev = max(prev, newest)
 
-    def _store(self, i: int, c: int, prev: int | None) -> None:
+    def _check_shape(self, s) -> None:
+        if tuple(s.shape) != self.shape or np.dtype(s.dtype) != self.dtype:
+            raise TelemetryError(self.name, f"stream re-created with shape {s.shape} "
+                                            f"{s.dtype} (was {self.shape} {self.dtype})")
+
+    @staticmethod
+    def _copy_from_cb(s, k: int, out: np.ndarray):
+        """Copy frame ``k`` and its (cnt1, atime_ns, writetime_ns) from the circular
+        buffer; None when it is gone. The record is read before the frame and both are
+        valid when :meth:`Stream.copy_cb_frame` finds the slot untouched after the copy."""
+        slot = s.cb_slot(k)
+        if slot is None:
+            return None
+        rec = s.cb_records[slot].copy()
+        if int(rec["cnt0"]) != k or s.copy_cb_frame(k, out=out) is None:
+            return None
+        return (int(rec["cnt1"]), int(rec["atime"][0]) * 1_000_000_000 + int(rec["atime"][1]),
+                int(rec["writetime"][0]) * 1_000_000_000 + int(rec["writetime"][1]))
+
+    def _store(self, i: int, c: int) -> None:
         """Record the metadata of frame ``c`` (just copied into slot ``i``)."""
         cnt1, at, wt, exact = self._metadata(c)
         self.meta[i] = (c, cnt1, at, wt)
         if not exact:
             self.meta_races += 1
-        if i > 0 and c > prev + 1:   # (a re-created stream restarts at 1)
+        prev = int(self.meta[i - 1, 0]) if i else c
+        if c > prev + 1:             # (a re-created stream restarts at 1)
             self.missed += c - prev - 1
         self.got = i + 1
 
