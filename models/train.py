@@ -359,7 +359,10 @@ def _setup(args, data: ChunkedDataset, train_idx, checkpoint):
 
 def train(argv=None) -> int:
     """Run the training CLI; returns the process exit status."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not (math.isfinite(args.init_lr_factor) and args.init_lr_factor >= 0):
+        parser.error(f"--init-lr-factor must be a finite number >= 0, got {args.init_lr_factor}")
     if args.threads:
         torch.set_num_threads(args.threads)
     d = _Dist(args.device)

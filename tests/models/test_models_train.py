@@ -95,6 +95,9 @@ def test_train_export_load_run(dataset, tmp_path, capsys):
         expected = deep_model(torch.from_numpy(image[None]))[0].numpy()
     np.testing.assert_allclose(deep_rec.apply(image), expected, rtol=1e-4,
                                atol=1e-4 * np.abs(expected).max())
+    with pytest.raises(SystemExit):                  # argparse error, exit status 2
+        train(["--data", dataset, "--out", str(tmp_path / "bad"), "--init-lr-factor", "-1"])
+    assert "--init-lr-factor must be a finite number >= 0" in capsys.readouterr().err
     with pytest.raises(SystemExit, match="must repeat them and add levels"):
         train(["--data", dataset, "--out", str(tmp_path / "bad"), "--channels", "8", "8", "8",
                "--threads", "1", "--epochs", "1", "--init", str(out / "model.onnx")])
