@@ -115,24 +115,12 @@ class _Collector:
                                          ) from None
 
     def _metadata(self, c: int):
-        """(cnt1, atime_ns, writetime_ns, exact) of frame ``c``, just copied.
-
-        With a circular buffer the frame's own record gives exact values.
-        Otherwise they are read from the stream header, which a writer may
-        update for the next frame between the copy and this read: the read
-        is bracketed by checks of cnt0 and the write flag and ``exact`` is
-        False when a newer frame's values may have been read.
+        """(cnt1, atime_ns, writetime_ns, exact) of frame ``c`` (no circular buffer), just
+        copied, from the stream header: a writer may update it for the next frame between
+        the copy and this read, so the read is bracketed by checks of cnt0 and the write
+        flag and ``exact`` is False when a newer frame's values may have been read.
         """
         s = self.reader.stream
-        if s.cb_records is not None:
-            slot = s.cb_slot(c)
-            if slot is not None:
-                rec = s.cb_records[slot]
-                cnt1 = int(rec["cnt1"])
-                at = int(rec["atime"][0]) * 1_000_000_000 + int(rec["atime"][1])
-                wt = int(rec["writetime"][0]) * 1_000_000_000 + int(rec["writetime"][1])
-                if int(rec["cnt0"]) == c:  # the writer sets cnt0 first when reusing a slot
-                    return cnt1, at, wt, True
         w0, c0 = s.writing, s.cnt0
         cnt1, at, wt = s.cnt1, s.atime_ns, s.writetime_ns
         exact = not w0 and c0 == c and not s.writing and s.cnt0 == c
@@ -155,13 +143,23 @@ class _Collector:
     def _run(self, stop: threading.Event) -> None:
         if self.reader.stream.cb_records is not None:
             self._run_cb(stop)
-            return
+        else:
+            self._run_header(stop)
+        d = np.diff(self.meta[:self.got, 0])
+        self.missed = int(np.sum(d[d > 1] - 1))   # cnt0 gaps (a re-created stream restarts)
+
+    def _run_header(self, stop: threading.Event) -> None:
         r = self.reader
         for i in range(self.n):
             if stop.is_set() or not self._read_one(self.frames[i], stop):
                 return
             self._check_shape(r.stream)
-            self._store(i, r.last_cnt0)   # the cnt0 of the copy (Reader.read keeps it exact)
+            c = r.last_cnt0                   # the cnt0 of the copy (Reader.read keeps it exact)
+            cnt1, at, wt, exact = self._metadata(c)
+            self.meta[i] = (c, cnt1, at, wt)
+            if not exact:
+                self.meta_races += 1
+            self.got = i + 1
 
     def _run_cb(self, stop: threading.Event) -> None:
         """With a circular buffer every frame, and its own record, comes from the buffer:
@@ -178,51 +176,24 @@ class _Collector:
             newest = r.last_cnt0
             if newest <= prev:           # the stream was re-created: its count restarted
                 prev = newest - 1
-            for k in range(prev + 1, newest + 1):
+            # frames older than the buffer are gone: counted as cnt0 gaps
+            for k in range(max(prev + 1, newest - s.layout.cbsize + 1), newest + 1):
                 if i == self.n:
                     return
-                meta = self._copy_from_cb(s, k, self.frames[i])
-                if meta is None:
+                got = s.read_cb(k, out=self.frames[i])
+                if got is None:
                     continue                 # overwritten before it was collected: lost
-                self.meta[i] = (k,) + meta
-                if i > 0 and k > prev + 1:
-                    self.missed += k - prev - 1
+                self.meta[i] = (k,) + got[1:]
                 if k < newest:
                     self.recovered += 1
-                self.got = i + 1
-                prev = k
                 i += 1
-            prev = max(prev, newest)
+                self.got = i
+                prev = k
 
     def _check_shape(self, s) -> None:
         if tuple(s.shape) != self.shape or np.dtype(s.dtype) != self.dtype:
             raise TelemetryError(self.name, f"stream re-created with shape {s.shape} "
                                             f"{s.dtype} (was {self.shape} {self.dtype})")
-
-    @staticmethod
-    def _copy_from_cb(s, k: int, out: np.ndarray):
-        """Copy frame ``k`` and its (cnt1, atime_ns, writetime_ns) from the circular
-        buffer; None when it is gone. The record is read before the frame and both are
-        valid when :meth:`Stream.copy_cb_frame` finds the slot untouched after the copy."""
-        slot = s.cb_slot(k)
-        if slot is None:
-            return None
-        rec = s.cb_records[slot].copy()
-        if int(rec["cnt0"]) != k or s.copy_cb_frame(k, out=out) is None:
-            return None
-        return (int(rec["cnt1"]), int(rec["atime"][0]) * 1_000_000_000 + int(rec["atime"][1]),
-                int(rec["writetime"][0]) * 1_000_000_000 + int(rec["writetime"][1]))
-
-    def _store(self, i: int, c: int) -> None:
-        """Record the metadata of frame ``c`` (just copied into slot ``i``)."""
-        cnt1, at, wt, exact = self._metadata(c)
-        self.meta[i] = (c, cnt1, at, wt)
-        if not exact:
-            self.meta_races += 1
-        prev = int(self.meta[i - 1, 0]) if i else c
-        if c > prev + 1:             # (a re-created stream restarts at 1)
-            self.missed += c - prev - 1
-        self.got = i + 1
 
 
 def _check_args(stream_names, n_frames, timeout_s):
@@ -357,8 +328,9 @@ def record(stream_names: list, n_frames: int, out_path, directory=None,
         ``{"path": str, "frames": n_frames, "streams": {name: {"shape":
         tuple, "dtype": str, "missed": int, "recovered": int, "meta_races":
         int}}}``, where ``recovered`` counts the frames read back from the
-        stream's circular buffer after the collector fell behind, ``missed`` counts frames the writer published between the first and
-        the last recorded frame that were not recorded (cnt0 gaps), and
+        stream's circular buffer after the collector fell behind, ``missed``
+        the frames the writer published between the first and the last
+        recorded frame that were not recorded (cnt0 gaps), and
         ``meta_races`` the frames whose cnt1/timestamps may be a newer
         frame's.
 

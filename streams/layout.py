@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import struct
+
 import numpy as np
 
 VERSION = b"2.00"
@@ -100,6 +102,9 @@ CB_RECORD_DTYPE = np.dtype({
     "offsets": [0, 8, 16, 32],
     "itemsize": CB_RECORD_SIZE,
 })
+CB_RECORD_STRUCT = struct.Struct("<QQqqqq")
+"""The same record packed in one call (cnt0, cnt1, atime s, ns, writetime s, ns)."""
+assert CB_RECORD_STRUCT.size <= CB_RECORD_SIZE
 
 
 def align8(n: int) -> int:

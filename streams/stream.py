@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import mmap
 import os
-import struct
 import time
 from pathlib import Path
 
@@ -47,9 +46,6 @@ def stream_path(name: str, directory=None) -> Path:
 def _check_name(name: str) -> None:
     if not name or "/" in name or len(name.encode()) >= 80:
         raise ValueError(f"invalid stream name {name!r}: 1..79 bytes, no '/'")
-
-
-_CB_RECORD = struct.Struct("<QQqqqq")   # L.CB_RECORD_DTYPE's fields, offsets 0 to 40
 
 
 def _split_ns(ns: int):
@@ -464,7 +460,7 @@ class Stream:
             wt_s, wt_ns = _split_ns(now)
             # the record (cnt0, cnt1, atime, writetime) in one call: a few us faster per
             # frame than setting the structured fields one by one
-            _CB_RECORD.pack_into(self._mm, self.layout.cb_records + slot * L.CB_RECORD_SIZE,
+            L.CB_RECORD_STRUCT.pack_into(self._mm, self.layout.cb_records + slot * L.CB_RECORD_SIZE,
                                  cnt0, int(self._cnt1[0]), at_s, at_ns, wt_s, wt_ns)
             self._cbindex[0] = slot
         s, ns = divmod(now, 1_000_000_000)
@@ -542,25 +538,36 @@ class Stream:
         slot = (newest_slot - back) % self.layout.cbsize
         return slot if int(self.cb_records[slot]["cnt0"]) == cnt0 else None
 
-    def copy_cb_frame(self, cnt0: int, out: np.ndarray | None = None) -> np.ndarray | None:
-        """Untorn copy of frame ``cnt0`` from the circular buffer, or None when gone."""
+    def read_cb(self, cnt0: int, out: np.ndarray | None = None):
+        """Untorn copy of frame ``cnt0`` and its own record from the circular buffer.
+
+        Returns ``(frame, cnt1, atime_ns, writetime_ns)``, or None when the
+        frame was overwritten (or not written yet).
+        """
         slot = self.cb_slot(cnt0)
         if slot is None:
             return None
         if out is None:
             out = np.empty(self.layout.shape, self.layout.dtype)
         before, busy_before = int(self._cnt0[0]), int(self._write[0])
+        c0, cnt1, at_s, at_ns, wt_s, wt_ns = L.CB_RECORD_STRUCT.unpack_from(
+            self._mm, self.layout.cb_records + slot * L.CB_RECORD_SIZE)
         np.copyto(out, self.cb_data[slot])
-        if int(self.cb_records[slot]["cnt0"]) != cnt0:
+        if c0 != cnt0 or int(self.cb_records[slot]["cnt0"]) != cnt0:
             return None  # overwritten
         # A writer fills the next slot before it publishes that frame's cnt0, so the frame
-        # being written is at most cnt0 + 1: the copy is untorn when that frame does not
-        # go to this slot, or when no write overlapped the copy.
+        # being written is at most cnt0 + 1: the record and the copy are untorn when that
+        # frame does not go to this slot, or when no write overlapped them.
         after = int(self._cnt0[0])
         if after + 1 - cnt0 < self.layout.cbsize or \
                 (not busy_before and not self._write[0] and after == before):
-            return out
+            return out, cnt1, at_s * 1_000_000_000 + at_ns, wt_s * 1_000_000_000 + wt_ns
         return None
+
+    def copy_cb_frame(self, cnt0: int, out: np.ndarray | None = None) -> np.ndarray | None:
+        """Untorn copy of frame ``cnt0`` from the circular buffer, or None when gone."""
+        got = self.read_cb(cnt0, out)
+        return None if got is None else got[0]
 
     # ------------------------------------------------------------------ lifetime
     def close(self) -> None:
