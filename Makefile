@@ -51,7 +51,7 @@ linear:
 
 cnn:
 	$(PYTHON) -m models.train --data data/bench --out runs/cnn --m2c build/sim/m2c.npy --threads 2
-	$(PYTHON) -m models.compact int8 runs/cnn/model.onnx models/shipped/cnn.onnx
+	$(PYTHON) -m models.compact int4 runs/cnn/model.onnx models/shipped/cnn.onnx
 
 # the "faint" CNN: transfer learning from the shipped one on magnitudes 0-10 (8.5 min an epoch here)
 cnn-faint:

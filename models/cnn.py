@@ -288,9 +288,9 @@ def load_onnx_model(path):
     The inverse of :func:`models.export.export_onnx`, for fine-tuning a shipped
     or deployed model (e.g. ``--init models/shipped/cnn.onnx`` on data newly
     recorded from the instrument). Weights stored as float16
-    (``models.compact fp16``) or int8 (``models.compact int8``: the fully
-    connected layer, dequantised here as ``(q - zero_point) * scale``) come
-    back as float32.
+    (``models.compact fp16``), int8 (``models.compact int8``: the fully
+    connected layer, dequantised here as ``(q - zero_point) * scale``) or
+    4-bit (``models.compact int4``, blockwise scales) come back as float32.
 
     Returns
     -------
@@ -327,6 +327,17 @@ def load_onnx_model(path):
     for name, arr in list(weights.items()):          # models.compact fp16
         if name.endswith("_fp16"):
             weights[name[:-5]] = arr.astype(np.float32)
+    if "fc.weight" not in weights and "fc.weight_nbits_q" in weights:   # models.compact int4
+        from onnx import helper
+        from .compact import dequantize_blockwise
+        node = next((n for n in graph_model.graph.node
+                     if n.op_type == "MatMulNBits" and n.input[1] == "fc.weight_nbits_q"), None)
+        if node is None:
+            raise ModelError(f"{path}: fc.weight_nbits_q is not the weight of a MatMulNBits node")
+        attrs = {a.name: helper.get_attribute_value(a) for a in node.attribute}
+        weights["fc.weight"] = dequantize_blockwise(
+            weights["fc.weight_nbits_q"], weights["fc.weight_nbits_scales"],
+            int(attrs["bits"]), int(attrs["K"]))
     if "fc.weight" not in weights and "fc.weight_Transposed_quantized" in weights:
         q = weights["fc.weight_Transposed_quantized"].astype(np.float32)
         zero = weights["fc.weight_Transposed_zero_point"].astype(np.float32)

@@ -1,4 +1,4 @@
-"""Smaller and faster model files: float16 storage, int8 fully connected layer.
+"""Smaller and faster model files: float16 storage, int8 or 4-bit fully connected layer.
 
 :func:`compact_onnx` rewrites every large float32 initializer of an ONNX file
 as float16 followed by a Cast back to float32 at the start of the graph;
@@ -14,6 +14,17 @@ which in this U-net is the last layer, the memory-bound part of the
 inference. Measured on the 1000-mode CNN here: batch-1 latency 2.35 ms ->
 0.81 ms, file 51 -> 13 MB, the mean residual on held-out data within 1%.
 The rtcd metadata is kept.
+
+:func:`quantize_onnx_nbits` (``int4``, the shipped CNN) stores the fully
+connected layer's weights in 4 bits, blockwise (one float32 scale per
+``block`` consecutive input pixels of each mode, symmetric, zero point 8),
+as onnxruntime's ``com.microsoft.MatMulNBits`` operator; with
+``accuracy_level=4`` the activations are quantised to int8 per block too, so
+a faint pixel is not rounded against the brightest one of the whole image,
+which is what the per-tensor activation quantisation of ``int8`` does (on the
+shipped CNN the int8 file's residual under 6 nm is 12-78% above float32; the
+4-bit one's 0.5-3%, see ``models/report`` and the README). Half the bytes of
+int8 to read per frame: the last layer is bound by memory bandwidth.
 """
 
 from __future__ import annotations
@@ -90,22 +101,174 @@ def quantize_onnx(src: str, dst: str) -> dict:
     return {"bytes_before": os.path.getsize(src), "bytes_after": os.path.getsize(dst)}
 
 
+NBITS_BLOCK = 32
+"""Input pixels per scale of a 4-bit weight row (the accuracy/speed trade, see the README)."""
+
+
+def quantize_blockwise(w: np.ndarray, bits: int = 4, block: int = NBITS_BLOCK):
+    """Blockwise symmetric quantisation of a (N, K) weight, MatMulNBits layout.
+
+    Each row is cut into ``ceil(K / block)`` blocks (the last padded with
+    zeros); a block's scale is its largest magnitude over ``2**(bits-1) - 1``
+    and its values are stored as ``round(w / scale) + 2**(bits-1)``, two per
+    byte for 4 bits (the first in the low nibble).
+
+    Returns
+    -------
+    packed : numpy.ndarray
+        uint8 (N, n_blocks, block * bits // 8).
+    scales : numpy.ndarray
+        float32 (N, n_blocks).
+    """
+    if bits not in (4, 8):
+        raise ValueError(f"bits must be 4 or 8, got {bits}")
+    if block < 16 or block & (block - 1):
+        raise ValueError(f"block must be a power of 2 >= 16, got {block}")
+    w = np.asarray(w, dtype=np.float32)
+    n, k = w.shape
+    n_blocks = -(-k // block)
+    padded = np.zeros((n, n_blocks * block), np.float32)
+    padded[:, :k] = w
+    blocks = padded.reshape(n, n_blocks, block)
+    qmax = 2 ** (bits - 1) - 1
+    amax = np.abs(blocks).max(axis=2)
+    scales = np.where(amax > 0, amax / qmax, 1.0).astype(np.float32)
+    q = np.clip(np.rint(blocks / scales[..., None]), -qmax - 1, qmax).astype(np.int16)
+    q = (q + 2 ** (bits - 1)).astype(np.uint8)
+    if bits == 4:
+        q = (q[..., 0::2] | (q[..., 1::2] << 4)).astype(np.uint8)
+    return np.ascontiguousarray(q), scales
+
+
+def dequantize_blockwise(packed: np.ndarray, scales: np.ndarray, bits: int, k: int) -> np.ndarray:
+    """The float32 (N, K) weight that :func:`quantize_blockwise` output stands for."""
+    packed = np.asarray(packed, dtype=np.uint8)
+    n, n_blocks = packed.shape[:2]
+    if bits == 4:
+        q = np.empty(packed.shape[:2] + (2 * packed.shape[2],), np.uint8)
+        q[..., 0::2] = packed & 0x0F
+        q[..., 1::2] = packed >> 4
+    else:
+        q = packed
+    scales = np.asarray(scales, dtype=np.float32).reshape(n, n_blocks)
+    w = (q.astype(np.float32) - 2 ** (bits - 1)) * scales[..., None]
+    return np.ascontiguousarray(w.reshape(n, -1)[:, :k])
+
+
+def _fully_connected_nodes(graph, inits: dict, min_elements: int):
+    """(node, weight name, (N, K) float32 weight, bias name or None) of each large FC."""
+    from onnx import helper, numpy_helper
+    found = []
+    for node in graph.node:
+        if node.op_type not in ("Gemm", "MatMul") or len(node.input) < 2:
+            continue
+        init = inits.get(node.input[1])
+        if init is None or init.data_type != 1 or np.prod(init.dims) < min_elements:
+            continue
+        w = numpy_helper.to_array(init)
+        bias = None
+        if node.op_type == "Gemm":
+            attrs = {a.name: helper.get_attribute_value(a) for a in node.attribute}
+            if attrs.get("transA", 0) or attrs.get("alpha", 1.0) != 1.0 \
+                    or attrs.get("beta", 1.0) != 1.0:
+                raise ModelError(f"Gemm node {node.name!r}: only alpha = beta = 1 without "
+                                 f"transA can be quantised, got {attrs}")
+            w = w if attrs.get("transB", 0) else w.T
+            bias = node.input[2] if len(node.input) > 2 and node.input[2] else None
+        else:
+            w = w.T          # MatMul: (K, N)
+        found.append((node, node.input[1], np.ascontiguousarray(w, dtype=np.float32), bias))
+    return found
+
+
+def quantize_onnx_nbits(src: str, dst: str, bits: int = 4, block: int = NBITS_BLOCK,
+                        accuracy_level: int = 4, min_elements: int = 100_000) -> dict:
+    """Write ``dst``: ``src`` with its large fully connected weights as MatMulNBits.
+
+    ``src`` must hold the weights in float32 (an exported CNN, not an already
+    compacted file). ``accuracy_level`` is onnxruntime's: 4 computes in int8
+    with the activations quantised per block, 0 in float32 on the dequantised
+    weights (slower; the reference the tests compare with).
+
+    Raises
+    ------
+    ModelError
+        When ``src`` has no float32 fully connected weight of at least
+        ``min_elements`` values, or the result loses the rtcd metadata.
+    """
+    import onnx
+    from onnx import helper, numpy_helper
+    from .onnx_backend import load_reconstructor
+    if accuracy_level not in (0, 1, 2, 3, 4):
+        raise ValueError(f"accuracy_level must be 0-4, got {accuracy_level}")
+    model = onnx.load(src)
+    graph = model.graph
+    inits = {i.name: i for i in graph.initializer}
+    found = _fully_connected_nodes(graph, inits, min_elements)
+    if not found:
+        raise ModelError(f"{src}: no float32 fully connected weight of at least {min_elements} "
+                         f"values (is it already compacted?)")
+    quantised = []
+    for node, wname, w, bias in found:
+        n, k = w.shape
+        packed, scales = quantize_blockwise(w, bits, block)
+        qname, sname = wname + "_nbits_q", wname + "_nbits_scales"
+        graph.initializer.remove(inits[wname])
+        graph.initializer.extend([numpy_helper.from_array(packed, qname),
+                                  numpy_helper.from_array(scales.ravel(), sname)])
+        out = node.output[0]
+        mm_out = out + "_nbits" if bias else out
+        new = [helper.make_node("MatMulNBits", [node.input[0], qname, sname], [mm_out],
+                                domain="com.microsoft", name=(node.name or wname) + "_nbits",
+                                K=k, N=n, bits=bits, block_size=block,
+                                accuracy_level=accuracy_level)]
+        if bias:
+            new.append(helper.make_node("Add", [mm_out, bias], [out],
+                                        name=(node.name or wname) + "_bias"))
+        at = list(graph.node).index(node)
+        graph.node.remove(node)
+        for j, nd in enumerate(new):
+            graph.node.insert(at + j, nd)
+        quantised.append(wname)
+    if not any(o.domain == "com.microsoft" for o in model.opset_import):
+        model.opset_import.append(helper.make_opsetid("com.microsoft", 1))
+    tmp = dst + ".tmp.onnx"
+    onnx.save(model, tmp)
+    try:
+        a, b = load_reconstructor(src), load_reconstructor(tmp)
+    except ModelError:
+        os.unlink(tmp)
+        raise
+    if not b.preprocess_params.same_as(a.preprocess_params) or b.n_modes != a.n_modes:
+        os.unlink(tmp)
+        raise ModelError(f"{src}: quantisation lost the rtcd metadata")
+    os.replace(tmp, dst)
+    return {"quantised": quantised, "bits": bits, "block": block,
+            "accuracy_level": accuracy_level, "bytes_before": os.path.getsize(src),
+            "bytes_after": os.path.getsize(dst)}
+
+
 def main(argv=None) -> int:
     """``python -m models.compact {fp16,int8,linear} SRC DST``: write the compact file."""
     import argparse
     import json
     p = argparse.ArgumentParser(prog="python -m models.compact",
                                 description="smaller and faster model files")
-    p.add_argument("kind", choices=("fp16", "int8", "linear"),
+    p.add_argument("kind", choices=("fp16", "int8", "int4", "linear"),
                    help="fp16: ONNX weights stored as float16; int8: ONNX fully connected "
-                        "layer quantised; linear: a linear model's matrix as float16")
+                        "layer quantised (per-tensor activations); int4: the fully connected "
+                        "layer in 4 bits, blockwise (the shipped CNN); linear: a linear "
+                        "model's matrix as float16")
     p.add_argument("src")
     p.add_argument("dst")
+    p.add_argument("--block", type=int, default=NBITS_BLOCK,
+                   help=f"int4: input pixels per scale (power of 2 >= 16, default {NBITS_BLOCK})")
     args = p.parse_args(argv)
-    fn = {"fp16": compact_onnx, "int8": quantize_onnx, "linear": compact_linear}[args.kind]
+    fn = {"fp16": compact_onnx, "int8": quantize_onnx, "linear": compact_linear,
+          "int4": lambda s, d: quantize_onnx_nbits(s, d, block=args.block)}[args.kind]
     try:
         print(json.dumps(fn(args.src, args.dst)))
-    except (ModelError, OSError) as exc:
+    except (ModelError, OSError, ValueError) as exc:
         print(f"models.compact: {exc}", file=sys.stderr)
         return 1
     return 0

@@ -64,7 +64,7 @@ def test_quantize_onnx_keeps_metadata_and_outputs(tmp_path):
     assert np.linalg.norm(yb - ya) / np.linalg.norm(ya) < 0.05
 
 
-@pytest.mark.parametrize("kind", ["fp32", "fp16", "int8"])
+@pytest.mark.parametrize("kind", ["fp32", "fp16", "int8", "int4"])
 def test_onnx_file_back_to_a_trainable_model(tmp_path, kind):
     """An exported (and compacted) CNN rebuilds as torch with the same outputs."""
     torch = pytest.importorskip("torch")
@@ -75,7 +75,8 @@ def test_onnx_file_back_to_a_trainable_model(tmp_path, kind):
     path = src
     if kind != "fp32":
         path = str(tmp_path / f"cnn_{kind}.onnx")
-        (compact_onnx if kind == "fp16" else quantize_onnx)(src, path)
+        from models.compact import quantize_onnx_nbits
+        {"fp16": compact_onnx, "int8": quantize_onnx, "int4": quantize_onnx_nbits}[kind](src, path)
     model, info = load_onnx_model(path)
     ref = load_reconstructor(src)
     assert info["preprocess_params"].same_as(ref.preprocess_params)
@@ -86,8 +87,9 @@ def test_onnx_file_back_to_a_trainable_model(tmp_path, kind):
     x = np.random.default_rng(2).uniform(0, 1, (4, 64, 64)).astype(np.float32)
     with torch.no_grad():
         y = model(torch.from_numpy(x[None]))[0].numpy()
-    expected = ref.apply(x)
-    tol = {"fp32": 1e-5, "fp16": 2e-3, "int8": 2e-2}[kind]
+    # 4 bits move each weight of this random model by ~10%: compare with the file itself
+    expected = (load_reconstructor(path) if kind == "int4" else ref).apply(x)
+    tol = {"fp32": 1e-5, "fp16": 2e-3, "int8": 2e-2, "int4": 2e-2}[kind]
     assert np.linalg.norm(y - expected) / np.linalg.norm(expected) < tol
     model.train()   # trainable: gradients reach every weight
     model(torch.from_numpy(x[None])).sum().backward()
@@ -103,3 +105,67 @@ def test_onnx_back_to_torch_refuses_a_foreign_file(tmp_path):
     bad.write_bytes(b"not a model")
     with pytest.raises(ModelError, match="bad.onnx"):
         load_onnx_model(bad)
+
+
+def test_blockwise_quantisation_round_trip_within_half_a_step():
+    from models.compact import dequantize_blockwise, quantize_blockwise
+    rng = np.random.default_rng(3)
+    w = rng.standard_normal((7, 100)).astype(np.float32)
+    w[2, 40:72] = 0.0                                   # an all-zero block
+    w[3, :] *= np.linspace(1e-3, 1, 100)                # blocks of very different scales
+    for bits in (4, 8):
+        packed, scales = quantize_blockwise(w, bits, block=32)
+        assert packed.shape == (7, 4, 32 * bits // 8) and scales.shape == (7, 4)
+        back = dequantize_blockwise(packed, scales, bits, 100)
+        step = np.repeat(scales, 32, axis=1)[:, :100]
+        assert np.all(np.abs(back - w) <= 0.5 * step + 1e-7)
+        assert np.all(back[2, 40:64] == 0)
+    with pytest.raises(ValueError, match="block"):
+        quantize_blockwise(w, 4, block=24)
+    with pytest.raises(ValueError, match="bits"):
+        quantize_blockwise(w, 3)
+
+
+def test_int4_file_computes_the_dequantised_layer_exactly(tmp_path):
+    """accuracy_level 0 (float32 on the dequantised weights) equals numpy: the packing is right."""
+    import onnx
+    from onnx import numpy_helper
+    from models.compact import dequantize_blockwise, quantize_onnx_nbits
+    src = _exported_cnn(tmp_path)
+    dst = str(tmp_path / "cnn_q4_exact.onnx")
+    quantize_onnx_nbits(src, dst, accuracy_level=0)
+    # numpy: the float32 graph with fc.weight replaced by its dequantised 4-bit version
+    g = onnx.load(dst)
+    w = {i.name: numpy_helper.to_array(i) for i in g.graph.initializer}
+    k = int(np.sum(w["valid_index"] >= 0))
+    w4 = dequantize_blockwise(w["fc.weight_nbits_q"], w["fc.weight_nbits_scales"], 4, k)
+    ref = onnx.load(src)
+    for init in ref.graph.initializer:
+        if init.name == "fc.weight":
+            assert not np.array_equal(numpy_helper.to_array(init), w4)   # it was quantised
+            init.CopyFrom(numpy_helper.from_array(w4, "fc.weight"))
+    ref_path = str(tmp_path / "cnn_dequantised.onnx")
+    onnx.save(ref, ref_path)
+    x = np.random.default_rng(4).uniform(0, 1, (4, 64, 64)).astype(np.float32)
+    y4, yref = load_reconstructor(dst).apply(x), load_reconstructor(ref_path).apply(x)
+    np.testing.assert_allclose(y4, yref, rtol=1e-4, atol=1e-4 * np.abs(yref).max())
+
+
+def test_int4_keeps_metadata_outputs_and_refuses_a_compacted_file(tmp_path):
+    from models.compact import main, quantize_onnx_nbits
+    from models.errors import ModelError
+    src = _exported_cnn(tmp_path)
+    dst = str(tmp_path / "cnn_q4.onnx")
+    info = quantize_onnx_nbits(src, dst)
+    assert info["quantised"] == ["fc.weight"] and info["bits"] == 4
+    assert info["bytes_after"] < 0.25 * info["bytes_before"]
+    a, b = load_reconstructor(src), load_reconstructor(dst)
+    assert b.preprocess_params.same_as(a.preprocess_params) and b.n_modes == a.n_modes
+    x = np.random.default_rng(1).uniform(0, 1, (4, 64, 64)).astype(np.float32)
+    ya, yb = a.apply(x), b.apply(x)
+    assert np.linalg.norm(yb - ya) / np.linalg.norm(ya) < 0.1   # random weights: ~10% each
+    with pytest.raises(ModelError, match="no float32 fully connected"):
+        quantize_onnx_nbits(dst, str(tmp_path / "again.onnx"))
+    assert main(["int4", dst, str(tmp_path / "again.onnx")]) == 1
+    assert main(["int4", src, str(tmp_path / "bad.onnx"), "--block", "24"]) == 1
+    assert not os.path.exists(tmp_path / "bad.onnx")
