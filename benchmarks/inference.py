@@ -6,10 +6,12 @@ machine's load affects them alike: ``model.apply`` on a preprocessed
 int8 (``reconstructor.precision``).
 
 Prints ``{"cnn_us": {"p50", "p99"}, "linear_us": {"p50", "p99"},
-"linear_int8_us": {...}, ...}``.
+"linear_int8_us": {...}, ...}``; with ``--cnn-baseline FILE`` also
+``"cnn_baseline_us"``, another CNN file timed in the same blocks (an earlier
+compaction of the same network, say).
 
     python benchmarks/inference.py [--cnn models/shipped/cnn.onnx]
-        [--linear models/shipped/linear.npz] [--n 3000]
+        [--linear models/shipped/linear.npz] [--n 3000] [--cnn-baseline FILE]
 """
 
 from __future__ import annotations
@@ -34,11 +36,14 @@ def main(argv=None):
     ap.add_argument("--linear", default=os.path.join(ROOT, "models", "shipped", "linear.npz"))
     ap.add_argument("--n", type=int, default=3000)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--cnn-baseline", help="another CNN file timed in the same run")
     args = ap.parse_args(argv)
     models = {"cnn": load_reconstructor(args.cnn, intra_op_threads=args.threads),
               "linear": load_reconstructor(args.linear, intra_op_threads=args.threads),
               "linear_int8": load_reconstructor(args.linear, precision="int8",
                                                 intra_op_threads=args.threads)}
+    if args.cnn_baseline:
+        models["cnn_baseline"] = load_reconstructor(args.cnn_baseline, intra_op_threads=args.threads)
     rng = np.random.default_rng(0)
     image = rng.uniform(0, 1, (4, 64, 64)).astype(np.float32)
     outs = {k: np.empty(m.n_modes, np.float32) for k, m in models.items()}
@@ -63,6 +68,8 @@ def main(argv=None):
     res["n_modes"] = models["cnn"].n_modes
     res["cnn_file"] = os.path.relpath(args.cnn, ROOT)
     res["cnn_file_mb"] = round(os.path.getsize(args.cnn) / 2**20, 1)
+    if args.cnn_baseline:
+        res["cnn_baseline_file"] = os.path.abspath(args.cnn_baseline)
     print(json.dumps(res))
 
 

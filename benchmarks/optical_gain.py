@@ -9,12 +9,16 @@ set's statistics, the pure modal wavefront on the pupil) for a monochromatic
 source at the WFS wavelength and for polychromatic ones (the MagAO-X bench's
 source is a supercontinuum laser): each fractional bandwidth is sampled by
 ``--samples`` wavelengths of equal weight around 842 nm, the pyramid's pupil
-positions achromatic.
+positions achromatic; and for pyramids whose roof edges and tip are rounded
+over ``--edge-rounding`` lambda/D (see ``PyramidOptics``; 0 is the ideal
+sharp pyramid of the bench).
 
-Prints one JSON object: ``{"bands": {"<bandwidth>": {"<lo>-<hi> nm": gain}},
-"seconds": {...}, ...}``.
+Prints one JSON object: ``{"results": [{"bandwidth", "edge_rounding",
+"gains": {"<lo>-<hi> nm": gain}, "seconds"}], ...}``, one result per
+bandwidth and rounding.
 
     python benchmarks/optical_gain.py --bandwidths 0 0.2 0.4
+    python benchmarks/optical_gain.py --bandwidths 0 --edge-rounding 0 0.5 1 2
 """
 
 from __future__ import annotations
@@ -41,9 +45,13 @@ def main(argv=None) -> int:
     p.add_argument("--per-bin", type=int, default=12, help="screens per input-RMS bin")
     p.add_argument("--modes", type=int, default=1000, help="Fourier modes")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--edge-rounding", type=float, nargs="+", default=[0.0],
+                   help="widths of the pyramid's rounded edges in lambda/D (0: sharp)")
     args = p.parse_args(argv)
     if args.samples < 2 or args.per_bin < 1 or any(not 0 <= b < 1 for b in args.bandwidths):
         p.error("--samples >= 2, --per-bin >= 1, bandwidths in [0, 1)")
+    if any(not np.isfinite(r) or r < 0 for r in args.edge_rounding):
+        p.error("--edge-rounding values must be finite and >= 0")
 
     from drivers.bench.bench import Bench, BenchConfig
     from drivers.bench.modes import make_fourier_modes
@@ -60,13 +68,14 @@ def main(argv=None) -> int:
     amplitude = bench._wfs_amplitude
     lam0 = bench.config.wavelength_wfs
     out = {"wavelength_nm": lam0 * 1e9, "samples": args.samples, "modes": args.modes,
-           "per_bin": args.per_bin, "bands": {}, "seconds": {}}
-    for bw in args.bandwidths:
+           "per_bin": args.per_bin, "results": []}
+    for bw, rounding in [(b, r) for r in args.edge_rounding for b in args.bandwidths]:
         t0 = time.perf_counter()
         lams = [lam0] if bw == 0 else list(np.linspace(lam0 * (1 - bw / 2),
                                                        lam0 * (1 + bw / 2), args.samples))
         optics = [PyramidOptics(bench.pupil_grid, lam, q=bench.config.q,
-                                field_stop=bench.config.field_stop) for lam in lams]
+                                field_stop=bench.config.field_stop, edge_rounding=rounding)
+                  for lam in lams]
 
         def image(opd_m):
             total = 0.0
@@ -91,9 +100,10 @@ def main(argv=None) -> int:
                 pred = (image(opd) - ref)[mask] @ rec
                 g.append(float(pred @ y / (y @ y)))
             gains[f"{lo}-{hi} nm"] = round(float(np.mean(g)), 3)
-        out["bands"][f"{bw:g}"] = gains
-        out["seconds"][f"{bw:g}"] = round(time.perf_counter() - t0, 1)
-    out["seconds"]["total"] = round(time.perf_counter() - t_start, 1)
+        out["results"].append({"bandwidth": bw, "edge_rounding": rounding, "gains": gains,
+                               "seconds": round(time.perf_counter() - t0, 1)})
+        print(json.dumps(out["results"][-1]), file=sys.stderr, flush=True)
+    out["seconds"] = round(time.perf_counter() - t_start, 1)
     print(json.dumps(out))
     return 0
 

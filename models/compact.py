@@ -22,8 +22,8 @@ as onnxruntime's ``com.microsoft.MatMulNBits`` operator; with
 ``accuracy_level=4`` the activations are quantised to int8 per block too, so
 a faint pixel is not rounded against the brightest one of the whole image,
 which is what the per-tensor activation quantisation of ``int8`` does (on the
-shipped CNN the int8 file's residual under 6 nm is 12-78% above float32; the
-4-bit one's 0.5-3%, see ``models/report`` and the README). Half the bytes of
+shipped CNN the int8 file's residual from 0.2 to 20 nm is 12-78% above
+float32; the 4-bit one's 0.5-3.2%, see ``models/report`` and the README). Half the bytes of
 int8 to read per frame: the last layer is bound by memory bandwidth.
 """
 
@@ -249,7 +249,7 @@ def quantize_onnx_nbits(src: str, dst: str, bits: int = 4, block: int = NBITS_BL
 
 
 def main(argv=None) -> int:
-    """``python -m models.compact {fp16,int8,linear} SRC DST``: write the compact file."""
+    """``python -m models.compact {fp16,int8,int4,linear} SRC DST``: write the compact file."""
     import argparse
     import json
     p = argparse.ArgumentParser(prog="python -m models.compact",

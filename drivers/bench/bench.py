@@ -93,6 +93,10 @@ class BenchConfig:
         the bench then reaches Strehl 0.94 at 0.55" and 0.91 at 0.7" (875 nm),
         the paper's fitting-error limits of 95 % and 92 %; with them on, the
         same loop without a tip-tilt loop reaches 0.48 and 0.08.
+    pyramid_edge_rounding : float
+        Width of the pyramid's rounded roof edges and tip in lambda/D (see
+        :class:`~drivers.bench.optics.PyramidOptics`); 0, the default, is
+        the ideal sharp pyramid every shipped calibration and model uses.
     """
 
     magnitude: float = 0.0
@@ -114,6 +118,7 @@ class BenchConfig:
     field_stop: str = "square"
     lab_modes: int = 2000
     lab_subharmonics: bool = False
+    pyramid_edge_rounding: float = 0.0
 
     def __post_init__(self):
         def require(ok, key, expected):
@@ -135,6 +140,8 @@ class BenchConfig:
         require(self.wfs_dtype in ("float32", "uint16"), "wfs_dtype", "'float32' or 'uint16'")
         require(self.field_stop in ("square", "circular"), "field_stop", "'square' or 'circular'")
         require(2 <= self.lab_modes <= 2210, "lab_modes", "an integer in [2, 2210]")
+        require(np.isfinite(self.pyramid_edge_rounding) and self.pyramid_edge_rounding >= 0,
+                "pyramid_edge_rounding", "a width in lambda/D >= 0 (0: a sharp pyramid)")
 
 
 @dataclass
@@ -235,7 +242,8 @@ class Bench:
         self.aperture = make_magaox_aperture(self.pupil_grid)
         self.mirrors = DeformableMirrors(self.pupil_grid)
         self.pyramid = PyramidOptics(self.pupil_grid, cfg.wavelength_wfs, q=cfg.q,
-                                     field_stop=cfg.field_stop)
+                                     field_stop=cfg.field_stop,
+                                     edge_rounding=cfg.pyramid_edge_rounding)
         self.science = ScienceCamera(self.pupil_grid, self.aperture, wavelength=cfg.wavelength_sci)
         self.photons_per_frame = photons_per_frame(cfg.magnitude, cfg.nd, cfg.frame_rate_hz)
         amplitude = self.aperture / np.sqrt(np.sum(self.aperture ** 2))

@@ -205,12 +205,22 @@ class PyramidOptics:
         120-pixel output and the fastest.
     field_stop : {'square', 'circular'}
         Shape of the focal-plane field stop, see above.
+    edge_rounding : float
+        Rounded roof edges (and so a rounded tip), in lambda/D_grid: each
+        facet-pair profile ``|theta|`` becomes ``sqrt(theta^2 + a^2) - a``
+        with ``a = edge_rounding * lambda / D_grid``, sharp far from the
+        edge and parabolic within about ``a`` of it (a real pyramid's
+        polishing leaves edges of finite width). 0 (default) is the ideal
+        sharp pyramid; :meth:`reference_intensity` models only that one.
     """
 
     def __init__(self, pupil_grid: hcipy.CartesianGrid, wavelength: float, q: int = 2,
-                 field_stop: str = "square"):
+                 field_stop: str = "square", edge_rounding: float = 0.0):
         if field_stop not in ("square", "circular"):
             raise ValueError(f"field_stop must be 'square' or 'circular', got {field_stop!r}")
+        if not np.isfinite(edge_rounding) or edge_rounding < 0:
+            raise ValueError(f"edge_rounding must be finite and >= 0 (lambda/D), got {edge_rounding!r}")
+        self.edge_rounding = float(edge_rounding)
         self.wavelength = float(wavelength)
         self.q = int(q)
         self.field_stop = field_stop
@@ -231,7 +241,9 @@ class PyramidOptics:
         to_camera = fourier_matrix(theta, x_out, self.wavelength, d_theta, d_out)
         # Pyramid phase along one axis: refractive index 1.5 -> k (n - 1) surface.
         k = 2 * np.pi / self.wavelength
-        pyramid_1d = np.exp(-1j * k * separation / 2 * np.abs(theta))
+        a = self.edge_rounding * self.wavelength / PUPIL_GRID_DIAMETER_M
+        profile = np.sqrt(theta ** 2 + a ** 2) - a if a > 0 else np.abs(theta)
+        pyramid_1d = np.exp(-1j * k * separation / 2 * profile)
         if field_stop == "square":
             m = to_camera @ (pyramid_1d[:, None] * to_focal)
             self._m = m.astype(np.complex64)

@@ -132,3 +132,36 @@ def test_fast_pyramid_matches_hcipy(pupil_grid, aperture, field_stop):
     fast = optics.intensity(field.astype(np.complex64))
     slow = optics.reference_intensity(field)
     assert np.max(np.abs(fast - slow)) < 1e-5 * slow.max()
+
+
+def test_rounded_pyramid_edges_trade_sensitivity_for_linearity(pupil_grid, aperture):
+    """Rounded roof edges act like a slight modulation: a tip's small-signal slope falls,
+    the response to a large tip stays closer to linear; the light is conserved."""
+    x = pupil_grid.x.reshape(pupil_grid.shape)
+
+    def response(optics, tip_lambda_over_d):
+        phase = 2 * np.pi * tip_lambda_over_d * x / 6.5
+        field = aperture * np.exp(1j * phase)
+        field *= np.sqrt(1e5 / np.sum(np.abs(field) ** 2))
+        return optics.intensity(field.astype(np.complex64))
+
+    sharp = PyramidOptics(pupil_grid, 842e-9)
+    assert np.array_equal(PyramidOptics(pupil_grid, 842e-9, edge_rounding=0.0)._m, sharp._m)
+    rounded = PyramidOptics(pupil_grid, 842e-9, edge_rounding=2.0)
+    flat = response(rounded, 0.0)
+    assert abs(flat.sum() / 1e5 - 1) < 1e-4
+    assert not np.allclose(flat, response(sharp, 0.0), rtol=1e-2)
+    q = np.array(list(quadrant_fluxes(flat).values()))
+    assert np.all(np.abs(q / q.mean() - 1) < 0.02)   # still four equal pupils, as sharp
+
+    def slope_and_linearity(optics):
+        small = left_minus_right(response(optics, 0.05)) / 0.05
+        return small, left_minus_right(response(optics, 1.0)) / small
+
+    (s_sharp, l_sharp), (s_round, l_round) = slope_and_linearity(sharp), slope_and_linearity(rounded)
+    assert s_round < 0.8 * s_sharp
+    assert l_round > l_sharp + 0.05
+    with pytest.raises(ValueError, match="edge_rounding"):
+        PyramidOptics(pupil_grid, 842e-9, edge_rounding=-1.0)
+    with pytest.raises(ValueError, match="pyramid_edge_rounding"):
+        BenchConfig(pyramid_edge_rounding=float("nan"))
