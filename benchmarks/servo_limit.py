@@ -4,7 +4,8 @@
 Strehl, which assumes the controlled modes are corrected perfectly and
 instantly. A real loop also lags: the leaky integrator (gain ``g``, leak
 0.01) sees the residual of frame k and its correction reaches the mirror at
-frame k + 1 (the bench's ``loop_delay: 1`` in lockstep), so the turbulence
+frame k + 1 (the bench's ``loop_delay: 1`` in lockstep; the loop closes on
+bench frame 500 as `rtcd experiment` closes it), so the turbulence
 that moved in between is left. This script measures that bound on the
 bench's own physics, in one process and without noise: the same lab
 turbulence (``LabTurbulence``, the same seeds as `rtcd experiment`), the same
@@ -46,8 +47,11 @@ LEAK = 0.01
 
 
 def run_loop(fit, m2c: np.ndarray, seeing: float, wind: float, seed: int, gain: float,
-             iterations: int, open_iterations: int = 10, leak: float = LEAK) -> dict:
-    """One ideal-reconstructor loop; returns per-frame measured and exact Strehl."""
+             iterations: int, open_iterations: int = 10, leak: float = LEAK,
+             close_at_frame: int = 500) -> dict:
+    """One ideal-reconstructor loop; returns per-frame measured and exact Strehl of bench
+    frames ``close_at_frame - open_iterations + 1`` to ``close_at_frame + iterations``
+    (1-based, as `rtcd experiment` records them; the loop closes on ``close_at_frame``)."""
     from drivers.bench.atmosphere import LabTurbulence
     from rtc.control import integrate
     turbulence_seed = np.random.SeedSequence(int(seed)).spawn(4)[1]   # as the bench
@@ -59,7 +63,8 @@ def run_loop(fit, m2c: np.ndarray, seeing: float, wind: float, seed: int, gain: 
     command = np.zeros(m2c.shape[1], np.float32)
     measured, exact = [], []
     inside = fit.inside
-    for k in range(open_iterations + iterations):
+    first = close_at_frame - open_iterations           # 0-based index of the first frame
+    for k in range(first, close_at_frame + iterations):   # bench frame k + 1, time k / rate
         np.dot(c, m2c, out=command)
         tweeter = turb.command_at(k / FRAME_RATE_HZ) - command.reshape(50, 50)
         opd = fit._opd(tweeter)
@@ -67,7 +72,7 @@ def run_loop(fit, m2c: np.ndarray, seeing: float, wind: float, seed: int, gain: 
         field = fit.science.pupil_field(opd.reshape(fit.shape).astype(np.float32))
         exact.append(fit.science.strehl_exact(field))
         measured.append(fit.science.strehl_measured(fit.science.psf(field)))
-        if k >= open_iterations - 1:    # the answer to this frame reaches the next one
+        if k + 1 >= close_at_frame:     # the answer to this frame reaches the next one
             y = (fit._pinv @ opd[inside]).astype(np.float32)
             integrate(c, y, gy, 1.0 - leak, MODE_LIMIT_NM, scratch)
     return {"measured": np.array(measured), "exact": np.array(exact)}
@@ -83,11 +88,14 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--iterations", type=int, default=2000)
     p.add_argument("--first-seed", type=int, default=100, help="rtcd experiment's seeds: 100..")
+    p.add_argument("--close-at-frame", type=int, default=500,
+                   help="bench frame the loop closes on (rtcd experiment's default: 500)")
     p.add_argument("--threads", type=int, default=1, help="BLAS threads")
     p.add_argument("--out", help="also write the JSON there")
     args = p.parse_args(argv)
-    if args.repeats < 1 or args.iterations < 2 or any(g <= 0 for g in args.gains):
-        p.error("--repeats >= 1, --iterations >= 2, gains > 0")
+    if args.repeats < 1 or args.iterations < 2 or any(g <= 0 for g in args.gains) \
+            or args.close_at_frame <= 10:
+        p.error("--repeats >= 1, --iterations >= 2, gains > 0, --close-at-frame > 10")
     if not os.path.exists(args.m2c):
         p.error(f"--m2c {args.m2c}: no such file (make calibrate-sim writes build/sim/m2c.npy)")
     try:
@@ -105,10 +113,12 @@ def main(argv=None) -> int:
     records = []
     for wind in args.wind:
         for seeing in args.seeing:
-            fitting = fit.strehl(seeing, wind, seeds, args.iterations / FRAME_RATE_HZ,
-                                 lab_modes=LAB_MODES)
+            fitting = fit.strehl(seeing, wind, seeds, (10 + args.iterations) / FRAME_RATE_HZ,
+                                 lab_modes=LAB_MODES,
+                                 start_s=(args.close_at_frame - 10) / FRAME_RATE_HZ)
             for gain in args.gains:
-                runs = [run_loop(fit, m2c, seeing, wind, s, gain, args.iterations) for s in seeds]
+                runs = [run_loop(fit, m2c, seeing, wind, s, gain, args.iterations,
+                                 close_at_frame=args.close_at_frame) for s in seeds]
                 means = [float(r["measured"][half:].mean()) for r in runs]
                 records.append({
                     "seeing_arcsec": seeing, "wind_mps": wind, "gain": gain,

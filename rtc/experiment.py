@@ -9,7 +9,10 @@ paper), records a few open-loop frames, closes the loop with ``rtcctl loop
 close`` and records the 875 nm Strehl ratio of every iteration from the
 ``strehl`` stream and the PSF from ``camsci``, then stops the daemon. The
 bench runs in lockstep, so an iteration is one 2 kHz frame of simulated time
-whatever the wall clock does.
+whatever the wall clock does, and the loop closes on a fixed bench frame
+(``--close-at-frame``, ``rtcctl loop close --at-frame``), so every
+reconstructor and every repeat of a seed starts from the same turbulence at
+the same instant.
 
 Outputs in ``--out``:
 
@@ -96,26 +99,34 @@ class _Recorder:
         self._value = np.empty(2, np.float32)
         self._psf = np.empty(self.science.shape, np.float32)
 
-    def frames(self, timeout_s: float):
-        """Block for new frames; yield (exact Strehl, measured Strehl, psf or None) of each."""
+    def frames(self, timeout_s: float, first: int | None = None):
+        """Block for new frames; yield (bench frame, exact Strehl, measured Strehl, psf or
+        None) of each, from bench frame ``first`` on when given (still in the buffer)."""
         c = self.reader.wait(timeout_s)
+        if first is not None:
+            self.last = max(self.last, first - 1)
         for k in range(self.last + 1, c + 1):
-            v = self.strehl.copy_cb_frame(k, self._value)
-            if v is None:
+            got = self.strehl.read_cb(k, self._value)
+            if got is None:
                 self.lost += 1
                 continue
-            yield float(v[0]), float(v[1]), self.science.copy_cb_frame(k, self._psf)
-        self.last = c
+            v, frame = got[0], got[1]
+            yield frame, float(v[0]), float(v[1]), self.science.copy_cb_frame(k, self._psf)
+        self.last = max(self.last, c)
 
     def close(self) -> None:
         self.reader.close()
         self.science.close()
 
 
+CLOSE_AT_FRAME = 500
+"""Bench frame on which ``rtcd experiment`` closes the loop by default."""
+
+
 def run_once(config: str, condition: Condition, seed: int, iterations: int,
              open_iterations: int = 10, settings: dict | None = None,
              keep_log: str | None = None, frame_timeout_s: float = 30.0,
-             work_root: str | None = None) -> dict:
+             work_root: str | None = None, close_at_frame: int = CLOSE_AT_FRAME) -> dict:
     """One closed-loop run through a fresh ``rtcd start --simulate``.
 
     Parameters
@@ -129,6 +140,15 @@ def run_once(config: str, condition: Condition, seed: int, iterations: int,
         Closed-loop frames recorded after ``loop close``.
     open_iterations : int
         Open-loop frames recorded before closing.
+    close_at_frame : int
+        The loop closes on this bench frame (``loop close --at-frame``): the
+        command computed from it is the first, so frame ``close_at_frame + 1``
+        is the first corrected one and the run is the same for every
+        reconstructor and every repeat of a seed, whatever the machine's
+        speed. The recording is frames ``close_at_frame - open_iterations + 1``
+        to ``close_at_frame + iterations``. 0: close as soon as
+        ``open_iterations`` frames are recorded, wherever the bench has got to
+        (the closing frame then varies by a few frames between runs).
     settings : dict
         Extra ``--set`` overrides (``{"controller.gain": 0.4}``).
     keep_log : path, optional
@@ -179,18 +199,25 @@ def run_once(config: str, condition: Condition, seed: int, iterations: int,
         failure = None
         try:
             recorder = _Recorder(shm)
+            first = None
+            if close_at_frame:
+                client.call("loop", state="close", at_frame=int(close_at_frame))
+                first = int(close_at_frame) - open_iterations + 1
             n = 0
             close_at = None
             while n < n_total:
-                for e, m, psf in recorder.frames(frame_timeout_s):
+                for frame, e, m, psf in recorder.frames(frame_timeout_s, first):
                     if n >= n_total:
                         break
+                    if first is not None and frame != first + n:
+                        raise RuntimeError(f"bench frame {frame} came where {first + n} was "
+                                           f"expected (lost from the circular buffer?)")
                     exact[n], measured[n] = e, m
                     if n >= open_iterations + iterations // 2 and psf is not None:
                         psf_sum = psf.astype(np.float64) if psf_sum is None else psf_sum + psf
                         psf_frames += 1
                     n += 1
-                if n >= open_iterations and close_at is None:
+                if not close_at_frame and n >= open_iterations and close_at is None:
                     client.call("loop", state="close")
                     close_at = n
                     # frames already written before the close took effect are open-loop
@@ -258,15 +285,17 @@ class FittingError:
                           dtype=np.float64).ravel()
 
     def strehl(self, seeing_arcsec: float, wind_mps: float, seeds, duration_s: float,
-               frame_rate_hz: float = 2000.0, lab_modes: int = 2000, samples: int = 10) -> float:
-        """Mean fitting-error-limited Strehl over ``seeds`` and ``samples`` times."""
+               frame_rate_hz: float = 2000.0, lab_modes: int = 2000, samples: int = 10,
+               start_s: float = 0.0) -> float:
+        """Mean fitting-error-limited Strehl over ``seeds`` and ``samples`` times in
+        ``[start_s, start_s + duration_s]``."""
         from drivers.bench.atmosphere import LabTurbulence
         values = []
         for seed in seeds:
             turbulence_seed = np.random.SeedSequence(int(seed)).spawn(4)[1]  # as the bench
             turb = LabTurbulence(seeing_arcsec, wind_mps, frame_rate_hz, turbulence_seed,
                                  n_modes=lab_modes)
-            for t in np.linspace(0.0, duration_s, samples):
+            for t in np.linspace(start_s, start_s + duration_s, samples):
                 opd = self._opd(turb.command_at(float(t)))
                 opd[self.inside] -= opd[self.inside].mean()   # piston: no effect, not fitted
                 opd[self.inside] -= self._basis @ (self._pinv @ opd[self.inside])
@@ -399,6 +428,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=int, default=2000, help="closed-loop iterations")
     p.add_argument("--open-iterations", type=int, default=10,
                    help="open-loop frames recorded before closing")
+    p.add_argument("--close-at-frame", type=int, default=CLOSE_AT_FRAME, metavar="K",
+                   help=f"close the loop on bench frame K, the same in every run (default "
+                        f"{CLOSE_AT_FRAME}); 0: as soon as the open-loop frames are recorded")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="extra configuration override for every run (e.g. controller.gain=0.3)")
     p.add_argument("--psf", action="store_true", help="also plot the integrated PSFs (Fig. 8)")
@@ -446,6 +478,10 @@ def main(argv=None) -> int:
         print("rtcd experiment: --repeats >= 1, --iterations >= 2 and --open-iterations >= 0 "
               "are needed", file=sys.stderr)
         return 2
+    if args.close_at_frame and args.close_at_frame <= args.open_iterations:
+        print(f"rtcd experiment: --close-at-frame {args.close_at_frame} must be 0 or more than "
+              f"--open-iterations ({args.open_iterations})", file=sys.stderr)
+        return 2
     try:
         cfg = load_config(args.config, simulate_hardware=True, overrides=overrides)
     except ConfigError as exc:
@@ -472,7 +508,8 @@ def main(argv=None) -> int:
     for cond in conditions:
         runs = []
         signature = run_signature(cond.model, args.iterations, args.open_iterations,
-                                  settings, args.config)   # the same for every seed
+                                  settings, args.config,
+                                  args.close_at_frame)   # the same for every seed
         for seed in seeds:
             done += 1
             run_file = os.path.join(args.out, "runs", f"{cond.key()}_seed{seed}.npz")
@@ -481,7 +518,8 @@ def main(argv=None) -> int:
                 t0 = time.monotonic()
                 try:
                     r = run_once(args.config, cond, seed, args.iterations, args.open_iterations,
-                                 settings, work_root=args.work_dir)
+                                 settings, work_root=args.work_dir,
+                                 close_at_frame=args.close_at_frame)
                 except RuntimeError as exc:
                     print(f"rtcd experiment: {cond.key()} seed {seed} failed: {exc}; the runs "
                           f"done so far are kept (--resume continues)", file=sys.stderr)
@@ -498,6 +536,7 @@ def main(argv=None) -> int:
             fit_cache[fkey] = fitting.strehl(
                 cond.seeing_arcsec, cond.wind_mps, seeds,
                 duration_s=(args.open_iterations + args.iterations) / frame_rate_hz,
+                start_s=max(0, args.close_at_frame - args.open_iterations) / frame_rate_hz,
                 frame_rate_hz=frame_rate_hz,
                 lab_modes=int(sim.get("lab_modes", 2000)))
         rec = summarise(cond, runs, args.iterations, args.open_iterations, fit_cache.get(fkey))
@@ -511,7 +550,8 @@ def main(argv=None) -> int:
             "config": os.path.relpath(os.path.abspath(args.config)),
             "seconds": round(time.monotonic() - t_start, 1),
             "gain": cfg["controller"]["gain"], "leak": cfg["controller"]["leak"],
-            "tt_gain": cfg["controller"]["tip_tilt"]["gain"]}
+            "tt_gain": cfg["controller"]["tip_tilt"]["gain"],
+            "close_at_frame": args.close_at_frame or None}
     with open(os.path.join(args.out, f"{args.name}.json"), "w") as f:
         json.dump({"meta": meta, "records": records}, f, indent=1)
     np.savez_compressed(os.path.join(args.out, f"{args.name}_curves.npz"),
@@ -538,17 +578,21 @@ def _file_sha256(path: str) -> str | None:
         return None
 
 
-def run_signature(model: str, iterations: int, open_iterations: int, settings, config: str) -> str:
+def run_signature(model: str, iterations: int, open_iterations: int, settings, config: str,
+                  close_at_frame: int = 0) -> str:
     """What a cached run must match to be reused by ``--resume``.
 
     The model and configuration are identified by their contents as well as
     their paths, so replacing a model file in place (a newly shipped CNN)
-    does not silently reuse the runs of the old one.
+    does not silently reuse the runs of the old one. (``close_at_frame`` 0,
+    the closing of earlier versions, leaves the signature as it was.)
     """
-    return json.dumps({"model": model, "model_sha256": _file_sha256(model),
-                       "iterations": iterations, "open": open_iterations, "settings": settings,
-                       "config": os.path.abspath(config),
-                       "config_sha256": _file_sha256(config)}, sort_keys=True)
+    sig = {"model": model, "model_sha256": _file_sha256(model),
+           "iterations": iterations, "open": open_iterations, "settings": settings,
+           "config": os.path.abspath(config), "config_sha256": _file_sha256(config)}
+    if close_at_frame:
+        sig["close_at_frame"] = int(close_at_frame)
+    return json.dumps(sig, sort_keys=True)
 
 
 def _save_run(path: str, r: dict, signature: str) -> None:

@@ -87,6 +87,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("status", help="state of every process, loop, gains, model")
     p = sub.add_parser("loop", help="close or open the loop")
     p.add_argument("state", choices=("close", "open"))
+    p.add_argument("--at-frame", type=int, metavar="K",
+                   help="do it on camera frame K (its command is the first closed-loop one): "
+                        "a change at an exact frame, for reproducible experiments")
     sub.add_parser("zero", help="set the loop commands to zero")
     for name, text in (("gain", "loop gain"), ("leak", "loop leak"),
                        ("tt-gain", "tip-tilt loop gain"), ("tt-leak", "tip-tilt leak")):
@@ -166,7 +169,8 @@ def main(argv=None) -> int:
         if cmd == "status":
             res = client.call("status")
         elif cmd == "loop":
-            res = client.call("loop", state=args.state)
+            extra = {} if args.at_frame is None else {"at_frame": args.at_frame}
+            res = client.call("loop", state=args.state, **extra)
         elif cmd in ("gain", "leak", "tt-gain", "tt-leak"):
             res = client.call(cmd.replace("-", "_"), value=args.value)
         elif cmd == "zero":

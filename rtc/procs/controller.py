@@ -8,6 +8,10 @@ the commands are frozen; ``zero`` sets them to 0.
 
 Every parameter change is staged and applied between two frames; the reply
 says after which camera frame it took effect (``applied_after_frame``).
+``loop`` with ``at_frame`` K schedules the change instead: the command
+computed from camera frame K is the first of the new state (refused when the
+loop is already past K; any later immediate ``loop`` cancels it, so the
+daemon's opening of the loop after a crash is never undone by it).
 """
 
 from __future__ import annotations
@@ -94,6 +98,7 @@ class ControllerWorker(Worker):
         self.overhead_us = TimingRing()
         self.project_us = TimingRing()
         self.last_frame = 0
+        self.loop_at = None        # (closed, camera frame) of a scheduled loop change
 
     def _recompute(self) -> None:
         self.gy = (np.float32(self.gain) * self.modal_gains).astype(np.float32)
@@ -128,7 +133,13 @@ class ControllerWorker(Worker):
             if state not in ("close", "open"):
                 raise protocol.CommandError("bad_value", f"loop state must be 'close' or "
                                                          f"'open', got {state!r}")
-            return self.stage(lambda: self._set("closed", state == "close"))
+            at = args.get("at_frame")
+            if at is None:
+                return self.stage(lambda: self._loop_now(state == "close"))
+            if isinstance(at, bool) or not isinstance(at, int) or at < 1:
+                raise protocol.CommandError("bad_value", f"at_frame must be a camera frame "
+                                                         f"number >= 1, got {at!r}")
+            return self.stage(lambda: self._schedule_loop(state == "close", at))
         if cmd == "zero":
             return self.stage(self._zero)
         if cmd == "reset_stats":
@@ -142,6 +153,25 @@ class ControllerWorker(Worker):
                  value if np.ndim(value) == 0 else f"<{len(value)} values>", self.last_frame)
         shown = value if np.ndim(value) == 0 else [float(v) for v in value[:8]]
         return {what: shown, "applied_after_frame": self.last_frame}
+
+    def _loop_now(self, closed: bool):
+        """Close or open now; a scheduled change still pending is cancelled."""
+        if self.loop_at is not None:
+            log.info("scheduled loop change at frame %d cancelled", self.loop_at[1])
+            self.loop_at = None
+        return self._set("closed", closed)
+
+    def _schedule_loop(self, closed: bool, at_frame: int):
+        """Close or open the loop on camera frame ``at_frame`` (its command is the first)."""
+        if at_frame <= self.last_frame:
+            raise protocol.CommandError(
+                "too_late", f"loop {'close' if closed else 'open'} at frame {at_frame}: the "
+                            f"loop is already at frame {self.last_frame}")
+        self.loop_at = (closed, at_frame)
+        log.info("loop %s scheduled at frame %d (now %d)", "close" if closed else "open",
+                 at_frame, self.last_frame)
+        return {"scheduled": "close" if closed else "open", "at_frame": at_frame,
+                "last_frame": self.last_frame}
 
     def _zero(self):
         self.c[:] = 0
@@ -176,6 +206,11 @@ class ControllerWorker(Worker):
         atime = s.atime_ns
         self.last_frame = frame
         self.frames += 1
+        if self.loop_at is not None and frame >= self.loop_at[1]:
+            self.closed = self.loop_at[0]
+            log.info("loop %s on frame %d (scheduled for %d)", "closed" if self.closed else
+                     "opened", frame, self.loop_at[1])
+            self.loop_at = None
         if not self.closed:
             self._acknowledge(frame, atime)
             return
@@ -224,6 +259,9 @@ class ControllerWorker(Worker):
         if not hasattr(self, "latency_us"):
             return {}
         return {"loop": "closed" if self.closed else "open", "gain": self.gain,
+                "loop_scheduled": (None if self.loop_at is None else
+                                   {"state": "close" if self.loop_at[0] else "open",
+                                    "at_frame": self.loop_at[1]}),
                 "leak": self.leak, "tt_gain": self.tt_gain, "tt_leak": self.tt_leak,
                 "modal_gains_mean": float(self.modal_gains.mean()),
                 "missed": self.reader.missed_total, "last_frame": self.last_frame,

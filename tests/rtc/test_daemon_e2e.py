@@ -211,3 +211,52 @@ def test_int8_precision_runs_the_loop_close_to_float32(rtcd_factory, assets, tmp
     assert st["loop"] == "closed"
     assert st["processes"]["controller"]["projection_us"]["n"] > 10
     assert 0 < st["processes"]["controller"]["command_rms_nm"] < 2000
+
+
+def test_loop_closes_on_the_scheduled_frame(rtcd_factory, assets, tmp_path):
+    """``loop close --at-frame K``: the command computed from frame K is the first one."""
+    from streams import Stream
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    d.wait_running()
+    with pytest.raises(CommandError, match="at_frame must be a camera frame number") as e:
+        d.call("loop", state="close", at_frame=0)
+    assert e.value.code == "bad_value"
+    with pytest.raises(CommandError, match="already at frame") as e:
+        d.call("loop", state="close", at_frame=1)
+    assert e.value.code == "too_late"
+    with Stream.open("dm01disp03") as loop_channel:
+        before = loop_channel.cnt0
+        # status comes with the heartbeats; a staged change's reply has the current frame
+        last = d.call("gain", value=0.4)["applied_after_frame"]
+        k = last + 60                                      # 0.6 s ahead at 100 Hz
+        res = d.call("loop", state="close", at_frame=k)
+        assert res["scheduled"] == "close" and res["at_frame"] == k and res["last_frame"] < k
+        deadline = time.monotonic() + 5
+        while d.call("status")["processes"]["controller"].get("loop_scheduled") is None \
+                and time.monotonic() < deadline:
+            time.sleep(0.02)
+        st = d.call("status")
+        assert st["processes"]["controller"]["loop_scheduled"] == {"state": "close",
+                                                                   "at_frame": k}
+        assert st["loop"] == "open"
+        deadline = time.monotonic() + 10
+        while d.call("status")["loop"] != "closed" and time.monotonic() < deadline:
+            time.sleep(0.05)
+        st = d.call("status")
+        assert st["loop"] == "closed" and st["processes"]["controller"]["loop_scheduled"] is None
+        first = loop_channel.read_cb(before + 1)
+        assert first is not None
+        # the first closed-loop command answers frame k (a later one only if k was skipped)
+        assert first[1] == k or (first[1] > k and st["processes"]["controller"]["missed"] > 0)
+    # an immediate change cancels a scheduled one: the loop stays open past that frame
+    d.call("loop", state="open")
+    k = d.call("gain", value=0.4)["applied_after_frame"] + 20
+    d.call("loop", state="close", at_frame=k)
+    d.call("loop", state="open")
+    deadline = time.monotonic() + 10
+    while d.call("gain", value=0.4)["applied_after_frame"] <= k + 5 and \
+            time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.5)                                        # a fresh heartbeat
+    st = d.call("status")
+    assert st["loop"] == "open" and st["processes"]["controller"]["loop_scheduled"] is None

@@ -52,7 +52,8 @@ def test_short_closed_loop_experiment_raises_the_strehl_and_writes_its_outputs(
            "--out", str(out), "--name", "short",
            "--reconstructor", f"linear={tmp_path / 'cal' / 'linear.npz'}",
            "--seeing", "0.3", "--wind", "18", "--repeats", "2", "--iterations", "150",
-           "--open-iterations", "10", "--psf", "--work-dir", rtc_env["root"]]
+           "--open-iterations", "10", "--close-at-frame", "300", "--psf",
+           "--work-dir", rtc_env["root"]]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     doc = json.loads((out / "short.json").read_text())
@@ -85,6 +86,19 @@ def test_short_closed_loop_experiment_raises_the_strehl_and_writes_its_outputs(
     assert "seed" not in r2.stderr          # no "[k/n] ... seed N" progress line: nothing ran
     rec2 = json.loads((out / "short.json").read_text())["records"][0]
     assert rec2["strehl_mean"] == rec["strehl_mean"]
+
+    # the loop closes on bench frame 300 in every run: a seed run again gives the same run
+    out2 = tmp_path / "exp2"
+    again = [out2 if a == str(out) else a for a in cmd]
+    again[again.index("--repeats") + 1] = "1"
+    r3 = subprocess.run([str(a) for a in again] + ["--no-fitting-error"], capture_output=True,
+                        text=True, timeout=300)
+    assert r3.returncode == 0, r3.stderr[-3000:]
+    rec3 = json.loads((out2 / "short.json").read_text())["records"][0]
+    assert json.loads((out2 / "short.json").read_text())["meta"]["close_at_frame"] == 300
+    c3 = np.load(out2 / "short_curves.npz")["strehl_s0.3_w18_nd2_linear"]
+    if rec["lockstep_timeouts"] == 0 and rec3["lockstep_timeouts"] == 0:
+        np.testing.assert_allclose(c3[0], c[0], rtol=1e-6)
 
 
 def test_experiment_refuses_a_missing_model(tmp_path):
