@@ -29,7 +29,11 @@ def test_rtcctl_commands_and_exit_codes(rtcd_factory, assets, tmp_path):
 
     code, out, _ = rtcctl("--json", "status")
     assert code == 0 and json.loads(out)["loop"] == "open"
-    assert rtcctl("loop", "close")[0] == 0
+    code, out, err = rtcctl("loop", "close", "--at-frame", "1")
+    assert code == 3 and "already at frame" in err
+    code, out, _ = rtcctl("--json", "loop", "close", "--at-frame", "1000000")
+    assert code == 0 and json.loads(out)["at_frame"] == 1000000
+    assert rtcctl("loop", "close")[0] == 0              # now: the scheduled one is cancelled
     code, out, _ = rtcctl("gain", "0.3")
     assert code == 0 and "gain=0.3" in out
     code, out, err = rtcctl("gain", "-1")
