@@ -201,7 +201,15 @@ def run_once(config: str, condition: Condition, seed: int, iterations: int,
             recorder = _Recorder(shm)
             first = None
             if close_at_frame:
-                client.call("loop", state="close", at_frame=int(close_at_frame))
+                from .protocol import CommandError
+                try:
+                    client.call("loop", state="close", at_frame=int(close_at_frame))
+                except CommandError as exc:
+                    if exc.code != "too_late":
+                        raise
+                    raise RuntimeError(f"{exc}: the bench ran past frame {close_at_frame} "
+                                       f"before the run could schedule the closing; use a "
+                                       f"larger --close-at-frame") from None
                 first = int(close_at_frame) - open_iterations + 1
             n = 0
             close_at = None
