@@ -15,6 +15,11 @@ the script runs it when missing). Prints one JSON object
 ``{"frames_per_s": .., "components_ms": {...}, ...}``.
 
     python benchmarks/bench_throughput.py [--seconds 20]
+    python benchmarks/bench_throughput.py --components-only --pupil-pixels 60 120 240
+
+``--components-only`` skips the daemon and prints the bench's own split for
+each pupil sampling (``BenchConfig.pupil_pixels``):
+``{"bench_components_ms": {"<pixels>": {...}}}``.
 """
 
 from __future__ import annotations
@@ -39,7 +44,17 @@ CONFIG = os.path.join(ROOT, "configs", "magaox.yaml")
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--components-only", action="store_true",
+                    help="only time the bench's parts in this process, no daemon")
+    ap.add_argument("--pupil-pixels", type=int, nargs="+", default=[60],
+                    help="with --components-only: pupil samplings to time (60, 120, 240)")
     args = ap.parse_args(argv)
+    if args.components_only:
+        from drivers.bench.bench import BenchConfig, time_components
+        parts = {str(n): time_components(100, BenchConfig(turbulence_mode="lab", pupil_pixels=n))
+                 for n in args.pupil_pixels}
+        print(json.dumps({"bench_components_ms": parts}))
+        return
     work = tempfile.mkdtemp(prefix="rtcd-throughput-",
                             dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
     env = dict(os.environ, MILK_SHM_DIR=os.path.join(work, "shm"),

@@ -47,6 +47,8 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--edge-rounding", type=float, nargs="+", default=[0.0],
                    help="widths of the pyramid's rounded edges in lambda/D (0: sharp)")
+    p.add_argument("--pupil-pixels", type=int, default=60, choices=(60, 120, 240),
+                   help="samples across the pupil grid of the optics (BenchConfig.pupil_pixels)")
     args = p.parse_args(argv)
     if args.samples < 2 or args.per_bin < 1 or any(not 0 <= b < 1 for b in args.bandwidths):
         p.error("--samples >= 2, --per-bin >= 1, bandwidths in [0, 1)")
@@ -59,9 +61,9 @@ def main(argv=None) -> int:
     from rtc.dataset import draw_screens
 
     t_start = time.perf_counter()
-    bench = Bench(BenchConfig(photon_noise=False, threads=1))
+    bench = Bench(BenchConfig(photon_noise=False, threads=1, pupil_pixels=args.pupil_pixels))
     modes = make_fourier_modes(args.modes, mirrors=bench.mirrors, aperture=bench.aperture)
-    basis = modes.modes_nm.reshape(args.modes, 60, 60).astype(np.float32) * 1e-9  # m per nm
+    basis = modes.modes_nm.reshape((args.modes,) + bench.aperture.shape).astype(np.float32) * 1e-9
     k = np.hypot(modes.frequencies[:, 0], modes.frequencies[:, 1])
     rng = np.random.default_rng(args.seed)
     screens = {b: draw_screens(rng, k, args.per_bin, rms_range_nm=b)[0] for b in BINS_NM}
@@ -84,7 +86,7 @@ def main(argv=None) -> int:
                 total = total + o.intensity(amplitude * (np.cos(phase) + 1j * np.sin(phase)))
             return total / total.sum()
 
-        ref = image(np.zeros((60, 60), np.float32))
+        ref = image(np.zeros(bench.aperture.shape, np.float32))
         mask = ref > 0.05 * ref.max()
         push_nm = 5.0
         im = np.stack([(image(push_nm * basis[j]) - image(-push_nm * basis[j]))[mask]

@@ -97,6 +97,13 @@ class BenchConfig:
         Width of the pyramid's rounded roof edges and tip in lambda/D (see
         :class:`~drivers.bench.optics.PyramidOptics`); 0, the default, is
         the ideal sharp pyramid every shipped calibration and model uses.
+    pupil_pixels : int
+        Samples across the pupil grid of the optics (DMs, pyramid, science
+        camera): 60 (one per WFS camera pixel; the shipped calibration and
+        models), 120 or 240, whose WFS images are binned to the same
+        120 x 120 camera. The finer grids represent the steep wavefronts of
+        large aberrations that 60 folds back (``benchmarks/pupil_sampling.py``)
+        at several times the cost (``time_components``).
     """
 
     magnitude: float = 0.0
@@ -119,6 +126,7 @@ class BenchConfig:
     lab_modes: int = 2000
     lab_subharmonics: bool = False
     pyramid_edge_rounding: float = 0.0
+    pupil_pixels: int = 60
 
     def __post_init__(self):
         def require(ok, key, expected):
@@ -140,6 +148,8 @@ class BenchConfig:
         require(self.wfs_dtype in ("float32", "uint16"), "wfs_dtype", "'float32' or 'uint16'")
         require(self.field_stop in ("square", "circular"), "field_stop", "'square' or 'circular'")
         require(2 <= self.lab_modes <= 2210, "lab_modes", "an integer in [2, 2210]")
+        require(self.pupil_pixels in (60, 120, 240), "pupil_pixels",
+                "60, 120 or 240 (samples across the 60/56 x D pupil grid)")
         require(np.isfinite(self.pyramid_edge_rounding) and self.pyramid_edge_rounding >= 0,
                 "pyramid_edge_rounding", "a width in lambda/D >= 0 (0: a sharp pyramid)")
 
@@ -238,7 +248,7 @@ class Bench:
 
     def _build(self):
         cfg = self.config
-        self.pupil_grid = make_magaox_pupil_grid()
+        self.pupil_grid = make_magaox_pupil_grid(cfg.pupil_pixels)
         self.aperture = make_magaox_aperture(self.pupil_grid)
         self.mirrors = DeformableMirrors(self.pupil_grid)
         self.pyramid = PyramidOptics(self.pupil_grid, cfg.wavelength_wfs, q=cfg.q,

@@ -63,15 +63,21 @@ SUPERSAMPLING = 4
 """Supersampling factor used to evaluate the aperture's grey edges."""
 
 
-def make_magaox_pupil_grid() -> hcipy.CartesianGrid:
-    """Return the 60 x 60 pupil grid spanning 60/56 x 6.5 m.
+def make_magaox_pupil_grid(pixels: int = PUPIL_GRID_PIXELS) -> hcipy.CartesianGrid:
+    """Return the pupil grid spanning 60/56 x 6.5 m, 60 x 60 by default.
+
+    Parameters
+    ----------
+    pixels : int
+        Samples across the grid: 60 (one per WFS camera pixel, the default)
+        or a multiple of it (a finer optical model, see :class:`PyramidOptics`).
 
     Returns
     -------
     hcipy.CartesianGrid
         Pupil grid, coordinates in metres, centred on the optical axis.
     """
-    return hcipy.make_pupil_grid(PUPIL_GRID_PIXELS, PUPIL_GRID_DIAMETER_M)
+    return hcipy.make_pupil_grid(int(pixels), PUPIL_GRID_DIAMETER_M)
 
 
 def make_magaox_aperture(pupil_grid: hcipy.Grid) -> np.ndarray:
@@ -194,10 +200,18 @@ class PyramidOptics:
     moves flux into the two pupils at the TOP rows (rows < 60). The two
     Fraunhofer transforms in sequence image the pupil inverted, as in HCIPy.
 
+    On a pupil grid finer than the camera (``60 f`` samples, ``f`` an
+    integer: :func:`make_magaox_pupil_grid` with 120 or 240) the field
+    reaches a camera plane of ``120 f`` samples, and :meth:`intensity` sums
+    each ``f x f`` block into one of the 120 x 120 camera pixels, as a
+    detector integrates the light: the sampled field then represents
+    deflections up to ``30 f`` lambda/D_grid instead of 30
+    (``benchmarks/pupil_sampling.py`` measures what that changes).
+
     Parameters
     ----------
     pupil_grid : hcipy.CartesianGrid
-        The 60 x 60 pupil grid in metres.
+        The pupil grid in metres: 60 x 60, or 60 f x 60 f.
     wavelength : float
         WFS wavelength in metres (also the pyramid's design wavelength).
     q : int
@@ -221,11 +235,17 @@ class PyramidOptics:
         if not np.isfinite(edge_rounding) or edge_rounding < 0:
             raise ValueError(f"edge_rounding must be finite and >= 0 (lambda/D), got {edge_rounding!r}")
         self.edge_rounding = float(edge_rounding)
+        n = int(pupil_grid.shape[0])
+        if n % PUPIL_GRID_PIXELS or tuple(pupil_grid.shape) != (n, n):
+            raise ValueError(f"the pupil grid must be square with a multiple of "
+                             f"{PUPIL_GRID_PIXELS} samples across, got {tuple(pupil_grid.shape)}")
+        self.oversampling = n // PUPIL_GRID_PIXELS
         self.wavelength = float(wavelength)
         self.q = int(q)
         self.field_stop = field_stop
         self.pupil_grid = pupil_grid
-        self.output_grid = hcipy.make_pupil_grid(WFS_FRAME_PIXELS, 2 * PUPIL_GRID_DIAMETER_M)
+        self.output_grid = hcipy.make_pupil_grid(WFS_FRAME_PIXELS * self.oversampling,
+                                                 2 * PUPIL_GRID_DIAMETER_M)
         separation = PUPIL_GRID_DIAMETER_M * PUPIL_SEPARATION_PIXELS / PUPIL_GRID_PIXELS
         self.reference = hcipy.PyramidWavefrontSensorOptics(
             pupil_grid, self.output_grid, separation=separation,
@@ -271,7 +291,8 @@ class PyramidOptics:
         Returns
         -------
         numpy.ndarray
-            complex64 camera field, shape (120, 120), sqrt(photons) per pixel.
+            complex64 camera field, shape (120 f, 120 f) (f: the oversampling,
+            1 on the 60 x 60 grid), sqrt(photons) per sample.
         """
         if self.field_stop == "square":
             return self._m @ pupil_field @ self._mt
@@ -293,7 +314,11 @@ class PyramidOptics:
             float32 array (120, 120), photons per pixel per frame.
         """
         field = self.camera_field(pupil_field)
-        return field.real ** 2 + field.imag ** 2
+        power = field.real ** 2 + field.imag ** 2
+        f = self.oversampling
+        if f == 1:
+            return power
+        return power.reshape(WFS_FRAME_PIXELS, f, WFS_FRAME_PIXELS, f).sum(axis=(1, 3))
 
     def reference_intensity(self, pupil_field: np.ndarray) -> np.ndarray:
         """Return the photons per pixel from HCIPy's own pyramid (slow, for checks).
@@ -325,7 +350,9 @@ class PyramidOptics:
                 optics.spatial_filter = saved
         else:
             out = optics.forward(wf)
-        return np.asarray(out.power).reshape(self.output_grid.shape)
+        power = np.asarray(out.power).reshape(self.output_grid.shape)
+        f = self.oversampling
+        return power.reshape(WFS_FRAME_PIXELS, f, WFS_FRAME_PIXELS, f).sum(axis=(1, 3))
 
 
 def pupil_centres_px() -> np.ndarray:

@@ -165,3 +165,33 @@ def test_rounded_pyramid_edges_trade_sensitivity_for_linearity(pupil_grid, apert
         PyramidOptics(pupil_grid, 842e-9, edge_rounding=-1.0)
     with pytest.raises(ValueError, match="pyramid_edge_rounding"):
         BenchConfig(pyramid_edge_rounding=float("nan"))
+
+
+def test_finer_pupil_grid_matches_hcipy_binned_and_keeps_the_frame(aperture):
+    """On a 120-px pupil grid the fast pyramid equals HCIPy's, binned 2 x 2 to the camera."""
+    from drivers.bench.optics import make_magaox_aperture, make_magaox_pupil_grid
+    grid = make_magaox_pupil_grid(120)
+    ap = make_magaox_aperture(grid)
+    optics = PyramidOptics(grid, 842e-9)
+    assert optics.oversampling == 2 and optics.camera_field(ap.astype(np.complex64)).shape == (240, 240)
+    x = grid.x.reshape(grid.shape)
+    y = grid.y.reshape(grid.shape)
+    phase = 2.5 * np.sin(2 * np.pi * 9 * x / 6.5) + 1.5 * np.cos(2 * np.pi * (17 * x - 11 * y) / 6.5)
+    field = ap * np.exp(1j * phase)
+    field *= np.sqrt(1e5 / np.sum(np.abs(field) ** 2))
+    fast = optics.intensity(field.astype(np.complex64))
+    slow = optics.reference_intensity(field)
+    assert fast.shape == (120, 120) and slow.shape == (120, 120)
+    assert np.max(np.abs(fast - slow)) < 1e-4 * slow.max()
+    assert abs(fast.sum() / 1e5 - 1) < 1e-3            # the light is all on the camera
+    with pytest.raises(ValueError, match="multiple of 60"):
+        PyramidOptics(make_magaox_pupil_grid(90), 842e-9)
+    bench = Bench(BenchConfig(pupil_pixels=120, photon_noise=False))
+    assert bench.aperture.shape == (120, 120)
+    ref = bench.reference_frame()
+    assert ref.shape == (120, 120)
+    assert ref.sum() == pytest.approx(bench.photons_per_frame, rel=1e-3)
+    fluxes = np.array(list(quadrant_fluxes(ref).values()))
+    assert np.all(np.abs(fluxes / fluxes.mean() - 1) < 0.02)
+    with pytest.raises(ValueError, match="pupil_pixels"):
+        BenchConfig(pupil_pixels=90)
