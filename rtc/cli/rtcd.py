@@ -51,6 +51,8 @@ def main(argv=None) -> int:
     p.add_argument("--validation", type=int, default=200)
     p.add_argument("--log-level", default="WARNING",
                    choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one configuration value (e.g. camera.sim.pupil_pixels=120)")
     p = sub.add_parser("dataset", help="record training data on the simulated bench "
                                        "(camera and DMs only, then stop)")
     p.add_argument("--config", required=True)
@@ -68,6 +70,8 @@ def main(argv=None) -> int:
                         "(1 in lockstep on the simulated bench)")
     p.add_argument("--log-level", default="WARNING",
                    choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one configuration value (e.g. camera.sim.pupil_pixels=120)")
     sub.add_parser("schema", help="print every configuration key")
     args = ap.parse_args(argv)
 
@@ -77,15 +81,15 @@ def main(argv=None) -> int:
         return 0
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
                         format="%(asctime)s rtcd %(levelname)s %(message)s")
-    overrides = None
+    try:
+        overrides = parse_overrides(args.set)
+    except ValueError as exc:
+        print(f"rtcd: bad --set: {exc}", file=sys.stderr)
+        return 2
     if args.command in ("calibrate", "dataset"):   # no loop while poking the test channel
-        overrides = {"reconstructor": {"model": None}, "controller": {"m2c": None}}
-    else:
-        try:
-            overrides = parse_overrides(args.set)
-        except ValueError as exc:
-            print(f"rtcd: bad --set: {exc}", file=sys.stderr)
-            return 2
+        overrides = overrides or {}
+        for section, key in (("reconstructor", "model"), ("controller", "m2c")):
+            overrides[section] = {**(overrides.get(section) or {}), key: None}
 
     from ..config import check_config
     try:

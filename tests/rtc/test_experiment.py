@@ -34,6 +34,15 @@ def test_rtcd_start_set_overrides_are_validated(tmp_path):
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
     assert "controller.gain" in r.stderr and "-1" in r.stderr
+    # calibrate and dataset take --set too (the bench's own keys are checked when it starts)
+    for cmd in ("calibrate", "dataset"):
+        r = subprocess.run([sys.executable, "-m", "rtc.cli.rtcd", cmd, "--config",
+                            "configs/magaox.yaml", "--simulate", "--out", str(tmp_path / cmd),
+                            "--set", "camera.rate_hz=-5"],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2, (cmd, r.stderr)
+        assert "camera.rate_hz" in r.stderr and "-5" in r.stderr
+        assert not (tmp_path / cmd).exists()
 
 
 def _config(path):
