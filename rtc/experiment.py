@@ -95,6 +95,7 @@ class _Recorder:
             raise RuntimeError("the strehl and camsci streams have no circular buffer: "
                                "is the camera the simulated bench?")
         self.last = self.strehl.cnt0
+        self._from_first = False
         self.lost = 0
         self._value = np.empty(2, np.float32)
         self._psf = np.empty(self.science.shape, np.float32)
@@ -103,8 +104,9 @@ class _Recorder:
         """Block for new frames; yield (bench frame, exact Strehl, measured Strehl, psf or
         None) of each, from bench frame ``first`` on when given (still in the buffer)."""
         c = self.reader.wait(timeout_s)
-        if first is not None:
-            self.last = max(self.last, first - 1)
+        if first is not None and not self._from_first:
+            self.last = first - 1        # back into the buffer if the bench is already past it
+            self._from_first = True
         for k in range(self.last + 1, c + 1):
             got = self.strehl.read_cb(k, self._value)
             if got is None:

@@ -149,3 +149,32 @@ def test_a_model_replaced_in_place_does_not_reuse_cached_runs(tmp_path):
     model.write_bytes(b"old model")
     config.write_text("instance: y\n")
     assert run_signature(str(model), 2000, 10, {"a": 1}, str(config)) != before
+
+
+def test_recorder_starts_at_the_requested_bench_frame_even_when_attached_later(rtc_env):
+    """The experiment's recorder goes back into the circular buffer to the first frame of the
+    run's window, so a recorder attached after that frame still records it."""
+    from streams import Stream
+    from rtc.experiment import _Recorder
+    shm = rtc_env["shm"]
+    strehl = Stream.create("strehl", (2,), np.float32, cbsize=64, directory=shm)
+    psf = Stream.create("camsci", (4, 4), np.float32, cbsize=64, directory=shm)
+    try:
+        def write(k):
+            psf.write(np.full((4, 4), k, np.float32), cnt1=k)
+            strehl.write(np.array([k / 100, k / 50], np.float32), cnt1=k)
+        for k in range(1, 31):
+            write(k)
+        rec = _Recorder(shm, timeout_s=5)              # attaches at frame 30
+        write(31)
+        got = list(rec.frames(5.0, first=10))
+        assert [g[0] for g in got] == list(range(10, 32))
+        assert got[0][1] == pytest.approx(0.10) and got[0][2] == pytest.approx(0.20)
+        assert np.all(got[-1][3] == 31)
+        write(32)
+        assert [g[0] for g in rec.frames(5.0, first=10)] == [32]     # then goes on from there
+        rec.close()
+    finally:
+        strehl.destroy()
+        psf.destroy()
+    assert os.listdir(shm) == []
