@@ -289,10 +289,13 @@ class Daemon:
     def _open_loop(self, reason: str) -> None:
         ctl = self.sup.children.get("controller")
         st = ctl.last_status if ctl else {}
-        if ctl is not None and ctl.alive() and st.get("loop") == "closed":
+        scheduled = st.get("loop_scheduled")
+        if ctl is not None and ctl.alive() and (st.get("loop") == "closed" or scheduled):
+            # an immediate open also cancels a close scheduled for a later frame
             self._send_worker("controller", {"v": 1, "id": uuid.uuid4().hex, "cmd": "loop",
                                              "args": {"state": "open"}})
             ctl.last_status["loop"] = "open"
+            ctl.last_status["loop_scheduled"] = None
             self.event("loop_opened", reason=reason)
 
     def _check_children(self) -> None:

@@ -260,3 +260,24 @@ def test_loop_closes_on_the_scheduled_frame(rtcd_factory, assets, tmp_path):
     time.sleep(0.5)                                        # a fresh heartbeat
     st = d.call("status")
     assert st["loop"] == "open" and st["processes"]["controller"]["loop_scheduled"] is None
+
+
+def test_a_crash_cancels_a_scheduled_close(rtcd_factory, assets, tmp_path):
+    """The daemon opens the loop when a child dies; a close scheduled for later is cancelled."""
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    st = d.wait_running()
+    k = d.call("gain", value=0.4)["applied_after_frame"] + 500        # 5 s ahead at 100 Hz
+    d.call("loop", state="close", at_frame=k)
+    deadline = time.monotonic() + 5
+    while d.call("status")["processes"]["controller"].get("loop_scheduled") is None \
+            and time.monotonic() < deadline:
+        time.sleep(0.02)
+    os.kill(st["processes"]["reconstructor"]["pid"], signal.SIGKILL)
+    deadline = time.monotonic() + 5
+    while not any(e["event"] == "loop_opened" for e in d.call("status")["events"]) \
+            and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert any(e["event"] == "loop_opened" for e in d.call("status")["events"])
+    time.sleep(0.8)                                                   # a fresh heartbeat
+    st = d.call("status")
+    assert st["loop"] == "open" and st["processes"]["controller"]["loop_scheduled"] is None
