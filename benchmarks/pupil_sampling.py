@@ -9,9 +9,10 @@ the real pyramid would send far into one facet folds back into another
 (aliasing). This compares, on the same random power-law screens of the
 training set's statistics (the tweeter's 1000 Fourier modes, applied through
 the DM model at each resolution), the pyramid signal (normalised image minus
-the flat-wavefront one) of the bench's fast 60-px model with HCIPy's pyramid
-on 120- and 240-px pupil grids whose camera images are binned to the same
-120 x 120 pixels, as a detector integrates them. The 240-px model is the
+the flat-wavefront one) of the default 60-px bench with the same bench on
+120- and 240-px pupil grids (``BenchConfig.pupil_pixels``), whose camera
+images are binned to the same 120 x 120 pixels, as a detector integrates
+them (the binned model equals HCIPy's pyramid: ``tests/bench``). The 240-px model is the
 reference; ``rel_diff`` is ``|s - s_240| / |s_240|`` averaged over the screens
 of each input-RMS bin.
 
@@ -34,34 +35,16 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 BINS_NM = ((5, 10), (20, 30), (90, 110), (180, 220), (330, 400), (480, 600))
-WAVELENGTH_M = 842e-9
 
 
-def _hcipy_pyramid(pixels: int):
-    """Image function of HCIPy's pyramid on a ``pixels``-wide pupil grid, binned to 120 px."""
-    import hcipy
-    from drivers.bench.dms import DeformableMirrors
-    from drivers.bench.optics import (PUPIL_GRID_DIAMETER_M, PUPIL_GRID_PIXELS,
-                                      PUPIL_SEPARATION_PIXELS, WFS_FRAME_PIXELS,
-                                      make_magaox_aperture)
-    grid = hcipy.make_pupil_grid(pixels, PUPIL_GRID_DIAMETER_M)
-    aperture = make_magaox_aperture(grid).ravel()
-    mirrors = DeformableMirrors(grid)
-    factor = 2 * pixels // WFS_FRAME_PIXELS
-    out = hcipy.make_pupil_grid(2 * pixels, 2 * PUPIL_GRID_DIAMETER_M)
-    separation = PUPIL_GRID_DIAMETER_M * PUPIL_SEPARATION_PIXELS / PUPIL_GRID_PIXELS
-    pyramid = hcipy.PyramidWavefrontSensorOptics(grid, out, separation=separation,
-                                                 pupil_diameter=PUPIL_GRID_DIAMETER_M,
-                                                 wavelength_0=WAVELENGTH_M, q=2)
-    pyramid.spatial_filter = hcipy.Apodizer(1)      # the bench's square focal field
+def _bench_pyramid(pixels: int):
+    """Normalised noiseless WFS image of a tweeter command on a ``pixels``-wide bench."""
+    from drivers.bench.bench import Bench, BenchConfig
+    bench = Bench(BenchConfig(photon_noise=False, pupil_pixels=pixels))
     woofer = np.zeros((11, 11), np.float32)
 
     def image(tweeter_um):
-        phase = 2 * np.pi / WAVELENGTH_M * mirrors.opd_m(woofer, tweeter_um).ravel()
-        wf = hcipy.Wavefront(hcipy.Field(aperture * np.exp(1j * phase), grid), WAVELENGTH_M)
-        im = np.asarray(pyramid.forward(wf).power).reshape(2 * pixels, 2 * pixels)
-        n = WFS_FRAME_PIXELS
-        im = im.reshape(n, factor, n, factor).sum(axis=(1, 3))
+        im = bench.wfs_intensity(bench.mirrors.opd_m(woofer, tweeter_um))
         return im / im.sum()
     return image
 
@@ -75,23 +58,14 @@ def main(argv=None) -> int:
         p.error("--per-bin >= 1")
     from drivers.bench.dms import DeformableMirrors
     from drivers.bench.modes import make_fourier_modes
-    from drivers.bench.optics import PyramidOptics, make_magaox_aperture, make_magaox_pupil_grid
+    from drivers.bench.optics import make_magaox_aperture, make_magaox_pupil_grid
     from rtc.dataset import draw_screens
 
     t0 = time.perf_counter()
     grid = make_magaox_pupil_grid()
-    aperture = make_magaox_aperture(grid)
-    mirrors = DeformableMirrors(grid)
-    modes = make_fourier_modes(1000, mirrors=mirrors, aperture=aperture)
-    fast = PyramidOptics(grid, WAVELENGTH_M)
-    woofer = np.zeros((11, 11), np.float32)
-
-    def bench_image(tweeter_um):
-        phase = 2 * np.pi / WAVELENGTH_M * mirrors.opd_m(woofer, tweeter_um)
-        im = fast.intensity((aperture * np.exp(1j * phase)).astype(np.complex64))
-        return im / im.sum()
-
-    images = {"60": bench_image, "120": _hcipy_pyramid(120), "240": _hcipy_pyramid(240)}
+    modes = make_fourier_modes(1000, mirrors=DeformableMirrors(grid),
+                               aperture=make_magaox_aperture(grid))
+    images = {str(n): _bench_pyramid(n) for n in (60, 120, 240)}
     flat = np.zeros((50, 50), np.float32)
     ref = {k: f(flat) for k, f in images.items()}
     out = {"bins_nm": [list(b) for b in BINS_NM], "per_bin": args.per_bin,

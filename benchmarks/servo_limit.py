@@ -62,18 +62,15 @@ def run_loop(fit, m2c: np.ndarray, seeing: float, wind: float, seed: int, gain: 
     gy = np.full(n_modes, gain, np.float32)
     command = np.zeros(m2c.shape[1], np.float32)
     measured, exact = [], []
-    inside = fit.inside
     first = close_at_frame - open_iterations           # 0-based index of the first frame
     for k in range(first, close_at_frame + iterations):   # bench frame k + 1, time k / rate
         np.dot(c, m2c, out=command)
-        tweeter = turb.command_at(k / FRAME_RATE_HZ) - command.reshape(50, 50)
-        opd = fit._opd(tweeter)
-        opd[inside] -= opd[inside].mean()
-        field = fit.science.pupil_field(opd.reshape(fit.shape).astype(np.float32))
+        opd = fit.pupil_opd(turb.command_at(k / FRAME_RATE_HZ) - command.reshape(50, 50))
+        field = fit.field(opd)
         exact.append(fit.science.strehl_exact(field))
         measured.append(fit.science.strehl_measured(fit.science.psf(field)))
         if k + 1 >= close_at_frame:     # the answer to this frame reaches the next one
-            y = (fit._pinv @ opd[inside]).astype(np.float32)
+            y = fit.coefficients(opd).astype(np.float32)
             integrate(c, y, gy, 1.0 - leak, MODE_LIMIT_NM, scratch)
     return {"measured": np.array(measured), "exact": np.array(exact)}
 

@@ -85,10 +85,16 @@ def compact_linear(src: str, dst: str) -> dict:
 def quantize_onnx(src: str, dst: str) -> dict:
     """Write ``dst``: ``src`` with its MatMul/Gemm weights in int8 (dynamic quantisation)."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
-    from .onnx_backend import load_reconstructor
     tmp = dst + ".tmp.onnx"
     quantize_dynamic(src, tmp, op_types_to_quantize=["MatMul", "Gemm"],
                      weight_type=QuantType.QInt8)
+    _install_if_same_model(src, tmp, dst)
+    return {"bytes_before": os.path.getsize(src), "bytes_after": os.path.getsize(dst)}
+
+
+def _install_if_same_model(src: str, tmp: str, dst: str) -> None:
+    """Rename the quantised ``tmp`` to ``dst`` if it loads with ``src``'s rtcd metadata."""
+    from .onnx_backend import load_reconstructor
     try:
         a, b = load_reconstructor(src), load_reconstructor(tmp)
     except ModelError:
@@ -98,7 +104,6 @@ def quantize_onnx(src: str, dst: str) -> dict:
         os.unlink(tmp)
         raise ModelError(f"{src}: quantisation lost the rtcd metadata")
     os.replace(tmp, dst)
-    return {"bytes_before": os.path.getsize(src), "bytes_after": os.path.getsize(dst)}
 
 
 NBITS_BLOCK = 32
@@ -198,7 +203,6 @@ def quantize_onnx_nbits(src: str, dst: str, bits: int = 4, block: int = NBITS_BL
     """
     import onnx
     from onnx import helper, numpy_helper
-    from .onnx_backend import load_reconstructor
     if accuracy_level not in (0, 1, 2, 3, 4):
         raise ValueError(f"accuracy_level must be 0-4, got {accuracy_level}")
     model = onnx.load(src)
@@ -234,15 +238,7 @@ def quantize_onnx_nbits(src: str, dst: str, bits: int = 4, block: int = NBITS_BL
         model.opset_import.append(helper.make_opsetid("com.microsoft", 1))
     tmp = dst + ".tmp.onnx"
     onnx.save(model, tmp)
-    try:
-        a, b = load_reconstructor(src), load_reconstructor(tmp)
-    except ModelError:
-        os.unlink(tmp)
-        raise
-    if not b.preprocess_params.same_as(a.preprocess_params) or b.n_modes != a.n_modes:
-        os.unlink(tmp)
-        raise ModelError(f"{src}: quantisation lost the rtcd metadata")
-    os.replace(tmp, dst)
+    _install_if_same_model(src, tmp, dst)
     return {"quantised": quantised, "bits": bits, "block": block,
             "accuracy_level": accuracy_level, "bytes_before": os.path.getsize(src),
             "bytes_after": os.path.getsize(dst)}

@@ -56,6 +56,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .launch import start as start_daemon
+from .protocol import CommandError
 from .launch import stop as stop_daemon
 
 FORMAT_NAME = "rtcd.closed-loop-experiment"
@@ -84,9 +85,11 @@ class _Recorder:
     Both streams have circular buffers (written by the simulated camera), so
     frames written while this process was not scheduled are fetched from the
     buffer instead of being lost; ``lost`` counts the ones already overwritten.
+    With ``first``, recording starts at that bench frame (still in the buffer),
+    else at the next frame written.
     """
 
-    def __init__(self, directory: str, timeout_s: float = 60.0):
+    def __init__(self, directory: str, timeout_s: float = 60.0, first: int | None = None):
         from streams import Reader, Stream
         self.reader = Reader.wait_for("strehl", timeout_s, directory=directory)
         self.strehl = self.reader.stream
@@ -94,19 +97,16 @@ class _Recorder:
         if self.strehl.cb_records is None or self.science.cb_records is None:
             raise RuntimeError("the strehl and camsci streams have no circular buffer: "
                                "is the camera the simulated bench?")
-        self.last = self.strehl.cnt0
-        self._from_first = False
+        # from bench frame ``first`` on, back into the buffer if the bench is already past it
+        self.last = self.strehl.cnt0 if first is None else first - 1
         self.lost = 0
         self._value = np.empty(2, np.float32)
         self._psf = np.empty(self.science.shape, np.float32)
 
-    def frames(self, timeout_s: float, first: int | None = None):
+    def frames(self, timeout_s: float):
         """Block for new frames; yield (bench frame, exact Strehl, measured Strehl, psf or
-        None) of each, from bench frame ``first`` on when given (still in the buffer)."""
+        None) of each."""
         c = self.reader.wait(timeout_s)
-        if first is not None and not self._from_first:
-            self.last = first - 1        # back into the buffer if the bench is already past it
-            self._from_first = True
         for k in range(self.last + 1, c + 1):
             got = self.strehl.read_cb(k, self._value)
             if got is None:
@@ -200,10 +200,9 @@ def run_once(config: str, condition: Condition, seed: int, iterations: int,
         lost = 0
         failure = None
         try:
-            recorder = _Recorder(shm)
-            first = None
+            first = int(close_at_frame) - open_iterations + 1 if close_at_frame else None
+            recorder = _Recorder(shm, first=first)
             if close_at_frame:
-                from .protocol import CommandError
                 try:
                     client.call("loop", state="close", at_frame=int(close_at_frame))
                 except CommandError as exc:
@@ -212,11 +211,10 @@ def run_once(config: str, condition: Condition, seed: int, iterations: int,
                     raise RuntimeError(f"{exc}: the bench ran past frame {close_at_frame} "
                                        f"before the run could schedule the closing; use a "
                                        f"larger --close-at-frame") from None
-                first = int(close_at_frame) - open_iterations + 1
             n = 0
             close_at = None
             while n < n_total:
-                for frame, e, m, psf in recorder.frames(frame_timeout_s, first):
+                for frame, e, m, psf in recorder.frames(frame_timeout_s):
                     if n >= n_total:
                         break
                     if first is not None and frame != first + n:
@@ -294,6 +292,20 @@ class FittingError:
         return np.asarray(self.mirrors.opd_m(self._woofer, tweeter_um.astype(np.float32)),
                           dtype=np.float64).ravel()
 
+    def pupil_opd(self, tweeter_um: np.ndarray) -> np.ndarray:
+        """Flat pupil OPD (m) of a tweeter command, its piston over the pupil removed."""
+        opd = self._opd(tweeter_um)
+        opd[self.inside] -= opd[self.inside].mean()   # piston: no effect, not fitted
+        return opd
+
+    def coefficients(self, opd: np.ndarray) -> np.ndarray:
+        """Least-squares coefficients (nm) of a flat OPD on the controlled modes."""
+        return self._pinv @ opd[self.inside]
+
+    def field(self, opd: np.ndarray) -> np.ndarray:
+        """The science camera's pupil field of a flat OPD."""
+        return self.science.pupil_field(opd.reshape(self.shape).astype(np.float32))
+
     def strehl(self, seeing_arcsec: float, wind_mps: float, seeds, duration_s: float,
                frame_rate_hz: float = 2000.0, lab_modes: int = 2000, samples: int = 10,
                start_s: float = 0.0) -> float:
@@ -306,11 +318,9 @@ class FittingError:
             turb = LabTurbulence(seeing_arcsec, wind_mps, frame_rate_hz, turbulence_seed,
                                  n_modes=lab_modes)
             for t in np.linspace(start_s, start_s + duration_s, samples):
-                opd = self._opd(turb.command_at(float(t)))
-                opd[self.inside] -= opd[self.inside].mean()   # piston: no effect, not fitted
-                opd[self.inside] -= self._basis @ (self._pinv @ opd[self.inside])
-                field = self.science.pupil_field(opd.reshape(self.shape).astype(np.float32))
-                values.append(float(self.science.strehl_exact(field)))
+                opd = self.pupil_opd(turb.command_at(float(t)))
+                opd[self.inside] -= self._basis @ self.coefficients(opd)
+                values.append(float(self.science.strehl_exact(self.field(opd))))
         return float(np.mean(values))
 
 

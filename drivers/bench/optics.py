@@ -314,7 +314,10 @@ class PyramidOptics:
             float32 array (120, 120), photons per pixel per frame.
         """
         field = self.camera_field(pupil_field)
-        power = field.real ** 2 + field.imag ** 2
+        return self._to_camera_pixels(field.real ** 2 + field.imag ** 2)
+
+    def _to_camera_pixels(self, power: np.ndarray) -> np.ndarray:
+        """Sum each oversampling x oversampling block of the camera plane into a pixel."""
         f = self.oversampling
         if f == 1:
             return power
@@ -350,9 +353,7 @@ class PyramidOptics:
                 optics.spatial_filter = saved
         else:
             out = optics.forward(wf)
-        power = np.asarray(out.power).reshape(self.output_grid.shape)
-        f = self.oversampling
-        return power.reshape(WFS_FRAME_PIXELS, f, WFS_FRAME_PIXELS, f).sum(axis=(1, 3))
+        return self._to_camera_pixels(np.asarray(out.power).reshape(self.output_grid.shape))
 
 
 def pupil_centres_px() -> np.ndarray:

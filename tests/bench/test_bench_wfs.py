@@ -121,14 +121,21 @@ def test_tip_through_the_tweeter_has_the_same_sign(bench):
     assert left_minus_right(frame) < -0.05
 
 
+def sinusoid_field(grid, aperture, a, b, k1, k2, photons=1e5):
+    """``aperture * exp(i phase)`` with ``a sin(k1 x) + b cos(k2 . (x, y))`` (cycles per 6.5 m),
+    scaled to ``photons``."""
+    x = grid.x.reshape(grid.shape)
+    y = grid.y.reshape(grid.shape)
+    phase = a * np.sin(2 * np.pi * k1 * x / 6.5) + \
+        b * np.cos(2 * np.pi * (k2[0] * x + k2[1] * y) / 6.5)
+    field = aperture * np.exp(1j * phase)
+    return field * np.sqrt(photons / np.sum(np.abs(field) ** 2))
+
+
 @pytest.mark.parametrize("field_stop", ["square", "circular"])
 def test_fast_pyramid_matches_hcipy(pupil_grid, aperture, field_stop):
     optics = PyramidOptics(pupil_grid, 842e-9, q=2, field_stop=field_stop)
-    x = pupil_grid.x.reshape(pupil_grid.shape)
-    y = pupil_grid.y.reshape(pupil_grid.shape)
-    phase = 0.8 * np.sin(2 * np.pi * 3 * x / 6.5) + 0.5 * np.cos(2 * np.pi * (7 * x - 4 * y) / 6.5)
-    field = aperture * np.exp(1j * phase)
-    field *= np.sqrt(1e5 / np.sum(np.abs(field) ** 2))
+    field = sinusoid_field(pupil_grid, aperture, 0.8, 0.5, 3, (7, -4))
     fast = optics.intensity(field.astype(np.complex64))
     slow = optics.reference_intensity(field)
     assert np.max(np.abs(fast - slow)) < 1e-5 * slow.max()
@@ -174,11 +181,7 @@ def test_finer_pupil_grid_matches_hcipy_binned_and_keeps_the_frame(aperture):
     ap = make_magaox_aperture(grid)
     optics = PyramidOptics(grid, 842e-9)
     assert optics.oversampling == 2 and optics.camera_field(ap.astype(np.complex64)).shape == (240, 240)
-    x = grid.x.reshape(grid.shape)
-    y = grid.y.reshape(grid.shape)
-    phase = 2.5 * np.sin(2 * np.pi * 9 * x / 6.5) + 1.5 * np.cos(2 * np.pi * (17 * x - 11 * y) / 6.5)
-    field = ap * np.exp(1j * phase)
-    field *= np.sqrt(1e5 / np.sum(np.abs(field) ** 2))
+    field = sinusoid_field(grid, ap, 2.5, 1.5, 9, (17, -11))
     fast = optics.intensity(field.astype(np.complex64))
     slow = optics.reference_intensity(field)
     assert fast.shape == (120, 120) and slow.shape == (120, 120)

@@ -165,14 +165,14 @@ def test_recorder_starts_at_the_requested_bench_frame_even_when_attached_later(r
             strehl.write(np.array([k / 100, k / 50], np.float32), cnt1=k)
         for k in range(1, 31):
             write(k)
-        rec = _Recorder(shm, timeout_s=5)              # attaches at frame 30
+        rec = _Recorder(shm, timeout_s=5, first=10)    # attaches at frame 30
         write(31)
-        got = list(rec.frames(5.0, first=10))
+        got = list(rec.frames(5.0))
         assert [g[0] for g in got] == list(range(10, 32))
         assert got[0][1] == pytest.approx(0.10) and got[0][2] == pytest.approx(0.20)
         assert np.all(got[-1][3] == 31)
         write(32)
-        assert [g[0] for g in rec.frames(5.0, first=10)] == [32]     # then goes on from there
+        assert [g[0] for g in rec.frames(5.0)] == [32]     # then goes on from there
         rec.close()
     finally:
         strehl.destroy()
