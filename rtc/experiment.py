@@ -269,14 +269,17 @@ class FittingError:
     run sees) is turned into pupil OPD by the bench's DM model; its least-squares
     fit by the controlled modes (the columns of the mode-to-command matrix,
     also through the DM model) is removed, and the exact Strehl of the rest is
-    averaged over ``samples`` times spread over the run.
+    averaged over ``samples`` times spread over the run. ``pupil_pixels`` is
+    the bench's pupil sampling (``camera.sim.pupil_pixels``), so the estimate
+    uses the same DM and science-camera optics as the run. The bench's static
+    aberration lies in the controlled modes, so it adds no fitting error.
     """
 
-    def __init__(self, m2c: np.ndarray):
+    def __init__(self, m2c: np.ndarray, pupil_pixels: int = 60):
         from drivers.bench.dms import DeformableMirrors
         from drivers.bench.optics import make_magaox_aperture, make_magaox_pupil_grid
         from drivers.bench.science import ScienceCamera
-        grid = make_magaox_pupil_grid()
+        grid = make_magaox_pupil_grid(int(pupil_pixels))
         aperture = make_magaox_aperture(grid)
         self.shape = aperture.shape
         self.inside = aperture.ravel() > 0
@@ -517,7 +520,8 @@ def main(argv=None) -> int:
     frame_rate_hz = float(sim.get("frame_rate_hz", cfg["camera"]["rate_hz"]))
     fitting = None
     if not args.no_fitting_error:
-        fitting = FittingError(np.load(cfg["controller"]["m2c"]))
+        fitting = FittingError(np.load(cfg["controller"]["m2c"]),
+                               pupil_pixels=int(sim.get("pupil_pixels", 60)))
     records, curves, psfs = [], {}, {}
     t_start = time.monotonic()
     conditions = [Condition(s, w, args.nd, name, path)

@@ -178,3 +178,19 @@ def test_recorder_starts_at_the_requested_bench_frame_even_when_attached_later(r
         strehl.destroy()
         psf.destroy()
     assert os.listdir(shm) == []
+
+
+@pytest.mark.parametrize("pixels", [60, 120])
+def test_fitting_error_uses_the_bench_pupil_sampling(pixels):
+    from rtc.experiment import FittingError
+    rng = np.random.default_rng(3)
+    m2c = (0.01 * rng.normal(size=(12, 2500))).astype(np.float32)   # 12 modes, um per unit
+    fit = FittingError(m2c, pupil_pixels=pixels)
+    assert fit.shape == (pixels, pixels)
+    true = np.array([1.0, -2.0, 0.5] + [0.0] * 9)
+    opd = fit._opd((true @ m2c).reshape(50, 50))   # with its piston, which the modes hold
+    assert np.allclose(fit.coefficients(opd), true, atol=1e-3)
+    residual = opd.copy()
+    residual[fit.inside] -= fit._basis @ fit.coefficients(opd)
+    assert fit.science.strehl_exact(fit.field(residual)) > 0.999
+    assert fit.science.strehl_exact(fit.field(opd)) < 0.99   # the fitted OPD was not flat
