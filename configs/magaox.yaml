@@ -26,6 +26,7 @@ camera:
     nd: 2
     lockstep: true
     loop_delay: 1
+    pupil_pixels: 120      # optics sampled 120 across the pupil (60 folds large wavefronts back; README)
   process: {cpus: [1], rt_priority: 60, threads: 1, mlock: true}
 reconstructor:
   model: /opt/MagAOX/calib/rtcd/linear.npz     # from rtcd calibrate on the instrument

@@ -14,9 +14,14 @@ SHIPPED = os.path.join(ROOT, "models", "shipped")
 
 @pytest.fixture(scope="module")
 def bench():
+    """The bench as configs/magaox.yaml --simulate runs it (its pupil sampling)."""
     pytest.importorskip("hcipy")
+    import yaml
     from drivers.bench.bench import Bench, BenchConfig
-    return Bench(BenchConfig(photon_noise=False, seed=3))
+    with open(os.path.join(ROOT, "configs", "magaox.yaml")) as f:
+        sim = yaml.safe_load(f)["camera"]["sim"]
+    return Bench(BenchConfig(photon_noise=False, seed=3,
+                             pupil_pixels=int(sim.get("pupil_pixels", 60))))
 
 
 @pytest.mark.parametrize("name", ["cnn.onnx", "linear.npz"])
