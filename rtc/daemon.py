@@ -283,8 +283,22 @@ class Daemon:
         if pending is None:
             return
         ident_c, req_id = pending[0], pending[1]
+        if pending[4] == "loop" and msg.get("ok"):
+            self._note_loop_reply(c, msg.get("result") or {})
         msg["id"] = req_id
         self._reply(ident_c, msg)
+
+    @staticmethod
+    def _note_loop_reply(ctl, result: dict) -> None:
+        """Take the loop state from the controller's answer at once, not from its
+        next heartbeat: a child crashing right after a close (now or scheduled)
+        must find it in order to open the loop and cancel the schedule."""
+        if "scheduled" in result:
+            ctl.last_status["loop_scheduled"] = {"state": result["scheduled"],
+                                                 "at_frame": result.get("at_frame")}
+        elif "closed" in result:
+            ctl.last_status["loop"] = "closed" if result["closed"] else "open"
+            ctl.last_status["loop_scheduled"] = None
 
     def _open_loop(self, reason: str) -> None:
         ctl = self.sup.children.get("controller")

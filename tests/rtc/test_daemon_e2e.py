@@ -263,15 +263,13 @@ def test_loop_closes_on_the_scheduled_frame(rtcd_factory, assets, tmp_path):
 
 
 def test_a_crash_cancels_a_scheduled_close(rtcd_factory, assets, tmp_path):
-    """The daemon opens the loop when a child dies; a close scheduled for later is cancelled."""
+    """The daemon opens the loop when a child dies; a close scheduled for later is
+    cancelled, even one scheduled a moment before the crash."""
     d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
     st = d.wait_running()
     k = d.call("gain", value=0.4)["applied_after_frame"] + 500        # 5 s ahead at 100 Hz
     d.call("loop", state="close", at_frame=k)
-    deadline = time.monotonic() + 5
-    while d.call("status")["processes"]["controller"].get("loop_scheduled") is None \
-            and time.monotonic() < deadline:
-        time.sleep(0.02)
+    # at once, before the controller's next heartbeat could tell the daemon of the schedule
     os.kill(st["processes"]["reconstructor"]["pid"], signal.SIGKILL)
     deadline = time.monotonic() + 5
     while not any(e["event"] == "loop_opened" for e in d.call("status")["events"]) \
