@@ -17,7 +17,8 @@ The rtcd metadata is kept.
 
 :func:`quantize_onnx_nbits` (``int4``, the shipped CNN) stores the fully
 connected layer's weights in 4 bits, blockwise (one float32 scale per
-``block`` consecutive input pixels of each mode, symmetric, zero point 8),
+``block`` consecutive input pixels of each mode, symmetric, zero point 8,
+the scale chosen per block for the least squared error),
 as onnxruntime's ``com.microsoft.MatMulNBits`` operator; with
 ``accuracy_level=4`` the activations are quantised to int8 per block too, so
 a faint pixel is not rounded against the brightest one of the whole image,
@@ -110,13 +111,23 @@ NBITS_BLOCK = 32
 """Input pixels per scale of a 4-bit weight row (the accuracy/speed trade, see the README)."""
 
 
-def quantize_blockwise(w: np.ndarray, bits: int = 4, block: int = NBITS_BLOCK):
+SCALE_SEARCH = tuple(np.round(np.linspace(1.0, 0.5, 26), 3))
+"""Fractions of the largest-magnitude scale :func:`quantize_blockwise` tries."""
+
+
+def quantize_blockwise(w: np.ndarray, bits: int = 4, block: int = NBITS_BLOCK,
+                       search: bool = True):
     """Blockwise symmetric quantisation of a (N, K) weight, MatMulNBits layout.
 
     Each row is cut into ``ceil(K / block)`` blocks (the last padded with
-    zeros); a block's scale is its largest magnitude over ``2**(bits-1) - 1``
-    and its values are stored as ``round(w / scale) + 2**(bits-1)``, two per
-    byte for 4 bits (the first in the low nibble).
+    zeros); a block's values are stored as ``clip(round(w / scale))
+    + 2**(bits-1)``, two per byte for 4 bits (the first in the low nibble).
+    Without ``search`` the scale is the block's largest magnitude over
+    ``2**(bits-1) - 1`` (nothing clipped, every value within half a step);
+    with it (the default) each block takes, of the scales ``f`` times that for
+    ``f`` in ``SCALE_SEARCH``, the one with the least squared error: a finer
+    step for the many small weights at the cost of clipping the few largest
+    (on the shipped CNN's last layer 15% less error than ``f = 1``).
 
     Returns
     -------
@@ -137,8 +148,18 @@ def quantize_blockwise(w: np.ndarray, bits: int = 4, block: int = NBITS_BLOCK):
     blocks = padded.reshape(n, n_blocks, block)
     qmax = 2 ** (bits - 1) - 1
     amax = np.abs(blocks).max(axis=2)
-    scales = np.where(amax > 0, amax / qmax, 1.0).astype(np.float32)
-    q = np.clip(np.rint(blocks / scales[..., None]), -qmax - 1, qmax).astype(np.int16)
+    base = np.where(amax > 0, amax / qmax, 1.0).astype(np.float32)
+    scales, best = base, None
+    for f in (SCALE_SEARCH if search else (1.0,)):
+        trial = (base * np.float32(f)).astype(np.float32)
+        q = np.clip(np.rint(blocks / trial[..., None]), -qmax, qmax)   # symmetric: no bias
+        err = np.sum((q * trial[..., None] - blocks) ** 2, axis=2)
+        if best is None:
+            scales, best = trial, err
+        else:
+            better = err < best
+            scales, best = np.where(better, trial, scales), np.where(better, err, best)
+    q = np.clip(np.rint(blocks / scales[..., None]), -qmax, qmax).astype(np.int16)
     q = (q + 2 ** (bits - 1)).astype(np.uint8)
     if bits == 4:
         q = (q[..., 0::2] | (q[..., 1::2] << 4)).astype(np.uint8)
@@ -187,8 +208,11 @@ def _fully_connected_nodes(graph, inits: dict, min_elements: int):
 
 
 def quantize_onnx_nbits(src: str, dst: str, bits: int = 4, block: int = NBITS_BLOCK,
-                        accuracy_level: int = 4, min_elements: int = 100_000) -> dict:
+                        accuracy_level: int = 4, min_elements: int = 100_000,
+                        search: bool = True) -> dict:
     """Write ``dst``: ``src`` with its large fully connected weights as MatMulNBits.
+
+    ``search`` is :func:`quantize_blockwise`'s (False: largest-magnitude scales).
 
     ``src`` must hold the weights in float32 (an exported CNN, not an already
     compacted file). ``accuracy_level`` is onnxruntime's: 4 computes in int8
@@ -215,7 +239,7 @@ def quantize_onnx_nbits(src: str, dst: str, bits: int = 4, block: int = NBITS_BL
     quantised = []
     for node, wname, w, bias in found:
         n, k = w.shape
-        packed, scales = quantize_blockwise(w, bits, block)
+        packed, scales = quantize_blockwise(w, bits, block, search=search)
         qname, sname = wname + "_nbits_q", wname + "_nbits_scales"
         graph.initializer.remove(inits[wname])
         graph.initializer.extend([numpy_helper.from_array(packed, qname),
@@ -240,7 +264,8 @@ def quantize_onnx_nbits(src: str, dst: str, bits: int = 4, block: int = NBITS_BL
     onnx.save(model, tmp)
     _install_if_same_model(src, tmp, dst)
     return {"quantised": quantised, "bits": bits, "block": block,
-            "accuracy_level": accuracy_level, "bytes_before": os.path.getsize(src),
+            "accuracy_level": accuracy_level, "scale_search": bool(search),
+            "bytes_before": os.path.getsize(src),
             "bytes_after": os.path.getsize(dst)}
 
 
@@ -259,9 +284,13 @@ def main(argv=None) -> int:
     p.add_argument("dst")
     p.add_argument("--block", type=int, default=NBITS_BLOCK,
                    help=f"int4: input pixels per scale (power of 2 >= 16, default {NBITS_BLOCK})")
+    p.add_argument("--no-scale-search", action="store_true",
+                   help="int4: each block's scale from its largest weight (before this "
+                        "option's default: the scale of least squared error)")
     args = p.parse_args(argv)
     fn = {"fp16": compact_onnx, "int8": quantize_onnx, "linear": compact_linear,
-          "int4": lambda s, d: quantize_onnx_nbits(s, d, block=args.block)}[args.kind]
+          "int4": lambda s, d: quantize_onnx_nbits(s, d, block=args.block,
+                                                   search=not args.no_scale_search)}[args.kind]
     try:
         print(json.dumps(fn(args.src, args.dst)))
     except (ModelError, OSError, ValueError) as exc:

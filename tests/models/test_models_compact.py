@@ -114,7 +114,7 @@ def test_blockwise_quantisation_round_trip_within_half_a_step():
     w[2, 40:72] = 0.0                                   # an all-zero block
     w[3, :] *= np.linspace(1e-3, 1, 100)                # blocks of very different scales
     for bits in (4, 8):
-        packed, scales = quantize_blockwise(w, bits, block=32)
+        packed, scales = quantize_blockwise(w, bits, block=32, search=False)
         assert packed.shape == (7, 4, 32 * bits // 8) and scales.shape == (7, 4)
         back = dequantize_blockwise(packed, scales, bits, 100)
         step = np.repeat(scales, 32, axis=1)[:, :100]
@@ -124,6 +124,26 @@ def test_blockwise_quantisation_round_trip_within_half_a_step():
         quantize_blockwise(w, 4, block=24)
     with pytest.raises(ValueError, match="bits"):
         quantize_blockwise(w, 3)
+
+
+def test_blockwise_scale_search_lowers_the_error_of_every_block():
+    """The searched scale is never worse than the largest-magnitude one, block by block,
+    and better overall on heavy-tailed weights (what a trained layer's look like)."""
+    from models.compact import dequantize_blockwise, quantize_blockwise
+    rng = np.random.default_rng(5)
+    w = rng.standard_t(3, (50, 256)).astype(np.float32)
+    w[0, :32] = 0.0
+    w[1, :32] = 0.25                                     # one value per block: exact either way
+
+    def block_errors(search):
+        packed, scales = quantize_blockwise(w, 4, block=32, search=search)
+        back = dequantize_blockwise(packed, scales, 4, 256)
+        assert np.all(back[0, :32] == 0) and np.allclose(back[1, :32], 0.25)
+        return ((back - w) ** 2).reshape(50, 8, 32).sum(axis=2)
+
+    plain, searched = block_errors(False), block_errors(True)
+    assert np.all(searched <= plain + 1e-9)
+    assert searched.sum() < 0.95 * plain.sum(), searched.sum() / plain.sum()
 
 
 def test_int4_file_computes_the_dequantised_layer_exactly(tmp_path):
