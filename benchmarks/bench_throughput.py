@@ -66,7 +66,12 @@ def main(argv=None):
                             "--simulate", "--out", os.path.join(ROOT, "build", "sim")],
                            env=env, cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
         from drivers.bench.bench import BenchConfig, time_components
-        bench_parts = time_components(200, BenchConfig(turbulence_mode="lab"))
+        import yaml
+        with open(CONFIG) as f:
+            sim = (yaml.safe_load(f)["camera"].get("sim") or {})
+        pixels = int(sim.get("pupil_pixels", 60))           # the bench the daemon runs
+        bench_parts = time_components(200, BenchConfig(turbulence_mode="lab",
+                                                       pupil_pixels=pixels))
         proc, client, log = _daemon.start(["--config", CONFIG, "--simulate"], env, "rtcd",
                                           env["RTCD_RUNTIME_DIR"],
                                           os.path.join(work, "rtcd.log"))
@@ -106,6 +111,7 @@ def main(argv=None):
         },
         "bench_components_ms": {k: round(v, 3) for k, v in bench_parts.items()
                                 if k != "frames_per_s"},
+        "pupil_pixels": pixels,
         "loop": st["loop"], "lockstep_timeouts": cam["lockstep_timeouts"],
         "n_modes": p["reconstructor"].get("n_modes"),
     }
