@@ -67,9 +67,10 @@ def main(argv=None):
                            env=env, cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
         from drivers.bench.bench import BenchConfig, time_components
         import yaml
+        from drivers.simcam import bench_config_from
         with open(CONFIG) as f:
-            sim = (yaml.safe_load(f)["camera"].get("sim") or {})
-        pixels = int(sim.get("pupil_pixels", 60))           # the bench the daemon runs
+            camera = yaml.safe_load(f)["camera"]
+        pixels = bench_config_from(camera.get("sim"), camera["rate_hz"]).pupil_pixels  # the daemon's
         bench_parts = time_components(200, BenchConfig(turbulence_mode="lab",
                                                        pupil_pixels=pixels))
         proc, client, log = _daemon.start(["--config", CONFIG, "--simulate"], env, "rtcd",

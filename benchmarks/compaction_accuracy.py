@@ -38,9 +38,9 @@ def main(argv=None) -> int:
     p.add_argument("--n", type=int, default=4000, help="held-out frames used")
     p.add_argument("--seed", type=int, default=5, help="seed of the subset")
     args = p.parse_args(argv)
-    from models.dataset import ChunkedDataset, split_indices
+    from models.dataset import ChunkedDataset
     from models.errors import ModelError
-    from models.evaluate import images_of, predict
+    from models.evaluate import held_out_sample, images_of, predict
     from models.onnx_backend import load_reconstructor
     from models.preprocess import Preprocessor
 
@@ -57,9 +57,7 @@ def main(argv=None) -> int:
             print(f"compaction_accuracy: {f} is not a compaction of {args.files[0]} "
                   f"(preprocessing or modes differ)", file=sys.stderr)
             return 1
-    test = split_indices(len(data))[2]
-    rng = np.random.default_rng(args.seed)
-    idx = np.sort(rng.choice(test, min(args.n, len(test)), replace=False))
+    idx = held_out_sample(data, args.n, args.seed)
     images = images_of(data, idx, Preprocessor(params, data.frame_shape))
     true = data.coeffs[idx]
     inp = np.linalg.norm(true, axis=1)

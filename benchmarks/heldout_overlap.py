@@ -40,7 +40,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     from models.dataset import ChunkedDataset, split_indices
     from models.errors import ModelError
-    from models.evaluate import images_of, predict
+    from models.evaluate import held_out_sample, images_of, predict
     from models.onnx_backend import load_reconstructor
     from models.preprocess import Preprocessor
 
@@ -53,12 +53,10 @@ def main(argv=None) -> int:
         return 1
     if not 0 < args.seen < len(data):
         p.error(f"--seen must be between 1 and {len(data) - 1} (the dataset's frames)")
-    test = split_indices(len(data))[2]
     first_train, first_val, _ = split_indices(args.seen)
     seen_set = np.zeros(len(data), bool)
     seen_set[first_train] = seen_set[first_val] = True
-    idx = np.sort(np.random.default_rng(args.seed).choice(test, min(args.n, len(test)),
-                                                          replace=False))
+    idx = held_out_sample(data, args.n, args.seed)
     images = images_of(data, idx, Preprocessor(model.preprocess_params, data.frame_shape))
     true = data.coeffs[idx]
     inp = np.linalg.norm(true, axis=1)

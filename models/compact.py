@@ -112,7 +112,7 @@ NBITS_BLOCK = 32
 
 
 SCALE_SEARCH = tuple(np.round(np.linspace(1.0, 0.5, 26), 3))
-"""Fractions of the largest-magnitude scale :func:`quantize_blockwise` tries."""
+"""Fractions of the largest-magnitude scale :func:`quantize_blockwise` tries (1.0 first)."""
 
 
 def quantize_blockwise(w: np.ndarray, bits: int = 4, block: int = NBITS_BLOCK,
@@ -127,7 +127,7 @@ def quantize_blockwise(w: np.ndarray, bits: int = 4, block: int = NBITS_BLOCK,
     with it (the default) each block takes, of the scales ``f`` times that for
     ``f`` in ``SCALE_SEARCH``, the one with the least squared error: a finer
     step for the many small weights at the cost of clipping the few largest
-    (on the shipped CNN's last layer 15% less error than ``f = 1``).
+    (on the shipped CNN's last layer 11% less squared error than ``f = 1``).
 
     Returns
     -------
@@ -148,18 +148,20 @@ def quantize_blockwise(w: np.ndarray, bits: int = 4, block: int = NBITS_BLOCK,
     blocks = padded.reshape(n, n_blocks, block)
     qmax = 2 ** (bits - 1) - 1
     amax = np.abs(blocks).max(axis=2)
-    base = np.where(amax > 0, amax / qmax, 1.0).astype(np.float32)
-    scales, best = base, None
-    for f in (SCALE_SEARCH if search else (1.0,)):
-        trial = (base * np.float32(f)).astype(np.float32)
-        q = np.clip(np.rint(blocks / trial[..., None]), -qmax, qmax)   # symmetric: no bias
-        err = np.sum((q * trial[..., None] - blocks) ** 2, axis=2)
-        if best is None:
-            scales, best = trial, err
-        else:
+    scales = np.where(amax > 0, amax / qmax, 1.0).astype(np.float32)
+
+    def levels(sc):   # symmetric clip: a clipped block stays unbiased
+        return np.clip(np.rint(blocks / sc[..., None]), -qmax, qmax)
+
+    if search:
+        base = scales
+        best = np.sum((levels(base) * base[..., None] - blocks) ** 2, axis=2)
+        for f in SCALE_SEARCH[1:]:
+            trial = base * np.float32(f)
+            err = np.sum((levels(trial) * trial[..., None] - blocks) ** 2, axis=2)
             better = err < best
-            scales, best = np.where(better, trial, scales), np.where(better, err, best)
-    q = np.clip(np.rint(blocks / scales[..., None]), -qmax, qmax).astype(np.int16)
+            scales, best = np.where(better, trial, scales), np.minimum(err, best)
+    q = levels(scales).astype(np.int16)
     q = (q + 2 ** (bits - 1)).astype(np.uint8)
     if bits == 4:
         q = (q[..., 0::2] | (q[..., 1::2] << 4)).astype(np.uint8)
@@ -285,8 +287,8 @@ def main(argv=None) -> int:
     p.add_argument("--block", type=int, default=NBITS_BLOCK,
                    help=f"int4: input pixels per scale (power of 2 >= 16, default {NBITS_BLOCK})")
     p.add_argument("--no-scale-search", action="store_true",
-                   help="int4: each block's scale from its largest weight (before this "
-                        "option's default: the scale of least squared error)")
+                   help="int4: each block's scale from its largest weight (default: the "
+                        "scale of least squared error)")
     args = p.parse_args(argv)
     fn = {"fp16": compact_onnx, "int8": quantize_onnx, "linear": compact_linear,
           "int4": lambda s, d: quantize_onnx_nbits(s, d, block=args.block,

@@ -53,6 +53,13 @@ def predict(model, images: np.ndarray, batch: int = 256) -> np.ndarray:
     return out
 
 
+def held_out_sample(data: ChunkedDataset, n: int, seed: int, split_seed: int = 0) -> np.ndarray:
+    """Sorted indices of ``n`` frames drawn at random (``seed``) from the test split
+    (all of it when it holds fewer): the held-out frames of the benchmarks."""
+    test = split_indices(len(data), seed=split_seed)[2]
+    return np.sort(np.random.default_rng(seed).choice(test, min(n, len(test)), replace=False))
+
+
 def images_of(data: ChunkedDataset, indices, pre: Preprocessor, magnitude=None,
               seed: int = 0) -> np.ndarray:
     """Preprocessed images of samples, with photon noise at ``magnitude`` when given."""

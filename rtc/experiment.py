@@ -56,8 +56,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .launch import start as start_daemon
-from .protocol import CommandError
 from .launch import stop as stop_daemon
+from .protocol import CommandError
 
 FORMAT_NAME = "rtcd.closed-loop-experiment"
 FORMAT_VERSION = 1
@@ -520,8 +520,9 @@ def main(argv=None) -> int:
     frame_rate_hz = float(sim.get("frame_rate_hz", cfg["camera"]["rate_hz"]))
     fitting = None
     if not args.no_fitting_error:
+        from drivers.simcam import bench_config_from
         fitting = FittingError(np.load(cfg["controller"]["m2c"]),
-                               pupil_pixels=int(sim.get("pupil_pixels", 60)))
+                               pupil_pixels=bench_config_from(sim, frame_rate_hz).pupil_pixels)
     records, curves, psfs = [], {}, {}
     t_start = time.monotonic()
     conditions = [Condition(s, w, args.nd, name, path)

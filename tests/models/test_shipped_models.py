@@ -18,10 +18,11 @@ def bench():
     pytest.importorskip("hcipy")
     import yaml
     from drivers.bench.bench import Bench, BenchConfig
+    from drivers.simcam import bench_config_from
     with open(os.path.join(ROOT, "configs", "magaox.yaml")) as f:
-        sim = yaml.safe_load(f)["camera"]["sim"]
-    return Bench(BenchConfig(photon_noise=False, seed=3,
-                             pupil_pixels=int(sim.get("pupil_pixels", 60))))
+        camera = yaml.safe_load(f)["camera"]
+    pixels = bench_config_from(camera["sim"], camera["rate_hz"]).pupil_pixels
+    return Bench(BenchConfig(photon_noise=False, seed=3, pupil_pixels=pixels))
 
 
 @pytest.mark.parametrize("name", ["cnn.onnx", "linear.npz"])
