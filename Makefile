@@ -49,9 +49,13 @@ linear:
 	$(PYTHON) -m models.fit_linear --data data/bench --out runs/linear_i8.npz \
 		--reference build/sim/reference.npy --n-train 8000 --magnitude 8 --max-rms-nm 100
 
+# train, refit the last layer in closed form, quantise it to 4 bits with error compensation
 cnn:
 	$(PYTHON) -m models.train --data data/bench --out runs/cnn --m2c build/sim/m2c.npy --threads 2
-	$(PYTHON) -m models.compact int4 runs/cnn/model.onnx models/shipped/cnn.onnx
+	$(PYTHON) -m models.refit --data data/bench --init runs/cnn/model.pt --out runs/cnn_refit \
+		--threads 2 --save-gram
+	$(PYTHON) -m models.compact int4 runs/cnn_refit/model.onnx models/shipped/cnn.onnx \
+		--hessian runs/cnn_refit/gram.npy
 
 # the "faint" CNN: transfer learning from the shipped one on magnitudes 0-10 (8.5 min an epoch here)
 cnn-faint:

@@ -134,6 +134,14 @@ class UNetReconstructor(nn.Module):
 
     def forward(self, image4: torch.Tensor) -> torch.Tensor:
         """Map (N, 4, S, S) normalised images to (N, n_modes) coefficients in nm."""
+        return self.fc(self.drop_fc(self.features(image4))) * self.output_scale
+
+    def features(self, image4: torch.Tensor) -> torch.Tensor:
+        """The fully connected layer's input (N, n_in): the corrected image's valid pixels.
+
+        ``forward(x) == fc(features(x)) * output_scale`` in eval mode, so the last
+        layer can be refitted in closed form on these (:mod:`models.refit`).
+        """
         skips = []
         x = image4
         for k in range(1, self.levels + 1):
@@ -149,7 +157,7 @@ class UNetReconstructor(nn.Module):
         flat = (image4 + correction).flatten(1)
         if self.valid_index is not None:
             flat = flat.index_select(1, self.valid_index)
-        return self.fc(self.drop_fc(flat)) * self.output_scale
+        return flat
 
     def deepened(self, extra_channels) -> "UNetReconstructor":
         """A copy with more U-net levels below the current ones, same output at first.

@@ -115,8 +115,70 @@ SCALE_SEARCH = tuple(np.round(np.linspace(1.0, 0.5, 26), 3))
 """Fractions of the largest-magnitude scale :func:`quantize_blockwise` tries (1.0 first)."""
 
 
+def _block_scales(blocks: np.ndarray, qmax: int, search: bool) -> np.ndarray:
+    """Scales (..., n_blocks) of blocks (..., n_blocks, block): see :func:`quantize_blockwise`."""
+    amax = np.abs(blocks).max(axis=-1)
+    scales = np.where(amax > 0, amax / qmax, 1.0).astype(np.float32)
+    if search:
+        base = scales
+        best = np.sum((_levels(blocks, base, qmax) * base[..., None] - blocks) ** 2, axis=-1)
+        for f in SCALE_SEARCH[1:]:
+            trial = base * np.float32(f)
+            err = np.sum((_levels(blocks, trial, qmax) * trial[..., None] - blocks) ** 2,
+                         axis=-1)
+            better = err < best
+            scales, best = np.where(better, trial, scales), np.minimum(err, best)
+    return scales
+
+
+def _levels(values: np.ndarray, scales: np.ndarray, qmax: int) -> np.ndarray:
+    """Symmetric rounding to ``[-qmax, qmax]`` steps (a clipped block stays unbiased)."""
+    return np.clip(np.rint(values / scales[..., None]), -qmax, qmax)
+
+
+def _compensated_levels(w: np.ndarray, hessian: np.ndarray, block: int, qmax: int,
+                        search: bool, damp: float):
+    """Levels and scales of (N, K) weights rounded one input column at a time, each
+    column's rounding error spread on the columns not yet rounded (Frantar et al.
+    2022, "GPTQ") so that ``||(W - Q) X||`` is least for inputs X whose Gram matrix
+    is ``hessian`` (K, K); a block's scale is chosen when its first column is reached."""
+    n, k = w.shape
+    h = np.array(hessian, dtype=np.float64)
+    if h.shape != (k, k):
+        raise ValueError(f"hessian must be ({k}, {k}) for this weight, got {h.shape}")
+    if not np.all(np.isfinite(h)):
+        raise ValueError("hessian has non-finite values")
+    dead = np.diag(h) <= 0
+    h[dead, dead] = 1.0
+    h[np.diag_indices(k)] += damp * float(np.mean(np.diag(h)))
+    try:
+        upper = np.linalg.cholesky(np.linalg.inv(h)).T       # inv(h) = upper.T @ upper
+    except np.linalg.LinAlgError:
+        raise ValueError("hessian is not positive definite") from None
+    work = np.array(w, dtype=np.float64)
+    work[:, dead] = 0.0
+    n_blocks = -(-k // block)
+    levels = np.zeros((n, n_blocks * block), np.float64)
+    scales = np.empty((n, n_blocks), np.float32)
+    for b in range(n_blocks):
+        a, e = b * block, min((b + 1) * block, k)
+        chunk = np.zeros((n, block))
+        chunk[:, :e - a] = work[:, a:e]
+        scales[:, b] = _block_scales(chunk[:, None, :], qmax, search)[:, 0]
+        sc = scales[:, b].astype(np.float64)
+        err = np.empty((n, e - a))
+        for j in range(a, e):
+            q = np.clip(np.rint(work[:, j] / sc), -qmax, qmax)
+            levels[:, j] = q
+            err[:, j - a] = (work[:, j] - q * sc) / upper[j, j]
+            work[:, j + 1:e] -= np.outer(err[:, j - a], upper[j, j + 1:e])
+        work[:, e:] -= err @ upper[a:e, e:]
+    return levels.reshape(n, n_blocks, block), scales
+
+
 def quantize_blockwise(w: np.ndarray, bits: int = 4, block: int = NBITS_BLOCK,
-                       search: bool = True):
+                       search: bool = True, hessian: np.ndarray | None = None,
+                       damp: float = 0.01):
     """Blockwise symmetric quantisation of a (N, K) weight, MatMulNBits layout.
 
     Each row is cut into ``ceil(K / block)`` blocks (the last padded with
@@ -128,6 +190,13 @@ def quantize_blockwise(w: np.ndarray, bits: int = 4, block: int = NBITS_BLOCK,
     ``f`` in ``SCALE_SEARCH``, the one with the least squared error: a finer
     step for the many small weights at the cost of clipping the few largest
     (on the shipped CNN's last layer 11% less squared error than ``f = 1``).
+
+    With ``hessian`` (the (K, K) Gram matrix of the layer's inputs, e.g.
+    ``models.refit --save-gram``) the columns are rounded in order and each
+    one's error is compensated on the columns still to come, which minimises
+    the error of the layer's *output* on such inputs instead of the weights'
+    own error; ``damp`` (a fraction of the mean diagonal) keeps its inverse
+    well conditioned.
 
     Returns
     -------
@@ -142,26 +211,17 @@ def quantize_blockwise(w: np.ndarray, bits: int = 4, block: int = NBITS_BLOCK,
         raise ValueError(f"block must be a power of 2 >= 16, got {block}")
     w = np.asarray(w, dtype=np.float32)
     n, k = w.shape
-    n_blocks = -(-k // block)
-    padded = np.zeros((n, n_blocks * block), np.float32)
-    padded[:, :k] = w
-    blocks = padded.reshape(n, n_blocks, block)
     qmax = 2 ** (bits - 1) - 1
-    amax = np.abs(blocks).max(axis=2)
-    scales = np.where(amax > 0, amax / qmax, 1.0).astype(np.float32)
-
-    def levels(sc):   # symmetric clip: a clipped block stays unbiased
-        return np.clip(np.rint(blocks / sc[..., None]), -qmax, qmax)
-
-    if search:
-        base = scales
-        best = np.sum((levels(base) * base[..., None] - blocks) ** 2, axis=2)
-        for f in SCALE_SEARCH[1:]:
-            trial = base * np.float32(f)
-            err = np.sum((levels(trial) * trial[..., None] - blocks) ** 2, axis=2)
-            better = err < best
-            scales, best = np.where(better, trial, scales), np.minimum(err, best)
-    q = levels(scales).astype(np.int16)
+    if hessian is not None:
+        q, scales = _compensated_levels(w, hessian, block, qmax, search, damp)
+        q = q.astype(np.int16)
+    else:
+        n_blocks = -(-k // block)
+        padded = np.zeros((n, n_blocks * block), np.float32)
+        padded[:, :k] = w
+        blocks = padded.reshape(n, n_blocks, block)
+        scales = _block_scales(blocks, qmax, search)
+        q = _levels(blocks, scales, qmax).astype(np.int16)
     q = (q + 2 ** (bits - 1)).astype(np.uint8)
     if bits == 4:
         q = (q[..., 0::2] | (q[..., 1::2] << 4)).astype(np.uint8)
@@ -211,10 +271,12 @@ def _fully_connected_nodes(graph, inits: dict, min_elements: int):
 
 def quantize_onnx_nbits(src: str, dst: str, bits: int = 4, block: int = NBITS_BLOCK,
                         accuracy_level: int = 4, min_elements: int = 100_000,
-                        search: bool = True) -> dict:
+                        search: bool = True, hessian: np.ndarray | None = None) -> dict:
     """Write ``dst``: ``src`` with its large fully connected weights as MatMulNBits.
 
-    ``search`` is :func:`quantize_blockwise`'s (False: largest-magnitude scales).
+    ``search`` and ``hessian`` are :func:`quantize_blockwise`'s (``search``
+    False: largest-magnitude scales; ``hessian``, the Gram matrix of the layer's
+    input, for a file with one such layer: rounding errors compensated).
 
     ``src`` must hold the weights in float32 (an exported CNN, not an already
     compacted file). ``accuracy_level`` is onnxruntime's: 4 computes in int8
@@ -238,10 +300,16 @@ def quantize_onnx_nbits(src: str, dst: str, bits: int = 4, block: int = NBITS_BL
     if not found:
         raise ModelError(f"{src}: no float32 fully connected weight of at least {min_elements} "
                          f"values (is it already compacted?)")
+    if hessian is not None and len(found) != 1:
+        raise ModelError(f"{src}: a hessian is for a file with one fully connected layer, "
+                         f"this one has {len(found)}")
     quantised = []
     for node, wname, w, bias in found:
         n, k = w.shape
-        packed, scales = quantize_blockwise(w, bits, block, search=search)
+        try:
+            packed, scales = quantize_blockwise(w, bits, block, search=search, hessian=hessian)
+        except ValueError as exc:
+            raise ModelError(f"{src}: layer {wname} ({n} x {k}): {exc}") from None
         qname, sname = wname + "_nbits_q", wname + "_nbits_scales"
         graph.initializer.remove(inits[wname])
         graph.initializer.extend([numpy_helper.from_array(packed, qname),
@@ -267,6 +335,7 @@ def quantize_onnx_nbits(src: str, dst: str, bits: int = 4, block: int = NBITS_BL
     _install_if_same_model(src, tmp, dst)
     return {"quantised": quantised, "bits": bits, "block": block,
             "accuracy_level": accuracy_level, "scale_search": bool(search),
+            "error_compensation": hessian is not None,
             "bytes_before": os.path.getsize(src),
             "bytes_after": os.path.getsize(dst)}
 
@@ -289,10 +358,26 @@ def main(argv=None) -> int:
     p.add_argument("--no-scale-search", action="store_true",
                    help="int4: each block's scale from its largest weight (default: the "
                         "scale of least squared error)")
+    p.add_argument("--hessian", metavar="GRAM.npy",
+                   help="int4: the Gram matrix of the layer's input (models.refit "
+                        "--save-gram): each rounding error compensated on the weights not "
+                        "yet rounded, for the least error of the layer's output")
     args = p.parse_args(argv)
+
+    def int4(src, dst):
+        hessian = None
+        if args.hessian:
+            try:
+                hessian = np.load(args.hessian, mmap_mode="r")
+            except (OSError, ValueError) as exc:
+                raise ValueError(f"--hessian {args.hessian}: {exc}") from None
+        return quantize_onnx_nbits(src, dst, block=args.block,
+                                   search=not args.no_scale_search, hessian=hessian)
+
+    if args.hessian and args.kind != "int4":
+        p.error("--hessian is for int4")
     fn = {"fp16": compact_onnx, "int8": quantize_onnx, "linear": compact_linear,
-          "int4": lambda s, d: quantize_onnx_nbits(s, d, block=args.block,
-                                                   search=not args.no_scale_search)}[args.kind]
+          "int4": int4}[args.kind]
     try:
         print(json.dumps(fn(args.src, args.dst)))
     except (ModelError, OSError, ValueError) as exc:

@@ -9,15 +9,16 @@ from models.compact import compact_linear, compact_onnx
 from models.onnx_backend import load_reconstructor
 
 
-def _exported_cnn(tmp_path, n_modes=200) -> str:
-    """A small untrained U-net with a 200-mode output, exported to ONNX."""
+def _exported_cnn(tmp_path, n_modes=200, window=(8, 56)) -> str:
+    """A small untrained U-net with a 200-mode output reading the pixels of a square
+    ``window`` of each crop, exported to ONNX."""
     torch = pytest.importorskip("torch")
     from models.cnn import UNetReconstructor
     from models.export import export_onnx
     from models.preprocess import PreprocessParams, make_crop_centres
     torch.manual_seed(0)
     mask = np.zeros((4, 64, 64), bool)
-    mask[:, 8:56, 8:56] = True
+    mask[:, window[0]:window[1], window[0]:window[1]] = True
     model = UNetReconstructor(n_modes, channels=(4, 8, 8), valid_mask=mask,
                               output_scale=np.full(n_modes, 50.0)).eval()
     params = PreprocessParams(crop_centres=make_crop_centres(), norm_constant=1e4)
@@ -189,3 +190,60 @@ def test_int4_keeps_metadata_outputs_and_refuses_a_compacted_file(tmp_path):
     assert main(["int4", dst, str(tmp_path / "again.onnx")]) == 1
     assert main(["int4", src, str(tmp_path / "bad.onnx"), "--block", "24"]) == 1
     assert not os.path.exists(tmp_path / "bad.onnx")
+
+
+def _correlated_inputs(n, k, seed):
+    """Inputs whose pixels are strongly correlated, as a pupil image's are (the same
+    correlations for every ``seed``, which draws the samples)."""
+    fixed = np.random.default_rng(0)
+    mix = fixed.standard_normal((16, k)) + 0.3 * fixed.standard_normal((1, k))
+    rng = np.random.default_rng(seed)
+    return (rng.standard_normal((n, 16)) @ mix + 0.05 * rng.standard_normal((n, k)))
+
+
+def test_error_compensated_rounding_lowers_the_output_error_on_unseen_inputs():
+    from models.compact import dequantize_blockwise, quantize_blockwise
+    k = 128
+    w = np.random.default_rng(7).standard_t(4, (20, k)).astype(np.float32)
+    fit, unseen = _correlated_inputs(4000, k, 8), _correlated_inputs(2000, k, 9)
+    gram = fit.T @ fit / len(fit)
+
+    def output_error(**kw):
+        back = dequantize_blockwise(*quantize_blockwise(w, 4, block=32, **kw), 4, k)
+        return np.sum(((back - w) @ unseen.T) ** 2)
+
+    plain, compensated = output_error(), output_error(hessian=gram)
+    assert compensated < 0.5 * plain, compensated / plain
+    # uncorrelated inputs: nothing to compensate, the plain rounding comes back
+    same = quantize_blockwise(w, 4, block=32, hessian=np.eye(k))
+    for a, b in zip(same, quantize_blockwise(w, 4, block=32)):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match=r"hessian must be \(128, 128\)"):
+        quantize_blockwise(w, 4, hessian=np.eye(64))
+    with pytest.raises(ValueError, match="non-finite"):
+        quantize_blockwise(w, 4, hessian=np.full((k, k), np.nan))
+    indefinite = 2.0 * np.ones((k, k)) - np.eye(k)
+    with pytest.raises(ValueError, match="not positive definite"):
+        quantize_blockwise(w, 4, hessian=indefinite)
+
+
+def test_int4_cli_takes_a_hessian_of_the_right_size(tmp_path, capsys):
+    import onnx
+    from onnx import numpy_helper
+    from models.compact import main
+    src = _exported_cnn(tmp_path, window=(24, 40))       # 1024 inputs: a quick hessian
+    inits = {i.name: numpy_helper.to_array(i) for i in onnx.load(src).graph.initializer}
+    k = inits["fc.weight"].shape[1]
+    good, bad = tmp_path / "gram.npy", tmp_path / "gram_bad.npy"
+    np.save(good, np.eye(k, dtype=np.float32) + 0.5)
+    np.save(bad, np.eye(k - 1, dtype=np.float32))
+    assert main(["int4", src, str(tmp_path / "q.onnx"), "--hessian", str(good)]) == 0
+    assert '"error_compensation": true' in capsys.readouterr().out
+    assert load_reconstructor(str(tmp_path / "q.onnx")).n_modes == 200
+    assert main(["int4", src, str(tmp_path / "q2.onnx"), "--hessian", str(bad)]) == 1
+    assert f"hessian must be ({k}, {k})" in capsys.readouterr().err
+    assert main(["int4", src, str(tmp_path / "q3.onnx"), "--hessian",
+                 str(tmp_path / "missing.npy")]) == 1
+    assert "--hessian" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["fp16", src, str(tmp_path / "h.onnx"), "--hessian", str(good)])

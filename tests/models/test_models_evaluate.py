@@ -70,3 +70,20 @@ def test_gain_curve_measures_the_fraction_of_the_wavefront_seen():
     assert np.allclose(g["gain_first_10_modes"], 0.5, atol=0.1)
     assert np.allclose(g["gain"], 0.75, atol=0.1)
     assert g["count"] and sum(g["count"]) <= 3000
+
+
+def test_modal_scaling_separates_under_scaled_from_noisy_estimates():
+    import importlib.util
+    path = os.path.join(os.path.dirname(__file__), "..", "..", "benchmarks", "modal_scaling.py")
+    spec = importlib.util.spec_from_file_location("modal_scaling", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    rng = np.random.default_rng(0)
+    true = rng.standard_normal((4000, 20))
+    scaled = true * np.repeat([1.0, 0.25], 10)           # first half exact, second a quarter
+    gain, corr = mod.modal_scaling(scaled, true, parts=2)
+    assert gain == pytest.approx([1.0, 0.25], abs=1e-3) and corr == pytest.approx([1.0, 1.0])
+    noisy = true + 2.0 * rng.standard_normal(true.shape)  # right scale, poor correlation
+    gain, corr = mod.modal_scaling(noisy, true, parts=2)
+    assert gain == pytest.approx([1.0, 1.0], abs=0.1)
+    assert corr == pytest.approx([1 / np.sqrt(5)] * 2, abs=0.03)
