@@ -61,10 +61,12 @@ cnn:
 cnn-faint:
 	$(PYTHON) -m models.train --data data/bench --out runs/cnn_faint --init models/shipped/cnn.onnx \
 		--magnitude-range 0 10 --lr 5e-4 --epochs 1 --threads 2
+	$(PYTHON) -m models.refit --data data/bench --init runs/cnn_faint/model.pt \
+		--out runs/cnn_faint_refit --magnitude-range 0 10 --threads 2
 
 report:
 	$(PYTHON) -m models.evaluate --data data/bench --cnn models/shipped/cnn.onnx \
-		--linear models/shipped/linear.npz --cnn-faint runs/cnn_faint/model.onnx \
+		--linear models/shipped/linear.npz --cnn-faint runs/cnn_faint_refit/model.onnx \
 		--linear-faint runs/linear_i8.npz --out models/report
 	$(PYTHON) benchmarks/inference.py --cnn models/shipped/cnn.onnx --linear models/shipped/linear.npz
 

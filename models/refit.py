@@ -43,7 +43,7 @@ import time
 
 import numpy as np
 
-from .dataset import ChunkedDataset, split_indices
+from .dataset import ChunkedDataset, magnitude_to_flux_scale, photon_noise, split_indices
 from .errors import ModelError
 from .preprocess import Preprocessor
 
@@ -67,12 +67,19 @@ class RefitResult(dict):
     training frames (per frame), the ``--hessian`` of ``models.compact int4``."""
 
 
-def _batches(data, indices, pre, batch):
+def _batches(data, indices, pre, batch, magnitude_range=None, seed=0):
+    """(indices, preprocessed images) in batches; with ``magnitude_range``, photon
+    noise first at a magnitude drawn per frame (generator seeded by (seed, index))."""
     for s in range(0, len(indices), batch):
         idx = indices[s:s + batch]
         out = np.empty((len(idx),) + pre.output_shape, np.float32)
         for k, i in enumerate(idx):
-            pre(data.frame(int(i)), out=out[k])
+            frame = data.frame(int(i))
+            if magnitude_range is not None:
+                rng = np.random.default_rng([seed, int(i)])
+                scale = magnitude_to_flux_scale(rng.uniform(*magnitude_range))
+                frame = photon_noise(frame, data.flux[int(i)], scale, rng, dark=pre.params.dark)
+            pre(frame, out=out[k])
         yield idx, out
 
 
@@ -89,12 +96,15 @@ def _relative_loss(pred, true, eps):
 
 def refit_last_layer(model, data: ChunkedDataset, params, train_idx, val_idx,
                      ridge=DEFAULT_RIDGE, eps_nm: float = 2.0, batch: int = 500,
-                     progress=None) -> RefitResult:
+                     progress=None, magnitude_range=None, seed: int = 0) -> RefitResult:
     """Refit ``model.fc`` in place (the model left in eval mode); return what was done.
 
     ``model`` is a :class:`models.cnn.UNetReconstructor`, ``params`` its
     :class:`models.preprocess.PreprocessParams`; ``train_idx`` / ``val_idx``
-    index ``data``. ``progress(done, total)`` is called after every batch.
+    index ``data``. ``progress(done, total)`` is called after every batch. With
+    ``magnitude_range`` (min, max) every frame gets photon noise at a magnitude drawn
+    uniformly in it (relative to the data's flux, as ``models.train``), for a "faint"
+    model.
     See the module docstring for the objective.
     """
     torch = _torch()
@@ -113,7 +123,7 @@ def refit_last_layer(model, data: ChunkedDataset, params, train_idx, val_idx,
     cross = torch.zeros((n, B0.shape[0]), dtype=torch.float64)
     coeffs = data.coeffs
     done = 0
-    for idx, images in _batches(data, train_idx, pre, batch):
+    for idx, images in _batches(data, train_idx, pre, batch, magnitude_range, seed):
         x = _features(model, images, torch)
         t = torch.from_numpy(coeffs[idx].astype(np.float64))
         w = 1.0 / (torch.linalg.vector_norm(t, dim=1) + eps_nm)
@@ -124,7 +134,8 @@ def refit_last_layer(model, data: ChunkedDataset, params, train_idx, val_idx,
         if progress:
             progress(done, len(train_idx))
     xv = torch.cat([_features(model, images, torch).float()
-                    for _, images in _batches(data, val_idx, pre, batch)])
+                    for _, images in _batches(data, val_idx, pre, batch, magnitude_range,
+                                              seed)])
     tv = coeffs[val_idx].astype(np.float64)
 
     def val_loss(B):
@@ -167,6 +178,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ridge values R (rho = R x mean Gram diagonal) to try")
     p.add_argument("--eps-nm", type=float, default=2.0, help="epsilon of the relative loss, nm")
     p.add_argument("--split-seed", type=int, default=0, help="seed of the 60/15/25 split")
+    p.add_argument("--magnitude-range", type=float, nargs=2, metavar=("MIN", "MAX"),
+                   help="photon noise at a magnitude drawn uniformly in [MIN, MAX] per frame "
+                        "(the faint model's training; default: the data as recorded)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the photon noise")
     p.add_argument("--batch", type=int, default=500, help="frames per Gram update")
     p.add_argument("--threads", type=int, help="torch intra-op threads")
     p.add_argument("--save-gram", action="store_true",
@@ -206,9 +221,13 @@ def main(argv=None) -> int:
               file=sys.stderr, flush=True)
 
     params = info["preprocess_params"]
+    magnitudes = list(args.magnitude_range) if args.magnitude_range else None
+    if magnitudes and not (np.all(np.isfinite(magnitudes)) and magnitudes[0] <= magnitudes[1]):
+        raise SystemExit(f"--magnitude-range must be two finite numbers MIN <= MAX, got "
+                         f"{magnitudes}")
     try:
         result = refit_last_layer(model, data, params, train_idx, val_idx, args.ridge,
-                                  args.eps_nm, args.batch, progress)
+                                  args.eps_nm, args.batch, progress, magnitudes, args.seed)
     except ValueError as exc:
         raise SystemExit(f"refit: {exc}") from None
     print(file=sys.stderr)
@@ -223,11 +242,11 @@ def main(argv=None) -> int:
     flux = float(np.mean(data.flux))
     training = dict(info.get("training") or {})
     training.update({"refit": dict(result), "data": str(args.data),
-                     "training_flux_photons": flux, "magnitude_range": None})
+                     "training_flux_photons": flux, "magnitude_range": magnitudes})
     save_model(os.path.join(args.out, "model.pt"), model, params, modes, training)
     export_onnx(model.cpu(), os.path.join(args.out, "model.onnx"), params, {
         "basis": modes["basis"], "m2c_sha256": modes.get("m2c_sha256"),
-        "training_flux_photons": flux, "training_magnitude_range": None,
+        "training_flux_photons": flux, "training_magnitude_range": magnitudes,
         "frame_shape": data.frame_shape,
         "extra": {"refit": {k: result[k] for k in ("chosen", "val_loss", "n_train", "n_val",
                                                    "eps_nm")}, "init": str(args.init)}})

@@ -148,3 +148,20 @@ def test_cli_errors_name_the_problem(dataset, tmp_path):
     with pytest.raises(SystemExit, match="ridge values must be > 0"):
         main(["--data", dataset, "--init", str(_saved_model(tmp_path, data)), "--out",
               str(tmp_path / "o"), "--ridge", "-1"])
+
+
+def test_faint_refit_draws_photon_noise_and_records_the_magnitudes(dataset, tmp_path):
+    data = ChunkedDataset(dataset)
+    init = _saved_model(tmp_path, data)
+    common = ["--data", dataset, "--init", str(init), "--threads", "1", "--n-val", "40",
+              "--ridge", "1e-3"]
+    assert main(common + ["--out", str(tmp_path / "bright")]) == 0
+    assert main(common + ["--out", str(tmp_path / "faint"), "--magnitude-range", "6", "8"]) == 0
+    bright = json.loads((tmp_path / "bright" / "refit.json").read_text())
+    faint = json.loads((tmp_path / "faint" / "refit.json").read_text())
+    # the same trained layer scores worse on the noisy frames
+    assert faint["val_loss"]["trained"] > bright["val_loss"]["trained"]
+    rec = load_reconstructor(tmp_path / "faint" / "model.onnx")
+    assert rec.metadata["training_magnitude_range"] == [6.0, 8.0]
+    with pytest.raises(SystemExit, match="--magnitude-range must be"):
+        main(common + ["--out", str(tmp_path / "bad"), "--magnitude-range", "8", "6"])
