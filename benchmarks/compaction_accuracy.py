@@ -38,19 +38,15 @@ def main(argv=None) -> int:
     p.add_argument("--n", type=int, default=4000, help="held-out frames used")
     p.add_argument("--seed", type=int, default=5, help="seed of the subset")
     args = p.parse_args(argv)
-    from models.dataset import ChunkedDataset
-    from models.errors import ModelError
+    from _heldout import open_models_and_data
     from models.evaluate import held_out_sample, images_of, predict
-    from models.onnx_backend import load_reconstructor
     from models.preprocess import Preprocessor
 
     t0 = time.perf_counter()
-    try:
-        models = [load_reconstructor(f) for f in args.files]
-        data = ChunkedDataset(args.data)
-    except (ModelError, OSError, ValueError) as exc:
-        print(f"compaction_accuracy: {exc}", file=sys.stderr)
+    opened = open_models_and_data(args.files, args.data, "compaction_accuracy")
+    if opened is None:
         return 1
+    models, data = opened
     params = models[0].preprocess_params
     for f, m in zip(args.files[1:], models[1:]):
         if not m.preprocess_params.same_as(params) or m.n_modes != models[0].n_modes:

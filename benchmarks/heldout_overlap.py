@@ -38,19 +38,16 @@ def main(argv=None) -> int:
     p.add_argument("--n", type=int, default=8000, help="test frames used")
     p.add_argument("--seed", type=int, default=7, help="seed of the subset")
     args = p.parse_args(argv)
-    from models.dataset import ChunkedDataset, split_indices
-    from models.errors import ModelError
+    from _heldout import open_models_and_data
+    from models.dataset import split_indices
     from models.evaluate import held_out_sample, images_of, predict
-    from models.onnx_backend import load_reconstructor
     from models.preprocess import Preprocessor
 
     t0 = time.perf_counter()
-    try:
-        model = load_reconstructor(args.model)
-        data = ChunkedDataset(args.data)
-    except (ModelError, OSError, ValueError) as exc:
-        print(f"heldout_overlap: {exc}", file=sys.stderr)
+    opened = open_models_and_data([args.model], args.data, "heldout_overlap")
+    if opened is None:
         return 1
+    (model,), data = opened
     if not 0 < args.seen < len(data):
         p.error(f"--seen must be between 1 and {len(data) - 1} (the dataset's frames)")
     first_train, first_val, _ = split_indices(args.seen)

@@ -52,19 +52,15 @@ def main(argv=None) -> int:
     p.add_argument("--n", type=int, default=8000, help="held-out frames used")
     p.add_argument("--seed", type=int, default=5, help="seed of the subset")
     args = p.parse_args(argv)
-    from models.dataset import ChunkedDataset
-    from models.errors import ModelError
+    from _heldout import open_models_and_data
     from models.evaluate import held_out_sample, images_of, predict
-    from models.onnx_backend import load_reconstructor
     from models.preprocess import Preprocessor
 
     t0 = time.perf_counter()
-    try:
-        models = {f: load_reconstructor(f) for f in args.files}
-        data = ChunkedDataset(args.data)
-    except (ModelError, OSError, ValueError) as exc:
-        print(f"modal_scaling: {exc}", file=sys.stderr)
+    opened = open_models_and_data(args.files, args.data, "modal_scaling")
+    if opened is None:
         return 1
+    models, data = dict(zip(args.files, opened[0])), opened[1]
     idx = held_out_sample(data, args.n, args.seed)
     true = data.coeffs[idx]
     inp = np.linalg.norm(true, axis=1)
