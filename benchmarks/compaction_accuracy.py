@@ -32,13 +32,11 @@ BINS_NM = (0.2, 2, 6, 20, 60, 150, 300, 430, 600)
 
 
 def main(argv=None) -> int:
+    from _heldout import add_held_out_arguments, open_models_and_data
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("files", nargs="+", help="ONNX files; the first is the reference")
-    p.add_argument("--data", default="data/bench", help="dataset directory (rtcd dataset)")
-    p.add_argument("--n", type=int, default=4000, help="held-out frames used")
-    p.add_argument("--seed", type=int, default=5, help="seed of the subset")
+    add_held_out_arguments(p, n=4000, seed=5)
     args = p.parse_args(argv)
-    from _heldout import open_models_and_data
     from models.evaluate import held_out_sample, images_of, predict
     from models.preprocess import Preprocessor
 

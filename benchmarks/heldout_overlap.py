@@ -30,15 +30,13 @@ BINS_NM = (0.2, 2, 20, 150, 430, 600)
 
 
 def main(argv=None) -> int:
+    from _heldout import add_held_out_arguments, open_models_and_data
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("model", help="ONNX or linear .npz file")
-    p.add_argument("--data", default="data/bench", help="dataset directory (rtcd dataset)")
     p.add_argument("--seen", type=int, required=True,
                    help="the first stage trained on the first SEEN frames (their own split)")
-    p.add_argument("--n", type=int, default=8000, help="test frames used")
-    p.add_argument("--seed", type=int, default=7, help="seed of the subset")
+    add_held_out_arguments(p, n=8000, seed=7)
     args = p.parse_args(argv)
-    from _heldout import open_models_and_data
     from models.dataset import split_indices
     from models.evaluate import held_out_sample, images_of, predict
     from models.preprocess import Preprocessor
