@@ -159,6 +159,16 @@ class UNetReconstructor(nn.Module):
             flat = flat.index_select(1, self.valid_index)
         return flat
 
+    def set_dropout(self, rates) -> None:
+        """Set the three dropout rates (after the first and second convolutions and
+        before the fully connected layer), e.g. to fine-tune without the last one."""
+        rates = [float(r) for r in rates]
+        if len(rates) != 3 or not all(0.0 <= r < 1.0 for r in rates):
+            raise ValueError(f"dropout must be three rates in [0, 1), got {rates}")
+        for module, rate in zip((self.drop1, self.drop2, self.drop_fc), rates):
+            module.p = rate
+        self.config["dropout"] = rates
+
     def deepened(self, extra_channels) -> "UNetReconstructor":
         """A copy with more U-net levels below the current ones, same output at first.
 

@@ -68,7 +68,7 @@ CHECKPOINT_VERSION = 1
 
 # Arguments that define the run: on --resume the checkpoint's values are used.
 _RUN_ARGS = ("batch_size", "lr", "lr_decay", "l2_last", "eps_nm", "seed", "split_seed",
-             "magnitude_range", "channels", "all_pixels", "init", "init_lr_factor",
+             "magnitude_range", "channels", "all_pixels", "init", "init_lr_factor", "dropout",
              "fresh_params")
 
 
@@ -124,6 +124,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="U-net channels per level, one number per level (default 8 16 32); "
                         "with --init, a longer list that starts with the initial model's "
                         "channels adds levels below it (UNetReconstructor.deepened)")
+    p.add_argument("--dropout", type=float, nargs=3, metavar=("D1", "D2", "FC"),
+                   help="dropout after the first and second convolutions and before the "
+                        "fully connected layer (default: the paper's 0.1 0.1 0.3, or the "
+                        "--init model's); dropout before a linear layer shrinks its output "
+                        "like a ridge penalty, so fine-tune after models.refit with FC 0")
     p.add_argument("--all-pixels", action="store_true",
                    help="feed every crop pixel to the final layer, not only pupil pixels")
     p.add_argument("--crop-size", type=int, default=64, help="crop side in pixels")
@@ -303,6 +308,16 @@ def _adam(parameters, lr: float):
 
 def _setup(args, data: ChunkedDataset, train_idx, checkpoint):
     """Preprocessing params, model, modes, training info for a new or resumed run."""
+    params, model, modes = _build(args, data, train_idx, checkpoint)
+    if checkpoint is None and args.dropout is not None:
+        try:
+            model.set_dropout(args.dropout)
+        except ValueError as exc:
+            raise SystemExit(f"--dropout: {exc}") from None
+    return params, model, modes
+
+
+def _build(args, data: ChunkedDataset, train_idx, checkpoint):
     if checkpoint is not None:
         dark = checkpoint.get("dark")
         params = PreprocessParams.from_dict(checkpoint["preprocess"],

@@ -163,3 +163,16 @@ def test_ddp_two_cpu_processes_on_gloo(dataset, tmp_path):
     assert ckpt["step"] == 12
     assert (out / "model.onnx").exists()
     assert not list(out.glob("*.tmp"))
+
+
+def test_dropout_can_be_set_for_a_fine_tuning(dataset, tmp_path, capsys):
+    base = tmp_path / "base"
+    assert _run(dataset, base, "--epochs", "1") == 0
+    tuned = tmp_path / "tuned"
+    assert _run(dataset, tuned, "--epochs", "1", "--init", str(base / "model.pt"),
+                "--dropout", "0.1", "0.1", "0") == 0
+    model, _ = load_model(tuned / "model.pt")
+    assert model.config["dropout"] == [0.1, 0.1, 0.0] and model.drop_fc.p == 0.0
+    assert load_model(base / "model.pt")[0].config["dropout"] == [0.1, 0.1, 0.3]
+    with pytest.raises(SystemExit, match=r"--dropout: dropout must be three rates in \[0, 1\)"):
+        _run(dataset, tmp_path / "bad", "--epochs", "1", "--dropout", "0.1", "0.1", "1.0")
