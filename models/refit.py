@@ -9,9 +9,10 @@ The fully connected layer is linear in its input (the corrected image's
 valid pixels, :meth:`models.cnn.UNetReconstructor.features`), so with the
 rest of the network frozen its best weights solve a least-squares problem.
 Stochastic training leaves them short of it: on the 120-px bench the trained
-layer reproduces the high spatial frequencies at 20-40% of their size in the
-closed-loop range (2-150 nm) while the truth and the prediction are 70-98%
-correlated, i.e. the prediction is under-scaled, mode by mode.
+layer reproduced the upper half of the spatial frequencies at 15-45% of their
+size in the closed-loop range (2-150 nm) while the truth and the prediction
+were 64-98% correlated (``benchmarks/modal_scaling.py``): an under-scaled
+prediction, mode by mode.
 
 The refit minimises, over the training split (the same 60/15/25 split as
 :mod:`models.train`)::
@@ -159,7 +160,7 @@ def refit_last_layer(model, data: ChunkedDataset, params, train_idx, val_idx,
         if loss < best:
             best_key, best_B, best = f"{r:g}", B, loss
     result["chosen"] = best_key
-    result["gram"] = (gram[:-1, :-1] / len(train_idx)).float().numpy()   # popped by main
+    result["gram"] = (gram[:-1, :-1] / len(train_idx)).float().numpy()   # main writes it (--save-gram)
     with torch.no_grad():
         model.fc.weight.copy_((best_B[:, :-1] / scale[:, None]).float())
         model.fc.bias.copy_((best_B[:, -1] / scale).float())
