@@ -9,7 +9,7 @@ The fully connected layer is linear in its input (the corrected image's
 valid pixels, :meth:`models.cnn.UNetReconstructor.features`), so with the
 rest of the network frozen its best weights solve a least-squares problem.
 Stochastic training leaves them short of it: on the 120-px bench the trained
-layer reproduced the upper half of the spatial frequencies at 15-45% of their
+layer reproduced the upper half of the spatial frequencies at 16-38% of their
 size in the closed-loop range (2-150 nm) while the truth and the prediction
 were 64-98% correlated (``benchmarks/modal_scaling.py``): an under-scaled
 prediction, mode by mode.
