@@ -158,7 +158,7 @@ def _compensated_levels(w: np.ndarray, hessian: np.ndarray, block: int, qmax: in
     work = np.array(w, dtype=np.float64)
     work[:, dead] = 0.0
     n_blocks = -(-k // block)
-    levels = np.zeros((n, n_blocks * block), np.float64)
+    levels = np.zeros((n, n_blocks * block), np.int16)
     scales = np.empty((n, n_blocks), np.float32)
     for b in range(n_blocks):
         a, e = b * block, min((b + 1) * block, k)
@@ -214,7 +214,6 @@ def quantize_blockwise(w: np.ndarray, bits: int = 4, block: int = NBITS_BLOCK,
     qmax = 2 ** (bits - 1) - 1
     if hessian is not None:
         q, scales = _compensated_levels(w, hessian, block, qmax, search, damp)
-        q = q.astype(np.int16)
     else:
         n_blocks = -(-k // block)
         padded = np.zeros((n, n_blocks * block), np.float32)

@@ -48,7 +48,7 @@ from .dataset import ChunkedDataset, magnitude_to_flux_scale, photon_noise, spli
 from .errors import ModelError
 from .preprocess import Preprocessor
 
-__all__ = ["RefitResult", "refit_last_layer", "main"]
+__all__ = ["refit_last_layer", "main"]
 
 DEFAULT_RIDGE = (1e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0)
 
@@ -59,13 +59,6 @@ def _torch():
     except ImportError:
         raise SystemExit("models.refit needs torch (pip install torch==2.13.0)") from None
     return torch
-
-
-class RefitResult(dict):
-    """What :func:`refit_last_layer` did: ``ridge``, ``val_loss`` (per ridge value and
-    for the trained layer, key ``"trained"``), ``chosen``, ``n_train``, ``n_val``, and
-    ``gram``: the (n, n) float32 weighted Gram matrix of the layer's input over the
-    training frames (per frame), the ``--hessian`` of ``models.compact int4``."""
 
 
 def _batches(data, indices, pre, batch, magnitude_range=None, seed=0):
@@ -97,7 +90,7 @@ def _relative_loss(pred, true, eps):
 
 def refit_last_layer(model, data: ChunkedDataset, params, train_idx, val_idx,
                      ridge=DEFAULT_RIDGE, eps_nm: float = 2.0, batch: int = 500,
-                     progress=None, magnitude_range=None, seed: int = 0) -> RefitResult:
+                     progress=None, magnitude_range=None, seed: int = 0) -> dict:
     """Refit ``model.fc`` in place (the model left in eval mode); return what was done.
 
     ``model`` is a :class:`models.cnn.UNetReconstructor`, ``params`` its
@@ -105,8 +98,13 @@ def refit_last_layer(model, data: ChunkedDataset, params, train_idx, val_idx,
     index ``data``. ``progress(done, total)`` is called after every batch. With
     ``magnitude_range`` (min, max) every frame gets photon noise at a magnitude drawn
     uniformly in it (relative to the data's flux, as ``models.train``), for a "faint"
-    model.
-    See the module docstring for the objective.
+    model. See the module docstring for the objective.
+
+    Returns what was done: ``ridge``, ``val_loss`` (per ridge value and for the
+    trained layer, key ``"trained"``), ``chosen``, ``n_train``, ``n_val``,
+    ``eps_nm`` and ``gram``, the (n, n) float32 weighted Gram matrix of the
+    layer's input over the training frames (per frame), the ``--hessian`` of
+    ``models.compact int4``.
     """
     torch = _torch()
     if not ridge or min(ridge) <= 0:
@@ -142,7 +140,7 @@ def refit_last_layer(model, data: ChunkedDataset, params, train_idx, val_idx,
     def val_loss(B):
         return _relative_loss((xv @ B.float().T).double().numpy(), tv, eps_nm)
 
-    result = RefitResult(n_train=int(len(train_idx)), n_val=int(len(val_idx)),
+    result = dict(n_train=int(len(train_idx)), n_val=int(len(val_idx)),
                          eps_nm=float(eps_nm), ridge=[float(r) for r in ridge], val_loss={})
     best_key, best_B = "trained", B0
     result["val_loss"]["trained"] = best = val_loss(B0)
@@ -252,7 +250,7 @@ def main(argv=None) -> int:
         "extra": {"refit": {k: result[k] for k in ("chosen", "val_loss", "n_train", "n_val",
                                                    "eps_nm")}, "init": str(args.init)}})
     with open(os.path.join(args.out, "refit.json"), "w") as f:
-        json.dump(dict(result), f, indent=1)
+        json.dump(result, f, indent=1)
     print(f"refit: validation loss {result['val_loss']['trained']:.4f} (trained layer) -> "
           f"{result['val_loss'][result['chosen']]:.4f} (ridge {result['chosen']}), "
           f"{result['seconds']} s")

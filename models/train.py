@@ -318,6 +318,7 @@ def _setup(args, data: ChunkedDataset, train_idx, checkpoint):
 
 
 def _build(args, data: ChunkedDataset, train_idx, checkpoint):
+    """:func:`_setup` before the ``--dropout`` override."""
     if checkpoint is not None:
         dark = checkpoint.get("dark")
         params = PreprocessParams.from_dict(checkpoint["preprocess"],
