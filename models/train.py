@@ -19,6 +19,12 @@ at ``10**(-0.4 m)`` times the training flux (the chunks' ``flux``, photons per
 frame, is magnitude 0); see :func:`models.dataset.photon_noise`. The draw
 is seeded by (seed, epoch, sample), so a resumed run sees the same noise.
 
+Fine-tuning the large-amplitude end (``--init RUN/model.pt --freeze-last
+--emphasis 150 0.5``): the last layer stays as ``--init`` has it (e.g. after
+:mod:`models.refit`) and only the U-net trains, on batches half of which are
+drawn from the training screens of 150 nm RMS and more (:func:`emphasis_batches`,
+seeded by (seed, epoch, rank), so ``--resume`` draws the same batches).
+
 Files written to ``--out`` (rank 0 only):
 
 ``checkpoint.pt``
@@ -69,7 +75,7 @@ CHECKPOINT_VERSION = 1
 # Arguments that define the run: on --resume the checkpoint's values are used.
 _RUN_ARGS = ("batch_size", "lr", "lr_decay", "l2_last", "eps_nm", "seed", "split_seed",
              "magnitude_range", "channels", "all_pixels", "init", "init_lr_factor", "dropout",
-             "fresh_params")
+             "fresh_params", "freeze_last", "emphasis")
 
 
 # --------------------------------------------------------------------- data
@@ -146,6 +152,14 @@ def build_parser() -> argparse.ArgumentParser:
                         "--lr, the levels --channels adds (and the decoder that reads them) "
                         "at --lr; e.g. 0.1 when deepening, so the trained weights stay "
                         "near their optimum (default 1)")
+    p.add_argument("--freeze-last", action="store_true",
+                   help="with --init: keep its fully connected layer as it is and train only "
+                        "the U-net (e.g. after models.refit, so the convolutions learn to "
+                        "feed the refitted read-out)")
+    p.add_argument("--emphasis", type=float, nargs=2, metavar=("NM", "FRACTION"),
+                   help="draw FRACTION of every batch from the training screens whose modal "
+                        "RMS is at least NM nm and the rest from the others (an epoch keeps "
+                        "its number of batches); e.g. 150 0.5 for the large-amplitude end")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     p.set_defaults(fresh_params=None)     # set by --init (names of the added weights)
     p.add_argument("--checkpoint-every", type=int, default=500, metavar="K",
@@ -287,12 +301,13 @@ def _evaluate(model, dataset: FrameDataset, d: _Dist, args, batch: int = 256):
 def _param_groups(model, args):
     """One group at --lr, or, after --init, the fresh weights at --lr and the initial
     model's at --init-lr-factor x --lr (the same grouping on resume)."""
+    named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
     fresh = getattr(args, "fresh_params", None)
     if fresh is None or args.init_lr_factor == 1.0:
-        return [{"params": list(model.parameters()), "lr": args.lr}]
+        return [{"params": [p for _, p in named], "lr": args.lr}]
     fresh = set(fresh)
-    new = [p for n, p in model.named_parameters() if n in fresh]
-    old = [p for n, p in model.named_parameters() if n not in fresh]
+    new = [p for n, p in named if n in fresh]
+    old = [p for n, p in named if n not in fresh]
     return [g for g in ({"params": new, "lr": args.lr},
                         {"params": old, "lr": args.lr * args.init_lr_factor}) if g["params"]]
 
@@ -308,13 +323,50 @@ def _adam(parameters, lr: float):
 
 def _setup(args, data: ChunkedDataset, train_idx, checkpoint):
     """Preprocessing params, model, modes, training info for a new or resumed run."""
+    if getattr(args, "freeze_last", False) and not args.init:
+        raise SystemExit("--freeze-last keeps the --init model's last layer: give --init")
     params, model, modes = _build(args, data, train_idx, checkpoint)
     if checkpoint is None and args.dropout is not None:
         try:
             model.set_dropout(args.dropout)
         except ValueError as exc:
             raise SystemExit(f"--dropout: {exc}") from None
+    if getattr(args, "freeze_last", False):
+        model.fc.weight.requires_grad_(False)
+        model.fc.bias.requires_grad_(False)
     return params, model, modes
+
+
+def emphasis_pools(coeffs: np.ndarray, threshold_nm: float, fraction: float):
+    """Positions (into the training subset) of the screens at and above, and below,
+    ``threshold_nm`` of modal RMS, for ``--emphasis``; SystemExit naming a bad value."""
+    if not (threshold_nm > 0 and 0 < fraction < 1):
+        raise SystemExit(f"--emphasis: need NM > 0 and 0 < FRACTION < 1, got {threshold_nm} "
+                         f"{fraction}")
+    size = np.linalg.norm(np.asarray(coeffs, dtype=np.float64), axis=1)
+    large, small = np.flatnonzero(size >= threshold_nm), np.flatnonzero(size < threshold_nm)
+    if len(large) == 0 or len(small) == 0:
+        raise SystemExit(f"--emphasis {threshold_nm:g}: {len(large)} training screens at or "
+                         f"above it and {len(small)} below; both must be non-empty")
+    return large, small
+
+
+def emphasis_batches(large, small, fraction: float, batch_size: int, n_batches: int,
+                     seed: int, epoch: int, rank: int = 0):
+    """``n_batches`` batches of ``batch_size`` positions, ``round(fraction * batch_size)``
+    of each from ``large`` and the rest from ``small``; each pool is gone through in
+    fresh random orders (no repeat until it is used up). Seeded by (seed, epoch, rank),
+    so a resumed run draws the same batches."""
+    rng = np.random.default_rng([seed, epoch, rank, 7])
+    k_large = min(batch_size - 1, max(1, int(round(fraction * batch_size))))
+
+    def stream(pool, count):
+        reps = -(-count // len(pool))
+        return np.concatenate([rng.permutation(pool) for _ in range(reps)])[:count]
+
+    a = stream(large, k_large * n_batches).reshape(n_batches, k_large)
+    b = stream(small, (batch_size - k_large) * n_batches).reshape(n_batches, -1)
+    return [sorted(int(i) for i in row) for row in np.concatenate([a, b], axis=1)]
 
 
 def _build(args, data: ChunkedDataset, train_idx, checkpoint):
@@ -415,6 +467,8 @@ def _train(args, d: _Dist) -> int:
     train_set = FrameDataset(data, train_idx, params, magnitudes, seed=args.seed)
     val_set = FrameDataset(data, val_idx, params, magnitudes, seed=args.seed + 1)
     test_set = FrameDataset(data, test_idx, params, magnitudes, seed=args.seed + 2)
+    pools = (emphasis_pools(data.coeffs[train_idx], *args.emphasis)
+             if getattr(args, "emphasis", None) else None)
 
     model.to(d.device)
     net = (torch.nn.parallel.DistributedDataParallel(
@@ -482,13 +536,18 @@ def _train(args, d: _Dist) -> int:
     batches_run = 0
     try:
         while epoch < args.epochs:
-            sampler = DistributedSampler(train_set, num_replicas=d.world, rank=d.rank,
-                                         shuffle=True, seed=args.seed, drop_last=False)
-            sampler.set_epoch(epoch)
             train_set.epoch = epoch
-            order = list(sampler)
-            batches = [order[i:i + args.batch_size]
-                       for i in range(0, len(order), args.batch_size)]
+            if pools is not None:
+                n = -(-len(train_set) // (args.batch_size * d.world))
+                batches = emphasis_batches(*pools, args.emphasis[1], args.batch_size, n,
+                                           args.seed, epoch, d.rank)
+            else:
+                sampler = DistributedSampler(train_set, num_replicas=d.world, rank=d.rank,
+                                             shuffle=True, seed=args.seed, drop_last=False)
+                sampler.set_epoch(epoch)
+                order = list(sampler)
+                batches = [order[i:i + args.batch_size]
+                           for i in range(0, len(order), args.batch_size)]
             # own generator: creating the iterator must not draw from the global
             # RNG, or a resumed run would diverge from an uninterrupted one
             loader = DataLoader(train_set, batch_sampler=batches[batch_start:],
@@ -507,7 +566,9 @@ def _train(args, d: _Dist) -> int:
                 # gradient 2 * l2 * W in place (the same on every rank, so
                 # after DDP's all-reduce): much cheaper than a 9M-element
                 # term in the autograd graph
-                model.fc.weight.grad.add_(model.fc.weight.detach(), alpha=2.0 * args.l2_last)
+                if model.fc.weight.grad is not None:        # None under --freeze-last
+                    model.fc.weight.grad.add_(model.fc.weight.detach(),
+                                              alpha=2.0 * args.l2_last)
                 optimizer.step()
                 step += 1
                 batches_run += 1

@@ -176,3 +176,97 @@ def test_dropout_can_be_set_for_a_fine_tuning(dataset, tmp_path, capsys):
     assert load_model(base / "model.pt")[0].config["dropout"] == [0.1, 0.1, 0.3]
     with pytest.raises(SystemExit, match=r"--dropout: dropout must be three rates in \[0, 1\)"):
         _run(dataset, tmp_path / "bad", "--epochs", "1", "--dropout", "0.1", "0.1", "1.0")
+
+
+def test_freeze_last_trains_only_the_unet(dataset, tmp_path, capsys):
+    base = tmp_path / "base"
+    assert _run(dataset, base, "--epochs", "1", "--no-export") == 0
+    tuned = tmp_path / "tuned"
+    assert _run(dataset, tuned, "--epochs", "1", "--no-export", "--init", str(base / "model.pt"),
+                "--freeze-last") == 0
+    before, after = load_model(base / "model.pt")[0], load_model(tuned / "model.pt")[0]
+    assert torch.equal(before.fc.weight, after.fc.weight)
+    assert torch.equal(before.fc.bias, after.fc.bias)
+    assert not torch.equal(before.enc1.weight, after.enc1.weight)
+    ckpt = _final_state(tuned)
+    assert ckpt["args"]["freeze_last"] is True
+    with pytest.raises(SystemExit, match="--freeze-last keeps the --init model's last layer"):
+        _run(dataset, tmp_path / "bad", "--epochs", "1", "--freeze-last")
+
+
+def test_emphasis_batches_mix_the_two_pools():
+    from models.train import emphasis_batches, emphasis_pools
+    coeffs = np.zeros((50, 3), np.float32)
+    coeffs[:, 0] = np.arange(50)          # modal RMS 0..49 nm
+    large, small = emphasis_pools(coeffs, 40, 0.25)
+    assert list(large) == list(range(40, 50)) and list(small) == list(range(40))
+    batches = emphasis_batches(large, small, 0.25, 8, 5, seed=1, epoch=0)
+    assert len(batches) == 5 and all(len(b) == 8 for b in batches)
+    assert all(sum(i >= 40 for i in b) == 2 for b in batches)
+    # 10 large positions drawn: each once; 30 small ones: no repeat
+    drawn_large = [i for b in batches for i in b if i >= 40]
+    drawn_small = [i for b in batches for i in b if i < 40]
+    assert sorted(drawn_large) == list(range(40, 50))
+    assert len(set(drawn_small)) == 30
+    assert batches == emphasis_batches(large, small, 0.25, 8, 5, seed=1, epoch=0)
+    assert batches != emphasis_batches(large, small, 0.25, 8, 5, seed=1, epoch=1)
+    # more batches than a pool holds: it is gone through again
+    many = emphasis_batches(large, small, 0.25, 8, 12, seed=1, epoch=0)
+    counts = np.bincount([i for b in many for i in b if i >= 40], minlength=50)[40:]
+    assert counts.min() >= 2 and counts.max() <= 3
+    with pytest.raises(SystemExit, match="--emphasis 60: 0 training screens at or above"):
+        emphasis_pools(coeffs, 60, 0.5)
+    with pytest.raises(SystemExit, match="0 < FRACTION < 1"):
+        emphasis_pools(coeffs, 10, 1.0)
+
+
+def test_emphasis_run_resumes_to_the_same_weights(dataset, tmp_path, capsys):
+    size = np.linalg.norm(ChunkedDataset(dataset).coeffs, axis=1)
+    common = ["--epochs", "2", "--no-export", "--emphasis", f"{np.median(size):.4f}", "0.5"]
+    straight, broken = tmp_path / "straight", tmp_path / "broken"
+    assert _run(dataset, straight, *common) == 0
+    assert _run(dataset, broken, *common, "--stop-after-batches", "3") == 0
+    assert _run(dataset, broken, *common, "--resume") == 0
+    a, b = _final_state(straight), _final_state(broken)
+    assert b["step"] == a["step"] == 12       # 180 samples, batch 32: 6 batches an epoch
+    for key, value in a["state_dict"].items():
+        assert torch.equal(value, b["state_dict"][key]), key
+    assert a["args"]["emphasis"] == pytest.approx([float(f"{np.median(size):.4f}"), 0.5])
+
+
+def _benchmark(name):
+    import importlib.util
+    path = os.path.join(REPO_ROOT, "benchmarks", f"{name}.py")
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_capacity_probe_trains_variants_on_a_frozen_read_out(dataset, tmp_path, capsys):
+    probe = _benchmark("capacity_probe")
+    base = tmp_path / "base"
+    assert _run(dataset, base, "--epochs", "1", "--no-export") == 0
+    capsys.readouterr()
+    size = np.linalg.norm(ChunkedDataset(dataset).coeffs, axis=1)
+    threshold = float(np.quantile(size, 0.3))
+    edges = [threshold, float(np.quantile(size, 0.7)), float(size.max()) + 1]
+    assert probe.main(["--data", dataset, "--init", str(base / "model.pt"), "--variant", "init",
+                       "--variant", "small=4,4,4", "--variant", "wider=8,16,16",
+                       "--threshold", str(threshold), "--edges", *map(str, edges),
+                       "--epochs", "2", "--threads", "1", "--batch-size", "16"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["n_train"] > 16 and sum(out["count"]) == out["n_test"] > 0
+    v = out["variants"]
+    assert set(v) == {"init", "small", "wider"}
+    assert v["small"]["conv_parameters"] < v["wider"]["conv_parameters"]
+    # the new variants start as the same read-out of the raw image, then train
+    assert v["small"]["start"] == v["wider"]["start"] != v["init"]["start"]
+    assert all(len(r["per_epoch"]) == 2 and r["per_epoch"][-1] != r["start"] for r in v.values())
+    assert probe.parse_variant("a=1,2") == ("a", [1, 2])
+    for bad in ("a", "a=", "=1", "a=1,x", "a=0"):
+        with pytest.raises(Exception, match="expected NAME=C1,C2"):
+            probe.parse_variant(bad)
+    assert probe.main(["--data", dataset, "--init", str(tmp_path / "missing.pt"),
+                       "--variant", "init"]) == 1
+    assert "missing.pt" in capsys.readouterr().err
