@@ -57,16 +57,19 @@ cnn:
 	$(PYTHON) -m models.compact int4 runs/cnn_refit/model.onnx models/shipped/cnn.onnx \
 		--hessian runs/cnn_refit/gram.npy
 
-# the "faint" CNN: transfer learning from the shipped one on magnitudes 0-10 (8.5 min an epoch here)
+# the "faint" CNN: transfer learning from the CNN's float32 weights (before their refit) on
+# magnitudes 0-10 (8.5 min an epoch here), its last layer refitted on noisy frames, 4 bits
 cnn-faint:
-	$(PYTHON) -m models.train --data data/bench --out runs/cnn_faint --init models/shipped/cnn.onnx \
+	$(PYTHON) -m models.train --data data/bench --out runs/cnn_faint --init runs/cnn/model.pt \
 		--magnitude-range 0 10 --lr 5e-4 --epochs 1 --threads 2
 	$(PYTHON) -m models.refit --data data/bench --init runs/cnn_faint/model.pt \
-		--out runs/cnn_faint_refit --magnitude-range 0 10 --threads 2
+		--out runs/cnn_faint_refit --magnitude-range 0 10 --threads 2 --save-gram
+	$(PYTHON) -m models.compact int4 runs/cnn_faint_refit/model.onnx models/shipped/cnn_faint.onnx \
+		--hessian runs/cnn_faint_refit/gram.npy
 
 report:
 	$(PYTHON) -m models.evaluate --data data/bench --cnn models/shipped/cnn.onnx \
-		--linear models/shipped/linear.npz --cnn-faint runs/cnn_faint_refit/model.onnx \
+		--linear models/shipped/linear.npz --cnn-faint models/shipped/cnn_faint.onnx \
 		--linear-faint runs/linear_i8.npz --out models/report
 	$(PYTHON) benchmarks/inference.py --cnn models/shipped/cnn.onnx --linear models/shipped/linear.npz
 

@@ -87,8 +87,9 @@ def main(argv=None) -> int:
     p.add_argument("--first-seed", type=int, default=100, help="rtcd experiment's seeds: 100..")
     p.add_argument("--close-at-frame", type=int, default=500,
                    help="bench frame the loop closes on (rtcd experiment's default: 500)")
-    p.add_argument("--pupil-pixels", type=int, default=60, choices=(60, 120, 240),
-                   help="the bench's pupil sampling (camera.sim.pupil_pixels of the config)")
+    p.add_argument("--pupil-pixels", type=int, default=120, choices=(60, 120, 240),
+                   help="the bench's pupil sampling (camera.sim.pupil_pixels of the config; "
+                        "default 120, configs/magaox.yaml's)")
     p.add_argument("--threads", type=int, default=1, help="BLAS threads")
     p.add_argument("--out", help="also write the JSON there")
     args = p.parse_args(argv)
