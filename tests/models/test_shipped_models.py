@@ -55,3 +55,40 @@ def _modes(bench, n):
     """The first n Fourier modes of the bench's tweeter as commands (um per nm RMS)."""
     from drivers.bench.modes import make_fourier_modes
     return make_fourier_modes(n, bench.mirrors, bench.aperture).m2c
+
+
+FAINT_MAGNITUDE = 8.0
+
+
+def test_shipped_faint_cnn_propagates_less_noise_than_the_bright_one(bench):
+    """cnn_faint.onnx (trained on magnitudes 0-10) at an I = 8 star: a flat wavefront
+    and 40 nm of a low-order mode, each under 12 photon-noise draws, against cnn.onnx."""
+    from models.dataset import magnitude_to_flux_scale, photon_noise
+    path = os.path.join(SHIPPED, "cnn_faint.onnx")
+    faint = load_reconstructor(path)
+    bright = load_reconstructor(os.path.join(SHIPPED, "cnn.onnx"))
+    assert faint.n_modes == 1000
+    assert faint.metadata["training_magnitude_range"] == [0.0, 10.0]
+    assert np.allclose(faint.preprocess_params.crop_centres, make_crop_centres((120, 120), 60.0))
+    assert os.path.getsize(path) < 25e6
+    total = sum(os.path.getsize(os.path.join(SHIPPED, f)) for f in os.listdir(SHIPPED))
+    assert total <= 40e6, total
+    k = 7
+    tweeter = (40.0 * _modes(bench, 30)[k]).reshape(50, 50).astype(np.float32)
+    frames = {"flat": bench.reference_frame(),
+              "mode": bench.wfs_intensity(bench.opd_m(np.zeros((11, 11), np.float32), tweeter))}
+    truth = {"flat": np.zeros(1000), "mode": 40.0 * np.eye(1000)[k]}
+    scale = magnitude_to_flux_scale(FAINT_MAGNITUDE)
+    err = {}
+    for name, model in (("faint", faint), ("bright", bright)):
+        pre = Preprocessor(model.preprocess_params, (120, 120))
+        for what, frame in frames.items():
+            rng = np.random.default_rng(11)
+            e = [np.linalg.norm(model.predict(pre(photon_noise(frame, bench.photons_per_frame,
+                                                               scale, rng))[None])[0]
+                                - truth[what]) for _ in range(12)]
+            err[name, what] = float(np.mean(e))
+    # measured: flat 7.8 against 60.7 nm, the 40 nm mode 15.7 against 65.6 nm
+    assert err["faint", "flat"] < 0.3 * err["bright", "flat"], err
+    assert err["faint", "mode"] < 0.5 * err["bright", "mode"], err
+    assert err["faint", "mode"] < 24.0, err
