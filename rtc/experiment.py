@@ -537,7 +537,7 @@ def main(argv=None) -> int:
                                   args.close_at_frame)   # the same for every seed
         for seed in seeds:
             done += 1
-            run_file = os.path.join(args.out, "runs", f"{cond.key()}_seed{seed}.npz")
+            run_file = run_file_path(args.out, cond, seed, settings)
             r = _load_run(run_file, signature) if args.resume else None
             if r is None:
                 t0 = time.monotonic()
@@ -601,6 +601,22 @@ def _file_sha256(path: str) -> str | None:
         return h.hexdigest()
     except OSError:
         return None
+
+
+def run_file_path(out: str, condition: Condition, seed: int, settings=None) -> str:
+    """Where a run is cached: ``OUT/runs/<condition>[_set-<hash>]_seed<N>.npz``.
+
+    Runs with ``--set`` overrides get a tag from the overrides' contents, so
+    experiments that share an output folder (the same reconstructor name at
+    another magnitude or gain) keep their own runs instead of overwriting each
+    other's; runs without overrides keep the plain name of earlier versions.
+    """
+    import hashlib
+    tag = ""
+    if settings:
+        digest = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()
+        tag = f"_set-{digest[:10]}"
+    return os.path.join(out, "runs", f"{condition.key()}{tag}_seed{seed}.npz")
 
 
 def run_signature(model: str, iterations: int, open_iterations: int, settings, config: str,

@@ -151,6 +151,25 @@ def test_a_model_replaced_in_place_does_not_reuse_cached_runs(tmp_path):
     assert run_signature(str(model), 2000, 10, {"a": 1}, str(config)) != before
 
 
+def test_runs_with_other_overrides_are_cached_under_their_own_names(tmp_path):
+    """Two experiments in one folder, the same reconstructor name at another --set (a
+    magnitude, a gain), must not overwrite each other's cached runs."""
+    from rtc.experiment import Condition, run_file_path
+    cond = Condition(0.7, 18.0, 2.0, "cnn", "cnn.onnx")
+    plain = run_file_path(str(tmp_path), cond, 100)
+    assert plain == str(tmp_path / "runs" / "s0.7_w18_nd2_cnn_seed100.npz")  # as before
+    assert run_file_path(str(tmp_path), cond, 100, {}) == plain
+    faint = run_file_path(str(tmp_path), cond, 100, {"camera.sim.magnitude": 8})
+    gain = run_file_path(str(tmp_path), cond, 100, {"controller.gain": 0.6})
+    assert len({plain, faint, gain}) == 3
+    assert faint.endswith("_seed100.npz") and "s0.7_w18_nd2_cnn_set-" in faint
+    both = {"controller.gain": 0.6, "camera.sim.magnitude": 8}
+    assert run_file_path(str(tmp_path), cond, 100, both) == \
+        run_file_path(str(tmp_path), cond, 100, dict(reversed(list(both.items()))))
+    assert run_file_path(str(tmp_path), cond, 101, both) != \
+        run_file_path(str(tmp_path), cond, 100, both)
+
+
 def test_recorder_starts_at_the_requested_bench_frame_even_when_attached_later(rtc_env):
     """The experiment's recorder goes back into the circular buffer to the first frame of the
     run's window, so a recorder attached after that frame still records it."""
