@@ -87,3 +87,63 @@ def test_modal_scaling_separates_under_scaled_from_noisy_estimates():
     gain, corr = mod.modal_scaling(noisy, true, parts=2)
     assert gain == pytest.approx([1.0, 1.0], abs=0.1)
     assert corr == pytest.approx([1 / np.sqrt(5)] * 2, abs=0.03)
+
+
+def _benchmark(name):
+    import importlib.util
+    path = os.path.join(os.path.dirname(__file__), "..", "..", "benchmarks", f"{name}.py")
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_large_inputs_splits_the_residual_by_psd_index_and_mode_group(tmp_path, capsys):
+    from models.dataset import ChunkedDataset
+    from models.evaluate import held_out_sample
+    from models.onnx_backend import load_reconstructor
+    from models.preprocess import Preprocessor
+    large = _benchmark("large_inputs")
+    data = tmp_path / "data"
+    write_dataset(str(data), 600, n_modes=6, chunk=200, seed=3)
+    model = str(tmp_path / "linear.npz")
+    assert fit_linear(["--data", str(data), "--out", model, "--max-rms-nm", "20"]) == 0
+    capsys.readouterr()
+    args = [model, "--data", str(data), "--n", "1000", "--bin", "20", "60",
+            "--mode-edges", "0", "2", "6"]
+    assert large.main(args) == 0
+    plain = json.loads(capsys.readouterr().out)
+    assert plain["psd_index"] is None                 # these chunks carry no psd_index
+    rng = np.random.default_rng(0)
+    for path in sorted(data.glob("*.npz")):           # now they do
+        with np.load(path) as z:
+            fields = {k: z[k] for k in z.files}
+        np.savez(path, psd_index=rng.uniform(-3, -1, len(fields["coeffs"])).astype(np.float32),
+                 **fields)
+    assert large.main(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    # the same frames and residuals, computed here directly
+    ds = ChunkedDataset(str(data))
+    idx = held_out_sample(ds, 1000, 0)
+    size = np.linalg.norm(ds.coeffs[idx], axis=1)
+    idx = idx[(size >= 20) & (size < 60)]
+    m = load_reconstructor(model)
+    pre = Preprocessor(m.preprocess_params, ds.frame_shape)
+    resid = ds.coeffs[idx] - np.array([m.predict(pre(ds.frame(int(i)))[None])[0] for i in idx])
+    assert out["count"] == len(idx) == sum(out["psd_index"]["count"]) > 10
+    assert out["mode_groups"]["input_nm"] == pytest.approx(
+        [np.linalg.norm(ds.coeffs[idx][:, a:b], axis=1).mean() for a, b in ((0, 2), (2, 6))],
+        abs=0.01)
+    assert out["mode_groups"]["models"][model] == pytest.approx(
+        [np.linalg.norm(resid[:, a:b], axis=1).mean() for a, b in ((0, 2), (2, 6))], abs=0.01)
+    psd = np.concatenate([np.load(p)["psd_index"] for p in sorted(data.glob("*.npz"))])[idx]
+    steep = psd < -2.5
+    assert out["psd_index"]["models"][model]["residual_nm"][0] == pytest.approx(
+        np.linalg.norm(resid[steep], axis=1).mean(), abs=0.01)
+    assert plain["mode_groups"] == out["mode_groups"]
+    assert large.main([model, "--data", str(data), "--bin", "700", "800",
+                       "--mode-edges", "0", "6"]) == 1
+    assert "no held-out frame between 700 and 800 nm" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        large.main([model, "--data", str(data)])      # 1000 modes asked of a 6-mode set
+    assert "--mode-edges go to 1000, the data has 6 modes" in capsys.readouterr().err
