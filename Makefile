@@ -81,6 +81,9 @@ experiments:
 	rtcd experiment --config configs/magaox.yaml --out benchmarks/closed_loop --name nd5 --nd 5 \
 		--reconstructor linear=models/shipped/linear.npz --reconstructor cnn=models/shipped/cnn.onnx \
 		--wind 18 --repeats 3 --iterations 2000 --resume
+	rtcd experiment --config configs/magaox.yaml --out benchmarks/closed_loop --name faint_i8 \
+		--reconstructor cnn=models/shipped/cnn.onnx --reconstructor cnn_faint=models/shipped/cnn_faint.onnx \
+		--wind 18 --repeats 3 --iterations 2000 --set camera.sim.magnitude=8 --resume
 
 clean:
 	rm -rf build .pytest_cache
