@@ -23,3 +23,17 @@ def add_held_out_arguments(parser, n: int, seed: int) -> None:
     parser.add_argument("--data", default="data/bench", help="dataset directory (rtcd dataset)")
     parser.add_argument("--n", type=int, default=n, help="held-out frames used")
     parser.add_argument("--seed", type=int, default=seed, help="seed of the subset")
+
+
+def predict_frames(model, name: str, data, indices, prog: str):
+    """Reconstructions (N, n_modes) by ``model`` (file ``name``) of the dataset frames
+    ``indices``, each preprocessed as the model says, or ``None`` after printing,
+    prefixed with ``prog``, that its modes do not match the data's."""
+    from models.evaluate import images_of, predict
+    from models.preprocess import Preprocessor
+    if model.n_modes != data.n_modes:
+        print(f"{prog}: {name} has {model.n_modes} modes, the data {data.n_modes}",
+              file=sys.stderr)
+        return None
+    return predict(model, images_of(data, indices, Preprocessor(model.preprocess_params,
+                                                                data.frame_shape)))

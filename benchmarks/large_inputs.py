@@ -58,7 +58,7 @@ def group_means(values, keys, edges):
 
 
 def main(argv=None) -> int:
-    from _heldout import add_held_out_arguments, open_models_and_data
+    from _heldout import add_held_out_arguments, open_models_and_data, predict_frames
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("files", nargs="+", help="reconstructors (.onnx or linear .npz)")
     add_held_out_arguments(p, n=25000, seed=0)
@@ -69,8 +69,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if not args.bin[0] < args.bin[1] or sorted(args.mode_edges) != args.mode_edges:
         p.error("--bin needs LO < HI and --mode-edges increasing")
-    from models.evaluate import held_out_sample, images_of, predict
-    from models.preprocess import Preprocessor
+    from models.evaluate import held_out_sample
 
     t0 = time.perf_counter()
     opened = open_models_and_data(args.files, args.data, "large_inputs")
@@ -99,12 +98,9 @@ def main(argv=None) -> int:
                round(float(np.linalg.norm(true[:, a:b], axis=1).mean()), 2) for a, b in groups],
                "models": {}}}
     for f, m in models.items():
-        if m.n_modes != data.n_modes:
-            print(f"large_inputs: {f} has {m.n_modes} modes, the data {data.n_modes}",
-                  file=sys.stderr)
+        pred = predict_frames(m, f, data, idx, "large_inputs")
+        if pred is None:
             return 1
-        pred = predict(m, images_of(data, idx, Preprocessor(m.preprocess_params,
-                                                            data.frame_shape)))
         resid = true - pred
         res = np.linalg.norm(resid, axis=1)
         if psd is not None:

@@ -46,13 +46,12 @@ def modal_scaling(pred: np.ndarray, true: np.ndarray, parts: int = 10):
 
 
 def main(argv=None) -> int:
-    from _heldout import add_held_out_arguments, open_models_and_data
+    from _heldout import add_held_out_arguments, open_models_and_data, predict_frames
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("files", nargs="+", help="reconstructors (.onnx or linear .npz)")
     add_held_out_arguments(p, n=8000, seed=5)
     args = p.parse_args(argv)
-    from models.evaluate import held_out_sample, images_of, predict
-    from models.preprocess import Preprocessor
+    from models.evaluate import held_out_sample
 
     t0 = time.perf_counter()
     opened = open_models_and_data(args.files, args.data, "modal_scaling")
@@ -67,12 +66,9 @@ def main(argv=None) -> int:
     out = {"bins_nm": [list(b) for b in bins], "count": [int(s.sum()) for s in sel],
            "models": {}, "n": int(len(idx))}
     for f, m in models.items():
-        if m.n_modes != data.n_modes:
-            print(f"modal_scaling: {f} has {m.n_modes} modes, the data {data.n_modes}",
-                  file=sys.stderr)
+        pred = predict_frames(m, f, data, idx, "modal_scaling")
+        if pred is None:
             return 1
-        pred = predict(m, images_of(data, idx, Preprocessor(m.preprocess_params,
-                                                            data.frame_shape)))
         per_bin = [modal_scaling(pred[s], true[s]) if s.sum() >= 5 else (None, None)
                    for s in sel]
         out["models"][f] = {"gain": [g for g, _ in per_bin], "corr": [c for _, c in per_bin]}
