@@ -144,14 +144,19 @@ def _free_port():
         return s.getsockname()[1]
 
 
-def test_ddp_two_cpu_processes_on_gloo(dataset, tmp_path):
+@pytest.mark.parametrize("emphasis", [False, True])
+def test_ddp_two_cpu_processes_on_gloo(dataset, tmp_path, emphasis):
     out = tmp_path / "ddp"
+    extra = []
+    if emphasis:
+        size = np.linalg.norm(ChunkedDataset(dataset).coeffs, axis=1)
+        extra = ["--emphasis", f"{np.median(size):.4f}", "0.5"]
     env = dict(os.environ, PYTHONPATH=REPO_ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""),
                OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes=1", "--nproc_per_node=2",
            "--master_addr=127.0.0.1", f"--master_port={_free_port()}",
            "-m", "models.train", "--data", dataset, "--out", str(out), "--epochs", "2",
-           "--batch-size", "16", *TINY]
+           "--batch-size", "16", *TINY, *extra]
     res = subprocess.run(cmd, cwd=REPO_ROOT, env=env, capture_output=True, text=True,
                          timeout=120)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
