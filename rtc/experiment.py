@@ -528,7 +528,8 @@ def main(argv=None) -> int:
     conditions = [Condition(s, w, args.nd, name, path)
                   for w in args.wind for s in args.seeing for name, path in recons]
     n_runs = len(conditions) * len(seeds)
-    done = 0
+    done = reused = untimed = 0
+    run_seconds = 0.0
     fit_cache = {}
     for cond in conditions:
         runs = []
@@ -539,6 +540,7 @@ def main(argv=None) -> int:
             done += 1
             run_file = run_file_path(args.out, cond, seed, settings)
             r = _load_run(run_file, signature) if args.resume else None
+            reused += r is not None
             if r is None:
                 t0 = time.monotonic()
                 try:
@@ -550,12 +552,17 @@ def main(argv=None) -> int:
                           f"done so far are kept (--resume continues)", file=sys.stderr)
                     return 1
                 r["seed"] = seed
+                r["seconds"] = round(time.monotonic() - t0, 1)
                 _save_run(run_file, r, signature)
                 print(f"[{done}/{n_runs}] {cond.key()} seed {seed}: Strehl "
                       f"{np.nanmean(r['strehl_measured'][-args.iterations // 2:]):.3f} "
                       f"({time.monotonic() - t0:.0f} s, lost {r['lost']})", file=sys.stderr,
                       flush=True)
             runs.append(r)
+            if "seconds" in r:
+                run_seconds += r["seconds"]
+            else:
+                untimed += 1
         fkey = (cond.seeing_arcsec, cond.wind_mps)
         if fitting is not None and fkey not in fit_cache:
             fit_cache[fkey] = fitting.strehl(
@@ -573,7 +580,9 @@ def main(argv=None) -> int:
     command = "rtcd experiment " + " ".join(argv if argv is not None else sys.argv[1:])
     meta = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "command": command,
             "config": os.path.relpath(os.path.abspath(args.config)),
-            "seconds": round(time.monotonic() - t_start, 1),
+            "seconds": round(time.monotonic() - t_start, 1),       # this invocation
+            "reused_runs": reused, "run_seconds": round(run_seconds, 1),  # every run's own
+            "runs_without_seconds": untimed,                        # cached before timing
             "gain": cfg["controller"]["gain"], "leak": cfg["controller"]["leak"],
             "tt_gain": cfg["controller"]["tip_tilt"]["gain"],
             "close_at_frame": args.close_at_frame or None}
@@ -643,7 +652,8 @@ def _save_run(path: str, r: dict, signature: str) -> None:
                         psf_sum=(r["psf_sum"] if r["psf_sum"] is not None
                                  else np.zeros((0, 0))),
                         info=np.array(json.dumps({k: r[k] for k in (
-                            "psf_frames", "lost", "lockstep_timeouts", "loop", "seed")})))
+                            "psf_frames", "lost", "lockstep_timeouts", "loop", "seed",
+                            "seconds") if k in r})))
     os.replace(tmp, path)
 
 

@@ -93,8 +93,14 @@ def test_short_closed_loop_experiment_raises_the_strehl_and_writes_its_outputs(
                         text=True, timeout=120)
     assert r2.returncode == 0, r2.stderr[-3000:]
     assert "seed" not in r2.stderr          # no "[k/n] ... seed N" progress line: nothing ran
-    rec2 = json.loads((out / "short.json").read_text())["records"][0]
+    doc2 = json.loads((out / "short.json").read_text())
+    rec2 = doc2["records"][0]
     assert rec2["strehl_mean"] == rec["strehl_mean"]
+    # the runs' own durations survive the reuse; the invocation's is its own
+    assert (doc["meta"]["reused_runs"], doc2["meta"]["reused_runs"]) == (0, 2)
+    assert doc["meta"]["runs_without_seconds"] == doc2["meta"]["runs_without_seconds"] == 0
+    assert doc2["meta"]["run_seconds"] == doc["meta"]["run_seconds"] > 0
+    assert doc2["meta"]["seconds"] < doc["meta"]["run_seconds"]
 
     # the loop closes on bench frame 300 in every run: a seed run again gives the same run
     out2 = tmp_path / "exp2"
