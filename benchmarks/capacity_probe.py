@@ -82,6 +82,7 @@ def main(argv=None) -> int:
     from models.cnn import UNetReconstructor, load_model, relative_loss
     from models.dataset import ChunkedDataset, split_indices
     from models.errors import ModelError
+    from models.evaluate import images_of
     from models.preprocess import Preprocessor
     torch.set_num_threads(args.threads)
     try:
@@ -105,16 +106,9 @@ def main(argv=None) -> int:
               f"of at least {args.threshold:g} nm", file=sys.stderr)
         return 1
     pre = Preprocessor(info["preprocess_params"], data.frame_shape)
-
-    def images(indices):
-        out = np.empty((len(indices),) + pre.output_shape, np.float32)
-        for k, i in enumerate(indices):
-            pre(data.frame(int(i)), out=out[k])
-        return out
-
     t0 = time.perf_counter()
-    x_train, y_train = images(train_idx), data.coeffs[train_idx]
-    x_test, y_test = images(test_idx), data.coeffs[test_idx]
+    x_train, y_train = images_of(data, train_idx, pre), data.coeffs[train_idx]
+    x_test, y_test = images_of(data, test_idx, pre), data.coeffs[test_idx]
     test_size = size[test_idx]
     out = {"init": args.init, "threshold_nm": args.threshold, "n_train": int(len(train_idx)),
            "n_test": int(len(test_idx)), "bins_nm": args.edges,

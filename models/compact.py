@@ -168,7 +168,7 @@ def _compensated_levels(w: np.ndarray, hessian: np.ndarray, block: int, qmax: in
         sc = scales[:, b].astype(np.float64)
         err = np.empty((n, e - a))
         for j in range(a, e):
-            q = np.clip(np.rint(work[:, j] / sc), -qmax, qmax)
+            q = _levels(work[:, j:j + 1], sc, qmax)[:, 0]
             levels[:, j] = q
             err[:, j - a] = (work[:, j] - q * sc) / upper[j, j]
             work[:, j + 1:e] -= np.outer(err[:, j - a], upper[j, j + 1:e])

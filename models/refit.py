@@ -83,11 +83,6 @@ def _features(model, images, torch):
     return torch.cat([x, torch.ones((len(x), 1), dtype=x.dtype)], dim=1)
 
 
-def _relative_loss(pred, true, eps):
-    return float(np.mean(np.linalg.norm(pred - true, axis=1)
-                         / (np.linalg.norm(true, axis=1) + eps)))
-
-
 def refit_last_layer(model, data: ChunkedDataset, params, train_idx, val_idx,
                      ridge=DEFAULT_RIDGE, eps_nm: float = 2.0, batch: int = 500,
                      progress=None, magnitude_range=None, seed: int = 0) -> dict:
@@ -107,6 +102,7 @@ def refit_last_layer(model, data: ChunkedDataset, params, train_idx, val_idx,
     ``models.compact int4``.
     """
     torch = _torch()
+    from .cnn import relative_loss
     if not ridge or min(ridge) <= 0:
         raise ValueError(f"ridge values must be > 0, got {list(ridge)!r}")
     if len(train_idx) == 0 or len(val_idx) == 0:
@@ -135,13 +131,13 @@ def refit_last_layer(model, data: ChunkedDataset, params, train_idx, val_idx,
     xv = torch.cat([_features(model, images, torch).float()
                     for _, images in _batches(data, val_idx, pre, batch, magnitude_range,
                                               seed)])
-    tv = coeffs[val_idx].astype(np.float64)
+    tv = torch.from_numpy(coeffs[val_idx].astype(np.float64))
 
     def val_loss(B):
-        return _relative_loss((xv @ B.float().T).double().numpy(), tv, eps_nm)
+        return float(relative_loss(tv, (xv @ B.float().T).double(), eps_nm))
 
     result = dict(n_train=int(len(train_idx)), n_val=int(len(val_idx)),
-                         eps_nm=float(eps_nm), ridge=[float(r) for r in ridge], val_loss={})
+                  eps_nm=float(eps_nm), ridge=[float(r) for r in ridge], val_loss={})
     best_key, best_B = "trained", B0
     result["val_loss"]["trained"] = best = val_loss(B0)
     level = float(torch.trace(gram)) / n

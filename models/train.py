@@ -323,7 +323,7 @@ def _adam(parameters, lr: float):
 
 def _setup(args, data: ChunkedDataset, train_idx, checkpoint):
     """Preprocessing params, model, modes, training info for a new or resumed run."""
-    if getattr(args, "freeze_last", False) and not args.init:
+    if args.freeze_last and not args.init:
         raise SystemExit("--freeze-last keeps the --init model's last layer: give --init")
     params, model, modes = _build(args, data, train_idx, checkpoint)
     if checkpoint is None and args.dropout is not None:
@@ -331,7 +331,7 @@ def _setup(args, data: ChunkedDataset, train_idx, checkpoint):
             model.set_dropout(args.dropout)
         except ValueError as exc:
             raise SystemExit(f"--dropout: {exc}") from None
-    if getattr(args, "freeze_last", False):
+    if args.freeze_last:
         model.fc.weight.requires_grad_(False)
         model.fc.bias.requires_grad_(False)
     return params, model, modes
@@ -468,7 +468,7 @@ def _train(args, d: _Dist) -> int:
     val_set = FrameDataset(data, val_idx, params, magnitudes, seed=args.seed + 1)
     test_set = FrameDataset(data, test_idx, params, magnitudes, seed=args.seed + 2)
     pools = (emphasis_pools(data.coeffs[train_idx], *args.emphasis)
-             if getattr(args, "emphasis", None) else None)
+             if args.emphasis else None)
 
     model.to(d.device)
     net = (torch.nn.parallel.DistributedDataParallel(

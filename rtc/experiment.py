@@ -45,6 +45,7 @@ modes could do; no temporal error, no noise).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import shutil
@@ -601,7 +602,6 @@ def main(argv=None) -> int:
 
 
 def _file_sha256(path: str) -> str | None:
-    import hashlib
     try:
         h = hashlib.sha256()
         with open(path, "rb") as f:
@@ -620,7 +620,6 @@ def run_file_path(out: str, condition: Condition, seed: int, settings=None) -> s
     another magnitude or gain) keep their own runs instead of overwriting each
     other's; runs without overrides keep the plain name of earlier versions.
     """
-    import hashlib
     tag = ""
     if settings:
         digest = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()
