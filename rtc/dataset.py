@@ -24,6 +24,9 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
+import signal
+import threading
 import time
 
 import numpy as np
@@ -87,11 +90,17 @@ def record(out_dir: str, n_frames: int, m2c_all: np.ndarray, frequencies: np.nda
                     bar.update()
             path = _chunk_path(out_dir, i)
             tmp = path + ".tmp.npz"
-            np.savez(tmp, frames=frames, coeffs=coeffs[:, :n_modes], flux=np.float64(flux_photons),
-                     seed=np.int64(chunk_seed), geometry=np.array(geometry_json),
-                     psd_index=index.astype(np.float32), rms_nm=rms.astype(np.float32),
-                     rms_loop_modes_nm=np.sqrt(np.sum(coeffs[:, :n_modes] ** 2, axis=1)))
-            os.replace(tmp, path)
+            try:
+                np.savez(tmp, frames=frames, coeffs=coeffs[:, :n_modes],
+                         flux=np.float64(flux_photons), seed=np.int64(chunk_seed),
+                         geometry=np.array(geometry_json), psd_index=index.astype(np.float32),
+                         rms_nm=rms.astype(np.float32),
+                         rms_loop_modes_nm=np.sqrt(np.sum(coeffs[:, :n_modes] ** 2, axis=1)))
+                os.replace(tmp, path)
+            except BaseException:       # interrupted or failed: no partial chunk stays
+                if os.path.exists(tmp):
+                    os.remove(tmp)
+                raise
             done["written"] += 1
     finally:
         poker.close()
@@ -108,7 +117,6 @@ def run_worker(cfg: dict, out_dir: str, n_frames: int, n_modes: int, n_controlle
     """One worker: its own rtcd (camera and DMs only) in its own stream directory."""
     os.environ["MILK_SHM_DIR"] = os.path.join(stream_root, f"w{worker}")
     os.makedirs(os.environ["MILK_SHM_DIR"], exist_ok=True)
-    import threading
 
     from drivers.bench.modes import make_fourier_modes
     from .daemon import Daemon
@@ -120,6 +128,11 @@ def run_worker(cfg: dict, out_dir: str, n_frames: int, n_modes: int, n_controlle
     cfg["camera"]["sim"] = sim
     basis = make_fourier_modes(n_controlled)
     frequencies = np.hypot(*basis.frequencies.T)
+    # SIGTERM (the pool's terminate) unwinds through the finally below, which stops
+    # this bench's processes; the default action would leave them running
+    signal.signal(signal.SIGTERM, _raise_terminated)
+    parent = os.getppid()
+    _watch_parent(parent)
     d = Daemon(cfg)
     d.install_signals = False
     t = threading.Thread(target=d.run, daemon=True)
@@ -139,6 +152,30 @@ def run_worker(cfg: dict, out_dir: str, n_frames: int, n_modes: int, n_controlle
     finally:
         d.stop()
         t.join(30)
+        shutil.rmtree(os.environ["MILK_SHM_DIR"], ignore_errors=True)
+        if os.getppid() != parent:          # nobody left to remove the common folder
+            try:
+                os.rmdir(stream_root)
+            except OSError:
+                pass                        # the other workers' folders are still there
+
+
+class Terminated(SystemExit):
+    """SIGTERM arrived; raised so that the bench and the stream folders are cleaned up."""
+
+
+def _raise_terminated(signum, frame):
+    signal.signal(signum, signal.SIG_IGN)     # a second SIGTERM must not cut the cleanup short
+    raise Terminated(128 + signum)
+
+
+def _watch_parent(parent: int, period_s: float = 0.2) -> None:
+    """SIGTERM this process once ``parent`` is gone (``rtcd dataset`` killed outright)."""
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(period_s)
+        os.kill(os.getpid(), signal.SIGTERM)
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
 def _sha(m: np.ndarray) -> str:
@@ -155,14 +192,17 @@ def generate(cfg: dict, out_dir: str, n_frames: int, n_modes: int = 1000,
     t0 = time.monotonic()
     root = tempfile.mkdtemp(prefix="rtcd-dataset-",
                             dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None
     try:
         ctx = mp.get_context("spawn")
-        with ctx.Pool(workers) as pool:
+        with ctx.Pool(workers) as pool:   # on the way out, terminate(): each worker cleans up
             results = pool.starmap(run_worker, [(cfg, out_dir, n_frames, n_modes, n_controlled,
                                                  seed, w, workers, chunk, root, settle)
                                                 for w in range(workers)])
     finally:
-        import shutil
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
         shutil.rmtree(root, ignore_errors=True)
     summary = {"frames": n_frames, "n_modes": n_modes, "n_controlled_modes": n_controlled,
                "workers": workers, "chunk": chunk, "seed": seed, "settle": settle,

@@ -75,7 +75,7 @@ class Supervisor:
 
     def spawn(self, child: Child) -> None:
         spec_path = self.runtime_dir / f"{self.instance}.{child.name}.json"
-        spec_path.write_text(json.dumps(child.spec))
+        spec_path.write_text(json.dumps({**child.spec, "daemon_pid": os.getpid()}))
         env = dict(os.environ)
         threads = str(child.spec["process"]["threads"])
         # the child's BLAS pools are sized from the config, before numpy loads there

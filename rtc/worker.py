@@ -125,6 +125,10 @@ class Worker:
         self._last_error = None
         self._current_req = None
         self.realtime = {}
+        # the daemon that started this process: when it is gone (killed, crashed) this
+        # process is reparented and stops, leaving its DM to its driver's safe close
+        self.daemon_pid = int(spec.get("daemon_pid") or os.getppid())
+        self.daemon_lost = False
 
     # -------------------------------------------------------------- to override
     def setup(self) -> None:
@@ -183,6 +187,13 @@ class Worker:
         next_beat = 0.0
         try:
             while not self._stop.is_set():
+                if os.getppid() != self.daemon_pid:
+                    self.daemon_lost = True
+                    self._last_error = f"the daemon (pid {self.daemon_pid}) is gone"
+                    log.error("%s: the daemon (pid %d) is gone: stopping", self.name,
+                              self.daemon_pid)
+                    self._stop.set()
+                    break
                 now = time.monotonic()
                 if now >= next_beat:
                     sock.send(protocol.encode(self._status_message("status")))
@@ -201,13 +212,14 @@ class Worker:
                     continue
                 sock.send(protocol.encode(self._handle(msg)))
         finally:
-            try:
-                while True:
-                    sock.send(protocol.encode(self._replies.get_nowait()))
-            except queue.Empty:
-                pass
-            sock.send(protocol.encode(self._status_message("exit")))
-            sock.close()
+            if not self.daemon_lost:        # nobody is left to read them otherwise
+                try:
+                    while True:
+                        sock.send(protocol.encode(self._replies.get_nowait()))
+                except queue.Empty:
+                    pass
+                sock.send(protocol.encode(self._status_message("exit")))
+            sock.close(linger=0 if self.daemon_lost else None)
 
     def _handle(self, msg: dict) -> dict:
         req_id, cmd, args = msg.get("id"), msg.get("cmd"), msg.get("args") or {}
@@ -265,7 +277,7 @@ class Worker:
                 log.exception("%s: teardown failed", self.name)
             self._stop.set()
             ctl.join(2)
-        return code
+        return 1 if self.daemon_lost else code
 
 
 STAGED = object()

@@ -123,11 +123,16 @@ def main(argv=None) -> int:
             print("rtcd: dataset: the camera is not the simulated bench; on the instrument "
                   "use `rtcctl dataset` against the running rtcd", file=sys.stderr)
             return 2
-        from ..dataset import generate
+        from ..dataset import Terminated, generate
         import json
-        print(json.dumps(generate(cfg, args.out, args.frames, args.modes,
-                                  args.controlled_modes, args.seed, args.workers,
-                                  args.chunk, args.settle)))
+        try:
+            summary = generate(cfg, args.out, args.frames, args.modes, args.controlled_modes,
+                               args.seed, args.workers, args.chunk, args.settle)
+        except Terminated as exc:
+            print(f"rtcd: dataset: stopped by SIGTERM; the complete chunks in {args.out} are "
+                  "kept and the same command resumes", file=sys.stderr)
+            return int(exc.code)
+        print(json.dumps(summary))
         return 0
     try:
         return Daemon(cfg).run()

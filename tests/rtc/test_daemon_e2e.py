@@ -279,3 +279,29 @@ def test_a_crash_cancels_a_scheduled_close(rtcd_factory, assets, tmp_path):
     time.sleep(0.8)                                                   # a fresh heartbeat
     st = d.call("status")
     assert st["loop"] == "open" and st["processes"]["controller"]["loop_scheduled"] is None
+
+
+def test_processes_stop_when_the_daemon_is_killed(rtc_env, assets, tmp_path):
+    """SIGKILL to rtcd: nothing can stop its children, so each one notices and stops."""
+    from conftest import Rtcd, pid_alive
+    d = Rtcd(write_config(tmp_path / "rtcd.yaml", assets), rtc_env)
+    try:
+        st = d.wait_running()
+        pids = {name: p["pid"] for name, p in st["processes"].items()}
+        assert len(pids) >= 3
+        d.call("loop", state="close")
+        d.proc.kill()
+        d.proc.wait(5)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and any(pid_alive(p) for p in pids.values()):
+            time.sleep(0.05)
+        left = {n: p for n, p in pids.items() if pid_alive(p)}
+        assert not left, f"still running after the daemon died: {left}"
+        log = d.logs()
+        for name in pids:
+            assert f"{name}: the daemon (pid {d.proc.pid}) is gone" in log, log
+    finally:
+        for p in pids.values() if "pids" in locals() else ():
+            if pid_alive(p):
+                os.kill(p, signal.SIGKILL)
+        d.log.close()

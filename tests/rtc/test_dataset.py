@@ -60,3 +60,110 @@ def test_dataset_records_chunks_and_resumes(rtc_env, tmp_path):
     assert again["chunks_written"] == 0 and again["chunks_skipped"] == 2
     assert os.path.getmtime(out / "chunk_00000.npz") == first
     assert os.listdir(rtc_env["shm"]) == [] and os.listdir(rtc_env["run"]) == []
+
+
+def _processes_mentioning(text):
+    found = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                cmd = f.read().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if text in cmd:
+            found.append((int(pid), cmd))
+    return found
+
+
+def test_sigterm_stops_the_benches_and_keeps_complete_chunks(rtc_env, tmp_path):
+    import glob
+    import signal
+    import time
+    cfg = {"instance": "test", "camera": {"driver": "sim", "rate_hz": 2000.0},
+           "reconstructor": {"model": None}, "controller": {"m2c": None}}
+    path = tmp_path / "ds.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    out = tmp_path / "data"
+    roots_before = set(glob.glob("/dev/shm/rtcd-dataset-*"))
+    proc = subprocess.Popen([sys.executable, "-m", "rtc.cli.rtcd", "dataset", "--config",
+                             str(path), "--out", str(out), "--frames", "100000", "--chunk",
+                             "20", "--modes", "50", "--controlled-modes", "80", "--workers",
+                             "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not list(out.glob("chunk_*[0-9].npz")):
+            assert proc.poll() is None, proc.communicate()[1]
+            time.sleep(0.1)
+        benches = _processes_mentioning(rtc_env["run"])
+        assert len(benches) >= 2, benches            # each worker's camera and DMs
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert "stopped by SIGTERM" in err and "resumes" in err
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and _processes_mentioning(rtc_env["run"]):
+        time.sleep(0.1)
+    assert _processes_mentioning(rtc_env["run"]) == []
+    assert set(glob.glob("/dev/shm/rtcd-dataset-*")) == roots_before
+    assert os.listdir(rtc_env["run"]) == []
+    assert not list(out.glob("*.tmp*"))
+    chunks = sorted(out.glob("chunk_*.npz"))
+    assert chunks and all(np.load(c)["frames"].shape == (20, 120, 120) for c in chunks)
+
+
+def test_sigkill_of_the_command_stops_its_pool_and_benches(rtc_env, tmp_path):
+    import glob
+    import signal
+    import time
+    cfg = {"instance": "test", "camera": {"driver": "sim", "rate_hz": 2000.0},
+           "reconstructor": {"model": None}, "controller": {"m2c": None}}
+    path = tmp_path / "ds.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    out = tmp_path / "data"
+    roots_before = set(glob.glob("/dev/shm/rtcd-dataset-*"))
+    proc = subprocess.Popen([sys.executable, "-m", "rtc.cli.rtcd", "dataset", "--config",
+                             str(path), "--out", str(out), "--frames", "100000", "--chunk",
+                             "20", "--modes", "50", "--controlled-modes", "80", "--workers",
+                             "1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and len(_processes_mentioning(rtc_env["run"])) < 3:
+            assert proc.poll() is None
+            time.sleep(0.1)
+        assert _processes_mentioning(rtc_env["run"])
+        pool = [p for p, cmd in _processes_mentioning("multiprocessing")
+                if _parent_of(p) == proc.pid]
+        proc.kill()
+        proc.wait(5)
+        deadline = time.monotonic() + 40
+        while time.monotonic() < deadline and (_processes_mentioning(rtc_env["run"])
+                                               or any(_alive(p) for p in pool)):
+            time.sleep(0.1)
+        assert _processes_mentioning(rtc_env["run"]) == []
+        assert not [p for p in pool if _alive(p)]
+        assert os.listdir(rtc_env["run"]) == []
+        assert set(glob.glob("/dev/shm/rtcd-dataset-*")) == roots_before
+    finally:
+        for p, _ in _processes_mentioning(rtc_env["run"]):
+            os.kill(p, signal.SIGKILL)
+
+
+def _parent_of(pid):
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return int(f.read().rsplit(")", 1)[1].split()[1])
+    except OSError:
+        return None
+
+
+def _alive(pid):
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
