@@ -1,9 +1,12 @@
 """rtcd dataset: screens through the DM test channel, chunk format, resume."""
 
+import glob
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -77,25 +80,37 @@ def _processes_mentioning(text):
     return found
 
 
-def test_sigterm_stops_the_benches_and_keeps_complete_chunks(rtc_env, tmp_path):
-    import glob
-    import signal
-    import time
+def _start_long_dataset(tmp_path, workers, **popen):
+    """A small-geometry ``rtcd dataset`` far too long to finish during the test."""
     cfg = {"instance": "test", "camera": {"driver": "sim", "rate_hz": 2000.0},
            "reconstructor": {"model": None}, "controller": {"m2c": None}}
     path = tmp_path / "ds.yaml"
     path.write_text(yaml.safe_dump(cfg))
     out = tmp_path / "data"
-    roots_before = set(glob.glob("/dev/shm/rtcd-dataset-*"))
     proc = subprocess.Popen([sys.executable, "-m", "rtc.cli.rtcd", "dataset", "--config",
                              str(path), "--out", str(out), "--frames", "100000", "--chunk",
                              "20", "--modes", "50", "--controlled-modes", "80", "--workers",
-                             "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             str(workers)], **popen)
+    return proc, out
+
+
+def _wait_for(condition, timeout_s, proc=None):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not condition():
+        assert proc is None or proc.poll() is None, "rtcd dataset exited early"
+        time.sleep(0.1)
+
+
+def _dataset_roots():
+    return set(glob.glob("/dev/shm/rtcd-dataset-*"))
+
+
+def test_sigterm_stops_the_benches_and_keeps_complete_chunks(rtc_env, tmp_path):
+    roots_before = _dataset_roots()
+    proc, out = _start_long_dataset(tmp_path, 2, stdout=subprocess.PIPE,
+                                    stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and not list(out.glob("chunk_*[0-9].npz")):
-            assert proc.poll() is None, proc.communicate()[1]
-            time.sleep(0.1)
+        _wait_for(lambda: list(out.glob("chunk_*[0-9].npz")), 120, proc)
         benches = _processes_mentioning(rtc_env["run"])
         assert len(benches) >= 2, benches            # each worker's camera and DMs
         proc.send_signal(signal.SIGTERM)
@@ -105,11 +120,9 @@ def test_sigterm_stops_the_benches_and_keeps_complete_chunks(rtc_env, tmp_path):
             proc.kill()
     assert proc.returncode == 128 + signal.SIGTERM, err
     assert "stopped by SIGTERM" in err and "resumes" in err
-    deadline = time.monotonic() + 10
-    while time.monotonic() < deadline and _processes_mentioning(rtc_env["run"]):
-        time.sleep(0.1)
+    _wait_for(lambda: not _processes_mentioning(rtc_env["run"]), 10)
     assert _processes_mentioning(rtc_env["run"]) == []
-    assert set(glob.glob("/dev/shm/rtcd-dataset-*")) == roots_before
+    assert not _dataset_roots() - roots_before
     assert os.listdir(rtc_env["run"]) == []
     assert not list(out.glob("*.tmp*"))
     chunks = sorted(out.glob("chunk_*.npz"))
@@ -117,37 +130,22 @@ def test_sigterm_stops_the_benches_and_keeps_complete_chunks(rtc_env, tmp_path):
 
 
 def test_sigkill_of_the_command_stops_its_pool_and_benches(rtc_env, tmp_path):
-    import glob
-    import signal
-    import time
-    cfg = {"instance": "test", "camera": {"driver": "sim", "rate_hz": 2000.0},
-           "reconstructor": {"model": None}, "controller": {"m2c": None}}
-    path = tmp_path / "ds.yaml"
-    path.write_text(yaml.safe_dump(cfg))
-    out = tmp_path / "data"
-    roots_before = set(glob.glob("/dev/shm/rtcd-dataset-*"))
-    proc = subprocess.Popen([sys.executable, "-m", "rtc.cli.rtcd", "dataset", "--config",
-                             str(path), "--out", str(out), "--frames", "100000", "--chunk",
-                             "20", "--modes", "50", "--controlled-modes", "80", "--workers",
-                             "1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    roots_before = _dataset_roots()
+    proc, _ = _start_long_dataset(tmp_path, 1, stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.DEVNULL)
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and len(_processes_mentioning(rtc_env["run"])) < 3:
-            assert proc.poll() is None
-            time.sleep(0.1)
+        _wait_for(lambda: len(_processes_mentioning(rtc_env["run"])) >= 3, 120, proc)
         assert _processes_mentioning(rtc_env["run"])
-        pool = [p for p, cmd in _processes_mentioning("multiprocessing")
+        pool = [p for p, _ in _processes_mentioning("multiprocessing")
                 if _parent_of(p) == proc.pid]
         proc.kill()
         proc.wait(5)
-        deadline = time.monotonic() + 40
-        while time.monotonic() < deadline and (_processes_mentioning(rtc_env["run"])
-                                               or any(_alive(p) for p in pool)):
-            time.sleep(0.1)
+        _wait_for(lambda: not (_processes_mentioning(rtc_env["run"])
+                               or any(_alive(p) for p in pool)), 40)
         assert _processes_mentioning(rtc_env["run"]) == []
         assert not [p for p in pool if _alive(p)]
         assert os.listdir(rtc_env["run"]) == []
-        assert set(glob.glob("/dev/shm/rtcd-dataset-*")) == roots_before
+        assert not _dataset_roots() - roots_before
     finally:
         for p, _ in _processes_mentioning(rtc_env["run"]):
             os.kill(p, signal.SIGKILL)
