@@ -99,11 +99,14 @@ class BenchConfig:
         the ideal sharp pyramid every shipped calibration and model uses.
     pupil_pixels : int
         Samples across the pupil grid of the optics (DMs, pyramid, science
-        camera): 60 (one per WFS camera pixel; the shipped calibration and
-        models), 120 or 240, whose WFS images are binned to the same
+        camera): 60 (one per WFS camera pixel; this class's default), 120
+        (the default of ``configs/magaox.yaml``, for which the shipped
+        calibration and models are made), 240, or 480 (a slow reference for
+        checking the others), whose WFS images are binned to the same
         120 x 120 camera. The finer grids represent the steep wavefronts of
-        large aberrations that 60 folds back (``benchmarks/pupil_sampling.py``)
-        at several times the cost (``time_components``).
+        large aberrations that coarser ones fold back
+        (``benchmarks/pupil_sampling.py``) at several times the cost
+        (``time_components``).
     """
 
     magnitude: float = 0.0
@@ -148,8 +151,8 @@ class BenchConfig:
         require(self.wfs_dtype in ("float32", "uint16"), "wfs_dtype", "'float32' or 'uint16'")
         require(self.field_stop in ("square", "circular"), "field_stop", "'square' or 'circular'")
         require(2 <= self.lab_modes <= 2210, "lab_modes", "an integer in [2, 2210]")
-        require(self.pupil_pixels in (60, 120, 240), "pupil_pixels",
-                "60, 120 or 240 (samples across the 60/56 x D pupil grid)")
+        require(self.pupil_pixels in (60, 120, 240, 480), "pupil_pixels",
+                "60, 120, 240 or 480 (samples across the 60/56 x D pupil grid)")
         require(np.isfinite(self.pyramid_edge_rounding) and self.pyramid_edge_rounding >= 0,
                 "pyramid_edge_rounding", "a width in lambda/D >= 0 (0: a sharp pyramid)")
 
