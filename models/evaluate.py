@@ -23,7 +23,10 @@ Writes ``report.json`` and ``fig3_accuracy.png``, ``fig5_magnitude8.png``,
 "sensitivity_limit_nm": {"<magnitude>": ..}, ...}, "linear": {...},
 "cnn_faint": {...}}``. ``residual_nm_at_600nm`` is the mean residual of the
 test inputs between 500 and 600 nm RMS; ``dynamic_range_nm`` the largest
-input RMS at which the mean improvement factor is still below 1.
+input RMS at which the mean improvement factor is still below 1, and
+``dynamic_range_beyond_data`` true when that is the top bin of the test set
+(the model still improves there, so the true range is larger and two such
+models are not told apart).
 """
 
 from __future__ import annotations
@@ -144,15 +147,17 @@ def summarise(c: dict) -> dict:
     top = [m for xc, m in zip(x, c["residual_mean_nm"]) if 500 <= xc <= 600]
     below = [xc for xc, r in zip(x, ratio) if r < 1.0]
     dyn = None
+    beyond = bool(ratio) and ratio[-1] < 1.0
     if below:
         dyn = _crossing(x, ratio, 1.0, from_top=True) or max(below)
-        if ratio[-1] < 1.0:
+        if beyond:
             dyn = x[-1]       # still improving at the largest inputs of the set
     sens = _crossing(x, ratio, 0.95, from_top=False)
     if sens is None and ratio and ratio[0] < 0.95:
         sens = x[0]           # better than 95% down to the smallest inputs
     return {"residual_nm_at_600nm": float(np.mean(top)) if top else None,
-            "dynamic_range_nm": dyn, "sensitivity_limit_95_nm": sens}
+            "dynamic_range_nm": dyn, "dynamic_range_beyond_data": beyond,
+            "sensitivity_limit_95_nm": sens}
 
 
 def analytic_limit_nm(n_modes: int, photons: float) -> float:

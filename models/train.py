@@ -352,21 +352,25 @@ def emphasis_pools(coeffs: np.ndarray, threshold_nm: float, fraction: float):
 
 
 def emphasis_batches(large, small, fraction: float, batch_size: int, n_batches: int,
-                     seed: int, epoch: int, rank: int = 0):
+                     seed: int, epoch: int, rank: int = 0, world: int = 1):
     """``n_batches`` batches of ``batch_size`` positions, ``round(fraction * batch_size)``
     of each from ``large`` and the rest from ``small``; each pool is gone through in
-    fresh random orders (no repeat until it is used up). Seeded by (seed, epoch, rank),
-    so a resumed run draws the same batches."""
-    rng = np.random.default_rng([seed, epoch, rank, 7])
+    fresh random orders (no repeat until it is used up). Seeded by (seed, epoch), so a
+    resumed run draws the same batches. Under DDP every rank draws the same
+    ``world * n_batches`` batches and keeps every ``world``-th from ``rank``: the ranks
+    share out the pools rather than drawing the same screens."""
+    rng = np.random.default_rng([seed, epoch, 0, 7])
     k_large = min(batch_size - 1, max(1, int(round(fraction * batch_size))))
+    n_all = n_batches * world
 
     def stream(pool, count):
         reps = -(-count // len(pool))
         return np.concatenate([rng.permutation(pool) for _ in range(reps)])[:count]
 
-    a = stream(large, k_large * n_batches).reshape(n_batches, k_large)
-    b = stream(small, (batch_size - k_large) * n_batches).reshape(n_batches, -1)
-    return [sorted(int(i) for i in row) for row in np.concatenate([a, b], axis=1)]
+    a = stream(large, k_large * n_all).reshape(n_all, k_large)
+    b = stream(small, (batch_size - k_large) * n_all).reshape(n_all, -1)
+    rows = np.concatenate([a, b], axis=1)[rank::world]
+    return [sorted(int(i) for i in row) for row in rows]
 
 
 def _build(args, data: ChunkedDataset, train_idx, checkpoint):
@@ -540,7 +544,7 @@ def _train(args, d: _Dist) -> int:
             if pools is not None:
                 n = -(-len(train_set) // (args.batch_size * d.world))
                 batches = emphasis_batches(*pools, args.emphasis[1], args.batch_size, n,
-                                           args.seed, epoch, d.rank)
+                                           args.seed, epoch, d.rank, d.world)
             else:
                 sampler = DistributedSampler(train_set, num_replicas=d.world, rank=d.rank,
                                              shuffle=True, seed=args.seed, drop_last=False)

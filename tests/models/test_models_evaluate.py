@@ -18,12 +18,13 @@ def test_curve_and_summary_on_known_residuals():
     res = np.where(inp > 200, 1.5 * inp, np.maximum(0.5 * inp, 1.0))
     c = ev.curve(inp, res)
     s = ev.summarise(c)
-    assert 150 < s["dynamic_range_nm"] < 260
+    assert 150 < s["dynamic_range_nm"] < 260 and s["dynamic_range_beyond_data"] is False
     assert 0.8 < s["sensitivity_limit_95_nm"] < 1.4     # residual = 0.95 input near 1.05 nm
     assert s["residual_nm_at_600nm"] == pytest.approx(1.5 * 550, rel=0.1)
     # monotone improvement everywhere: the dynamic range is the largest input
     s2 = ev.summarise(ev.curve(inp, 0.1 * inp))
     assert s2["dynamic_range_nm"] == pytest.approx(c["input_nm"][-1])
+    assert s2["dynamic_range_beyond_data"] is True
 
 
 def test_analytic_limit():

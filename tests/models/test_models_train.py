@@ -219,6 +219,12 @@ def test_emphasis_batches_mix_the_two_pools():
     many = emphasis_batches(large, small, 0.25, 8, 12, seed=1, epoch=0)
     counts = np.bincount([i for b in many for i in b if i >= 40], minlength=50)[40:]
     assert counts.min() >= 2 and counts.max() <= 3
+    # two DDP ranks share out the single process's batches: no screen drawn twice
+    r0 = emphasis_batches(large, small, 0.25, 8, 2, seed=1, epoch=0, rank=0, world=2)
+    r1 = emphasis_batches(large, small, 0.25, 8, 2, seed=1, epoch=0, rank=1, world=2)
+    whole = emphasis_batches(large, small, 0.25, 8, 4, seed=1, epoch=0)
+    assert r0 == whole[0::2] and r1 == whole[1::2]
+    assert not {i for b in r0 for i in b} & {i for b in r1 for i in b}
     with pytest.raises(SystemExit, match="--emphasis 60: 0 training screens at or above"):
         emphasis_pools(coeffs, 60, 0.5)
     with pytest.raises(SystemExit, match="0 < FRACTION < 1"):
