@@ -1,20 +1,14 @@
 """benchmarks/pupil_sampling.py: the coarse bench's pyramid signal against a finer one."""
 
-import importlib.util
 import json
-import os
 
 import pytest
 
-ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from bench_scripts import load_benchmark
 
 
 def _pupil_sampling():
-    spec = importlib.util.spec_from_file_location(
-        "pupil_sampling", os.path.join(ROOT, "benchmarks", "pupil_sampling.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("pupil_sampling")
 
 
 def test_coarse_grid_departs_from_the_fine_one_most_for_large_wavefronts(capsys):

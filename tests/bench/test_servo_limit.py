@@ -1,21 +1,15 @@
 """benchmarks/servo_limit.py: the ideal-reconstructor loop on the lab turbulence."""
 
-import importlib.util
 import json
-import os
 
 import numpy as np
 import pytest
 
-ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from bench_scripts import load_benchmark
 
 
 def _servo_limit():
-    spec = importlib.util.spec_from_file_location(
-        "servo_limit", os.path.join(ROOT, "benchmarks", "servo_limit.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("servo_limit")
 
 
 def test_ideal_loop_gains_strehl_with_gain_and_stays_under_the_fitting_limit(tmp_path, capsys):

@@ -9,6 +9,7 @@ import pytest
 from models import evaluate as ev
 from models.fit_linear import main as fit_linear
 
+from bench_scripts import load_benchmark
 from models_synthetic import write_dataset
 
 
@@ -74,11 +75,7 @@ def test_gain_curve_measures_the_fraction_of_the_wavefront_seen():
 
 
 def test_modal_scaling_separates_under_scaled_from_noisy_estimates():
-    import importlib.util
-    path = os.path.join(os.path.dirname(__file__), "..", "..", "benchmarks", "modal_scaling.py")
-    spec = importlib.util.spec_from_file_location("modal_scaling", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_benchmark("modal_scaling")
     rng = np.random.default_rng(0)
     true = rng.standard_normal((4000, 20))
     scaled = true * np.repeat([1.0, 0.25], 10)           # first half exact, second a quarter
@@ -90,21 +87,12 @@ def test_modal_scaling_separates_under_scaled_from_noisy_estimates():
     assert corr == pytest.approx([1 / np.sqrt(5)] * 2, abs=0.03)
 
 
-def _benchmark(name):
-    import importlib.util
-    path = os.path.join(os.path.dirname(__file__), "..", "..", "benchmarks", f"{name}.py")
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_large_inputs_splits_the_residual_by_psd_index_and_mode_group(tmp_path, capsys):
     from models.dataset import ChunkedDataset
     from models.evaluate import held_out_sample
     from models.onnx_backend import load_reconstructor
     from models.preprocess import Preprocessor
-    large = _benchmark("large_inputs")
+    large = load_benchmark("large_inputs")
     data = tmp_path / "data"
     write_dataset(str(data), 600, n_modes=6, chunk=200, seed=3)
     model = str(tmp_path / "linear.npz")

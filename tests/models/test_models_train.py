@@ -18,6 +18,7 @@ from models.onnx_backend import load_reconstructor  # noqa: E402
 from models.preprocess import Preprocessor  # noqa: E402
 from models.train import train  # noqa: E402
 from models_synthetic import write_dataset  # noqa: E402
+from bench_scripts import load_benchmark  # noqa: E402
 
 TINY = ["--channels", "4", "8", "8", "--threads", "1", "--log-every", "2"]
 
@@ -245,17 +246,8 @@ def test_emphasis_run_resumes_to_the_same_weights(dataset, tmp_path, capsys):
     assert a["args"]["emphasis"] == pytest.approx([float(f"{np.median(size):.4f}"), 0.5])
 
 
-def _benchmark(name):
-    import importlib.util
-    path = os.path.join(REPO_ROOT, "benchmarks", f"{name}.py")
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_capacity_probe_trains_variants_on_a_frozen_read_out(dataset, tmp_path, capsys):
-    probe = _benchmark("capacity_probe")
+    probe = load_benchmark("capacity_probe")
     base = tmp_path / "base"
     assert _run(dataset, base, "--epochs", "1", "--no-export") == 0
     capsys.readouterr()
