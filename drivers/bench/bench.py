@@ -384,6 +384,12 @@ class Bench:
         """
         return self.camera.read(self.wfs_intensity(opd_m))
 
+    def wfs_pupil_field(self, opd_m: np.ndarray) -> np.ndarray:
+        """Return the complex WFS pupil field (sqrt(photons) per pixel) for a pupil OPD:
+        the source's amplitude on the aperture times ``exp(i 2 pi OPD / lambda_wfs)``."""
+        phase = (self._k_wfs * opd_m).astype(np.float32)
+        return self._wfs_amplitude * (np.cos(phase) + 1j * np.sin(phase))
+
     def wfs_intensity(self, opd_m: np.ndarray) -> np.ndarray:
         """Return the noiseless WFS image for a pupil OPD.
 
@@ -397,9 +403,7 @@ class Bench:
         numpy.ndarray
             float32 (120, 120) expected photons per pixel.
         """
-        phase = (self._k_wfs * opd_m).astype(np.float32)
-        field = self._wfs_amplitude * (np.cos(phase) + 1j * np.sin(phase))
-        return self.pyramid.intensity(field)
+        return self.pyramid.intensity(self.wfs_pupil_field(opd_m))
 
     def reference_frame(self) -> np.ndarray:
         """Return the noiseless WFS image of a flat wavefront (no DM, no aberration).

@@ -164,6 +164,11 @@ class DeformableMirrors:
         self._commands_um = np.zeros(both.shape[1], dtype=np.float32)
         self._n_woofer = WOOFER_ACTUATORS ** 2
 
+    def tweeter_opd_matrix(self) -> "scipy.sparse.csr_matrix":
+        """The tweeter's linear map: OPD in metres on the pupil grid (pixels,) per
+        micrometre of command on each of its 50 x 50 actuators (pixels, 2500)."""
+        return self._opd_per_um[:, self._n_woofer:]
+
     def opd_m(self, woofer_um: np.ndarray, tweeter_um: np.ndarray) -> np.ndarray:
         """Return the optical path difference the two DMs add to the beam.
 

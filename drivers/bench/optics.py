@@ -279,6 +279,13 @@ class PyramidOptics:
             self._to_camera_t = np.ascontiguousarray(self._to_camera.T)
             self._mask = mask.astype(np.complex64)
 
+    def separable_matrix(self) -> np.ndarray:
+        """The complex64 (120 f, 60 f) matrix ``M`` of the square field stop: the
+        camera field is ``M @ pupil_field @ M.T`` (ValueError for the circular stop)."""
+        if self.field_stop != "square":
+            raise ValueError("only the square field stop is separable")
+        return self._m
+
     def camera_field(self, pupil_field: np.ndarray) -> np.ndarray:
         """Return the complex field on the 120 x 120 camera.
 

@@ -1,0 +1,177 @@
+"""Is the 500-600 nm information in the frames? Phase retrieval from the CNN's estimate.
+
+The U-net reads a frame once. This asks what an exact model of the bench can
+get out of the same frame: starting from a reconstructor's estimate (the
+first ``n_modes`` coefficients, the higher controllable modes at zero), it
+fits all 1600 controllable Fourier modes of the tweeter to the frame by
+L-BFGS on the normalised WFS image, through the bench's own optics (DM
+influence functions, the separable pyramid, the camera binning) written in
+torch. Screens are drawn with the training set's statistics inside
+``--bin`` and imaged by a bench of ``--pupil-pixels`` (with photon noise at
+its ND2 flux unless ``--noiseless``).
+
+It is a bound, not a reconstructor: it needs the exact optics, which a real
+instrument does not give, and seconds a frame. If it gets far below the
+CNN, the frames hold what a feed-forward network misses. Needs torch (the
+``train`` extra). Prints one JSON object: ``{"bin_nm", "n", "pupil_pixels",
+"photon_noise", "iterations", "mean_input_nm", "models": {"<file>":
+{"residual_nm"}}, "refined_from": "<file>", "refined_nm", "refined_median_nm",
+"refined_per_screen_nm", "start_per_screen_nm", "input_per_screen_nm",
+"seconds"}``.
+
+    python benchmarks/phase_retrieval_bound.py --cnn models/shipped/cnn.onnx \\
+        --linear models/shipped/linear.npz --n 30
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+N_CONTROLLED = 1600
+
+
+class TorchBench:
+    """The bench's WFS path from modal coefficients (nm) to expected photons, in torch."""
+
+    def __init__(self, bench, m2c: np.ndarray):
+        import torch
+        self.torch = torch
+        opd_per_nm = np.asarray(bench.mirrors.tweeter_opd_matrix() @ m2c.T.astype(np.float64))
+        k = 2 * np.pi / bench.config.wavelength_wfs
+        self.phase_per_nm = torch.tensor(k * opd_per_nm, dtype=torch.float32)   # (pix, modes)
+        shape = bench.aperture.shape
+        amplitude = np.abs(bench.wfs_pupil_field(np.zeros(shape, np.float32)))
+        self.amplitude = torch.tensor(amplitude, dtype=torch.float32)
+        self.m = torch.tensor(bench.pyramid.separable_matrix())
+        self.shape = shape
+        self.f = bench.pyramid.oversampling
+
+    def intensity(self, coeffs):
+        torch = self.torch
+        phase = (self.phase_per_nm @ coeffs).reshape(self.shape)
+        field = torch.polar(self.amplitude, phase)
+        cam = self.m @ field @ self.m.T
+        power = cam.real ** 2 + cam.imag ** 2
+        n = power.shape[0] // self.f
+        return power.reshape(n, self.f, n, self.f).sum(dim=(1, 3))
+
+
+def screens_in_bin(rng, frequencies, n, bin_nm, n_modes, draw, top_nm=600.0):
+    """``n`` training-like screens (all controllable modes) whose RMS over the first
+    ``n_modes`` (the evaluation's input RMS) lies in ``bin_nm``: drawn log-uniform
+    between the bin's low edge and the training set's top ``top_nm`` and kept when in
+    the bin, which is the held-out set's population of that bin."""
+    lo, hi = bin_nm
+    kept = []
+    while sum(len(k) for k in kept) < n:
+        c = draw(rng, frequencies, 4 * n, rms_range_nm=(lo, max(hi, top_nm)))[0]
+        size = np.linalg.norm(c[:, :n_modes], axis=1)
+        kept.append(c[(size >= lo) & (size < hi)])
+    return np.concatenate(kept)[:n]
+
+
+def refine(model: TorchBench, frame: np.ndarray, start: np.ndarray, iterations: int):
+    """Coefficients (N_CONTROLLED,) fitted to ``frame`` by L-BFGS from ``start``."""
+    torch = model.torch
+    target = torch.tensor(frame / frame.sum(), dtype=torch.float32)
+    x = torch.tensor(start, dtype=torch.float32, requires_grad=True)
+    opt = torch.optim.LBFGS([x], lr=1, max_iter=iterations, history_size=20,
+                            line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        p = model.intensity(x)
+        loss = ((p / p.sum() - target) ** 2).sum() * 1e6
+        loss.backward()
+        return loss
+    opt.step(closure)
+    return x.detach().numpy()
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--cnn", default="models/shipped/cnn.onnx",
+                   help="reconstructor whose estimate starts the fit")
+    p.add_argument("--linear", help="another reconstructor scored on the same frames")
+    p.add_argument("--n", type=int, default=30, help="screens")
+    p.add_argument("--bin", type=float, nargs=2, default=[430.0, 600.0], metavar=("LO", "HI"))
+    p.add_argument("--iterations", type=int, default=1000, help="L-BFGS iterations at most")
+    p.add_argument("--pupil-pixels", type=int, default=120)
+    p.add_argument("--noiseless", action="store_true", help="no photon noise")
+    p.add_argument("--start", choices=("cnn", "zero"), default="cnn",
+                   help="start the fit at the --cnn estimate or at a flat wavefront")
+    p.add_argument("--seed", type=int, default=5)
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    args = p.parse_args(argv)
+    if args.n < 1 or args.iterations < 1 or not 0 < args.bin[0] < args.bin[1]:
+        p.error("need --n >= 1, --iterations >= 1 and 0 < LO < HI")
+    import torch
+    from drivers.bench.bench import Bench, BenchConfig
+    from drivers.bench.modes import make_fourier_modes
+    from models.errors import ModelError
+    from models.onnx_backend import load_reconstructor
+    from models.preprocess import Preprocessor
+    from rtc.dataset import RMS_RANGE_NM, draw_screens
+    torch.set_num_threads(args.threads)
+    t0 = time.perf_counter()
+    files = [args.cnn] + ([args.linear] if args.linear else [])
+    models = {}
+    for name in files:
+        try:
+            models[name] = load_reconstructor(name)
+        except (ModelError, OSError) as exc:
+            print(f"phase_retrieval_bound: {name}: {exc}", file=sys.stderr)
+            return 2
+    n_modes = models[args.cnn].n_modes
+    bench = Bench(BenchConfig(photon_noise=not args.noiseless, pupil_pixels=args.pupil_pixels,
+                              wfs_dtype="uint16", seed=args.seed))
+    basis = make_fourier_modes(N_CONTROLLED)
+    tb = TorchBench(bench, basis.m2c)
+    coeffs = screens_in_bin(np.random.default_rng(args.seed), np.hypot(*basis.frequencies.T),
+                            args.n, args.bin, n_modes, draw_screens, RMS_RANGE_NM[1])
+    woofer = np.zeros((11, 11), np.float32)
+    residual = {name: [] for name in files}
+    refined, start_res, sizes = [], [], []
+    for c in coeffs:
+        opd = bench.mirrors.opd_m(woofer, (c @ basis.m2c).reshape(50, 50).astype(np.float32))
+        frame = bench.camera.read(bench.wfs_intensity(opd))
+        truth = c[:n_modes]
+        sizes.append(float(np.linalg.norm(truth)))
+        est = {}
+        for name, m in models.items():
+            image = Preprocessor(m.preprocess_params, frame.shape)(frame)[None].copy()
+            est[name] = m.predict(image)[0][:n_modes]
+            residual[name].append(float(np.linalg.norm(est[name] - truth)))
+        start = np.zeros(N_CONTROLLED, np.float32)
+        if args.start == "cnn":
+            start[:n_modes] = est[args.cnn]
+        fit = refine(tb, frame.astype(np.float64), start, args.iterations)
+        refined.append(float(np.linalg.norm(fit[:n_modes] - truth)))
+        start_res.append(float(np.linalg.norm(start[:n_modes] - truth)))
+        print(json.dumps({"input_nm": round(sizes[-1], 1), "start_nm": round(start_res[-1], 1),
+                          "refined_nm": round(refined[-1], 1)}), file=sys.stderr, flush=True)
+    out = {"bin_nm": list(args.bin), "n": args.n, "pupil_pixels": args.pupil_pixels,
+           "photon_noise": not args.noiseless, "iterations": args.iterations,
+           "mean_input_nm": round(float(np.mean(sizes)), 1),
+           "models": {name: {"residual_nm": round(float(np.mean(r)), 1)}
+                      for name, r in residual.items()},
+           "refined_from": args.cnn if args.start == "cnn" else "flat", "refined_nm": round(float(np.mean(refined)), 1),
+           "refined_median_nm": round(float(np.median(refined)), 1),
+           "refined_per_screen_nm": [round(r, 1) for r in refined],
+           "start_per_screen_nm": [round(r, 1) for r in start_res],
+           "input_per_screen_nm": [round(s, 1) for s in sizes],
+           "seconds": round(time.perf_counter() - t0, 1)}
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,54 @@
+"""benchmarks/phase_retrieval_bound.py: the exact-optics fit from a reconstructor's estimate."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from bench_scripts import load_benchmark
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+CNN = os.path.join(ROOT, "models", "shipped", "cnn.onnx")
+
+
+def test_screens_are_drawn_inside_the_bin_of_the_loop_modes():
+    from rtc.dataset import draw_screens
+    mod = load_benchmark("phase_retrieval_bound")
+    k = np.repeat(np.arange(1, 41), 40).astype(float)
+    c = mod.screens_in_bin(np.random.default_rng(0), k, 25, (100.0, 150.0), 1000, draw_screens)
+    size = np.linalg.norm(c[:, :1000], axis=1)
+    assert c.shape == (25, 1600) and np.all((size >= 100) & (size < 150))
+
+
+def test_torch_optics_equal_the_bench_and_the_fit_improves_on_its_start(capsys):
+    pytest.importorskip("torch")
+    pytest.importorskip("hcipy")
+    import torch
+    from drivers.bench.bench import Bench, BenchConfig
+    from drivers.bench.modes import make_fourier_modes
+    mod = load_benchmark("phase_retrieval_bound")
+    bench = Bench(BenchConfig(photon_noise=False, pupil_pixels=60))
+    basis = make_fourier_modes(1600)
+    tb = mod.TorchBench(bench, basis.m2c)
+    c = np.random.default_rng(1).standard_normal(1600).astype(np.float32) * 3.0
+    opd = bench.mirrors.opd_m(np.zeros((11, 11), np.float32),
+                              (c @ basis.m2c).reshape(50, 50).astype(np.float32))
+    expected = bench.wfs_intensity(opd)
+    got = tb.intensity(torch.tensor(c)).numpy()
+    assert np.abs(got - expected).max() < 1e-3 * expected.max()
+    # the whole command: 40-80 nm screens, a noiseless 60-px bench
+    assert mod.main(["--cnn", CNN, "--n", "2", "--iterations", "25", "--bin", "40", "80",
+                     "--pupil-pixels", "60", "--noiseless", "--threads", "1"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["n"] == 2 and len(out["refined_per_screen_nm"]) == 2
+    assert all(40 <= s < 80 for s in out["input_per_screen_nm"])
+    assert out["refined_nm"] < out["models"][CNN]["residual_nm"]
+
+
+def test_a_bad_model_file_is_named(tmp_path, capsys):
+    pytest.importorskip("torch")
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"not a model")
+    assert load_benchmark("phase_retrieval_bound").main(["--cnn", str(bad), "--n", "1"]) == 2
+    assert "bad.onnx" in capsys.readouterr().err
