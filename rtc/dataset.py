@@ -128,7 +128,7 @@ def run_worker(cfg: dict, out_dir: str, n_frames: int, n_modes: int, n_controlle
     cfg["camera"]["sim"] = sim
     basis = make_fourier_modes(n_controlled)
     frequencies = np.hypot(*basis.frequencies.T)
-    # SIGTERM (the pool's terminate) unwinds through the finally below, which stops
+    # SIGTERM (from generate() on its way out) unwinds through the finally below, which stops
     # this bench's processes; the default action would leave them running
     signal.signal(signal.SIGTERM, _raise_terminated)
     parent = os.getppid()
@@ -178,6 +178,61 @@ def _watch_parent(parent: int, period_s: float = 0.2) -> None:
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
+def _worker_main(replies, worker: int, args: tuple) -> None:
+    """A worker process: :func:`run_worker`, its result or its error sent back."""
+    try:
+        replies.put((worker, "ok", run_worker(*args)))
+    except Terminated:
+        raise
+    except Exception as exc:  # noqa: BLE001 - reported by the parent, naming the worker
+        replies.put((worker, "error", f"{type(exc).__name__}: {exc}"))
+        raise SystemExit(1) from None
+
+
+def _collect(procs: list, replies, poll_s: float = 0.5) -> dict:
+    """Every worker's result; RuntimeError naming the first that failed or died."""
+    import queue
+    results = {}
+
+    def take(timeout):
+        w, kind, value = replies.get(timeout=timeout)
+        if kind == "error":
+            raise RuntimeError(f"dataset worker {w} failed: {value}; the complete chunks are "
+                               "kept and the same command resumes")
+        results[w] = value
+
+    while len(results) < len(procs):
+        try:
+            take(poll_s)
+            continue
+        except queue.Empty:
+            pass
+        for w, p in enumerate(procs):
+            if w in results or p.exitcode is None:
+                continue
+            try:                          # its reply may still be in the pipe
+                take(2.0)
+            except queue.Empty:
+                code = p.exitcode
+                how = f"was killed by signal {-code}" if code < 0 else f"exited with {code}"
+                raise RuntimeError(f"dataset worker {w} {how} before finishing; the complete "
+                                   "chunks are kept and the same command resumes") from None
+            break
+    return results
+
+
+def _remove_runtime_files(cfg: dict, worker: int) -> None:
+    """The sockets and specs of a worker's bench daemon that died without cleaning up."""
+    import glob
+    from .paths import runtime_dir
+    d = runtime_dir(cfg.get("runtime_dir"))
+    for path in glob.glob(os.path.join(str(d), f"{cfg['instance']}-dataset{worker}.*")):
+        try:
+            os.remove(path)
+        except OSError:
+            pass
+
+
 def _sha(m: np.ndarray) -> str:
     from models.metadata import matrix_sha256
     return matrix_sha256(m)
@@ -194,16 +249,31 @@ def generate(cfg: dict, out_dir: str, n_frames: int, n_modes: int = 1000,
                             dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None
+    ctx = mp.get_context("spawn")
+    replies = ctx.Queue()
+    procs = [ctx.Process(target=_worker_main, name=f"rtcd-dataset-w{w}",
+                         args=(replies, w, (cfg, out_dir, n_frames, n_modes, n_controlled, seed,
+                                            w, workers, chunk, root, settle)))
+             for w in range(workers)]
     try:
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(workers) as pool:   # on the way out, terminate(): each worker cleans up
-            results = pool.starmap(run_worker, [(cfg, out_dir, n_frames, n_modes, n_controlled,
-                                                 seed, w, workers, chunk, root, settle)
-                                                for w in range(workers)])
+        for p in procs:
+            p.start()
+        results = _collect(procs, replies)
     finally:
+        for p in procs:                   # SIGTERM: each worker stops its own bench
+            if p.is_alive():
+                p.terminate()
+        for w, p in enumerate(procs):
+            p.join(60)
+            if p.is_alive():
+                p.kill()
+                p.join(5)
+            if p.exitcode is not None and p.exitcode < 0 and p.exitcode != -signal.SIGTERM:
+                _remove_runtime_files(cfg, w)     # killed outright: its daemon could not
         if main_thread:
             signal.signal(signal.SIGTERM, previous)
         shutil.rmtree(root, ignore_errors=True)
+    results = [results[w] for w in range(workers)]
     summary = {"frames": n_frames, "n_modes": n_modes, "n_controlled_modes": n_controlled,
                "workers": workers, "chunk": chunk, "seed": seed, "settle": settle,
                "chunks_written": sum(r["written"] for r in results),

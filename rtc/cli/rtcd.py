@@ -132,6 +132,9 @@ def main(argv=None) -> int:
             print(f"rtcd: dataset: stopped by SIGTERM; the complete chunks in {args.out} are "
                   "kept and the same command resumes", file=sys.stderr)
             return int(exc.code)
+        except RuntimeError as exc:
+            print(f"rtcd: dataset: {exc}", file=sys.stderr)
+            return 1
         print(json.dumps(summary))
         return 0
     try:

@@ -165,3 +165,25 @@ def _alive(pid):
             return f.read().rsplit(")", 1)[1].split()[0] != "Z"
     except OSError:
         return False
+
+
+def test_a_worker_killed_outright_is_named_and_the_rest_cleaned_up(rtc_env, tmp_path):
+    roots_before = _dataset_roots()
+    proc, out = _start_long_dataset(tmp_path, 2, stdout=subprocess.PIPE,
+                                    stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for(lambda: list(out.glob("chunk_*[0-9].npz")), 120, proc)
+        workers = sorted(p for p, cmd in _processes_mentioning("multiprocessing.spawn")
+                         if _parent_of(p) == proc.pid)
+        assert len(workers) == 2, workers
+        os.kill(workers[1], signal.SIGKILL)
+        _, err = proc.communicate(timeout=90)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1, err
+    assert "dataset worker" in err and "killed by signal 9" in err and "resumes" in err
+    _wait_for(lambda: not _processes_mentioning(rtc_env["run"]), 10)
+    assert _processes_mentioning(rtc_env["run"]) == []
+    assert os.listdir(rtc_env["run"]) == []
+    assert not _dataset_roots() - roots_before
