@@ -105,19 +105,29 @@ def _dataset_roots():
     return set(glob.glob("/dev/shm/rtcd-dataset-*"))
 
 
-def test_sigterm_stops_the_benches_and_keeps_complete_chunks(rtc_env, tmp_path):
-    roots_before = _dataset_roots()
+def _interrupt_after_first_chunk(tmp_path, interrupt, timeout_s=90):
+    """Run a two-worker dataset until its first chunk, call ``interrupt(proc)``, and
+    return (proc, out, stderr) once the command has exited."""
     proc, out = _start_long_dataset(tmp_path, 2, stdout=subprocess.PIPE,
                                     stderr=subprocess.PIPE, text=True)
     try:
         _wait_for(lambda: list(out.glob("chunk_*[0-9].npz")), 120, proc)
-        benches = _processes_mentioning(rtc_env["run"])
-        assert len(benches) >= 2, benches            # each worker's camera and DMs
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=60)
+        interrupt(proc)
+        _, err = proc.communicate(timeout=timeout_s)
     finally:
         if proc.poll() is None:
             proc.kill()
+    return proc, out, err
+
+
+def test_sigterm_stops_the_benches_and_keeps_complete_chunks(rtc_env, tmp_path):
+    roots_before = _dataset_roots()
+
+    def sigterm(proc):
+        benches = _processes_mentioning(rtc_env["run"])
+        assert len(benches) >= 2, benches            # each worker's camera and DMs
+        proc.send_signal(signal.SIGTERM)
+    proc, out, err = _interrupt_after_first_chunk(tmp_path, sigterm)
     assert proc.returncode == 128 + signal.SIGTERM, err
     assert "stopped by SIGTERM" in err and "resumes" in err
     _wait_for(lambda: not _processes_mentioning(rtc_env["run"]), 10)
@@ -169,18 +179,13 @@ def _alive(pid):
 
 def test_a_worker_killed_outright_is_named_and_the_rest_cleaned_up(rtc_env, tmp_path):
     roots_before = _dataset_roots()
-    proc, out = _start_long_dataset(tmp_path, 2, stdout=subprocess.PIPE,
-                                    stderr=subprocess.PIPE, text=True)
-    try:
-        _wait_for(lambda: list(out.glob("chunk_*[0-9].npz")), 120, proc)
-        workers = sorted(p for p, cmd in _processes_mentioning("multiprocessing.spawn")
+
+    def kill_one_worker(proc):
+        workers = sorted(p for p, _ in _processes_mentioning("multiprocessing.spawn")
                          if _parent_of(p) == proc.pid)
         assert len(workers) == 2, workers
         os.kill(workers[1], signal.SIGKILL)
-        _, err = proc.communicate(timeout=90)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    proc, _, err = _interrupt_after_first_chunk(tmp_path, kill_one_worker)
     assert proc.returncode == 1, err
     assert "dataset worker" in err and "killed by signal 9" in err and "resumes" in err
     _wait_for(lambda: not _processes_mentioning(rtc_env["run"]), 10)
