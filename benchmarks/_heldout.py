@@ -1,8 +1,11 @@
-"""What the held-out-accuracy benchmarks share: opening reconstructor files and a dataset."""
+"""What the held-out-accuracy benchmarks share: opening reconstructor files and a dataset,
+the large-screen split of the probes and their per-bin means."""
 
 from __future__ import annotations
 
 import sys
+
+import numpy as np
 
 
 def open_models_and_data(files, data_dir: str, prog: str):
@@ -37,3 +40,30 @@ def predict_frames(model, name: str, data, indices, prog: str):
         return None
     return predict(model, images_of(data, indices, Preprocessor(model.preprocess_params,
                                                                 data.frame_shape)))
+
+
+def large_screen_split(data, threshold_nm: float, n_test: int, seed: int, min_train: int = 1):
+    """(train, test, size): the training-split and at most ``n_test`` test-split indices
+    (drawn with ``seed + 1``) of the screens of at least ``threshold_nm``, and every
+    screen's modal RMS. The probes (capacity, refinement) train and score on these.
+    ValueError when fewer than ``min_train`` training or no test screens qualify."""
+    from models.dataset import split_indices
+    train_idx, _, test_idx = split_indices(len(data), seed=0)
+    size = np.linalg.norm(data.coeffs, axis=1)
+    train_idx = train_idx[size[train_idx] >= threshold_nm]
+    test_idx = test_idx[size[test_idx] >= threshold_nm]
+    rng = np.random.default_rng(seed + 1)
+    test_idx = np.sort(rng.choice(test_idx, min(n_test, len(test_idx)), replace=False))
+    if len(train_idx) < min_train or len(test_idx) == 0:
+        raise ValueError(f"{len(train_idx)} training and {len(test_idx)} test screens of at "
+                         f"least {threshold_nm:g} nm")
+    return train_idx, test_idx, size
+
+
+def bin_means(residual, size, edges):
+    """Mean residual in each [edges[k], edges[k+1]) bin of ``size`` (None when empty)."""
+    out = []
+    for a, b in zip(edges[:-1], edges[1:]):
+        sel = (size >= a) & (size < b)
+        out.append(round(float(residual[sel].mean()), 2) if sel.any() else None)
+    return out

@@ -30,7 +30,8 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+_HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:0] = [os.path.join(_HERE, ".."), _HERE]       # the repository; benchmarks/_heldout
 
 
 def parse_variant(text: str):
@@ -46,15 +47,6 @@ def parse_variant(text: str):
         raise argparse.ArgumentTypeError(f"variant {text!r}: expected NAME=C1,C2,... "
                                          "(positive channel counts) or init")
     return name, channels
-
-
-def bin_means(residual, size, edges):
-    """Mean residual in each [edges[k], edges[k+1]) bin of ``size`` (None when empty)."""
-    out = []
-    for a, b in zip(edges[:-1], edges[1:]):
-        sel = (size >= a) & (size < b)
-        out.append(round(float(residual[sel].mean()), 2) if sel.any() else None)
-    return out
 
 
 def main(argv=None) -> int:
@@ -80,7 +72,8 @@ def main(argv=None) -> int:
 
     import torch
     from models.cnn import UNetReconstructor, load_model, relative_loss
-    from models.dataset import ChunkedDataset, split_indices
+    from _heldout import bin_means, large_screen_split
+    from models.dataset import ChunkedDataset
     from models.errors import ModelError
     from models.evaluate import images_of
     from models.preprocess import Preprocessor
@@ -95,15 +88,11 @@ def main(argv=None) -> int:
         print(f"capacity_probe: {args.init} has {base.n_modes} modes, the data {data.n_modes}",
               file=sys.stderr)
         return 1
-    train_idx, _, test_idx = split_indices(len(data), seed=0)
-    size = np.linalg.norm(data.coeffs, axis=1)
-    train_idx = train_idx[size[train_idx] >= args.threshold]
-    test_idx = test_idx[size[test_idx] >= args.threshold]
-    rng = np.random.default_rng(args.seed + 1)
-    test_idx = np.sort(rng.choice(test_idx, min(args.n_test, len(test_idx)), replace=False))
-    if len(train_idx) < args.batch_size or len(test_idx) == 0:
-        print(f"capacity_probe: {len(train_idx)} training and {len(test_idx)} test screens "
-              f"of at least {args.threshold:g} nm", file=sys.stderr)
+    try:
+        train_idx, test_idx, size = large_screen_split(data, args.threshold, args.n_test,
+                                                       args.seed, min_train=args.batch_size)
+    except ValueError as exc:
+        print(f"capacity_probe: {exc}", file=sys.stderr)
         return 1
     pre = Preprocessor(info["preprocess_params"], data.frame_shape)
     t0 = time.perf_counter()
