@@ -32,6 +32,7 @@ import time
 import numpy as np
 
 from .calibrate import Poker, Progress
+from .interrupt import Terminated, raise_terminated, terminate_raises
 
 INDEX_RANGE = (-3.0, -1.0)
 RMS_RANGE_NM = (0.2, 600.0)
@@ -130,7 +131,7 @@ def run_worker(cfg: dict, out_dir: str, n_frames: int, n_modes: int, n_controlle
     frequencies = np.hypot(*basis.frequencies.T)
     # SIGTERM (from generate() on its way out) unwinds through the finally below, which stops
     # this bench's processes; the default action would leave them running
-    signal.signal(signal.SIGTERM, _raise_terminated)
+    signal.signal(signal.SIGTERM, raise_terminated)
     parent = os.getppid()
     _watch_parent(parent)
     d = Daemon(cfg)
@@ -158,15 +159,6 @@ def run_worker(cfg: dict, out_dir: str, n_frames: int, n_modes: int, n_controlle
                 os.rmdir(stream_root)
             except OSError:
                 pass                        # the other workers' folders are still there
-
-
-class Terminated(SystemExit):
-    """SIGTERM arrived; raised so that the bench and the stream folders are cleaned up."""
-
-
-def _raise_terminated(signum, frame):
-    signal.signal(signum, signal.SIG_IGN)     # a second SIGTERM must not cut the cleanup short
-    raise Terminated(128 + signum)
 
 
 def _watch_parent(parent: int, period_s: float = 0.2) -> None:
@@ -247,8 +239,6 @@ def generate(cfg: dict, out_dir: str, n_frames: int, n_modes: int = 1000,
     t0 = time.monotonic()
     root = tempfile.mkdtemp(prefix="rtcd-dataset-",
                             dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
-    main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None
     ctx = mp.get_context("spawn")
     replies = ctx.Queue()
     procs = [ctx.Process(target=_worker_main, name=f"rtcd-dataset-w{w}",
@@ -256,9 +246,10 @@ def generate(cfg: dict, out_dir: str, n_frames: int, n_modes: int = 1000,
                                             w, workers, chunk, root, settle)))
              for w in range(workers)]
     try:
-        for p in procs:
-            p.start()
-        results = _collect(procs, replies)
+        with terminate_raises():
+            for p in procs:
+                p.start()
+            results = _collect(procs, replies)
     finally:
         for p in procs:                   # SIGTERM: each worker stops its own bench
             if p.is_alive():
@@ -270,8 +261,6 @@ def generate(cfg: dict, out_dir: str, n_frames: int, n_modes: int = 1000,
                 p.join(5)
             if p.exitcode is not None and p.exitcode < 0 and p.exitcode != -signal.SIGTERM:
                 _remove_runtime_files(cfg, w)     # killed outright: its daemon could not
-        if main_thread:
-            signal.signal(signal.SIGTERM, previous)
         shutil.rmtree(root, ignore_errors=True)
     results = [results[w] for w in range(workers)]
     summary = {"frames": n_frames, "n_modes": n_modes, "n_controlled_modes": n_controlled,

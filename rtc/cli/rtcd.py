@@ -123,7 +123,8 @@ def main(argv=None) -> int:
             print("rtcd: dataset: the camera is not the simulated bench; on the instrument "
                   "use `rtcctl dataset` against the running rtcd", file=sys.stderr)
             return 2
-        from ..dataset import Terminated, generate
+        from ..dataset import generate
+        from ..interrupt import Terminated
         import json
         try:
             summary = generate(cfg, args.out, args.frames, args.modes, args.controlled_modes,
@@ -196,21 +197,28 @@ def _calibrate(cfg: dict, args) -> int:
 
     from ..calibrate import calibrate
     from ..daemon import Daemon
+    from ..interrupt import Terminated, terminate_raises
     d = Daemon(cfg)
     d.install_signals = False
     t = threading.Thread(target=d.run, daemon=True)
-    t.start()
     try:
-        res = calibrate(args.out, n_modes=args.modes, average=args.average,
-                        validation=args.validation, camera=cfg["camera"]["stream"],
-                        tweeter=cfg["dms"]["tweeter"]["name"],
-                        woofer=cfg["dms"]["woofer"]["name"])
+        with terminate_raises():       # SIGTERM: stop the daemon below, then exit 143
+            t.start()
+            res = calibrate(args.out, n_modes=args.modes, average=args.average,
+                            validation=args.validation, camera=cfg["camera"]["stream"],
+                            tweeter=cfg["dms"]["tweeter"]["name"],
+                            woofer=cfg["dms"]["woofer"]["name"])
     except (TimeoutError, OSError, ValueError) as exc:
         print(f"rtcd: calibration failed: {exc}", file=sys.stderr)
         return 1
+    except Terminated as exc:
+        print(f"rtcd: calibration stopped by SIGTERM; {args.out} is incomplete",
+              file=sys.stderr)
+        return int(exc.code)
     finally:
         d.stop()
-        t.join(30)
+        if t.is_alive():
+            t.join(30)
     import json
     print(json.dumps(res))
     return 0

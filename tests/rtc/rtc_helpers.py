@@ -1,5 +1,7 @@
 """Helpers shared by the daemon tests (a unique module name: conftest is not importable)."""
 
+import os
+
 import yaml
 
 
@@ -34,3 +36,19 @@ def write_bench_config(path, **camera_sim):
     with open(path, "w") as f:
         yaml.safe_dump(cfg, f)
     return str(path)
+
+
+def processes_mentioning(text):
+    """(pid, command line) of the live processes whose command line contains ``text``."""
+    found = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                cmd = f.read().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if text in cmd:
+            found.append((int(pid), cmd))
+    return found

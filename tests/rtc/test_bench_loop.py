@@ -10,7 +10,7 @@ import pytest
 
 from streams import Stream
 
-from rtc_helpers import write_bench_config
+from rtc_helpers import processes_mentioning, write_bench_config
 
 pytest.importorskip("hcipy")
 
@@ -59,3 +59,27 @@ def test_calibrate_then_close_the_loop_on_a_static_aberration(rtcd_factory, rtc_
     st = d.call("status")
     assert st["processes"]["camera"]["driver"]["lockstep_timeouts"] <= 2
     assert st["loop"] == "closed"
+
+
+def test_sigterm_stops_a_calibration_and_its_bench(rtc_env, tmp_path):
+    import signal
+    import time
+    cfg = _config(tmp_path / "bench.yaml")
+    proc = subprocess.Popen([sys.executable, "-m", "rtc.cli.rtcd", "calibrate", "--config", cfg,
+                             "--out", str(tmp_path / "cal"), "--modes", "600"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120      # the bench is up once its camera streams
+        while time.monotonic() < deadline and "camwfs.im.shm" not in os.listdir(rtc_env["shm"]):
+            assert proc.poll() is None, proc.communicate()[1]
+            time.sleep(0.1)
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert "stopped by SIGTERM" in err
+    assert processes_mentioning(rtc_env["run"]) == []
+    assert os.listdir(rtc_env["shm"]) == [] and os.listdir(rtc_env["run"]) == []

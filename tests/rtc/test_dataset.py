@@ -15,6 +15,7 @@ import yaml
 pytest.importorskip("hcipy")
 
 from models.dataset import ChunkedDataset  # noqa: E402
+from rtc_helpers import processes_mentioning as _processes_mentioning  # noqa: E402
 from rtc.dataset import draw_screens  # noqa: E402
 
 
@@ -63,21 +64,6 @@ def test_dataset_records_chunks_and_resumes(rtc_env, tmp_path):
     assert again["chunks_written"] == 0 and again["chunks_skipped"] == 2
     assert os.path.getmtime(out / "chunk_00000.npz") == first
     assert os.listdir(rtc_env["shm"]) == [] and os.listdir(rtc_env["run"]) == []
-
-
-def _processes_mentioning(text):
-    found = []
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit():
-            continue
-        try:
-            with open(f"/proc/{pid}/cmdline", "rb") as f:
-                cmd = f.read().replace(b"\0", b" ").decode(errors="replace")
-        except OSError:
-            continue
-        if text in cmd:
-            found.append((int(pid), cmd))
-    return found
 
 
 def _start_long_dataset(tmp_path, workers, **popen):
