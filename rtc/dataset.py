@@ -142,10 +142,7 @@ def run_worker(cfg: dict, out_dir: str, n_frames: int, n_modes: int, n_controlle
         from drivers.bench.optics import photons_per_frame
         flux = photons_per_frame(sim.get("magnitude", 0.0), sim.get("nd", 2.0),
                                  cfg["camera"]["rate_hz"])
-        geometry = {"frame_shape": cfg["camera"]["shape"], "pupil_separation_px": 60.0,
-                    "pupil_diameter_px": 56.0, "basis": "fourier", "n_modes": n_modes,
-                    "n_controlled_modes": n_controlled,
-                    "m2c_sha256": _sha(basis.m2c[:n_modes].astype(np.float32))}
+        geometry = dataset_geometry(cfg["camera"]["shape"], n_modes, n_controlled, basis.m2c)
         return record(out_dir, n_frames, basis.m2c.astype(np.float32), frequencies, n_modes,
                       flux, geometry, seed=seed, worker=worker, workers=workers, chunk=chunk,
                       settle=settle, camera=cfg["camera"]["stream"], tweeter=cfg["dms"]["tweeter"]["name"],
@@ -223,6 +220,54 @@ def _remove_runtime_files(cfg: dict, worker: int) -> None:
             os.remove(path)
         except OSError:
             pass
+
+
+def dataset_geometry(frame_shape, n_modes: int, n_controlled: int, m2c: np.ndarray) -> dict:
+    """The ``geometry`` every chunk carries: frame shape, the MagAO-X pupil layout and
+    the Fourier basis (the fingerprint of its first ``n_modes`` rows of ``m2c``)."""
+    return {"frame_shape": list(frame_shape), "pupil_separation_px": 60.0,
+            "pupil_diameter_px": 56.0, "basis": "fourier", "n_modes": int(n_modes),
+            "n_controlled_modes": int(n_controlled),
+            "m2c_sha256": _sha(np.asarray(m2c)[:n_modes].astype(np.float32))}
+
+
+def record_through_streams(out_dir: str, n_frames: int, n_modes: int = 1000,
+                           n_controlled: int = 1600, seed: int = 0, chunk: int = 1000,
+                           settle: int = 1, camera: str = "camwfs", tweeter: str = "dm01",
+                           woofer: str = "dm00", progress: bool = True) -> dict:
+    """Record a dataset through the streams of a running rtcd (``rtcctl dataset``).
+
+    The screens go on the tweeter's test channel 02 as in :func:`generate`; the flux
+    stored with each chunk is the summed counts of a flat-command frame measured
+    first (photons when the camera is calibrated in photo-electrons). The test
+    channels are cleared at the end, also on an error or SIGTERM.
+    """
+    from drivers.bench.modes import make_fourier_modes
+    if not (1 <= n_modes <= n_controlled):
+        raise ValueError(f"need 1 <= modes <= controlled modes, got {n_modes} and {n_controlled}")
+    if n_frames < 1 or chunk < 1:
+        raise ValueError(f"need frames >= 1 and chunk >= 1, got {n_frames} and {chunk}")
+    t0 = time.monotonic()
+    basis = make_fourier_modes(n_controlled)
+    poker = Poker(camera, tweeter, woofer, settle=settle, average=4)
+    try:
+        poker.clear()
+        flux = float(poker.measure().sum())
+        shape = poker.cam.stream.shape
+    finally:
+        poker.close()
+    done = record(out_dir, n_frames, basis.m2c.astype(np.float32),
+                  np.hypot(*basis.frequencies.T), n_modes, flux,
+                  dataset_geometry(shape, n_modes, n_controlled, basis.m2c), seed=seed,
+                  chunk=chunk, settle=settle, camera=camera, tweeter=tweeter, woofer=woofer,
+                  progress=progress)
+    summary = {"frames": n_frames, "n_modes": n_modes, "n_controlled_modes": n_controlled,
+               "chunk": chunk, "seed": seed, "settle": settle, "flux": flux,
+               "chunks_written": done["written"], "chunks_skipped": done["skipped"],
+               "seconds": round(time.monotonic() - t0, 1)}
+    with open(os.path.join(out_dir, "dataset.json"), "w") as f:
+        json.dump(summary, f, indent=1)
+    return summary
 
 
 def _sha(m: np.ndarray) -> str:

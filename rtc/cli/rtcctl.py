@@ -124,22 +124,67 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tweeter", default="dm01")
     p.add_argument("--woofer", default="dm00")
     p.set_defaults(func=cmd_calibrate, local=True)
+    p = sub.add_parser("dataset", help="record random power-law screens and their frames for "
+                                       "training (pokes the DM test channel 02)")
+    p.add_argument("--out", required=True, help="output folder (chunks; resumes)")
+    p.add_argument("--frames", type=int, required=True)
+    p.add_argument("--chunk", type=int, default=1000, help="frames per chunk file")
+    p.add_argument("--modes", type=int, default=1000, help="modes stored (the loop's)")
+    p.add_argument("--controlled-modes", type=int, default=1600,
+                   help="Fourier modes the screens are drawn in")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--settle", type=int, default=1, help="frames skipped after each screen")
+    p.add_argument("--camera", default="camwfs")
+    p.add_argument("--tweeter", default="dm01")
+    p.add_argument("--woofer", default="dm00")
+    p.set_defaults(func=cmd_dataset, local=True)
     streams_cmd.add_parsers(sub)
     return ap
+
+
+def _loop_is_closed(args) -> bool:
+    """True when a running rtcd reports its loop closed (no daemon: the streams may be a
+    foreign program's, and nothing here can tell)."""
+    from ..client import Client, TransportError
+    try:
+        st = Client(args.endpoint, instance=args.instance or _instance_default(args.runtime_dir),
+                    runtime_dir=args.runtime_dir, timeout_s=2).call("status")
+        return st.get("loop") == "closed"
+    except (TransportError, Exception):  # noqa: BLE001
+        return False
+
+
+def cmd_dataset(args) -> int:
+    """Record training data through the streams; refuses while a running loop is closed."""
+    from ..dataset import record_through_streams
+    from ..interrupt import Terminated, terminate_raises
+    if _loop_is_closed(args):
+        print("rtcctl: dataset: open the loop first (rtcctl loop open)", file=sys.stderr)
+        return 3
+    try:
+        with terminate_raises():
+            res = record_through_streams(args.out, args.frames, args.modes,
+                                         args.controlled_modes, args.seed, args.chunk,
+                                         args.settle, args.camera, args.tweeter, args.woofer)
+    except Terminated as exc:
+        print(f"rtcctl: dataset: stopped by SIGTERM; the complete chunks in {args.out} are "
+              "kept and the same command resumes", file=sys.stderr)
+        return int(exc.code)
+    except (TimeoutError, OSError, ValueError) as exc:
+        print(f"rtcctl: dataset failed: {exc}", file=sys.stderr)
+        return 3
+    print(json.dumps(res) if args.json else
+          f"recorded {res['chunks_written']} chunks ({res['chunks_skipped']} already there) in "
+          f"{res['seconds']} s into {args.out}")
+    return 0
 
 
 def cmd_calibrate(args) -> int:
     """Calibrate through the streams; refuses while a running loop is closed."""
     from ..calibrate import calibrate
-    from ..client import Client, TransportError
-    try:
-        st = Client(args.endpoint, instance=args.instance or _instance_default(args.runtime_dir),
-                    runtime_dir=args.runtime_dir, timeout_s=2).call("status")
-        if st.get("loop") == "closed":
-            print("rtcctl: calibrate: open the loop first (rtcctl loop open)", file=sys.stderr)
-            return 3
-    except (TransportError, Exception):  # noqa: BLE001 - no daemon: the streams may be foreign
-        pass
+    if _loop_is_closed(args):
+        print("rtcctl: calibrate: open the loop first (rtcctl loop open)", file=sys.stderr)
+        return 3
     try:
         res = calibrate(args.out, n_modes=args.modes, amplitude_nm=args.amplitude_nm,
                         settle=args.settle, average=args.average, validation=args.validation,

@@ -178,3 +178,36 @@ def test_a_worker_killed_outright_is_named_and_the_rest_cleaned_up(rtc_env, tmp_
     assert _processes_mentioning(rtc_env["run"]) == []
     assert os.listdir(rtc_env["run"]) == []
     assert not _dataset_roots() - roots_before
+
+
+def test_rtcctl_dataset_records_through_a_running_rtcd(rtcd_factory, rtc_env, tmp_path):
+    """The instrument's way: screens through the running daemon's test channel."""
+    from streams import Stream
+    cfg = {"instance": "test", "camera": {"driver": "sim", "rate_hz": 2000.0, "sim": {"seed": 1}},
+           "reconstructor": {"model": None}, "controller": {"m2c": None},
+           "supervision": {"heartbeat_s": 0.2}}
+    path = tmp_path / "rtcd.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    d = rtcd_factory(str(path))
+    d.wait_running(timeout=90)
+    out = tmp_path / "data"
+    cmd = [sys.executable, "-m", "rtc.cli.rtcctl", "--json", "dataset", "--out", str(out),
+           "--frames", "40", "--chunk", "20", "--modes", "20", "--controlled-modes", "40"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert summary["chunks_written"] == 2 and summary["flux"] > 1e6
+    data = ChunkedDataset(str(out))
+    assert len(data) == 40 and data.n_modes == 20 and data.geometry["basis"] == "fourier"
+    assert data.geometry["n_controlled_modes"] == 40
+    ch = Stream.open("dm01disp02")
+    try:
+        assert not np.any(ch.data)                      # the test channel is left flat
+    finally:
+        ch.close()
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr
+    assert json.loads(again.stdout.strip().splitlines()[-1])["chunks_skipped"] == 2
+    bad = subprocess.run(cmd[:-4] + ["--modes", "50", "--controlled-modes", "40"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 3 and "modes" in bad.stderr
