@@ -75,3 +75,14 @@ def test_rtcctl_commands_and_exit_codes(rtcd_factory, assets, tmp_path):
     d.proc.wait(20)
     code, _, err = rtcctl("status")
     assert code == 1 and "no rtcd running" in err
+
+
+def test_poking_commands_refuse_a_closed_loop(rtcd_factory, assets, tmp_path):
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    d.wait_running()
+    d.call("loop", state="close")
+    for cmd in (["calibrate", "--out", str(tmp_path / "cal")],
+                ["dataset", "--out", str(tmp_path / "data"), "--frames", "10"]):
+        code, _, err = rtcctl(*cmd)
+        assert code == 3 and "open the loop first" in err, (cmd, err)
+    assert not (tmp_path / "cal").exists() and not (tmp_path / "data").exists()
