@@ -64,15 +64,16 @@ class TorchBench:
         return power.reshape(n, self.f, n, self.f).sum(dim=(1, 3))
 
 
-def screens_in_bin(rng, frequencies, n, bin_nm, n_modes, draw, top_nm=600.0):
+def screens_in_bin(rng, frequencies, n, bin_nm, n_modes):
     """``n`` training-like screens (all controllable modes) whose RMS over the first
     ``n_modes`` (the evaluation's input RMS) lies in ``bin_nm``: drawn log-uniform
-    between the bin's low edge and the training set's top ``top_nm`` and kept when in
-    the bin, which is the held-out set's population of that bin."""
+    between the bin's low edge and the training set's top and kept when in the bin,
+    which is the held-out set's population of that bin."""
+    from rtc.dataset import RMS_RANGE_NM, draw_screens
     lo, hi = bin_nm
     kept = []
     while sum(len(k) for k in kept) < n:
-        c = draw(rng, frequencies, 4 * n, rms_range_nm=(lo, max(hi, top_nm)))[0]
+        c = draw_screens(rng, frequencies, 4 * n, rms_range_nm=(lo, max(hi, RMS_RANGE_NM[1])))[0]
         size = np.linalg.norm(c[:, :n_modes], axis=1)
         kept.append(c[(size >= lo) & (size < hi)])
     return np.concatenate(kept)[:n]
@@ -119,7 +120,6 @@ def main(argv=None) -> int:
     from models.errors import ModelError
     from models.onnx_backend import load_reconstructor
     from models.preprocess import Preprocessor
-    from rtc.dataset import RMS_RANGE_NM, draw_screens
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     files = [args.cnn] + ([args.linear] if args.linear else [])
@@ -136,8 +136,11 @@ def main(argv=None) -> int:
     basis = make_fourier_modes(N_CONTROLLED)
     tb = TorchBench(bench, basis.m2c)
     coeffs = screens_in_bin(np.random.default_rng(args.seed), np.hypot(*basis.frequencies.T),
-                            args.n, args.bin, n_modes, draw_screens, RMS_RANGE_NM[1])
+                            args.n, args.bin, n_modes)
     woofer = np.zeros((11, 11), np.float32)
+    frame_shape = bench.reference_frame().shape
+    preprocess = {name: Preprocessor(m.preprocess_params, frame_shape)
+                  for name, m in models.items()}
     residual = {name: [] for name in files}
     refined, start_res, sizes = [], [], []
     for c in coeffs:
@@ -147,7 +150,7 @@ def main(argv=None) -> int:
         sizes.append(float(np.linalg.norm(truth)))
         est = {}
         for name, m in models.items():
-            image = Preprocessor(m.preprocess_params, frame.shape)(frame)[None].copy()
+            image = preprocess[name](frame)[None].copy()
             est[name] = m.predict(image)[0][:n_modes]
             residual[name].append(float(np.linalg.norm(est[name] - truth)))
         start = np.zeros(N_CONTROLLED, np.float32)
@@ -163,7 +166,8 @@ def main(argv=None) -> int:
            "mean_input_nm": round(float(np.mean(sizes)), 1),
            "models": {name: {"residual_nm": round(float(np.mean(r)), 1)}
                       for name, r in residual.items()},
-           "refined_from": args.cnn if args.start == "cnn" else "flat", "refined_nm": round(float(np.mean(refined)), 1),
+           "refined_from": args.cnn if args.start == "cnn" else "flat",
+           "refined_nm": round(float(np.mean(refined)), 1),
            "refined_median_nm": round(float(np.median(refined)), 1),
            "refined_per_screen_nm": [round(r, 1) for r in refined],
            "start_per_screen_nm": [round(r, 1) for r in start_res],

@@ -359,6 +359,7 @@ def emphasis_batches(large, small, fraction: float, batch_size: int, n_batches: 
     resumed run draws the same batches. Under DDP every rank draws the same
     ``world * n_batches`` batches and keeps every ``world``-th from ``rank``: the ranks
     share out the pools rather than drawing the same screens."""
+    # the 0 is where the rank was: one process draws what it drew before the ranks shared
     rng = np.random.default_rng([seed, epoch, 0, 7])
     k_large = min(batch_size - 1, max(1, int(round(fraction * batch_size))))
     n_all = n_batches * world

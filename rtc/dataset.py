@@ -34,6 +34,9 @@ import numpy as np
 from .calibrate import Poker, Progress
 from .interrupt import Terminated, raise_terminated, terminate_raises
 
+RESUMES = "the complete chunks are kept and the same command resumes"
+"""What an interrupted or failed recording tells its user."""
+
 INDEX_RANGE = (-3.0, -1.0)
 RMS_RANGE_NM = (0.2, 600.0)
 
@@ -186,8 +189,7 @@ def _collect(procs: list, replies, poll_s: float = 0.5) -> dict:
     def take(timeout):
         w, kind, value = replies.get(timeout=timeout)
         if kind == "error":
-            raise RuntimeError(f"dataset worker {w} failed: {value}; the complete chunks are "
-                               "kept and the same command resumes")
+            raise RuntimeError(f"dataset worker {w} failed: {value}; {RESUMES}")
         results[w] = value
 
     while len(results) < len(procs):
@@ -196,17 +198,15 @@ def _collect(procs: list, replies, poll_s: float = 0.5) -> dict:
             continue
         except queue.Empty:
             pass
-        for w, p in enumerate(procs):
-            if w in results or p.exitcode is None:
-                continue
+        gone = [w for w, p in enumerate(procs) if w not in results and p.exitcode is not None]
+        if gone:
             try:                          # its reply may still be in the pipe
                 take(2.0)
             except queue.Empty:
-                code = p.exitcode
+                code = procs[gone[0]].exitcode
                 how = f"was killed by signal {-code}" if code < 0 else f"exited with {code}"
-                raise RuntimeError(f"dataset worker {w} {how} before finishing; the complete "
-                                   "chunks are kept and the same command resumes") from None
-            break
+                raise RuntimeError(f"dataset worker {gone[0]} {how} before finishing; "
+                                   f"{RESUMES}") from None
     return results
 
 

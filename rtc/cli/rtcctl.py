@@ -145,18 +145,18 @@ def build_parser() -> argparse.ArgumentParser:
 def _loop_is_closed(args) -> bool:
     """True when a running rtcd reports its loop closed (no daemon: the streams may be a
     foreign program's, and nothing here can tell)."""
-    from ..client import Client, TransportError
+    from ..client import Client
     try:
         st = Client(args.endpoint, instance=args.instance or _instance_default(args.runtime_dir),
                     runtime_dir=args.runtime_dir, timeout_s=2).call("status")
         return st.get("loop") == "closed"
-    except (TransportError, Exception):  # noqa: BLE001
+    except Exception:  # noqa: BLE001 - no daemon (TransportError) or no answer
         return False
 
 
 def cmd_dataset(args) -> int:
     """Record training data through the streams; refuses while a running loop is closed."""
-    from ..dataset import record_through_streams
+    from ..dataset import RESUMES, record_through_streams
     from ..interrupt import Terminated, terminate_raises
     if _loop_is_closed(args):
         print("rtcctl: dataset: open the loop first (rtcctl loop open)", file=sys.stderr)
@@ -167,8 +167,7 @@ def cmd_dataset(args) -> int:
                                          args.controlled_modes, args.seed, args.chunk,
                                          args.settle, args.camera, args.tweeter, args.woofer)
     except Terminated as exc:
-        print(f"rtcctl: dataset: stopped by SIGTERM; the complete chunks in {args.out} are "
-              "kept and the same command resumes", file=sys.stderr)
+        print(f"rtcctl: dataset: stopped by SIGTERM in {args.out}; {RESUMES}", file=sys.stderr)
         return int(exc.code)
     except (TimeoutError, OSError, ValueError) as exc:
         print(f"rtcctl: dataset failed: {exc}", file=sys.stderr)

@@ -123,15 +123,14 @@ def main(argv=None) -> int:
             print("rtcd: dataset: the camera is not the simulated bench; on the instrument "
                   "use `rtcctl dataset` against the running rtcd", file=sys.stderr)
             return 2
-        from ..dataset import generate
+        from ..dataset import RESUMES, generate
         from ..interrupt import Terminated
         import json
         try:
             summary = generate(cfg, args.out, args.frames, args.modes, args.controlled_modes,
                                args.seed, args.workers, args.chunk, args.settle)
         except Terminated as exc:
-            print(f"rtcd: dataset: stopped by SIGTERM; the complete chunks in {args.out} are "
-                  "kept and the same command resumes", file=sys.stderr)
+            print(f"rtcd: dataset: stopped by SIGTERM in {args.out}; {RESUMES}", file=sys.stderr)
             return int(exc.code)
         except RuntimeError as exc:
             print(f"rtcd: dataset: {exc}", file=sys.stderr)

@@ -13,10 +13,9 @@ CNN = os.path.join(ROOT, "models", "shipped", "cnn.onnx")
 
 
 def test_screens_are_drawn_inside_the_bin_of_the_loop_modes():
-    from rtc.dataset import draw_screens
     mod = load_benchmark("phase_retrieval_bound")
     k = np.repeat(np.arange(1, 41), 40).astype(float)
-    c = mod.screens_in_bin(np.random.default_rng(0), k, 25, (100.0, 150.0), 1000, draw_screens)
+    c = mod.screens_in_bin(np.random.default_rng(0), k, 25, (100.0, 150.0), 1000)
     size = np.linalg.norm(c[:, :1000], axis=1)
     assert c.shape == (25, 1600) and np.all((size >= 100) & (size < 150))
 
