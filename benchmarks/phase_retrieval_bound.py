@@ -17,7 +17,9 @@ CNN, the frames hold what a feed-forward network misses. Needs torch (the
 "photon_noise", "iterations", "mean_input_nm", "models": {"<file>":
 {"residual_nm"}}, "refined_from": "<file>", "refined_nm", "refined_median_nm",
 "refined_per_screen_nm", "start_per_screen_nm", "input_per_screen_nm",
-"seconds"}``.
+"index_per_screen", "fit_misfit_per_screen", "truth_misfit_per_screen", "by_index": [{"index", "count", "input_nm", "refined_nm",
+"fit_misfit", "truth_misfit", "<file>_nm"}], "stages", "seconds"}``; ``by_index`` splits the screens by
+their power-law index (steep to flat spectra).
 
     python benchmarks/phase_retrieval_bound.py --cnn models/shipped/cnn.onnx \\
         --linear models/shipped/linear.npz --n 30
@@ -64,37 +66,83 @@ class TorchBench:
         return power.reshape(n, self.f, n, self.f).sum(dim=(1, 3))
 
 
+INDEX_BINS = (-3.0, -2.5, -2.0, -1.5, -1.0)
+"""Power-law index bins of the by-spectrum split (steep to flat)."""
+
+
 def screens_in_bin(rng, frequencies, n, bin_nm, n_modes):
     """``n`` training-like screens (all controllable modes) whose RMS over the first
     ``n_modes`` (the evaluation's input RMS) lies in ``bin_nm``: drawn log-uniform
     between the bin's low edge and the training set's top and kept when in the bin,
-    which is the held-out set's population of that bin."""
+    which is the held-out set's population of that bin. Returns the coefficients
+    (n, n_all) and each screen's power-law index (n,)."""
     from rtc.dataset import RMS_RANGE_NM, draw_screens
     lo, hi = bin_nm
-    kept = []
+    kept, indices = [], []
     while sum(len(k) for k in kept) < n:
-        c = draw_screens(rng, frequencies, 4 * n, rms_range_nm=(lo, max(hi, RMS_RANGE_NM[1])))[0]
+        c, index, _ = draw_screens(rng, frequencies, 4 * n,
+                                   rms_range_nm=(lo, max(hi, RMS_RANGE_NM[1])))
         size = np.linalg.norm(c[:, :n_modes], axis=1)
-        kept.append(c[(size >= lo) & (size < hi)])
-    return np.concatenate(kept)[:n]
+        inside = (size >= lo) & (size < hi)
+        kept.append(c[inside])
+        indices.append(index[inside])
+    return np.concatenate(kept)[:n], np.concatenate(indices)[:n]
 
 
-def refine(model: TorchBench, frame: np.ndarray, start: np.ndarray, iterations: int):
-    """Coefficients (N_CONTROLLED,) fitted to ``frame`` by L-BFGS from ``start``."""
+def _misfit(torch, model, x, target):
+    p = model.intensity(x)
+    return ((p / p.sum() - target) ** 2).sum() * 1e6
+
+
+def misfit(model: TorchBench, frame: np.ndarray, coeffs: np.ndarray) -> float:
+    """The fit's objective at ``coeffs`` (N_CONTROLLED,): the squared difference of
+    the normalised model and measured images, times 1e6. At the true screen it is
+    the photon noise alone, so a fit left far above that stopped in a wrong basin,
+    and one at or below it found another wavefront that explains the frame."""
     torch = model.torch
     target = torch.tensor(frame / frame.sum(), dtype=torch.float32)
-    x = torch.tensor(start, dtype=torch.float32, requires_grad=True)
-    opt = torch.optim.LBFGS([x], lr=1, max_iter=iterations, history_size=20,
-                            line_search_fn="strong_wolfe")
+    with torch.no_grad():
+        return float(_misfit(torch, model, torch.tensor(coeffs, dtype=torch.float32), target))
 
-    def closure():
-        opt.zero_grad()
-        p = model.intensity(x)
-        loss = ((p / p.sum() - target) ** 2).sum() * 1e6
-        loss.backward()
-        return loss
-    opt.step(closure)
-    return x.detach().numpy()
+
+def refine(model: TorchBench, frame: np.ndarray, start: np.ndarray, iterations: int,
+           stages=None):
+    """Coefficients (N_CONTROLLED,) fitted to ``frame`` by L-BFGS from ``start``.
+
+    ``stages`` (increasing mode counts, the last at most N_CONTROLLED) fits
+    coarse to fine: first only the lowest ``stages[0]`` modes (the others held
+    at ``start``), then the lowest ``stages[1]`` from there, and so on, each
+    stage with at most ``iterations``. None: all modes at once."""
+    torch = model.torch
+    target = torch.tensor(frame / frame.sum(), dtype=torch.float32)
+    x = np.array(start, dtype=np.float32)
+    for active in (stages or [x.size]):
+        free = torch.tensor(x[:active], requires_grad=True)
+        held = torch.tensor(x[active:])
+        opt = torch.optim.LBFGS([free], lr=1, max_iter=iterations, history_size=20,
+                                line_search_fn="strong_wolfe")
+
+        def closure():
+            opt.zero_grad()
+            loss = _misfit(torch, model, torch.cat([free, held]), target)
+            loss.backward()
+            return loss
+        opt.step(closure)
+        x[:active] = free.detach().numpy()
+    return x
+
+
+def by_index(index, columns: dict, edges=INDEX_BINS) -> list:
+    """Mean of each column (name -> per-screen values) per power-law index bin."""
+    index = np.asarray(index)
+    rows = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        sel = (index >= lo) & (index <= hi if hi == edges[-1] else index < hi)
+        row = {"index": [lo, hi], "count": int(sel.sum())}
+        for name, values in columns.items():
+            row[name] = round(float(np.mean(np.asarray(values)[sel])), 1) if sel.any() else None
+        rows.append(row)
+    return rows
 
 
 def main(argv=None) -> int:
@@ -109,11 +157,17 @@ def main(argv=None) -> int:
     p.add_argument("--noiseless", action="store_true", help="no photon noise")
     p.add_argument("--start", choices=("cnn", "zero"), default="cnn",
                    help="start the fit at the --cnn estimate or at a flat wavefront")
+    p.add_argument("--stages", type=int, nargs="+", metavar="MODES",
+                   help="fit coarse to fine: the lowest MODES first, then more "
+                        "(increasing, at most 1600; each stage up to --iterations)")
     p.add_argument("--seed", type=int, default=5)
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     args = p.parse_args(argv)
     if args.n < 1 or args.iterations < 1 or not 0 < args.bin[0] < args.bin[1]:
         p.error("need --n >= 1, --iterations >= 1 and 0 < LO < HI")
+    if args.stages and (any(b <= a for a, b in zip(args.stages, args.stages[1:]))
+                        or not 1 <= args.stages[0] or args.stages[-1] > N_CONTROLLED):
+        p.error(f"--stages must increase, from >= 1 to at most {N_CONTROLLED} modes")
     import torch
     from drivers.bench.bench import Bench, BenchConfig
     from drivers.bench.modes import make_fourier_modes
@@ -135,14 +189,14 @@ def main(argv=None) -> int:
                               wfs_dtype="uint16", seed=args.seed))
     basis = make_fourier_modes(N_CONTROLLED)
     tb = TorchBench(bench, basis.m2c)
-    coeffs = screens_in_bin(np.random.default_rng(args.seed), np.hypot(*basis.frequencies.T),
+    coeffs, index = screens_in_bin(np.random.default_rng(args.seed), np.hypot(*basis.frequencies.T),
                             args.n, args.bin, n_modes)
     woofer = np.zeros((11, 11), np.float32)
     frame_shape = bench.reference_frame().shape
     preprocess = {name: Preprocessor(m.preprocess_params, frame_shape)
                   for name, m in models.items()}
     residual = {name: [] for name in files}
-    refined, start_res, sizes = [], [], []
+    refined, start_res, sizes, fit_misfit, truth_misfit = [], [], [], [], []
     for c in coeffs:
         opd = bench.mirrors.opd_m(woofer, (c @ basis.m2c).reshape(50, 50).astype(np.float32))
         frame = bench.camera.read(bench.wfs_intensity(opd))
@@ -156,22 +210,34 @@ def main(argv=None) -> int:
         start = np.zeros(N_CONTROLLED, np.float32)
         if args.start == "cnn":
             start[:n_modes] = est[args.cnn]
-        fit = refine(tb, frame.astype(np.float64), start, args.iterations)
+        fit = refine(tb, frame.astype(np.float64), start, args.iterations, args.stages)
         refined.append(float(np.linalg.norm(fit[:n_modes] - truth)))
         start_res.append(float(np.linalg.norm(start[:n_modes] - truth)))
+        fit_misfit.append(misfit(tb, frame.astype(np.float64), fit))
+        truth_misfit.append(misfit(tb, frame.astype(np.float64), c))
         print(json.dumps({"input_nm": round(sizes[-1], 1), "start_nm": round(start_res[-1], 1),
-                          "refined_nm": round(refined[-1], 1)}), file=sys.stderr, flush=True)
+                          "refined_nm": round(refined[-1], 1),
+                          "fit_misfit": round(fit_misfit[-1], 3),
+                          "truth_misfit": round(truth_misfit[-1], 3)}),
+              file=sys.stderr, flush=True)
     out = {"bin_nm": list(args.bin), "n": args.n, "pupil_pixels": args.pupil_pixels,
            "photon_noise": not args.noiseless, "iterations": args.iterations,
            "mean_input_nm": round(float(np.mean(sizes)), 1),
            "models": {name: {"residual_nm": round(float(np.mean(r)), 1)}
                       for name, r in residual.items()},
+           "stages": args.stages,
            "refined_from": args.cnn if args.start == "cnn" else "flat",
            "refined_nm": round(float(np.mean(refined)), 1),
            "refined_median_nm": round(float(np.median(refined)), 1),
            "refined_per_screen_nm": [round(r, 1) for r in refined],
            "start_per_screen_nm": [round(r, 1) for r in start_res],
            "input_per_screen_nm": [round(s, 1) for s in sizes],
+           "index_per_screen": [round(float(i), 3) for i in index],
+           "fit_misfit_per_screen": [round(m, 4) for m in fit_misfit],
+           "truth_misfit_per_screen": [round(m, 4) for m in truth_misfit],
+           "by_index": by_index(index, {"input_nm": sizes, "refined_nm": refined,
+                                        "fit_misfit": fit_misfit, "truth_misfit": truth_misfit,
+                                        **{f"{name}_nm": r for name, r in residual.items()}}),
            "seconds": round(time.perf_counter() - t0, 1)}
     print(json.dumps(out))
     return 0
