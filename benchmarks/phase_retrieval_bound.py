@@ -17,9 +17,12 @@ CNN, the frames hold what a feed-forward network misses. Needs torch (the
 "photon_noise", "iterations", "mean_input_nm", "models": {"<file>":
 {"residual_nm"}}, "refined_from": "<file>", "refined_nm", "refined_median_nm",
 "refined_per_screen_nm", "start_per_screen_nm", "input_per_screen_nm",
-"index_per_screen", "fit_misfit_per_screen", "truth_misfit_per_screen", "by_index": [{"index", "count", "input_nm", "refined_nm",
-"fit_misfit", "truth_misfit", "<file>_nm"}], "stages", "seconds"}``; ``by_index`` splits the screens by
-their power-law index (steep to flat spectra).
+"index_per_screen", "fit_misfit_per_screen", "truth_misfit_per_screen",
+"by_index": [{"index", "count", "input_nm", "refined_nm", "fit_misfit",
+"truth_misfit", "<file>_nm"}], "stages", "toward_truth", "seconds"}``.
+``by_index`` splits the screens by their power-law index (steep to flat
+spectra). The misfit is the fit's objective: at the true screen it is the
+photon noise alone, so a fit that ends far above it stopped in a wrong basin.
 
     python benchmarks/phase_retrieval_bound.py --cnn models/shipped/cnn.onnx \\
         --linear models/shipped/linear.npz --n 30
@@ -157,6 +160,10 @@ def main(argv=None) -> int:
     p.add_argument("--noiseless", action="store_true", help="no photon noise")
     p.add_argument("--start", choices=("cnn", "zero"), default="cnn",
                    help="start the fit at the --cnn estimate or at a flat wavefront")
+    p.add_argument("--toward-truth", type=float, default=0.0, metavar="F",
+                   help="move the start a fraction F of the way to the true screen (all "
+                        "1600 modes): how close must a start be for the fit to finish? "
+                        "(a diagnostic; 0: the start as given)")
     p.add_argument("--stages", type=int, nargs="+", metavar="MODES",
                    help="fit coarse to fine: the lowest MODES first, then more "
                         "(increasing, at most 1600; each stage up to --iterations)")
@@ -165,6 +172,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.n < 1 or args.iterations < 1 or not 0 < args.bin[0] < args.bin[1]:
         p.error("need --n >= 1, --iterations >= 1 and 0 < LO < HI")
+    if not 0 <= args.toward_truth <= 1:
+        p.error("--toward-truth must be in [0, 1]")
     if args.stages and (any(b <= a for a, b in zip(args.stages, args.stages[1:]))
                         or not 1 <= args.stages[0] or args.stages[-1] > N_CONTROLLED):
         p.error(f"--stages must increase, from >= 1 to at most {N_CONTROLLED} modes")
@@ -210,6 +219,7 @@ def main(argv=None) -> int:
         start = np.zeros(N_CONTROLLED, np.float32)
         if args.start == "cnn":
             start[:n_modes] = est[args.cnn]
+        start += np.float32(args.toward_truth) * (c - start)
         fit = refine(tb, frame.astype(np.float64), start, args.iterations, args.stages)
         refined.append(float(np.linalg.norm(fit[:n_modes] - truth)))
         start_res.append(float(np.linalg.norm(start[:n_modes] - truth)))
@@ -225,7 +235,7 @@ def main(argv=None) -> int:
            "mean_input_nm": round(float(np.mean(sizes)), 1),
            "models": {name: {"residual_nm": round(float(np.mean(r)), 1)}
                       for name, r in residual.items()},
-           "stages": args.stages,
+           "stages": args.stages, "toward_truth": args.toward_truth,
            "refined_from": args.cnn if args.start == "cnn" else "flat",
            "refined_nm": round(float(np.mean(refined)), 1),
            "refined_median_nm": round(float(np.median(refined)), 1),

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 
 import numpy as np
@@ -43,12 +44,18 @@ SIM_KEYS = ("lockstep", "loop_delay", "lockstep_timeout_s", "turbulence_channel"
 def bench_config_from(sim: dict, rate_hz: float):
     """BenchConfig from the ``camera.sim`` section (unknown keys are an error)."""
     from .bench.bench import BenchConfig
-    names = {f.name for f in dataclasses.fields(BenchConfig)}
+    fields = {f.name: f for f in dataclasses.fields(BenchConfig)}
     opts = {k: v for k, v in (sim or {}).items() if k not in SIM_KEYS}
-    unknown = sorted(set(opts) - names)
+    unknown = sorted(set(opts) - set(fields))
     if unknown:
         raise DriverError(f"camera.sim: unknown key(s) {unknown}; known: "
-                          f"{sorted(names | set(SIM_KEYS))}")
+                          f"{sorted(set(fields) | set(SIM_KEYS))}")
+    for k, v in opts.items():       # numbers must be numbers, and finite
+        if fields[k].type in ("float", "int") and not _finite_number(v, fields[k].type == "int"):
+            raise DriverError(f"camera.sim.{k} = {v!r}: expected a finite "
+                              f"{'integer' if fields[k].type == 'int' else 'number'}")
+        if fields[k].type == "bool" and not isinstance(v, bool):
+            raise DriverError(f"camera.sim.{k} = {v!r}: expected true or false")
     opts.setdefault("frame_rate_hz", rate_hz)
     opts.setdefault("wfs_dtype", "uint16")
     try:
@@ -278,9 +285,18 @@ class SimCamera(CameraDriver):
         return float(np.median(ring[1:n + 1] if n < len(ring) else ring)) if n else None
 
 
-def make_sim_camera(cfg: dict) -> SimCamera:
-    """The simulated bench camera for an rtcd configuration."""
-    from rtc.config import loop_streams
+def _finite_number(v, integer: bool) -> bool:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    try:
+        return math.isfinite(float(v)) and (not integer or int(v) == v)
+    except OverflowError:
+        return False
+
+
+def check_sim_camera(cfg: dict):
+    """Check the simulated camera's part of an rtcd configuration without building
+    the bench; return its BenchConfig. Raises DriverError naming the key."""
     cam = cfg["camera"]
     sim = dict(cam.get("sim") or {})
     if list(cam["shape"]) != [120, 120]:
@@ -291,6 +307,29 @@ def make_sim_camera(cfg: dict) -> SimCamera:
         raise DriverError("the simulated bench has an 11x11 woofer and a 50x50 tweeter "
                           "(dms.woofer.shape, dms.tweeter.shape)")
     bc = bench_config_from(sim, cam["rate_hz"])
+    if "lockstep" in sim and not isinstance(sim["lockstep"], bool):
+        raise DriverError(f"camera.sim.lockstep = {sim['lockstep']!r}: expected true or false")
+    for key, integer, lo in (("loop_delay", True, 1), ("lockstep_timeout_s", False, 1e-9),
+                             ("turbulence_ramp_s", False, 0.0)):
+        if key in sim and not (_finite_number(sim[key], integer) and sim[key] >= lo):
+            raise DriverError(f"camera.sim.{key} = {sim[key]!r}: expected a finite "
+                              f"{'integer' if integer else 'number'} >= {lo:g}")
+    n = cfg["dms"]["channels"]
+    ch = sim.get("turbulence_channel", 10)
+    loop_ch = cfg["controller"]["tweeter_channel"]
+    if not (_finite_number(ch, True) and 0 <= ch < n and ch != loop_ch):
+        raise DriverError(f"camera.sim.turbulence_channel = {ch!r}: expected a DM channel "
+                          f"in 0..{n - 1} (dms.channels) other than the loop's "
+                          f"(controller.tweeter_channel {loop_ch})")
+    return bc
+
+
+def make_sim_camera(cfg: dict) -> SimCamera:
+    """The simulated bench camera for an rtcd configuration."""
+    from rtc.config import loop_streams
+    cam = cfg["camera"]
+    sim = dict(cam.get("sim") or {})
+    bc = check_sim_camera(cfg)
     ctl = cfg["controller"]
     return SimCamera(bc, loop_streams(cfg), cfg["dms"]["tweeter"]["name"],
                      loop_channels=(ctl["tweeter_channel"], ctl["tip_tilt"]["woofer_channel"]),

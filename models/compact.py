@@ -35,7 +35,7 @@ import sys
 
 import numpy as np
 
-from .errors import ModelError
+from .errors import ModelError, check_out_file
 
 
 def compact_onnx(src: str, dst: str, min_elements: int = 100_000) -> dict:
@@ -375,15 +375,27 @@ def main(argv=None) -> int:
 
     if args.hessian and args.kind != "int4":
         p.error("--hessian is for int4")
+    try:
+        check_out_file(args.dst, args.src)
+    except ValueError as exc:
+        p.error(str(exc))
     fn = {"fp16": compact_onnx, "int8": quantize_onnx, "linear": compact_linear,
           "int4": int4}[args.kind]
+    from google.protobuf.message import DecodeError
+    from onnx.checker import ValidationError
     try:
         print(json.dumps(fn(args.src, args.dst)))
     except (ModelError, OSError, ValueError) as exc:
         print(f"models.compact: {exc}", file=sys.stderr)
         return 1
+    except (DecodeError, ValidationError) as exc:
+        print(f"models.compact: {args.src}: not a readable ONNX model of this kind "
+              f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})",
+              file=sys.stderr)
+        return 1
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from .errors import run_cli
+    sys.exit(run_cli(main, "models.compact"))

@@ -181,6 +181,11 @@ def evaluate(data_dir: str, models: dict, out_dir: str, n_test: int | None = Non
     inp_s = np.linalg.norm(y[sweep], axis=1)
     loaded = {k: load_reconstructor(p) for k, p in models.items()}
     faint = {k: load_reconstructor(p) for k, p in (faint_models or {}).items()}
+    for k, m in {**loaded, **faint}.items():
+        if m.n_modes != data.n_modes:
+            path = (models.get(k) or (faint_models or {}).get(k))
+            raise ValueError(f"{path}: {m.n_modes} modes, but {data_dir} is labelled with "
+                             f"{data.n_modes}")
     report = {"data": data_dir, "n_test": int(len(test)), "n_sweep": int(len(sweep)),
               "n_modes": int(data.n_modes), "training_flux_photons": float(np.mean(data.flux)),
               "models": {**models, **{f"{k} (faint)": v for k, v in (faint_models or {}).items()}},
@@ -342,4 +347,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from .errors import run_cli
+    sys.exit(run_cli(main, "models.evaluate"))

@@ -23,6 +23,7 @@ import sys
 
 import numpy as np
 
+from .errors import check_out_file
 from .dataset import ChunkedDataset, magnitude_to_flux_scale, photon_noise, split_indices
 from .linear import estimate_reference, fit
 from .metadata import mode_description
@@ -72,6 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    check_out_file(args.out, args.like)
     data = ChunkedDataset(args.data)
     train_idx, val_idx, _ = split_indices(len(data), seed=args.split_seed)
     rms = np.linalg.norm(data.coeffs, axis=1)
@@ -117,4 +119,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from .errors import run_cli
+    sys.exit(run_cli(main, "models.fit_linear"))

@@ -254,4 +254,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from .errors import run_cli
+    sys.exit(run_cli(main, "models.refit"))

@@ -430,12 +430,44 @@ def _build(args, data: ChunkedDataset, train_idx, checkpoint):
     return params, model, modes
 
 
+def _check_args(parser, args) -> None:
+    """Refuse impossible numbers before any data is read."""
+    def finite(v):
+        return v is not None and math.isfinite(v)
+    if not (finite(args.init_lr_factor) and args.init_lr_factor >= 0):
+        parser.error(f"--init-lr-factor must be a finite number >= 0, got {args.init_lr_factor}")
+    for name, v in (("--epochs", args.epochs), ("--batch-size", args.batch_size),
+                    ("--crop-size", args.crop_size), ("--checkpoint-every", args.checkpoint_every),
+                    ("--log-every", args.log_every)):
+        if v < 1:
+            parser.error(f"{name} must be >= 1, got {v}")
+    if not (finite(args.lr) and args.lr > 0):
+        parser.error(f"--lr must be a finite number > 0, got {args.lr}")
+    if not (finite(args.lr_decay) and 0 < args.lr_decay <= 1):
+        parser.error(f"--lr-decay must be in (0, 1], got {args.lr_decay}")
+    if not (finite(args.eps_nm) and args.eps_nm > 0):
+        parser.error(f"--eps-nm must be a finite number > 0, got {args.eps_nm}")
+    if not (finite(args.l2_last) and args.l2_last >= 0):
+        parser.error(f"--l2-last must be a finite number >= 0, got {args.l2_last}")
+    if args.channels and any(c < 1 for c in args.channels):
+        parser.error(f"--channels must all be >= 1, got {args.channels}")
+    if args.norm_constant is not None and not (finite(args.norm_constant)
+                                               and args.norm_constant > 0):
+        parser.error(f"--norm-constant must be a finite number > 0, got {args.norm_constant}")
+    if args.magnitude_range and not (all(map(finite, args.magnitude_range))
+                                     and args.magnitude_range[0] <= args.magnitude_range[1]):
+        parser.error(f"--magnitude-range needs finite MIN <= MAX, got {args.magnitude_range}")
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        parser.error(f"--out {args.out}: exists and is not a folder")
+    if not os.path.isdir(args.data):
+        parser.error(f"--data {args.data}: no such folder of dataset chunks")
+
+
 def train(argv=None) -> int:
     """Run the training CLI; returns the process exit status."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    if not (math.isfinite(args.init_lr_factor) and args.init_lr_factor >= 0):
-        parser.error(f"--init-lr-factor must be a finite number >= 0, got {args.init_lr_factor}")
+    _check_args(parser, args)
     if args.threads:
         torch.set_num_threads(args.threads)
     d = _Dist(args.device)
@@ -665,7 +697,8 @@ def _write_results(args, model, info, test_set, modes, training_info, test_loss,
 
 
 def main() -> None:
-    sys.exit(train())
+    from .errors import run_cli
+    sys.exit(run_cli(train, "models.train"))
 
 
 if __name__ == "__main__":

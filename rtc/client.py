@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import errno
 import os
+import socket
 
 import zmq
 
@@ -47,14 +49,21 @@ class Client:
         path = ipc_path(self.endpoint)
         if path is not None and not os.path.exists(path):
             raise TransportError(f"no rtcd running: no socket at {path}")
+        if path is not None and not _listening(path):
+            raise TransportError(f"no rtcd running: {path} is left from one that did not stop "
+                                 "cleanly (nothing listens on it; the next rtcd start of this "
+                                 "instance replaces it)")
         req = protocol.request(cmd, **args)
         sock = self._ctx.socket(zmq.DEALER)
         sock.setsockopt(zmq.LINGER, 0)
         try:
-            sock.connect(self.endpoint)
+            try:
+                sock.connect(self.endpoint)
+            except zmq.ZMQError as exc:
+                raise TransportError(f"cannot connect to {self.endpoint!r}: {exc}") from None
             sock.send_multipart([b"", protocol.encode(req)])
             t = self.timeout_s if timeout_s is None else timeout_s
-            if not sock.poll(int(t * 1000)):
+            if not sock.poll(int(min(t, 2e6) * 1000)):   # zmq takes an int of ms
                 raise TransportError(f"no reply from rtcd at {self.endpoint} within {t:g} s "
                                      "(is it running?)")
             frames = sock.recv_multipart()
@@ -67,3 +76,17 @@ class Client:
             err = msg.get("error") or {}
             raise protocol.CommandError(err.get("code", "failed"), err.get("message", "?"))
         return msg.get("result")
+
+
+def _listening(path: str) -> bool:
+    """Whether a process accepts connections on the unix socket ``path`` (a socket
+    left by a killed daemon refuses them)."""
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        s.settimeout(1.0)
+        s.connect(path)
+        return True
+    except OSError as exc:
+        return exc.errno not in (errno.ECONNREFUSED, errno.ENOENT, errno.ENOTSOCK)
+    finally:
+        s.close()

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 import os
 from pathlib import Path
 
@@ -37,6 +38,18 @@ def _process_section(doc: str) -> Section:
         "spin_us": Field("float", 0.0, "poll the input stream this long before blocking, "
                          "microseconds (0: block at once)", minimum=0, maximum=10000),
     }, doc=doc)
+
+
+def _finite_2x2(v) -> bool:
+    def number(x):
+        try:
+            return not isinstance(x, bool) and isinstance(x, (int, float)) \
+                and math.isfinite(float(x))
+        except OverflowError:
+            return False
+    return (isinstance(v, (list, tuple)) and len(v) == 2
+            and all(isinstance(r, (list, tuple)) and len(r) == 2 and all(map(number, r))
+                    for r in v))
 
 
 def _positive_shape_2d(v):
@@ -91,7 +104,8 @@ SCHEMA = Section({
                        choices=("uint16", "int16", "uint32", "float32")),
         "rate_hz": Field("float", 1000.0, "frame rate of replay / simulated cameras, Hz",
                          minimum=0.1, maximum=100000),
-        "cbsize": Field("int", 0, "circular-buffer frames of the camera stream", minimum=0),
+        "cbsize": Field("int", 0, "circular-buffer frames of the camera stream", minimum=0,
+                        maximum=100000),
         "replay": Section({
             "file": Field("path", None, "cube of frames (.npy or .fits), (n, rows, cols)",
                           nullable=True),
@@ -141,7 +155,8 @@ SCHEMA = Section({
             "leak": Field("float", 0.01, "tip-tilt leak", minimum=0, maximum=1),
             "matrix": Field("list", [[1.0, 0.0], [0.0, 1.0]], "2x2: normalised pupil-flux "
                             "differences (tip, tilt) -> woofer tip/tilt coefficients, um",
-                            check=lambda v: None if np.shape(v) == (2, 2) else "a 2x2 matrix"),
+                            check=lambda v: None if _finite_2x2(v) else "a 2x2 matrix of "
+                                                                        "finite numbers"),
             "matrix_file": Field("path", None, "tt_matrix.json from rtcd calibrate; replaces "
                                  "matrix", nullable=True),
             "woofer_modes": Field("path", None, "woofer tip/tilt shapes (.npy, 2 x woofer "
@@ -227,16 +242,29 @@ def load_config(path, simulate_hardware: bool = False, overrides: dict | None = 
     """
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError("<file>", str(path), f"a readable YAML file ({exc.strerror})") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError("<file>", str(path), f"a UTF-8 text (YAML) file ({exc.reason} at "
+                                               f"byte {exc.start})") from None
     try:
-        raw = yaml.safe_load(text)
+        raw = yaml.load(text, Loader=_UniqueKeyLoader)
     except yaml.YAMLError as exc:
         raise ConfigError("<file>", str(path), f"valid YAML ({exc})") from None
+    overrides = dict(overrides or {})
+    if isinstance(raw, dict) and isinstance(overrides.get("simulation"), dict):
+        # --set simulation.KEY=... edits the block that --simulate merges
+        raw = {**raw, "simulation": _merge(raw.get("simulation") or {},
+                                           overrides.pop("simulation"))}
     if simulate_hardware and isinstance(raw, dict) and isinstance(raw.get("simulation"), dict):
+        for key in raw["simulation"]:
+            if key not in SCHEMA.fields or key == "simulation":
+                raise ConfigError(f"simulation.{key}", raw["simulation"][key],
+                                  "a top-level key of the configuration (known: "
+                                  + ", ".join(sorted(SCHEMA.fields)) + ")", source=str(path))
         raw = _merge(raw, raw["simulation"])
-    if overrides:
+    if overrides and (raw is None or isinstance(raw, dict)):   # else validate names it
         raw = _merge(raw or {}, overrides)
     cfg = validate(raw, SCHEMA, source=str(path))
     base = path.resolve().parent
@@ -248,6 +276,26 @@ def load_config(path, simulate_hardware: bool = False, overrides: dict | None = 
     if check_files:
         check_config(cfg)
     return cfg
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """YAML's safe loader, refusing a key given twice in one mapping (YAML would
+    silently keep the last)."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            try:
+                duplicate = key in seen
+            except TypeError:           # an unhashable key: SafeLoader reports it
+                break
+            if duplicate:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"the key {key!r} is given twice in one mapping",
+                    key_node.start_mark)
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
 
 
 def _merge(a: dict, b: dict) -> dict:
@@ -280,12 +328,21 @@ def _resolve_paths(cfg: dict, base: Path) -> None:
 def _need_file(key: str, p) -> None:
     if p is None:
         return
+    if os.path.isdir(p):
+        raise ConfigError(key, p, "a file (this is a directory)")
     if not os.path.isfile(p):
         raise ConfigError(key, p, "an existing file (not found)")
 
 
 def _load_npy(key: str, p) -> np.ndarray:
     _need_file(key, p)
+    try:
+        with open(p, "rb") as f:
+            is_npy = f.read(6) == b"\x93NUMPY"
+    except OSError as exc:
+        raise ConfigError(key, p, f"a readable .npy array ({exc.strerror})") from None
+    if not is_npy:
+        raise ConfigError(key, p, "a .npy array (numpy.save); this file has no numpy header")
     try:
         return np.load(p, allow_pickle=False)
     except Exception as exc:  # noqa: BLE001 - any unreadable file is a config error
@@ -317,9 +374,75 @@ def loop_streams(cfg: dict) -> dict:
     }
 
 
+_STREAM_KEYS = {"camera": "camera.stream", "input": "reconstructor.input",
+                "modes": "reconstructor.output", "tip_tilt": "loop",
+                "recon_time": "loop", "ack": "loop",
+                "tweeter_loop": "controller.tweeter_channel",
+                "woofer_loop": "controller.tip_tilt.woofer_channel",
+                "tweeter": "dms.tweeter.name", "woofer": "dms.woofer.name",
+                "tweeter_sources": "dms.tweeter.name", "woofer_sources": "dms.woofer.name"}
+
+
+def _check_names(cfg: dict) -> None:
+    """Names that become file names (streams, sockets) are valid and do not collide."""
+    for key, value in (("instance", cfg["instance"]), ("loop", cfg["loop"]),
+                       ("dms.tweeter.name", cfg["dms"]["tweeter"]["name"]),
+                       ("dms.woofer.name", cfg["dms"]["woofer"]["name"])):
+        if "/" in value or value in (".", "..") or any(c.isspace() for c in value):
+            raise ConfigError(key, value, "a name without '/' or spaces (it names files)")
+    if cfg["dms"]["tweeter"]["name"] == cfg["dms"]["woofer"]["name"]:
+        raise ConfigError("dms.tweeter.name", cfg["dms"]["tweeter"]["name"],
+                          "a name other than dms.woofer.name")
+    n = cfg["dms"]["channels"]
+    for key, ch in (("controller.tweeter_channel", cfg["controller"]["tweeter_channel"]),
+                    ("controller.tip_tilt.woofer_channel",
+                     cfg["controller"]["tip_tilt"]["woofer_channel"])):
+        if ch >= n:
+            raise ConfigError(key, ch, f"a channel in 0..{n - 1} (dms.channels is {n})")
+    streams = loop_streams(cfg)
+    seen = {}
+    for role, name in streams.items():
+        if role not in _STREAM_KEYS:
+            continue
+        if not name or "/" in name or len(name.encode()) >= 80 or any(c.isspace() for c in name):
+            raise ConfigError(_STREAM_KEYS[role], name, "a stream name of 1..79 bytes without "
+                                                        "'/' or spaces")
+        if name in seen and {role, seen[name]} != {"camera", "input"}:
+            raise ConfigError(_STREAM_KEYS[role], name,
+                              f"a stream name of its own (it is also the {seen[name]} stream, "
+                              f"{_STREAM_KEYS[seen[name]]})")
+        seen.setdefault(name, role)
+    for which in ("tweeter", "woofer"):
+        d = cfg["dms"][which]
+        channels = {f"{d['name']}disp{k:02d}" for k in range(n)}
+        for role in ("camera", "modes", "input"):
+            if streams[role] in channels or streams[role] == d.get("target"):
+                raise ConfigError(_STREAM_KEYS[role], streams[role],
+                                  f"a stream other than the {which}'s DM streams")
+
+
 def check_config(cfg: dict) -> None:
     """Checks that involve several keys or the files they name."""
     cam = cfg["camera"]
+    _check_names(cfg)
+    if cam["driver"] == "sim":
+        for key, value, want in (("camera.shape", cam["shape"], [120, 120]),
+                                 ("dms.tweeter.shape", cfg["dms"]["tweeter"]["shape"], [50, 50]),
+                                 ("dms.woofer.shape", cfg["dms"]["woofer"]["shape"], [11, 11])):
+            if list(value) != want:
+                raise ConfigError(key, value, f"{want} with the simulated bench (camera.driver "
+                                              "sim: MagAO-X's OCAM2K in 2x2 binning, BMC 2K, "
+                                              "ALPAO 97)")
+        try:
+            from drivers.base import DriverError
+            from drivers.simcam import check_sim_camera
+            check_sim_camera(cfg)
+        except ImportError as exc:
+            raise ConfigError("camera.driver", "sim", f"the simulated bench's packages "
+                                                      f"(pip install -e '.[bench]'): {exc}") \
+                from None
+        except DriverError as exc:
+            raise _sim_error(str(exc), cam.get("sim") or {}) from None
     if cam["driver"] == "replay":
         f = (cam["replay"] or {}).get("file")
         if f is None:
@@ -331,9 +454,14 @@ def check_config(cfg: dict) -> None:
         if d["driver"] == "stream" and not d["target"]:
             raise ConfigError(f"dms.{dm}.target", None, "the name of the foreign stream the "
                                                         "'stream' driver writes")
-    ep = cfg["command"]["endpoint"]
-    if ep is not None and not ep.startswith(("ipc://", "tcp://")):
-        raise ConfigError("command.endpoint", ep, "an ipc:// or tcp:// endpoint")
+    for key in ("endpoint", "publish"):
+        ep = cfg["command"][key]
+        if ep is not None and not ep.startswith(("ipc://", "tcp://")):
+            raise ConfigError(f"command.{key}", ep, "an ipc:// or tcp:// endpoint")
+    for key in ("stream_dir", "runtime_dir"):
+        d = cfg[key]
+        if d is not None and os.path.exists(d) and not os.path.isdir(d):
+            raise ConfigError(key, d, "a directory (this is a file)")
     if cfg["reconstructor"]["model"] is None:
         return   # camera and DMs only: no loop to check
     if not cfg["controller"]["enabled"]:
@@ -382,6 +510,20 @@ def check_config(cfg: dict) -> None:
             raise ConfigError("reconstructor.dark", cfg["reconstructor"]["dark"],
                               f"a frame of shape {cam['shape']}, got {dark.shape}")
     check_model_fits(cfg, cfg["reconstructor"]["model"], m2c.shape[0])
+
+
+def _sim_error(message: str, sim: dict) -> ConfigError:
+    """A ConfigError naming the ``camera.sim`` key that the simulator's message is about."""
+    import re
+    m = re.match(r"(?:camera\.sim: )?(?:camera\.sim\.|BenchConfig\.)(\w+) = .*?: expected "
+                 r"(.*)", message, re.S)
+    if m and m.group(1) in sim:
+        return ConfigError(f"camera.sim.{m.group(1)}", sim[m.group(1)], m.group(2))
+    m = re.match(r"camera\.sim: unknown key\(s\) (\[.*?\]); known: (.*)", message, re.S)
+    if m:
+        return ConfigError("camera.sim", sorted(sim), f"only known keys: {m.group(2)} "
+                                                      f"(unknown: {m.group(1)})")
+    return ConfigError("camera.sim", sim, message)
 
 
 def check_model_fits(cfg: dict, model_path: str, n_modes: int | None,

@@ -15,7 +15,8 @@ Commands (``cmd`` on the wire; ``args``):
     loop {state: close|open}    -> forwarded to the controller
     zero | gain | leak | tt_gain | tt_leak {value} | modal_gains {gains}
     swap {path}                 -> forwarded to the reconstructor
-    record {frames, out, streams?}
+    record {frames, out, streams?, token?, wait_s?}
+    record_cancel {token?}      -> cancel one recording (by its token) or all
     restart {name}
     reset_stats
     stop
@@ -62,6 +63,8 @@ class Daemon:
         self._stop = threading.Event()
         self._pending = {}   # forwarded request id -> (client identity, client request id, deadline)
         self._jobs: queue.Queue = queue.Queue()
+        self._recordings = {}   # token -> (cancel event, deadline, bytes held)
+        self._stale_streams = {}   # name -> creator PID, left by a previous rtcd that died
         self.events = []
         self.started = time.time()
         self.install_signals = True
@@ -78,6 +81,8 @@ class Daemon:
             if path and os.path.exists(path):
                 if self._socket_in_use(self.ep["request"]) and key == "request":
                     raise RuntimeError(f"another rtcd is already running at {self.ep['request']}")
+                if key == "request":
+                    self._adopt_stale_streams()
                 os.unlink(path)
         self.req = ctx.socket(zmq.ROUTER)
         self.req.setsockopt(zmq.LINGER, 0)
@@ -153,6 +158,7 @@ class Daemon:
                     except Exception:  # noqa: BLE001 - one bad message must not stop rtcd
                         log.exception("handling a message from %s failed", frames[0])
             self._finish_jobs()
+            self._expire_recordings()
             self._check_children()
             self._expire_pending()
             now = time.monotonic()
@@ -198,8 +204,9 @@ class Daemon:
             return self._forward("controller", ident, req_id, cmd, args)
         if cmd == "swap":
             path = args.get("path")
-            if not isinstance(path, str):
-                raise protocol.CommandError("bad_value", "swap needs 'path', a file name")
+            if not isinstance(path, str) or not path.strip():
+                raise protocol.CommandError("bad_value", f"swap needs 'path', a model file "
+                                                         f"name, got {path!r}")
             args = {"path": os.path.abspath(path)}
             return self._forward("reconstructor", ident, req_id, cmd, args)
         if cmd == "reset_stats":
@@ -210,9 +217,17 @@ class Daemon:
             return {"reset": True}
         if cmd == "record":
             return self._record(ident, req_id, args)
+        if cmd == "record_cancel":
+            token = args.get("token")
+            if token is not None and not isinstance(token, str):
+                raise protocol.CommandError("bad_value", f"token must be a str, got {token!r}")
+            hit = [t for t in self._recordings if token is None or t == token]
+            for t in hit:
+                self._recordings[t][0].set()
+            return {"cancelled": len(hit)}
         if cmd == "restart":
             name = args.get("name")
-            c = self.sup.children.get(name)
+            c = self.sup.children.get(name) if isinstance(name, str) else None
             if c is None:
                 raise protocol.CommandError("bad_value", f"no process {name!r}; processes: "
                                             + ", ".join(self.sup.children))
@@ -285,6 +300,8 @@ class Daemon:
         ident_c, req_id = pending[0], pending[1]
         if pending[4] == "loop" and msg.get("ok"):
             self._note_loop_reply(c, msg.get("result") or {})
+        elif msg.get("ok"):
+            self._note_setting(c, pending[4], msg.get("result") or {})
         msg["id"] = req_id
         self._reply(ident_c, msg)
 
@@ -299,6 +316,18 @@ class Daemon:
         elif "closed" in result:
             ctl.last_status["loop"] = "closed" if result["closed"] else "open"
             ctl.last_status["loop_scheduled"] = None
+
+    @staticmethod
+    def _note_setting(proc, cmd: str, result: dict) -> None:
+        """Take an acknowledged setting (applied at a frame boundary before the reply)
+        into the process's status at once, so that ``status`` right after the reply
+        shows it rather than the previous heartbeat's value."""
+        if cmd in ("gain", "leak", "tt_gain", "tt_leak") and cmd in result:
+            proc.last_status[cmd] = result[cmd]
+        elif cmd == "swap" and "model" in result:
+            proc.last_status["model"] = result["model"]
+            if "kind" in result:
+                proc.last_status["kind"] = result["kind"]
 
     def _open_loop(self, reason: str) -> None:
         ctl = self.sup.children.get("controller")
@@ -334,36 +363,80 @@ class Daemon:
                 c.state = "stalled"
 
     # ------------------------------------------------------------------ record
+    RECORD_MEMORY_FRACTION = 0.5
+    """Recordings may hold at most this fraction of the memory available (all together)."""
+
     def _record(self, ident, req_id, args):
-        from .telemetry import record
+        from .telemetry import TelemetryError, memory_available_bytes, record, record_bytes
         n = args.get("frames")
         out = args.get("out")
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise protocol.CommandError("bad_value", f"record needs frames >= 1, got {n!r}")
-        if not isinstance(out, str):
-            raise protocol.CommandError("bad_value", "record needs 'out', a FITS file name")
-        names = args.get("streams") or [self.streams["input"], self.streams["modes"],
-                                        self.streams["tweeter_loop"]]
+        out = _record_path(out)
+        names = args.get("streams")
+        if names is None:
+            names = [self.streams["input"], self.streams["modes"]]
+            ctl = self.sup.children.get("controller")
+            if ctl is not None and ctl.last_status.get("loop") == "closed":
+                names.append(self.streams["tweeter_loop"])   # written only while closed
+        elif not (isinstance(names, list) and names and all(isinstance(x, str) for x in names)):
+            raise protocol.CommandError("bad_value", f"streams must be a list of stream names, "
+                                                     f"got {names!r}")
         for s in names:
-            if not stream_path(s).exists():
+            if not s or "/" in s or not stream_path(s).exists():
                 raise protocol.CommandError("bad_value", f"no stream {s!r} to record")
+        token = args.get("token") or uuid.uuid4().hex
+        if not isinstance(token, str) or token in self._recordings:
+            raise protocol.CommandError("bad_value", f"token {token!r}: a new str is needed")
+        wait = args.get("wait_s", 30.0 + n / 100)   # how long the client waits for it
+        if isinstance(wait, bool) or not isinstance(wait, (int, float)) or not wait > 0:
+            raise protocol.CommandError("bad_value", f"wait_s must be > 0, got {wait!r}")
+        try:
+            need = record_bytes(names, n)
+        except TelemetryError as exc:
+            raise protocol.CommandError("bad_value", str(exc)) from None
+        available = memory_available_bytes()
+        if available is not None:
+            held = sum(r[2] for r in self._recordings.values())
+            limit = int(self.RECORD_MEMORY_FRACTION * available) - held
+            if need > limit:
+                most = max(int(n * max(limit, 0) / need), 0)
+                raise protocol.CommandError(
+                    "bad_value", f"recording {n} frames of {', '.join(names)} would hold "
+                                 f"{need / 2**30:.2f} GiB until the file is written; at most "
+                                 f"{max(limit, 0) / 2**30:.2f} GiB may be (half the memory "
+                                 f"available now, less the recordings running): record at "
+                                 f"most {most} frames per file")
+        cancel = threading.Event()
+        self._recordings[token] = (cancel, time.monotonic() + float(wait), need)
 
         def job():
             try:
-                res = record(names, n, os.path.abspath(out), timeout_s=5.0)
+                res = record(names, n, out, timeout_s=5.0, cancel=cancel)
                 return protocol.reply_ok(req_id, res)
             except Exception as exc:  # noqa: BLE001 - reported to the client
                 return protocol.reply_error(req_id, "failed", f"record: {exc}")
 
-        threading.Thread(target=lambda: self._jobs.put((ident, job())), daemon=True).start()
+        threading.Thread(target=lambda: self._jobs.put((ident, token, job())),
+                         daemon=True).start()
         return _DEFERRED
+
+    def _expire_recordings(self) -> None:
+        """Cancel a recording whose client has stopped waiting for it (its timeout
+        passed): a client killed mid-record must not leave it filling memory."""
+        now = time.monotonic()
+        for token, (cancel, deadline, _) in self._recordings.items():
+            if now > deadline and not cancel.is_set():
+                log.warning("recording %s outlived its client's timeout: cancelled", token)
+                cancel.set()
 
     def _finish_jobs(self) -> None:
         while True:
             try:
-                ident, msg = self._jobs.get_nowait()
+                ident, token, msg = self._jobs.get_nowait()
             except queue.Empty:
                 return
+            self._recordings.pop(token, None)
             self._reply(ident, msg)
 
     # ------------------------------------------------------------------ status
@@ -402,25 +475,84 @@ class Daemon:
         self._close_sockets()
         log.info("stopped")
 
-    def _remove_streams(self) -> None:
-        """Delete the stream files our processes created (never foreign ones)."""
-        ours = self.sup.all_pids()
+    def _stream_names(self) -> set:
+        """Every stream name this configuration's processes may create."""
         names = set(self.streams.values())
         for which in ("woofer", "tweeter"):
             prefix = self.cfg["dms"][which]["name"]
             names.add(f"{prefix}disp")
             names.add(f"{prefix}disp_src")
             names.update(f"{prefix}disp{k:02d}" for k in range(self.cfg["dms"]["channels"]))
-        for name in sorted(names):
+        return names
+
+    def _adopt_stale_streams(self) -> None:
+        """A previous rtcd of this instance did not stop cleanly (its request socket is
+        left and nothing listens on it): the streams of ours whose creator is dead are
+        its leftovers. Our processes reuse them; note them so that they are removed at
+        our stop like the ones we create."""
+        for name in sorted(self._stream_names()):
             try:
                 s = Stream.open(name)
             except StreamError:
                 continue
-            if int(s.header["creatorPID"]) in ours:
+            try:
+                pid = int(s.header["creatorPID"])
+            finally:
+                s.close()
+            if not _pid_alive(pid):
+                self._stale_streams[name] = pid
+        if self._stale_streams:
+            log.warning("a previous rtcd %s did not stop cleanly; reusing its streams %s "
+                        "(removed at stop)", self.cfg["instance"],
+                        ", ".join(self._stale_streams))
+
+    def _remove_streams(self) -> None:
+        """Delete the stream files our processes created, and those a previous rtcd of
+        this instance left behind (never foreign ones)."""
+        ours = self.sup.all_pids()
+        for name in sorted(self._stream_names()):
+            try:
+                s = Stream.open(name)
+            except StreamError:
+                continue
+            pid = int(s.header["creatorPID"])
+            if pid in ours or self._stale_streams.get(name) == pid:
                 s.destroy()
             else:
                 s.close()
 
 
 _DEFERRED = object()
+
+
+def _pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (a zombie, dead but not reaped, does not)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
+
+
+def _record_path(out) -> str:
+    """The absolute FITS path of a record request, checked before any frame is taken."""
+    if not isinstance(out, str) or not out.strip():
+        raise protocol.CommandError("bad_value", f"record needs 'out', a FITS file name, "
+                                                 f"got {out!r}")
+    path = os.path.abspath(out)
+    if os.path.isdir(path):
+        raise protocol.CommandError("bad_value", f"record: {path} is a directory; name a "
+                                                 "FITS file")
+    parent = os.path.dirname(path)
+    if not os.path.isdir(parent):
+        raise protocol.CommandError("bad_value", f"record: the folder {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise protocol.CommandError("bad_value", f"record: the folder {parent} is not writable")
+    return path
 

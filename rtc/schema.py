@@ -26,6 +26,11 @@ class ConfigError(ValueError):
 
 _MISSING = object()
 
+MAX_SHAPE_SIDE = 65536
+"""The longest axis a frame or actuator grid may have."""
+MAX_SHAPE_ELEMENTS = 2 ** 28
+"""The most elements a frame or actuator grid may have (1 GiB of float32)."""
+
 
 @dataclass
 class Field:
@@ -76,12 +81,26 @@ class Section:
 
 
 def _expect_number(key, value, f: Field, integer: bool):
+    what = "an integer" if integer else "a number"
+    if isinstance(value, str):
+        try:
+            float(value)
+        except ValueError:
+            pass
+        else:   # YAML 1.1 reads 1e5 (no dot) as text
+            raise ConfigError(key, value, f"{what} (YAML reads {value} as text: write it "
+                                          "with a dot before the exponent, e.g. 1.0e5)")
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(key, value, "an integer" if integer else "a number")
+        raise ConfigError(key, value, what)
     if integer and int(value) != value:
         raise ConfigError(key, value, "an integer")
-    if not math.isfinite(float(value)):
-        raise ConfigError(key, value, "a finite number")
+    try:
+        finite = math.isfinite(float(value))
+    except OverflowError:
+        finite = False
+    if not finite:
+        raise ConfigError(key, value, "a finite number" if not integer else
+                          "an integer of a sensible size")
     if f.minimum is not None and value < f.minimum:
         raise ConfigError(key, value, f"a number >= {f.minimum:g}")
     if f.maximum is not None and value > f.maximum:
@@ -114,6 +133,9 @@ def check_value(key: str, value, f: Field):
                 or any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in value)):
             raise ConfigError(key, value, "a list of 1 to 3 positive integers")
         value = [int(v) for v in value]
+        if max(value) > MAX_SHAPE_SIDE or math.prod(value) > MAX_SHAPE_ELEMENTS:
+            raise ConfigError(key, value, f"at most {MAX_SHAPE_SIDE} along each axis and "
+                                          f"{MAX_SHAPE_ELEMENTS} elements in all")
     elif k == "cpus":
         if (not isinstance(value, (list, tuple))
                 or any(isinstance(v, bool) or not isinstance(v, int) or v < 0 for v in value)):

@@ -32,7 +32,8 @@ from streams import Reader, StreamError, StreamNotFound, StreamTimeout, shm_dir
 
 from .fits import format_card, write_fits
 
-__all__ = ["record", "TelemetryError", "COLUMNS"]
+__all__ = ["record", "record_bytes", "memory_available_bytes", "TelemetryError",
+           "RecordCancelled", "COLUMNS"]
 
 COLUMNS = ("cnt0", "cnt1", "atime_ns", "writetime_ns")
 """Column order of the ``<NAME>_T`` timing extensions."""
@@ -63,6 +64,54 @@ class TelemetryError(RuntimeError):
         self.stream = stream
         self.problem = problem
         super().__init__(f"telemetry: stream '{stream}': {problem}")
+
+
+class RecordCancelled(TelemetryError):
+    """The recording was cancelled (its ``cancel`` event set) before it finished."""
+
+    def __init__(self, got: int, n_frames: int):
+        self.stream = None
+        self.problem = f"recording cancelled after {got} of {n_frames} frames; nothing written"
+        RuntimeError.__init__(self, f"telemetry: {self.problem}")
+
+
+def record_bytes(stream_names: list, n_frames: int, directory=None) -> int:
+    """Memory that :func:`record` would hold for ``n_frames`` frames of each stream
+    (frames and timing columns), from the streams' current shapes and dtypes.
+
+    Raises
+    ------
+    TelemetryError
+        A stream does not exist or cannot be opened.
+    """
+    from streams import Stream
+    total = 0
+    for name in stream_names:
+        try:
+            s = Stream.open(name, directory=directory)
+        except StreamNotFound:
+            raise TelemetryError(name, "no such stream") from None
+        except StreamError as exc:
+            raise TelemetryError(name, f"cannot open: {exc.problem}") from None
+        try:
+            frame = int(np.prod(s.shape)) * np.dtype(s.dtype).itemsize
+        finally:
+            s.close()
+        total += int(n_frames) * (frame + 8 * len(COLUMNS))
+    return total
+
+
+def memory_available_bytes() -> int | None:
+    """The kernel's estimate of memory available to new allocations
+    (``MemAvailable`` of /proc/meminfo), or None where there is none."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
 
 
 def _utc_iso(t_ns: int | None = None) -> str:
@@ -269,7 +318,7 @@ def _timing_header(col: _Collector) -> dict:
 
 
 def record(stream_names: list, n_frames: int, out_path, directory=None,
-           timeout_s: float = 5.0) -> dict:
+           timeout_s: float = 5.0, cancel: threading.Event | None = None) -> dict:
     """Record the next ``n_frames`` frames of each stream into one FITS file.
 
     Every stream is opened (and its reader's semaphore claimed) before any
@@ -321,6 +370,9 @@ def record(stream_names: list, n_frames: int, out_path, directory=None,
     timeout_s : float
         Longest wait for any one frame, in seconds (not for the whole
         recording).
+    cancel : threading.Event, optional
+        Set from another thread to stop the recording early: it then raises
+        :class:`RecordCancelled` within about 0.1 s and writes nothing.
 
     Returns
     -------
@@ -339,7 +391,8 @@ def record(stream_names: list, n_frames: int, out_path, directory=None,
     TelemetryError
         A stream does not exist, cannot be opened, delivers no frame within
         ``timeout_s`` or is re-created with another shape or dtype; the
-        message names it. Nothing is written.
+        message names it. Nothing is written. :class:`RecordCancelled` (a
+        TelemetryError) when ``cancel`` was set.
     ValueError
         Bad arguments.
     FileNotFoundError
@@ -371,7 +424,10 @@ def record(stream_names: list, n_frames: int, out_path, directory=None,
             for t in threads:
                 t.start()
             for t in threads:
-                t.join()
+                while t.is_alive():
+                    t.join(_POLL_S)
+                    if cancel is not None and cancel.is_set():
+                        stop.set()
         except BaseException:
             stop.set()
             for t in threads:
@@ -382,6 +438,8 @@ def record(stream_names: list, n_frames: int, out_path, directory=None,
         for r in readers:
             r.close()
 
+    if cancel is not None and cancel.is_set():
+        raise RecordCancelled(min(c.got for c in collectors), n_frames)
     errors = [c.error for c in collectors if c.error is not None]
     if errors:
         first = errors[0]

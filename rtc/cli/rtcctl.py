@@ -28,6 +28,39 @@ def _instance_default(runtime_dir: str | None) -> str:
     return "rtcd"
 
 
+MAX_FRAME = 2 ** 63 - 1
+"""The largest camera frame number (cnt0 is a uint64 that rtcd keeps below 2^63)."""
+
+
+def load_gains(path: str) -> np.ndarray:
+    """Per-mode gains from a .npy file: a 1-D array of real numbers.
+
+    Raises ValueError naming what is wrong with the file (the values' range
+    and count are the controller's to check)."""
+    if os.path.isdir(path):
+        raise ValueError("is a directory, not a .npy file")
+    try:
+        with open(path, "rb") as f:
+            magic = f.read(6)
+    except OSError as exc:
+        raise ValueError(exc.strerror or str(exc)) from None
+    if magic != b"\x93NUMPY":
+        what = "empty" if not magic else "not a .npy file (no numpy header)"
+        raise ValueError(f"{what}: expected a .npy file of one gain per mode "
+                         "(numpy.save), or use --blocks")
+    try:
+        g = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as exc:
+        raise ValueError(f"cannot be read as a .npy array: {exc}".replace(
+            "If you trust the file you can load it unsafely using the `allow_pickle=` "
+            "keyword argument or `pickle.load()`.", "").strip()) from None
+    if not (np.issubdtype(g.dtype, np.integer) or np.issubdtype(g.dtype, np.floating)):
+        raise ValueError(f"holds {g.dtype} values; gains must be real numbers")
+    if g.ndim != 1:
+        raise ValueError(f"holds an array of shape {g.shape}; gains must be 1-D, one per mode")
+    return g.astype(np.float64)
+
+
 def parse_blocks(spec: str, n_modes: int) -> np.ndarray:
     """Per-block modal gains: ``"0:100=1.0,100:500=0.8,500:=0.5"`` -> (n_modes,) gains.
 
@@ -44,6 +77,8 @@ def parse_blocks(spec: str, n_modes: int) -> np.ndarray:
             val = float(val)
         except ValueError:
             raise ValueError(f"block {part!r}: expected START:END=GAIN") from None
+        if lo >= hi:
+            raise ValueError(f"block {part!r}: START must be below END")
         if not 0 <= lo < hi <= n_modes:
             raise ValueError(f"block {part!r}: modes {lo}..{hi} outside 0..{n_modes}")
         g[lo:hi] = val
@@ -75,13 +110,23 @@ def _print_status(st: dict) -> None:
               f"{p['restarts']:>8}  {'; '.join(notes)}")
 
 
+def _seconds(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not 0 < v < 1e6:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected seconds, a number > 0")
+    return v
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="rtcctl", description="steer a running rtcd")
     ap.add_argument("--instance", help="rtcd instance (default $RTCD_INSTANCE, or the only "
                                        "one running)")
     ap.add_argument("--endpoint", help="request endpoint (default the instance's ipc socket)")
     ap.add_argument("--runtime-dir", help="runtime directory of the sockets")
-    ap.add_argument("--timeout", type=float, default=10.0, help="reply timeout, s")
+    ap.add_argument("--timeout", type=_seconds, default=10.0, help="reply timeout, s")
     ap.add_argument("--json", action="store_true", help="print results as JSON")
     sub = ap.add_subparsers(dest="command", required=True)
     sub.add_parser("status", help="state of every process, loop, gains, model")
@@ -105,8 +150,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("record", help="record telemetry of streams to FITS")
     p.add_argument("frames", type=int)
     p.add_argument("--out", required=True, help="FITS file")
-    p.add_argument("--streams", help="comma-separated stream names (default camera, modes, "
-                                     "tweeter loop channel)")
+    p.add_argument("--streams", help="comma-separated stream names (default camera, modes "
+                                     "and, while the loop is closed, the tweeter loop channel)")
     p = sub.add_parser("restart", help="restart one process")
     p.add_argument("name")
     sub.add_parser("reset-stats", help="clear the timing statistics")
@@ -139,6 +184,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--woofer", default="dm00")
     p.set_defaults(func=cmd_dataset, local=True)
     streams_cmd.add_parsers(sub)
+    for p in sub.choices.values():   # --json also after the command
+        p.add_argument("--json", action="store_true", default=argparse.SUPPRESS,
+                       help="print results as JSON")
     return ap
 
 
@@ -198,6 +246,34 @@ def cmd_calibrate(args) -> int:
     return 0
 
 
+def _record(client, args):
+    """Run ``record``; if this command is interrupted (Ctrl-C, SIGTERM) or gives up
+    waiting, cancel the recording in the daemon, which would otherwise go on
+    holding its frames in memory."""
+    import uuid
+
+    from ..client import TransportError
+    from ..interrupt import Terminated, terminate_raises
+    names = args.streams.split(",") if args.streams else None
+    token = uuid.uuid4().hex
+    wait = max(args.timeout, 30.0 + args.frames / 100)
+    try:
+        with terminate_raises():
+            return client.call("record", timeout_s=wait, frames=args.frames,
+                               out=os.path.abspath(args.out), streams=names, token=token,
+                               wait_s=wait)
+    except (KeyboardInterrupt, Terminated, TransportError) as exc:
+        try:
+            client.call("record_cancel", timeout_s=2.0, token=token)
+        except Exception:  # noqa: BLE001 - the daemon cancels it at its timeout anyway
+            pass
+        if isinstance(exc, TransportError):
+            raise
+        print("rtcctl: record interrupted: the recording was cancelled, nothing written",
+              file=sys.stderr)
+        raise SystemExit(143 if isinstance(exc, Terminated) else 130) from None
+
+
 def main(argv=None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
@@ -213,6 +289,9 @@ def main(argv=None) -> int:
         if cmd == "status":
             res = client.call("status")
         elif cmd == "loop":
+            if args.at_frame is not None and not 1 <= args.at_frame <= MAX_FRAME:
+                ap.error(f"--at-frame {args.at_frame}: expected a camera frame in "
+                         f"1..{MAX_FRAME}")
             extra = {} if args.at_frame is None else {"at_frame": args.at_frame}
             res = client.call("loop", state=args.state, **extra)
         elif cmd in ("gain", "leak", "tt-gain", "tt-leak"):
@@ -221,13 +300,14 @@ def main(argv=None) -> int:
             res = client.call("zero")
         elif cmd == "modal-gains":
             if bool(args.file) == bool(args.blocks):
-                print("rtcctl: modal-gains needs a FILE or --blocks, not both", file=sys.stderr)
+                print("rtcctl: modal-gains needs a FILE or --blocks (one of the two)",
+                      file=sys.stderr)
                 return 2
             if args.file:
                 try:
-                    gains = np.load(args.file, allow_pickle=False)
-                except (OSError, ValueError) as exc:
-                    print(f"rtcctl: cannot read {args.file}: {exc}", file=sys.stderr)
+                    gains = load_gains(args.file)
+                except ValueError as exc:
+                    print(f"rtcctl: modal-gains {args.file}: {exc}", file=sys.stderr)
                     return 2
             else:
                 n = args.n_modes
@@ -241,12 +321,14 @@ def main(argv=None) -> int:
                     return 2
             res = client.call("modal_gains", gains=[float(v) for v in np.ravel(gains)])
         elif cmd == "swap-reconstructor":
+            if not args.file.strip():
+                ap.error("swap-reconstructor needs a model file (.npz or .onnx)")
             res = client.call("swap", timeout_s=max(args.timeout, 90.0),
                               path=os.path.abspath(args.file))
         elif cmd == "record":
-            names = args.streams.split(",") if args.streams else None
-            res = client.call("record", timeout_s=max(args.timeout, 30.0 + args.frames / 100),
-                              frames=args.frames, out=os.path.abspath(args.out), streams=names)
+            if not args.out.strip():
+                ap.error("record --out needs a FITS file name")
+            res = _record(client, args)
         elif cmd == "restart":
             res = client.call("restart", name=args.name)
         elif cmd == "reset-stats":

@@ -74,6 +74,7 @@ def main(argv=None) -> int:
                    help="override one configuration value (e.g. camera.sim.pupil_pixels=120)")
     sub.add_parser("schema", help="print every configuration key")
     args = ap.parse_args(argv)
+    _check_job_args(ap, args)
 
     from ..config import ConfigError, load_config, schema_doc
     if args.command == "schema":
@@ -89,7 +90,12 @@ def main(argv=None) -> int:
     if args.command in ("calibrate", "dataset"):   # no loop while poking the test channel
         overrides = overrides or {}
         for section, key in (("reconstructor", "model"), ("controller", "m2c")):
-            overrides[section] = {**(overrides.get(section) or {}), key: None}
+            given = overrides.get(section) or {}
+            if not isinstance(given, dict):
+                print(f"rtcd: bad --set: {section} = {given!r}: expected a mapping of its keys "
+                      f"(e.g. --set {section}.KEY=VALUE)", file=sys.stderr)
+                return 2
+            overrides[section] = {**given, key: None}
 
     from ..config import check_config
     try:
@@ -142,6 +148,26 @@ def main(argv=None) -> int:
     except RuntimeError as exc:
         print(f"rtcd: {exc}", file=sys.stderr)
         return 1
+
+
+def _check_job_args(ap, args) -> None:
+    """Refuse impossible calibrate/dataset arguments before any bench starts."""
+    if args.command not in ("calibrate", "dataset"):
+        return
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        ap.error(f"--out {args.out}: exists and is not a folder")
+    if args.command == "calibrate":
+        if args.modes < 1 or args.average < 1 or args.validation < 0:
+            ap.error("need --modes >= 1, --average >= 1 and --validation >= 0")
+        return
+    for name, value, lo in (("--frames", args.frames, 1), ("--chunk", args.chunk, 1),
+                            ("--workers", args.workers, 1), ("--modes", args.modes, 1),
+                            ("--settle", args.settle, 0)):
+        if value < lo:
+            ap.error(f"{name} {value}: expected >= {lo}")
+    if args.controlled_modes < args.modes:
+        ap.error(f"--controlled-modes {args.controlled_modes} is below --modes {args.modes}: "
+                 "the labels are the first --modes of the modes the screens are drawn in")
 
 
 def parse_set_items(items) -> list:

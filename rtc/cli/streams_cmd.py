@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 
 from streams import Stream, StreamError, list_streams, shm_dir
 
@@ -32,8 +33,11 @@ def cmd_streams(args) -> int:
 def cmd_stream(args) -> int:
     try:
         s = Stream.open(args.name, args.dir)
+    except ValueError as exc:           # not a stream name at all
+        print(f"rtcctl: stream {args.name!r}: {exc}", file=sys.stderr)
+        return 2
     except StreamError as exc:
-        print(f"rtcctl: {exc}")
+        print(f"rtcctl: {exc}", file=sys.stderr)
         return 3
     try:
         info = s.info()

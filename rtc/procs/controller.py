@@ -109,8 +109,8 @@ class ControllerWorker(Worker):
     # ---------------------------------------------------------------- commands
     def _number(self, args, key, lo, hi) -> float:
         v = args.get("value")
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) \
-                or not lo <= v <= hi:
+        # the range first: a huge int would overflow the finiteness test; NaN fails it
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
             raise protocol.CommandError("bad_value", f"{key} must be a number in [{lo}, {hi}], "
                                                      f"got {v!r}")
         return float(v)
@@ -121,11 +121,21 @@ class ControllerWorker(Worker):
             v = self._number(args, cmd, 0.0, hi)
             return self.stage(lambda: self._set(cmd, v))
         if cmd == "modal_gains":
-            g = np.asarray(args.get("gains"), dtype=np.float64)
             n = self.m2c.shape[0]
-            if g.shape != (n,) or not np.all(np.isfinite(g)) or np.any(g < 0) or np.any(g > 10):
+            try:
+                g = np.asarray(args.get("gains"), dtype=np.float64)
+            except (TypeError, ValueError):
+                raise protocol.CommandError("bad_value", f"modal gains must be {n} numbers, "
+                                                         "got non-numeric values") from None
+            if g.shape != (n,):
                 raise protocol.CommandError("bad_value", f"modal gains must be {n} finite "
                                                          f"values in [0, 10], got shape {g.shape}")
+            bad = np.flatnonzero(~(np.isfinite(g) & (g >= 0) & (g <= 10)))
+            if bad.size:
+                raise protocol.CommandError(
+                    "bad_value", f"modal gains must be finite values in [0, 10]: mode "
+                                 f"{bad[0]} is {float(g[bad[0]])}"
+                                 + (f" ({bad.size} modes out of range)" if bad.size > 1 else ""))
             g = g.astype(np.float32)
             return self.stage(lambda: self._set("modal_gains", g))
         if cmd == "loop":
@@ -136,9 +146,9 @@ class ControllerWorker(Worker):
             at = args.get("at_frame")
             if at is None:
                 return self.stage(lambda: self._loop_now(state == "close"))
-            if isinstance(at, bool) or not isinstance(at, int) or at < 1:
+            if isinstance(at, bool) or not isinstance(at, int) or not 1 <= at < 2 ** 63:
                 raise protocol.CommandError("bad_value", f"at_frame must be a camera frame "
-                                                         f"number >= 1, got {at!r}")
+                                                         f"number in [1, 2^63), got {at!r}")
             return self.stage(lambda: self._schedule_loop(state == "close", at))
         if cmd == "zero":
             return self.stage(self._zero)

@@ -98,7 +98,12 @@ class ReconstructorWorker(Worker):
 
     def _prepare(self, path: str):
         """Load, validate and warm a model; raise CommandError('bad_value') when unusable."""
-        if not isinstance(path, str) or not os.path.isfile(path):
+        if not isinstance(path, str) or not path:
+            raise protocol.CommandError("bad_value", f"swap needs a model file, got {path!r}")
+        if os.path.isdir(path):
+            raise protocol.CommandError("bad_value", f"{path} is a directory, not a model file "
+                                                     "(.npz or .onnx)")
+        if not os.path.isfile(path):
             raise protocol.CommandError("bad_value", f"reconstructor file {path!r} not found")
         try:
             model = self._load(path)

@@ -83,13 +83,22 @@ def test_torch_optics_equal_the_bench_and_the_fit_improves_on_its_start(capsys):
     assert all(40 <= s < 80 for s in out["input_per_screen_nm"])
     assert out["refined_nm"] < out["models"][CNN]["residual_nm"]
     assert len(out["index_per_screen"]) == 2 and sum(r["count"] for r in out["by_index"]) == 2
+    # at the true screen the misfit is the noise alone: 0 on a noiseless bench
+    assert all(m < 1e-3 for m in out["truth_misfit_per_screen"])
+    # a start moved all the way to the truth is the truth
+    assert mod.main(["--cnn", CNN, "--n", "1", "--iterations", "1", "--bin", "40", "80",
+                     "--pupil-pixels", "60", "--noiseless", "--threads", "1",
+                     "--toward-truth", "1"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["start_per_screen_nm"] == [0.0] and out["refined_nm"] < 1.0
 
 
-def test_bad_stages_are_refused():
+def test_bad_stages_and_fractions_are_refused():
     mod = load_benchmark("phase_retrieval_bound")
-    for stages in (["200", "50"], ["0", "10"], ["100", "2000"]):
+    for bad in (["--stages", "200", "50"], ["--stages", "0", "10"], ["--stages", "100", "2000"],
+                ["--toward-truth", "1.5"], ["--toward-truth", "-0.1"]):
         with pytest.raises(SystemExit) as exc:
-            mod.main(["--stages", *stages])
+            mod.main(bad)
         assert exc.value.code == 2
 
 

@@ -44,6 +44,21 @@ def test_valid_config_fills_defaults_and_resolves_paths(tmp_path, assets):
     ({"dms": {"woofer": {"driver": "stream"}}}, "dms.woofer.target", "foreign stream"),
     ({"controller": {"tip_tilt": {"matrix": [[1, 0]]}}}, "controller.tip_tilt.matrix",
      "a 2x2 matrix"),
+    ({"controller": {"tip_tilt": {"matrix": [[1, 2], [3]]}}}, "controller.tip_tilt.matrix",
+     "a 2x2 matrix"),
+    ({"controller": {"tip_tilt": {"matrix": [[float("nan"), 0], [0, 1]]}}},
+     "controller.tip_tilt.matrix", "finite numbers"),
+    ({"controller": {"gain": "1e-3"}}, "controller.gain", "YAML reads 1e-3 as text"),
+    ({"stream_cb_frames": 10 ** 400}, "stream_cb_frames", "an integer of a sensible size"),
+    ({"controller": {"mode_limit_nm": 10 ** 400}}, "controller.mode_limit_nm", "a finite number"),
+    ({"camera": {"shape": [1000000, 1000000]}}, "camera.shape", "at most 65536"),
+    ({"dms": {"tweeter": {"name": "dm00"}}}, "dms.tweeter.name", "other than dms.woofer.name"),
+    ({"reconstructor": {"output": "camwfs"}}, "reconstructor.output", "also the camera stream"),
+    ({"camera": {"stream": "dm01disp03"}}, "controller.tweeter_channel",
+     "also the camera stream"),
+    ({"camera": {"stream": "../../tmp/evil"}}, "camera.stream", "without '/'"),
+    ({"instance": "a/b"}, "instance", "without '/'"),
+    ({"dms": {"channels": 2}}, "controller.tweeter_channel", "a channel in 0..1"),
 ])
 def test_bad_values_name_key_value_and_expectation(tmp_path, assets, sections, key, fragment):
     with pytest.raises(ConfigError) as e:
@@ -51,6 +66,47 @@ def test_bad_values_name_key_value_and_expectation(tmp_path, assets, sections, k
     assert e.value.key == key
     assert fragment in str(e.value)
     assert f"config key '{key}'" in str(e.value)
+
+
+def test_a_directory_and_a_non_npy_file_are_named_as_such(tmp_path, assets):
+    (tmp_path / "m2c_dir.npy").mkdir()
+    with pytest.raises(ConfigError, match="a file \\(this is a directory\\)"):
+        load_config(_cfg(tmp_path, assets, controller={"m2c": str(tmp_path / "m2c_dir.npy")}))
+    (tmp_path / "junk.npy").write_bytes(os.urandom(200))
+    with pytest.raises(ConfigError, match="no numpy header") as e:
+        load_config(_cfg(tmp_path, assets, controller={"m2c": str(tmp_path / "junk.npy")}))
+    assert "pickle" not in str(e.value)
+
+
+def test_a_config_that_is_not_utf8_or_not_a_mapping_with_overrides(tmp_path, assets):
+    p = tmp_path / "binary.yaml"
+    p.write_bytes(b"\xff\xfe\x00garbage")
+    with pytest.raises(ConfigError, match="UTF-8"):
+        load_config(p)
+    p = tmp_path / "list.yaml"
+    p.write_text("- a\n- b\n")
+    with pytest.raises(ConfigError, match="a mapping"):
+        load_config(p, overrides={"controller": {"gain": 0.1}})
+
+
+@pytest.mark.parametrize("sim, key, fragment", [
+    ({"pupil_pixels": 7}, "camera.sim.pupil_pixels", "60, 120, 240 or 480"),
+    ({"seeing_arcsec": "bad"}, "camera.sim.seeing_arcsec", "a finite number"),
+    ({"wind_mps": float("nan")}, "camera.sim.wind_mps", "a finite number"),
+    ({"magnitude": float("inf")}, "camera.sim.magnitude", "a finite number"),
+    ({"loop_delay": -3}, "camera.sim.loop_delay", ">= 1"),
+    ({"lockstep": "maybe"}, "camera.sim.lockstep", "true or false"),
+    ({"turbulence_channel": 3}, "camera.sim.turbulence_channel", "other than the loop's"),
+    ({"nosuch": 1}, "camera.sim", "unknown: ['nosuch']"),
+])
+def test_the_simulated_camera_is_checked_at_load(tmp_path, assets, sim, key, fragment):
+    pytest.importorskip("hcipy")
+    with pytest.raises(ConfigError) as e:
+        load_config(_cfg(tmp_path, assets, camera={"driver": "sim", "sim": sim}))
+    assert e.value.key == key and fragment in str(e.value), str(e.value)
+    with pytest.raises(ConfigError, match="dms.woofer.shape.*11, 11"):
+        load_config(_cfg(tmp_path, assets, camera={"driver": "sim"},
+                         dms={"woofer": {"shape": [9, 9]}}))
 
 
 def test_missing_required_key(tmp_path, assets):
@@ -121,3 +177,36 @@ def test_rtcctl_without_daemon_says_so(rtc_env):
                        text=True, timeout=30)
     assert r.returncode == 1
     assert "no rtcd running" in r.stderr
+
+
+def test_a_key_given_twice_is_refused(tmp_path, assets):
+    p = tmp_path / "dup.yaml"
+    p.write_text(open(_cfg(tmp_path, assets)).read() + "loop: aol1\nloop: aol2\n")
+    with pytest.raises(ConfigError, match="'loop' is given twice"):
+        load_config(p)
+
+
+def test_the_simulation_block_names_its_keys_and_takes_overrides(tmp_path, assets):
+    cfg = yaml.safe_load(open(_cfg(tmp_path, assets)))
+    cfg["simulation"] = {"controller": {"gain": 0.3}}
+    p = tmp_path / "sim.yaml"
+    p.write_text(yaml.safe_dump(cfg))
+    assert load_config(p, simulate_hardware=True)["controller"]["gain"] == 0.3
+    got = load_config(p, simulate_hardware=True,
+                      overrides={"simulation": {"controller": {"gain": 0.2}}})
+    assert got["controller"]["gain"] == 0.2
+    cfg["simulation"] = {"nosuch": 1}
+    p.write_text(yaml.safe_dump(cfg))
+    with pytest.raises(ConfigError) as e:
+        load_config(p, simulate_hardware=True)
+    assert e.value.key == "simulation.nosuch"
+
+
+def test_endpoints_and_directories_are_checked(tmp_path, assets):
+    with pytest.raises(ConfigError, match="command.publish.*ipc:// or tcp://"):
+        load_config(_cfg(tmp_path, assets, command={"publish": "garbage"}))
+    f = tmp_path / "afile"
+    f.write_text("x")
+    for key in ("stream_dir", "runtime_dir"):
+        with pytest.raises(ConfigError, match=f"'{key}'.*a directory"):
+            load_config(_cfg(tmp_path, assets, **{key: str(f)}))

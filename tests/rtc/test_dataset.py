@@ -18,6 +18,8 @@ from models.dataset import ChunkedDataset  # noqa: E402
 from rtc_helpers import processes_mentioning as _processes_mentioning  # noqa: E402
 from rtc.dataset import draw_screens  # noqa: E402
 
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
 
 def test_screens_follow_the_requested_rms_and_power_law():
     rng = np.random.default_rng(0)
@@ -211,3 +213,28 @@ def test_rtcctl_dataset_records_through_a_running_rtcd(rtcd_factory, rtc_env, tm
     bad = subprocess.run(cmd[:-4] + ["--modes", "50", "--controlled-modes", "40"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 3 and "modes" in bad.stderr
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--frames", "0"], "--frames 0: expected >= 1"),
+    (["--chunk", "0"], "--chunk 0: expected >= 1"),
+    (["--workers", "0"], "--workers 0: expected >= 1"),
+    (["--modes", "0"], "--modes 0: expected >= 1"),
+    (["--modes", "50", "--controlled-modes", "10"], "is below --modes 50"),
+])
+def test_rtcd_dataset_refuses_impossible_arguments_before_any_bench(tmp_path, args, words):
+    r = subprocess.run([sys.executable, "-m", "rtc.cli.rtcd", "dataset", "--config",
+                        "configs/magaox.yaml", "--simulate", "--out", str(tmp_path / "d"), *args],
+                       capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 2 and words in r.stderr, r.stderr
+    assert not (tmp_path / "d").exists()
+
+
+def test_rtcd_dataset_and_calibrate_refuse_an_out_that_is_a_file(tmp_path):
+    f = tmp_path / "afile"
+    f.write_text("x")
+    for cmd in ("dataset", "calibrate"):
+        r = subprocess.run([sys.executable, "-m", "rtc.cli.rtcd", cmd, "--config",
+                            "configs/magaox.yaml", "--simulate", "--out", str(f)],
+                           capture_output=True, text=True, timeout=60, cwd=ROOT)
+        assert r.returncode == 2 and "exists and is not a folder" in r.stderr, r.stderr

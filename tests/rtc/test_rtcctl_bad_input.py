@@ -1,0 +1,161 @@
+"""Bad input to rtcctl and the daemon: a clear error with the right exit code, no
+traceback, the daemon keeps its state; recordings that cannot finish are cancelled;
+a daemon that was killed leaves nothing that blocks or outlives the next one."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from rtc import protocol
+from rtc.client import Client, TransportError
+
+from rtc_helpers import write_config
+
+
+def rtcctl(*args, timeout=60):
+    r = subprocess.run([sys.executable, "-m", "rtc.cli.rtcctl", "--instance", "test", *args],
+                       capture_output=True, text=True, timeout=timeout)
+    assert "Traceback" not in r.stderr, (args, r.stderr)
+    return r.returncode, r.stdout, r.stderr
+
+
+def test_bad_input_is_named_and_changes_nothing(rtcd_factory, assets, tmp_path):
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    d.wait_running()
+    assert rtcctl("gain", "0.25")[0] == 0
+    code, out, _ = rtcctl("status", "--json")            # --json after the command too
+    assert code == 0 and json.loads(out)["gain"] == 0.25
+
+    # modal-gains files
+    (tmp_path / "empty.npy").write_bytes(b"")
+    (tmp_path / "text.npy").write_text("1 2 3\n")
+    np.save(tmp_path / "str.npy", np.array(["a"] * 20))
+    np.save(tmp_path / "two_d.npy", np.ones((4, 5)))
+    np.save(tmp_path / "complex.npy", np.ones(20, complex))
+    nan = np.ones(20)
+    nan[3] = np.nan
+    np.save(tmp_path / "nan.npy", nan)
+    for name, code_, words in (("empty.npy", 2, "empty"), ("text.npy", 2, "not a .npy"),
+                               ("str.npy", 2, "real numbers"), ("two_d.npy", 2, "1-D"),
+                               ("complex.npy", 2, "real numbers"), ("nan.npy", 3, "mode 3 is nan")):
+        code, _, err = rtcctl("modal-gains", str(tmp_path / name))
+        assert code == code_ and words in err, (name, err)
+    code, _, err = rtcctl("modal-gains", "--blocks", "5:2=1")
+    assert code == 2 and "START must be below END" in err
+    code, _, err = rtcctl("modal-gains")
+    assert code == 2 and "one of the two" in err
+
+    # swap-reconstructor
+    (tmp_path / "dir.npz").mkdir()
+    code, _, err = rtcctl("swap-reconstructor", str(tmp_path / "dir.npz"))
+    assert code == 3 and "is a directory" in err
+    assert rtcctl("swap-reconstructor", "")[0] == 2
+
+    # loop, stream, client options
+    code, _, err = rtcctl("loop", "close", "--at-frame", str(2 ** 64))
+    assert code == 2 and "--at-frame" in err
+    for name in ("", "../etc/passwd"):
+        code, _, err = rtcctl("stream", name)
+        assert code == 2 and "stream" in err
+    for t in ("nan", "-1", "0"):
+        code, _, err = rtcctl("--timeout", t, "status")
+        assert code == 2 and "seconds" in err
+    code, _, err = rtcctl("--endpoint", "garbage", "status")
+    assert code == 1 and "cannot connect" in err
+
+    # malformed values straight on the wire are refused as bad values, not failures
+    for cmd, args in (("gain", {"value": 10 ** 30}), ("record", {"frames": 5, "out": "x.fits",
+                                                                 "streams": "camwfs"}),
+                      ("restart", {"name": ["a"]}), ("modal_gains", {"gains": ["a"] * 20}),
+                      ("loop", {"state": "close", "at_frame": 2 ** 63})):
+        with pytest.raises(protocol.CommandError) as exc:
+            d.call(cmd, **args)
+        assert exc.value.code == "bad_value", (cmd, str(exc.value))
+
+    # record: the output is checked before any frame is taken; no more frames than fit
+    code, _, err = rtcctl("record", "5", "--out", str(tmp_path))
+    assert code == 3 and "is a directory" in err
+    code, _, err = rtcctl("record", "5", "--out", str(tmp_path / "nowhere" / "t.fits"))
+    assert code == 3 and "does not exist" in err
+    code, _, err = rtcctl("record", str(10 ** 9), "--out", str(tmp_path / "big.fits"))
+    assert code == 3 and "GiB" in err and "at most" in err
+    # the loop is open: its tweeter channel is not written, so it is not in the default
+    code, out, _ = rtcctl("--json", "record", "3", "--out", str(tmp_path / "open.fits"))
+    assert code == 0 and sorted(json.loads(out)["streams"]) == ["aol1_modevalWFS", "camwfs"]
+
+    # an acknowledged setting shows in the very next status
+    for g in (0.41, 0.42, 0.43):
+        assert rtcctl("gain", str(g))[0] == 0
+        assert json.loads(rtcctl("--json", "status")[1])["gain"] == g
+    st = d.call("status")
+    assert st["gain"] == 0.43 and st["loop"] == "open"
+    assert all(p["state"] == "running" for p in st["processes"].values())
+
+
+def _wait_no_recording(d, timeout=5.0):
+    """True once the daemon holds no recording (cancelling all: none is left to cancel)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if d.call("record_cancel")["cancelled"] == 0:
+            return True
+        time.sleep(0.1)
+    return False
+
+
+def test_an_abandoned_recording_is_cancelled(rtcd_factory, assets, tmp_path):
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    d.wait_running()
+    out = tmp_path / "long.fits"
+    # rtcctl stopped by SIGTERM cancels its recording (100 Hz camera: 1000 s of frames)
+    p = subprocess.Popen([sys.executable, "-m", "rtc.cli.rtcctl", "--instance", "test",
+                          "record", "100000", "--out", str(out), "--streams", "camwfs"],
+                         stderr=subprocess.PIPE, text=True)
+    time.sleep(2.0)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=20)
+    assert p.returncode == 143 and "cancelled" in err, err
+    assert _wait_no_recording(d, 1.0)   # gone already (so nothing was left to cancel)
+    assert not out.exists()
+    # a client that stops waiting without a word: the daemon cancels at the client's timeout
+    c = Client(instance="test", timeout_s=10)
+    with pytest.raises(TransportError):
+        c.call("record", timeout_s=0.3, frames=100000, out=str(out), streams=["camwfs"],
+               token="t1", wait_s=1.0)
+    assert d.call("record_cancel", token="other")["cancelled"] == 0
+    time.sleep(1.5)
+    assert d.call("record_cancel", token="t1")["cancelled"] == 0    # already cancelled, gone
+    assert "outlived its client's timeout" in d.logs()
+    assert not out.exists()
+    assert all(p["state"] == "running" for p in d.call("status")["processes"].values())
+
+
+def test_after_a_killed_daemon_rtcctl_says_so_and_the_next_one_cleans_up(
+        rtcd_factory, rtc_env, assets, tmp_path):
+    from conftest import Rtcd, pid_alive
+    config = write_config(tmp_path / "rtcd.yaml", assets)
+    first = Rtcd(config, rtc_env)
+    try:
+        first.wait_running()
+        first.proc.kill()
+        first.proc.wait(10)
+        deadline = time.monotonic() + 10
+        while any(pid_alive(p) for p in first.pids) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not any(pid_alive(p) for p in first.pids)
+    finally:
+        first.log.close()
+    assert os.listdir(rtc_env["shm"]), "the killed daemon's streams are there"
+    t0 = time.monotonic()
+    code, _, err = rtcctl("status")
+    assert code == 1 and "did not stop cleanly" in err and time.monotonic() - t0 < 5
+    # the next daemon takes over the instance, and at its stop removes the leftovers too
+    # (the fixture checks that no stream or runtime file is left)
+    second = rtcd_factory(config)
+    second.wait_running()
+    assert "did not stop cleanly" in second.logs()
