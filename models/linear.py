@@ -243,6 +243,18 @@ class LinearModel:
             wrong format, missing key, bad shape or dtype, non-finite values.
         """
         path = os.fspath(path)
+        if os.path.isdir(path):
+            raise ModelError(f"{path}: a directory, not a linear model file")
+        try:
+            with open(path, "rb") as f:
+                magic = f.read(4)
+        except FileNotFoundError:
+            raise ModelError(f"{path}: no such file") from None
+        except OSError as exc:
+            raise ModelError(f"{path}: cannot be read ({exc.strerror})") from None
+        if magic[:2] != b"PK" and magic != b"\x93NUM":
+            raise ModelError(f"{path}: not a readable .npz file (no zip header): not a "
+                             "linear model file")
         try:
             archive = np.load(path, allow_pickle=False)
         except FileNotFoundError:

@@ -480,6 +480,36 @@ def parse_reconstructors(items) -> list:
     return out
 
 
+def _check_runs(cfg: dict, args, recons) -> str | None:
+    """What would make a run fail, found before the first one starts (each takes tens
+    of seconds): the conditions' bench values, the work folder, each model against
+    the camera and the controller. None when all is well."""
+    import copy
+
+    from drivers.base import DriverError
+    from drivers.simcam import check_sim_camera
+
+    from .config import ConfigError, check_model_fits
+    if args.work_dir is not None and not os.path.isdir(args.work_dir):
+        return f"--work-dir {args.work_dir}: no such folder"
+    for seeing in args.seeing:
+        for wind in args.wind:
+            trial = copy.deepcopy(cfg)
+            trial["camera"]["sim"] = {**(trial["camera"]["sim"] or {}), "seeing_arcsec": seeing,
+                                      "wind_mps": wind, "nd": args.nd}
+            try:
+                check_sim_camera(trial)
+            except DriverError as exc:
+                return f"--seeing {seeing:g} --wind {wind:g} --nd {args.nd:g}: {exc}"
+    n_modes = int(np.load(cfg["controller"]["m2c"], mmap_mode="r").shape[0])
+    for name, path in recons:
+        try:
+            check_model_fits(cfg, path, n_modes, key=f"--reconstructor {name}")
+        except ConfigError as exc:
+            return str(exc)
+    return None
+
+
 def _raise_interrupt(signum, frame):
     raise KeyboardInterrupt(f"signal {signum}")
 
@@ -514,6 +544,10 @@ def main(argv=None) -> int:
     if cfg["camera"]["driver"] != "sim":
         print("rtcd experiment: the camera of this configuration is not the simulated bench",
               file=sys.stderr)
+        return 2
+    problem = _check_runs(cfg, args, recons)
+    if problem:
+        print(f"rtcd experiment: {problem}", file=sys.stderr)
         return 2
     os.makedirs(os.path.join(args.out, "runs"), exist_ok=True)
     seeds = [args.seed + i for i in range(args.repeats)]

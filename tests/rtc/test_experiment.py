@@ -125,21 +125,39 @@ def test_experiment_refuses_a_missing_model(tmp_path):
     assert "/nonexistent.onnx" in r.stderr
 
 
-def test_a_failing_run_is_reported_with_the_daemon_log(rtc_env, tmp_path):
+def test_a_bad_model_is_refused_before_any_run(rtc_env, tmp_path):
     cfg = tmp_path / "bench.yaml"
     np.save(tmp_path / "m2c.npy", np.zeros((10, 2500), np.float32))
     cfg.write_text("instance: test\ncamera: {driver: sim, rate_hz: 2000.0}\n"
                    "reconstructor: {model: null}\ncontroller: {m2c: m2c.npy}\n")
     bad = tmp_path / "garbage.onnx"
     bad.write_bytes(b"not an onnx file")
+    base = [sys.executable, "-m", "rtc.cli.rtcd", "experiment", "--config", str(cfg),
+            "--out", str(tmp_path / "x"), "--repeats", "1", "--iterations", "20",
+            "--no-fitting-error", "--work-dir", rtc_env["root"]]
+    for extra, words in ((["--reconstructor", f"cnn={bad}"], "garbage.onnx"),
+                         (["--reconstructor", f"cnn={bad}", "--seeing", "-1"], "seeing")):
+        r = subprocess.run(base + extra, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2 and words in r.stderr, r.stderr[-2000:]
+        assert "Traceback" not in r.stderr
+    assert not (tmp_path / "x").exists()
+    assert sorted(os.listdir(rtc_env["root"])) == ["run", "shm"]   # no run was started
+
+
+def test_a_failing_run_is_reported_with_the_daemon_log(rtc_env, tmp_path, assets):
+    cfg = tmp_path / "bench.yaml"
+    cfg.write_text(f"instance: test\ncamera: {{driver: sim, rate_hz: 2000.0}}\n"
+                   f"reconstructor: {{model: null}}\ncontroller: {{m2c: {assets['m2c']}}}\n")
+    # the daemon cannot bind its request socket to an address this machine does not have
     r = subprocess.run([sys.executable, "-m", "rtc.cli.rtcd", "experiment", "--config", str(cfg),
-                        "--out", str(tmp_path / "x"), "--reconstructor", f"cnn={bad}",
+                        "--out", str(tmp_path / "x"), "--reconstructor", f"lin={assets['model']}",
                         "--seeing", "0.3", "--wind", "18", "--repeats", "1", "--iterations", "20",
-                        "--no-fitting-error", "--work-dir", rtc_env["root"]],
+                        "--no-fitting-error", "--work-dir", rtc_env["root"],
+                        "--set", "command.endpoint=tcp://192.0.2.1:5999"],
                        capture_output=True, text=True, timeout=180)
     assert r.returncode == 1, r.stderr[-2000:]
-    assert "s0.3_w18_nd2_cnn seed 100 failed" in r.stderr
-    assert "garbage.onnx" in r.stderr
+    assert "s0.3_w18_nd2_lin seed 100 failed" in r.stderr
+    assert "192.0.2.1" in r.stderr
     assert [p for p in os.listdir(rtc_env["root"]) if p.startswith("rtcd-experiment-")] == []
 
 
