@@ -334,7 +334,7 @@ def _need_file(key: str, p) -> None:
         raise ConfigError(key, p, "an existing file (not found)")
 
 
-def _load_npy(key: str, p) -> np.ndarray:
+def _load_npy(key: str, p, mmap: bool = False) -> np.ndarray:
     _need_file(key, p)
     try:
         with open(p, "rb") as f:
@@ -344,7 +344,7 @@ def _load_npy(key: str, p) -> np.ndarray:
     if not is_npy:
         raise ConfigError(key, p, "a .npy array (numpy.save); this file has no numpy header")
     try:
-        return np.load(p, allow_pickle=False)
+        return np.load(p, allow_pickle=False, mmap_mode="r" if mmap else None)
     except Exception as exc:  # noqa: BLE001 - any unreadable file is a config error
         raise ConfigError(key, p, f"a readable .npy array ({exc})") from None
 
@@ -449,6 +449,13 @@ def check_config(cfg: dict) -> None:
             raise ConfigError("camera.replay.file", None, "a frame cube file for the replay "
                                                           "driver")
         _need_file("camera.replay.file", f)
+        if f.endswith(".npy"):     # the header only: a cube may be large
+            cube = _load_npy("camera.replay.file", f, mmap=True)
+            frame = list(cube.shape[-2:]) if cube.ndim in (2, 3) else None
+            if frame != cam["shape"]:
+                raise ConfigError("camera.replay.file", f,
+                                  f"a cube of {cam['shape']} frames (camera.shape), got an "
+                                  f"array of shape {cube.shape}")
     for dm in ("woofer", "tweeter"):
         d = cfg["dms"][dm]
         if d["driver"] == "stream" and not d["target"]:

@@ -129,8 +129,10 @@ def test_m2c_shape_against_tweeter_and_model(tmp_path, assets):
 
 
 def test_crop_outside_the_frame(tmp_path, assets):
+    np.save(tmp_path / "small.npy", np.zeros((2, 40, 40), np.uint16))
     with pytest.raises(ConfigError, match="reconstructor.model.*crops inside the .*camera frame"):
-        load_config(_cfg(tmp_path, assets, camera={"shape": [40, 40]}))
+        load_config(_cfg(tmp_path, assets, camera={"shape": [40, 40], "replay": {
+            "file": str(tmp_path / "small.npy")}}))
 
 
 def test_unreadable_yaml_and_missing_file(tmp_path):
@@ -210,3 +212,9 @@ def test_endpoints_and_directories_are_checked(tmp_path, assets):
     for key in ("stream_dir", "runtime_dir"):
         with pytest.raises(ConfigError, match=f"'{key}'.*a directory"):
             load_config(_cfg(tmp_path, assets, **{key: str(f)}))
+
+
+def test_the_replay_cube_matches_the_camera(tmp_path, assets):
+    np.save(tmp_path / "cube.npy", np.zeros((3, 130, 130), np.uint16))
+    with pytest.raises(ConfigError, match=r"camera.replay.file.*\[120, 120\] frames.*130, 130"):
+        load_config(_cfg(tmp_path, assets, camera={"replay": {"file": str(tmp_path / "cube.npy")}}))
