@@ -34,7 +34,7 @@ import uuid
 
 import zmq
 
-from streams import Stream, StreamError, stream_path
+from streams import Stream, StreamError, pid_alive, stream_path
 
 from . import protocol
 from .config import loop_streams
@@ -499,7 +499,7 @@ class Daemon:
                 pid = int(s.header["creatorPID"])
             finally:
                 s.close()
-            if not _pid_alive(pid):
+            if not pid_alive(pid):
                 self._stale_streams[name] = pid
         if self._stale_streams:
             log.warning("a previous rtcd %s did not stop cleanly; reusing its streams %s "
@@ -523,21 +523,6 @@ class Daemon:
 
 
 _DEFERRED = object()
-
-
-def _pid_alive(pid: int) -> bool:
-    """Whether process ``pid`` runs (a zombie, dead but not reaped, does not)."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except (OSError, IndexError):
-        return True
 
 
 def _record_path(out) -> str:

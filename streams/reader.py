@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 from .errors import StreamError, StreamFormatError, StreamNotFound, StreamTimeout, TooManyReaders
-from .stream import Stream, _pid_alive
+from .stream import Stream, pid_alive
 
 # (inode, index) pairs claimed by Reader objects of this process, so two
 # readers in one process never share a semaphore.
@@ -85,7 +85,7 @@ class Reader:
 
         def free(i):
             p = int(pids[i])
-            return (p in (-1, 0) or not _pid_alive(p)) and (key, i) not in _claimed_here
+            return (p in (-1, 0) or not pid_alive(p)) and (key, i) not in _claimed_here
 
         choice = None
         for i in range(n):  # an index this PID already holds, not used by another reader here

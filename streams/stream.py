@@ -52,7 +52,9 @@ def _split_ns(ns: int):
     return divmod(int(ns), 1_000_000_000)
 
 
-def _pid_alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` runs; a zombie (exited, not yet reaped, as the orphans
+    of a killed parent can stay where nothing reaps them) does not."""
     if pid <= 0:
         return False
     try:
@@ -61,7 +63,12 @@ def _pid_alive(pid: int) -> bool:
         return False
     except PermissionError:
         return True
-    return True
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
+
 
 
 class Stream:
@@ -313,7 +320,7 @@ class Stream:
 
     def reader_pids(self) -> list:
         """PIDs of the live processes holding a semaphore of this stream."""
-        return [int(p) for p in self.sem_read_pid if _pid_alive(int(p))]
+        return [int(p) for p in self.sem_read_pid if pid_alive(int(p))]
 
     def info(self) -> dict:
         """The header as a plain dict (for listing and printing)."""
