@@ -105,8 +105,11 @@ class ChunkedDataset:
             elif shape != frame_shape or modes != n_modes:
                 raise ValueError(f"{path}: frames {shape} x {modes} modes differ from "
                                  f"{files[0]}: {frame_shape} x {n_modes} modes")
-            elif geom != geometry:
-                raise ValueError(f"{path}: geometry {geom} differs from {files[0]}: {geometry}")
+            elif _without_fingerprint(geom) != _without_fingerprint(geometry):
+                raise ValueError(f"{path}: geometry {_without_fingerprint(geom)} differs from "
+                                 f"{files[0]}: {_without_fingerprint(geometry)}")
+            elif geom.get("m2c_fingerprint") != geometry.get("m2c_fingerprint"):
+                geometry = _without_fingerprint(geometry)   # chunks of an older version too
             counts.append(n)
             self._frames.append(frames_map)
             self._flux.append(np.broadcast_to(flux, (n,)))
@@ -253,3 +256,9 @@ def photon_noise(frame: np.ndarray, flux_photons: float, flux_scale: float,
     if dark is not None:
         noisy = noisy + dark
     return noisy.astype(np.float32)
+
+
+def _without_fingerprint(geometry: dict) -> dict:
+    """The geometry less its basis fingerprint (which chunks written by versions
+    before it lack: they still belong to one dataset)."""
+    return {k: v for k, v in geometry.items() if k != "m2c_fingerprint"}

@@ -23,7 +23,7 @@ __all__ = ["export_onnx", "INPUT_NAME", "OUTPUT_NAME"]
 INPUT_NAME = "image4"
 OUTPUT_NAME = "modes_nm"
 
-_METADATA_ARGS = {"basis", "m2c", "m2c_sha256", "training_flux_photons",
+_METADATA_ARGS = {"basis", "m2c", "m2c_sha256", "m2c_fingerprint", "training_flux_photons",
                   "training_magnitude_range", "frame_shape", "extra", "created"}
 
 
@@ -37,7 +37,8 @@ def _metadata_props(module, preprocess_params, metadata: dict) -> dict:
         raise ValueError(f"preprocess crop_size {preprocess_params.crop_size} differs from the "
                          f"model's {module.config['crop_size']}")
     modes = mode_description(metadata["basis"], module.n_modes, m2c=metadata.get("m2c"),
-                             m2c_sha256=metadata.get("m2c_sha256"))
+                             m2c_sha256=metadata.get("m2c_sha256"),
+                             m2c_fingerprint=metadata.get("m2c_fingerprint"))
     magnitudes = metadata.get("training_magnitude_range")
     flux = metadata.get("training_flux_photons")
     frame_shape = metadata.get("frame_shape")
@@ -73,8 +74,9 @@ def export_onnx(model, path, preprocess_params, metadata: dict, *, opset: int = 
     preprocess_params : PreprocessParams
         The preprocessing the model was trained with.
     metadata : dict
-        ``basis`` (str, required), ``m2c`` (mode-to-command matrix, hashed)
-        or ``m2c_sha256``, ``training_flux_photons`` (photons per frame),
+        ``basis`` (str, required), ``m2c`` (mode-to-command matrix, hashed
+        and fingerprinted) or ``m2c_sha256`` and ``m2c_fingerprint``,
+        ``training_flux_photons`` (photons per frame),
         ``training_magnitude_range`` ((min, max) or None), ``frame_shape``,
         ``created`` (defaults to now), ``extra`` (free-form dict).
     opset : int

@@ -102,7 +102,8 @@ def main(argv=None) -> int:
         reference_source = f"intercept of an affine fit on {len(smallest)} samples"
     mask = pupil_mask_from_images(reference, rel_threshold=args.valid_threshold)
     modes = mode_description(args.basis or data.geometry.get("basis", "unknown"), data.n_modes,
-                             m2c_sha256=data.geometry.get("m2c_sha256"))
+                             m2c_sha256=data.geometry.get("m2c_sha256"),
+                             m2c_fingerprint=data.geometry.get("m2c_fingerprint"))
     model, rho, val_rms = fit(
         X, data.coeffs[fit_idx], args.rhos, Xv, data.coeffs[val_sel], reference=reference,
         valid_mask=mask, preprocess_params=params, modes=modes,

@@ -5,7 +5,15 @@ its coefficients refer to, so the loop can refuse a model whose modes do not
 match its mode-to-command matrix. The basis is described by a plain dict::
 
     {"basis": "fourier", "n_modes": 1000, "units": "nm",
-     "m2c_sha256": "9f2c..."}    # optional
+     "m2c_sha256": "9f2c...",            # optional
+     "m2c_fingerprint": [[...], ...]}    # optional: n_modes x 4 projections
+
+The SHA-256 identifies one matrix exactly, but the same basis built two ways
+(e.g. the first 1000 rows of a 1600-mode basis and a 1000-mode one) differs in
+the last bits and hashes differently. The fingerprint is what the loop
+compares: each mode's projections on four fixed pseudo-random actuator
+patterns, equal within a relative 1e-4 for the same basis and far apart for
+another one (other modes, another order, another normalisation).
 
 ``units`` is always ``"nm"``: coefficients are nm RMS of wavefront per mode.
 """
@@ -18,7 +26,8 @@ import json
 
 import numpy as np
 
-__all__ = ["MODE_UNITS", "matrix_sha256", "mode_description", "check_mode_description",
+__all__ = ["MODE_UNITS", "matrix_sha256", "basis_fingerprint", "fingerprint_mismatch",
+           "mode_description", "check_mode_description",
            "encode_array", "decode_array",
            "to_json", "utc_now"]
 
@@ -39,8 +48,50 @@ def matrix_sha256(matrix: np.ndarray) -> str:
     return h.hexdigest()
 
 
+FINGERPRINT_PROBES = 4
+FINGERPRINT_SEED = 20261216
+FINGERPRINT_RTOL = 1e-4
+
+
+def _probes(n_actuators: int) -> np.ndarray:
+    return np.random.default_rng(FINGERPRINT_SEED).standard_normal(
+        (n_actuators, FINGERPRINT_PROBES))
+
+
+def basis_fingerprint(m2c: np.ndarray) -> list:
+    """Per mode, the projections of its row of ``m2c`` (modes x actuators) on
+    :data:`FINGERPRINT_PROBES` fixed pseudo-random actuator patterns: a list of
+    ``n_modes`` lists, rounded to 7 significant digits."""
+    m = np.asarray(m2c, dtype=np.float64)
+    if m.ndim != 2:
+        raise ValueError(f"m2c must be 2-D (modes, actuators), got shape {m.shape}")
+    p = m @ _probes(m.shape[1])
+    return [[float(f"{v:.7g}") for v in row] for row in p]
+
+
+def fingerprint_mismatch(fingerprint, m2c: np.ndarray) -> str | None:
+    """None when ``fingerprint`` (from :func:`basis_fingerprint`) describes the same
+    modes as ``m2c``; else a sentence saying how they differ."""
+    try:
+        fp = np.asarray(fingerprint, dtype=np.float64)
+    except (TypeError, ValueError):
+        return "the model's m2c_fingerprint is not a table of numbers"
+    m = np.asarray(m2c, dtype=np.float64)
+    if fp.ndim != 2 or fp.shape != (m.shape[0], FINGERPRINT_PROBES):
+        return (f"the model's fingerprint covers {fp.shape[0] if fp.ndim else 0} modes, the "
+                f"loop's m2c has {m.shape[0]}")
+    ours = m @ _probes(m.shape[1])
+    scale = max(float(np.abs(ours).max()), 1e-30)
+    err = np.abs(fp - ours).max(axis=1) / scale
+    bad = np.flatnonzero(err > FINGERPRINT_RTOL)
+    if bad.size == 0:
+        return None
+    return (f"{bad.size} of its {m.shape[0]} modes are not the loop's (the first is mode "
+            f"{bad[0]}, off by {err[bad[0]]:.2g} of the largest projection)")
+
+
 def mode_description(basis: str, n_modes: int, m2c: np.ndarray | None = None,
-                     m2c_sha256: str | None = None) -> dict:
+                     m2c_sha256: str | None = None, m2c_fingerprint=None) -> dict:
     """Build a mode description dict.
 
     Parameters
@@ -53,12 +104,19 @@ def mode_description(basis: str, n_modes: int, m2c: np.ndarray | None = None,
         Mode-to-command matrix; its :func:`matrix_sha256` is recorded.
     m2c_sha256 : str, optional
         A digest computed beforehand (ignored when ``m2c`` is given).
+    m2c_fingerprint : list, optional
+        A :func:`basis_fingerprint` computed beforehand (ignored when ``m2c``
+        is given).
     """
     d = {"basis": str(basis), "n_modes": int(n_modes), "units": MODE_UNITS}
     if m2c is not None:
         d["m2c_sha256"] = matrix_sha256(m2c)
-    elif m2c_sha256 is not None:
-        d["m2c_sha256"] = str(m2c_sha256)
+        d["m2c_fingerprint"] = basis_fingerprint(m2c)
+    else:
+        if m2c_sha256 is not None:
+            d["m2c_sha256"] = str(m2c_sha256)
+        if m2c_fingerprint is not None:
+            d["m2c_fingerprint"] = m2c_fingerprint
     return d
 
 

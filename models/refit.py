@@ -241,6 +241,7 @@ def main(argv=None) -> int:
     save_model(os.path.join(args.out, "model.pt"), model, params, modes, training)
     export_onnx(model.cpu(), os.path.join(args.out, "model.onnx"), params, {
         "basis": modes["basis"], "m2c_sha256": modes.get("m2c_sha256"),
+        "m2c_fingerprint": modes.get("m2c_fingerprint"),
         "training_flux_photons": flux, "training_magnitude_range": magnitudes,
         "frame_shape": data.frame_shape,
         "extra": {"refit": {k: result[k] for k in ("chosen", "val_loss", "n_train", "n_val",

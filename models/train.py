@@ -388,7 +388,8 @@ def _build(args, data: ChunkedDataset, train_idx, checkpoint):
     basis = args.basis or geometry.get("basis", "unknown")
     m2c = np.load(args.m2c) if args.m2c else None
     modes = mode_description(basis, data.n_modes, m2c=m2c,
-                             m2c_sha256=geometry.get("m2c_sha256"))
+                             m2c_sha256=geometry.get("m2c_sha256"),
+                             m2c_fingerprint=geometry.get("m2c_fingerprint"))
     if args.init:
         loader = load_onnx_model if str(args.init).endswith(".onnx") else load_model
         try:
@@ -688,6 +689,7 @@ def _write_results(args, model, info, test_set, modes, training_info, test_loss,
         path = export_onnx(model.cpu(), os.path.join(args.out, "model.onnx"),
                            info["preprocess_params"], {
                                "basis": modes["basis"], "m2c_sha256": modes.get("m2c_sha256"),
+                               "m2c_fingerprint": modes.get("m2c_fingerprint"),
                                "training_flux_photons": training_info["training_flux_photons"],
                                "training_magnitude_range": magnitudes,
                                "frame_shape": test_set.data.frame_shape,

@@ -516,7 +516,7 @@ def check_config(cfg: dict) -> None:
         if list(dark.shape) != cam["shape"]:
             raise ConfigError("reconstructor.dark", cfg["reconstructor"]["dark"],
                               f"a frame of shape {cam['shape']}, got {dark.shape}")
-    check_model_fits(cfg, cfg["reconstructor"]["model"], m2c.shape[0])
+    check_model_fits(cfg, cfg["reconstructor"]["model"], m2c.shape[0], m2c=m2c)
 
 
 def _sim_error(message: str, sim: dict) -> ConfigError:
@@ -534,8 +534,10 @@ def _sim_error(message: str, sim: dict) -> ConfigError:
 
 
 def check_model_fits(cfg: dict, model_path: str, n_modes: int | None,
-                     key: str = "reconstructor.model"):
-    """Load a reconstructor and check it against the camera and the controller.
+                     key: str = "reconstructor.model", m2c: np.ndarray | None = None):
+    """Load a reconstructor and check it against the camera and the controller
+    (its number of modes, and, when the model carries a basis fingerprint and
+    ``m2c`` is given, that its modes are the rows of ``m2c``).
 
     Returns the loaded model. Raises ConfigError naming ``key``.
     """
@@ -557,4 +559,18 @@ def check_model_fits(cfg: dict, model_path: str, n_modes: int | None,
     if n_modes is not None and model.n_modes != n_modes:
         raise ConfigError(key, model_path, f"{n_modes} modes (the rows of controller.m2c), "
                                            f"got a model with {model.n_modes}")
+    problem = basis_problem(model, m2c)
+    if problem:
+        raise ConfigError(key, model_path, f"a model of the loop's modes (controller.m2c): "
+                                           f"{problem}")
     return model
+
+
+def basis_problem(model, m2c: np.ndarray | None) -> str | None:
+    """Why ``model``'s modes are not the rows of ``m2c``, or None (also when the model
+    carries no basis fingerprint, as files made before it do not)."""
+    from models.metadata import fingerprint_mismatch
+    fingerprint = (model.describe().get("modes") or {}).get("m2c_fingerprint")
+    if m2c is None or fingerprint is None:
+        return None
+    return fingerprint_mismatch(fingerprint, m2c)

@@ -228,7 +228,8 @@ def dataset_geometry(frame_shape, n_modes: int, n_controlled: int, m2c: np.ndarr
     return {"frame_shape": list(frame_shape), "pupil_separation_px": 60.0,
             "pupil_diameter_px": 56.0, "basis": "fourier", "n_modes": int(n_modes),
             "n_controlled_modes": int(n_controlled),
-            "m2c_sha256": _sha(np.asarray(m2c)[:n_modes].astype(np.float32))}
+            "m2c_sha256": _sha(np.asarray(m2c)[:n_modes].astype(np.float32)),
+            "m2c_fingerprint": _fingerprint(np.asarray(m2c)[:n_modes])}
 
 
 def record_through_streams(out_dir: str, n_frames: int, n_modes: int = 1000,
@@ -268,6 +269,11 @@ def record_through_streams(out_dir: str, n_frames: int, n_modes: int = 1000,
     with open(os.path.join(out_dir, "dataset.json"), "w") as f:
         json.dump(summary, f, indent=1)
     return summary
+
+
+def _fingerprint(m: np.ndarray) -> list:
+    from models.metadata import basis_fingerprint
+    return basis_fingerprint(m)
 
 
 def _sha(m: np.ndarray) -> str:

@@ -26,7 +26,7 @@ from models.preprocess import Preprocessor, pupil_fluxes
 from streams import Reader, Stream, StreamError, StreamTimeout
 
 from .. import protocol
-from ..config import loop_streams
+from ..config import basis_problem, loop_streams
 from ..worker import TimingRing, Worker
 
 log = logging.getLogger("rtcd.reconstructor")
@@ -96,6 +96,13 @@ class ReconstructorWorker(Worker):
         except ValueError as exc:
             raise ModelError(f"{path}: does not fit the {self.frame_shape} camera frame: {exc}")
 
+    def _loop_m2c(self):
+        """The loop's mode-to-command matrix (read once), None without a controller."""
+        if not hasattr(self, "_m2c"):
+            f = self.cfg["controller"]["m2c"] if self.cfg["controller"]["enabled"] else None
+            self._m2c = np.load(f, allow_pickle=False) if f else None
+        return self._m2c
+
     def _prepare(self, path: str):
         """Load, validate and warm a model; raise CommandError('bad_value') when unusable."""
         if not isinstance(path, str) or not path:
@@ -111,6 +118,10 @@ class ReconstructorWorker(Worker):
             if model.n_modes != self.model.n_modes:
                 raise ModelError(f"{path}: {model.n_modes} modes, the loop controls "
                                  f"{self.model.n_modes} (controller.m2c)")
+            problem = basis_problem(model, self._loop_m2c())
+            if problem:
+                raise ModelError(f"{path}: not a model of the loop's modes "
+                                 f"(controller.m2c): {problem}")
             frame, _ = self.reader.stream.copy_frame()
             image = pre(frame)
             check_output(model, image)     # finite output of the right shape on a real frame

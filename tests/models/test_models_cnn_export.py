@@ -8,7 +8,7 @@ torch = pytest.importorskip("torch")
 from models.cnn import UNetReconstructor, load_model, relative_loss, save_model  # noqa: E402
 from models.errors import ModelError  # noqa: E402
 from models.export import export_onnx  # noqa: E402
-from models.metadata import matrix_sha256, mode_description  # noqa: E402
+from models.metadata import basis_fingerprint, matrix_sha256, mode_description  # noqa: E402
 from models.onnx_backend import OnnxReconstructor, check_output, load_reconstructor  # noqa: E402
 from models.preprocess import PreprocessParams, make_crop_centres  # noqa: E402
 
@@ -175,7 +175,8 @@ def test_metadata_round_trips(exported):
     assert rec.kind == "onnx" and rec.n_modes == N_MODES
     assert rec.preprocess_params.same_as(_params(dark))
     assert rec.modes == {"basis": "fourier", "n_modes": N_MODES, "units": "nm",
-                         "m2c_sha256": matrix_sha256(m2c)}
+                         "m2c_sha256": matrix_sha256(m2c),
+                         "m2c_fingerprint": basis_fingerprint(m2c)}
     meta = rec.metadata
     assert meta["units"] == "nm"
     assert meta["training_flux_photons"] == 2.5e6
