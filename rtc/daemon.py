@@ -200,6 +200,8 @@ class Daemon:
             return {"pong": True}
         if cmd == "status":
             return self._status()
+        if cmd == "loop" and args.get("state") == "close":
+            self._check_loop_can_close()
         if cmd in CONTROLLER_CMDS:
             return self._forward("controller", ident, req_id, cmd, args)
         if cmd == "swap":
@@ -241,6 +243,25 @@ class Daemon:
             self._stop.set()
             return {"stopping": True}
         raise protocol.CommandError("bad_request", f"unknown command {cmd!r}")
+
+    def _check_loop_can_close(self) -> None:
+        """Refuse to close (now or scheduled) while a process the loop needs is not
+        running, or a mirror refuses or has tripped: the integrator would wind up with
+        nothing behind it."""
+        for name in ("camera", "reconstructor", "tweeter", "woofer"):
+            c = self.sup.children.get(name)
+            if c is None:
+                continue
+            if c.state != "running" or not c.alive():
+                raise protocol.CommandError(
+                    "not_ready", f"cannot close the loop: the {name} process is {c.state} "
+                                 f"(rtcctl restart {name})")
+            if c.role == "dm" and (c.last_status.get("tripped") or
+                                   c.last_status.get("refusing")):
+                why = "has tripped" if c.last_status.get("tripped") else \
+                    "refuses non-finite commands (a channel holds NaN or Inf)"
+                raise protocol.CommandError("not_ready", f"cannot close the loop: the {name} "
+                                                         f"{why}")
 
     def _send_worker(self, name: str, msg: dict) -> None:
         self.wk.send_multipart([name.encode(), protocol.encode(msg)])
@@ -290,6 +311,9 @@ class Daemon:
             c.last_status = msg
             if msg.get("tripped") and c.role == "dm":
                 self._open_loop(f"saturation trip on the {name}")
+            elif msg.get("refusing") and c.role == "dm":
+                self._open_loop(f"the {name} refuses non-finite commands (a channel holds "
+                                "NaN or Inf); it holds its last good shape")
             return
         if "staged" in msg:
             return

@@ -17,6 +17,7 @@ daemon's opening of the loop after a crash is never undone by it).
 from __future__ import annotations
 
 import logging
+import math
 import time
 
 import numpy as np
@@ -98,6 +99,7 @@ class ControllerWorker(Worker):
         self.overhead_us = TimingRing()
         self.project_us = TimingRing()
         self.last_frame = 0
+        self.bad_inputs = 0
         self.loop_at = None        # (closed, camera frame) of a scheduled loop change
 
     def _recompute(self) -> None:
@@ -224,6 +226,10 @@ class ControllerWorker(Worker):
         if not self.closed:
             self._acknowledge(frame, atime)
             return
+        if not math.isfinite(float(self.y.sum())):   # one NaN would stay in the integrator
+            self._bad_input(frame, "modal")
+            self._acknowledge(frame, atime)
+            return
         integrate(self.c, self.y, self.gy, self.keep, self.limit, self.scratch)
         t1 = time.perf_counter()
         if self.int8 is None:
@@ -236,11 +242,14 @@ class ControllerWorker(Worker):
         self.tweeter.write(self.cmd_view, atime_ns=atime, cnt1=frame)
         if self.tt_enabled:
             self.tt_stream.copy_frame(self.tt_sig)
-            np.dot(self.tt_matrix, self.tt_sig, out=self.tt_s)
-            integrate(self.tt_c, self.tt_s, self.tt_gy, self.tt_keep, self.tt_limit,
-                      self.tt_scratch)
-            project(self.tt_c, self.tt_modes, self.w_cmd)
-            self.woofer.write(self.w_view, atime_ns=atime, cnt1=frame)
+            if math.isfinite(float(self.tt_sig.sum())):
+                np.dot(self.tt_matrix, self.tt_sig, out=self.tt_s)
+                integrate(self.tt_c, self.tt_s, self.tt_gy, self.tt_keep, self.tt_limit,
+                          self.tt_scratch)
+                project(self.tt_c, self.tt_modes, self.w_cmd)
+                self.woofer.write(self.w_view, atime_ns=atime, cnt1=frame)
+            else:
+                self._bad_input(frame, "tip-tilt")
         self._acknowledge(frame, atime)
         now = time.clock_gettime_ns(time.CLOCK_REALTIME)
         self.time_stream.copy_frame(self.recon_us)
@@ -248,6 +257,14 @@ class ControllerWorker(Worker):
         self.compute_us.add((time.perf_counter() - t0) * 1e6)
         self.latency_us.add(latency)
         self.overhead_us.add(latency - float(self.recon_us[0]) - self.project_us.last)
+
+    def _bad_input(self, frame: int, what: str) -> None:
+        """A non-finite input vector: this frame's update is skipped (the commands
+        hold), counted and logged now and then."""
+        self.bad_inputs += 1
+        if self.bad_inputs in (1, 10, 100) or self.bad_inputs % 1000 == 0:
+            log.warning("frame %d: the %s input holds NaN or Inf; update skipped, the "
+                        "commands hold (%d so far)", frame, what, self.bad_inputs)
 
     def _acknowledge(self, frame: int, atime: int) -> None:
         a = self.ack_v
@@ -275,6 +292,7 @@ class ControllerWorker(Worker):
                 "leak": self.leak, "tt_gain": self.tt_gain, "tt_leak": self.tt_leak,
                 "modal_gains_mean": float(self.modal_gains.mean()),
                 "missed": self.reader.missed_total, "last_frame": self.last_frame,
+                "bad_inputs": self.bad_inputs,
                 "command_rms_nm": float(np.sqrt(np.mean(self.c ** 2))),
                 "latency_us": self.latency_us.summary(),
                 "overhead_us": self.overhead_us.summary(),

@@ -9,8 +9,9 @@ simulated bench). After each sum it writes ``<name>disp_src``: the cnt0 of
 every channel the sum contains.
 
 A command with NaN or Inf is refused by the driver and the mirror holds its
-last good shape; persistent saturation trips the driver, which the daemon
-turns into an open loop.
+last good shape (``<name>disp`` keeps showing it: a refused sum is not
+published); a refusing driver, and persistent saturation, which trips it,
+are turned by the daemon into an open loop.
 """
 
 from __future__ import annotations
@@ -90,6 +91,7 @@ class DMWorker(Worker):
         self.combine_us = TimingRing()
         self.poll_s = 0.00025 if self.cfg["camera"]["driver"] == "sim" else 0.001
         self.updates = 0
+        self.refusing = False
         self._combine(time.clock_gettime_ns(time.CLOCK_REALTIME), 0)
 
     def _combine(self, atime_ns: int, cnt1: int) -> None:
@@ -101,8 +103,9 @@ class DMWorker(Worker):
         for s in self.channels[1:]:
             np.add(acc, s.data, out=acc)
         np.copyto(self.sum64, acc)
-        self.driver.send(self.sum64)
-        self.out.write(acc, atime_ns=atime_ns, cnt1=cnt1)
+        self.refusing = not self.driver.send(self.sum64)
+        if not self.refusing:   # <name>disp says what the mirror holds: not a refused sum
+            self.out.write(acc, atime_ns=atime_ns, cnt1=cnt1)
         # after the sum: whoever sees these counters finds them in dm<XX>disp already
         self.sources.write(self.src, atime_ns=atime_ns, cnt1=cnt1)
         self.updates += 1
@@ -139,4 +142,5 @@ class DMWorker(Worker):
         if not hasattr(self, "driver"):
             return {}
         return {"dm": self.which, "updates": self.updates, "driver": self.driver.status(),
-                "tripped": bool(self.driver.tripped), "combine_us": self.combine_us.summary()}
+                "tripped": bool(self.driver.tripped), "refusing": bool(self.refusing),
+                "combine_us": self.combine_us.summary()}

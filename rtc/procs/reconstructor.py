@@ -78,6 +78,7 @@ class ReconstructorWorker(Worker):
         self.total_us = TimingRing()
         self.swaps = 0
         self.bad_frames = 0
+        self._reopened = self.reader.reopened
 
     # ---------------------------------------------------------------- model handling
     def _load(self, path: str):
@@ -123,11 +124,19 @@ class ReconstructorWorker(Worker):
                 raise ModelError(f"{path}: not a model of the loop's modes "
                                  f"(controller.m2c): {problem}")
             frame, _ = self.reader.stream.copy_frame()
-            image = pre(frame)
+            try:
+                image = pre(frame)
+            except ValueError as exc:      # the frame, not the model, is at fault
+                raise protocol.CommandError(
+                    "not_ready", f"cannot try {path} on the camera's current frame, which is "
+                                 f"not usable ({exc}); the loop keeps its model: swap again "
+                                 "when the frames are good") from None
             check_output(model, image)     # finite output of the right shape on a real frame
             model.warmup(20)
         except ModelError as exc:
             raise protocol.CommandError("bad_value", f"refused {path}: {exc}") from None
+        except protocol.CommandError:
+            raise
         except Exception as exc:  # noqa: BLE001 - any failure refuses the model
             raise protocol.CommandError("bad_value", f"refused {path}: "
                                                      f"{type(exc).__name__}: {exc}") from None
@@ -166,6 +175,10 @@ class ReconstructorWorker(Worker):
             return
         t0 = time.perf_counter()
         s = self.reader.stream
+        if self.reader.reopened != self._reopened:   # the camera stream was re-created
+            if not self._same_format(s):
+                return
+            self._reopened = self.reader.reopened
         _, c = s.copy_frame(self.frame)
         atime = s.atime_ns
         try:
@@ -193,6 +206,22 @@ class ReconstructorWorker(Worker):
         self.compute_us.add(self.time_us[0])
         self.total_us.add((time.perf_counter() - t0) * 1e6)
         self.frames += 1
+
+    def _same_format(self, s) -> bool:
+        """Whether the re-created camera stream has the frames this loop was made for;
+        if not, its frames are skipped (counted in ``bad_frames``, logged) until it
+        has them again."""
+        if tuple(s.shape) == tuple(self.frame.shape) and np.dtype(s.dtype) == self.frame.dtype:
+            log.info("the camera stream %s was re-created (%s %s); reading it again",
+                     self.names["input"], tuple(s.shape), np.dtype(s.dtype))
+            return True
+        self.bad_frames += 1
+        if self.bad_frames in (1, 10, 100) or self.bad_frames % 1000 == 0:
+            log.warning("the camera stream %s was re-created as %s %s; this loop reads %s %s: "
+                        "frames skipped (%d so far)", self.names["input"], tuple(s.shape),
+                        np.dtype(s.dtype), tuple(self.frame.shape), self.frame.dtype,
+                        self.bad_frames)
+        return False
 
     def teardown(self) -> None:
         for attr in ("reader",):

@@ -1,0 +1,138 @@
+"""A broken neighbour does not corrupt the loop: NaN on the modal stream or on a DM
+channel, a dead process, a camera stream re-created with other frames."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from rtc import protocol
+from streams import Stream
+
+from rtc_helpers import write_config
+
+
+def _wait(cond, timeout=5.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def _finite(name):
+    s = Stream.open(name)
+    try:
+        return bool(np.all(np.isfinite(s.copy_frame()[0])))
+    finally:
+        s.close()
+
+
+def test_nan_on_the_modal_stream_is_skipped_not_integrated(rtcd_factory, assets, tmp_path):
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    d.wait_running()
+    d.call("loop", state="close")
+    modes = Stream.open("aol1_modevalWFS")
+    try:
+        bad = np.zeros(modes.shape, np.float32)
+        bad[3] = np.nan
+        modes.write(bad)                     # another program writes garbage once
+    finally:
+        modes.close()
+    ctl = lambda: d.call("status")["processes"]["controller"]   # noqa: E731
+    assert _wait(lambda: ctl().get("bad_inputs", 0) >= 1)
+    time.sleep(0.3)                          # the loop goes on with good frames
+    assert _finite("dm01disp03") and _finite("dm01disp")
+    st = d.call("status")
+    assert st["loop"] == "closed" and np.isfinite(st["processes"]["controller"]["command_rms_nm"])
+    assert "input holds NaN or Inf" in d.logs()
+
+
+def test_a_mirror_refusing_nan_opens_the_loop_and_keeps_its_shape(rtcd_factory, assets,
+                                                                  tmp_path):
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    d.wait_running()
+    d.call("loop", state="close")
+    time.sleep(0.3)
+    shape = Stream.open("dm01disp")
+    try:
+        before = shape.copy_frame()[0].copy()
+        channel = Stream.open("dm01disp05")
+        try:
+            channel.write(np.full(channel.shape, np.nan, np.float32))
+            assert _wait(lambda: d.call("status")["loop"] == "open")
+            assert any(e["event"] == "loop_opened" and "refuses non-finite" in e["reason"]
+                       for e in d.call("status")["events"])
+            assert np.all(np.isfinite(shape.copy_frame()[0]))   # disp shows the held shape
+            with pytest.raises(protocol.CommandError, match="refuses non-finite") as e:
+                d.call("loop", state="close")
+            assert e.value.code == "not_ready"
+            channel.write(np.zeros(channel.shape, np.float32))
+        finally:
+            channel.close()
+        assert _wait(lambda: not d.call("status")["processes"]["tweeter"].get("refusing"))
+        assert d.call("loop", state="close")["closed"] is True
+        assert np.all(np.isfinite(shape.copy_frame()[0])) and before.shape == shape.shape
+    finally:
+        shape.close()
+
+
+def test_the_loop_does_not_close_while_a_process_it_needs_is_down(rtcd_factory, assets,
+                                                                   tmp_path):
+    import os
+    import signal
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    st = d.wait_running()
+    os.kill(st["processes"]["tweeter"]["pid"], signal.SIGKILL)
+    assert _wait(lambda: d.call("status")["processes"]["tweeter"]["state"] != "running")
+    for args in ({"state": "close"}, {"state": "close", "at_frame": 10 ** 9}):
+        with pytest.raises(protocol.CommandError, match="the tweeter process is") as e:
+            d.call("loop", **args)
+        assert e.value.code == "not_ready"
+    assert d.call("status")["loop"] == "open"
+    d.call("restart", name="tweeter")
+    d.wait_running()
+    assert d.call("loop", state="close")["closed"] is True
+
+
+def test_a_camera_stream_recreated_with_other_frames_is_skipped(rtcd_factory, rtc_env, assets,
+                                                                tmp_path):
+    cube = np.load(assets["cube"])
+    state = {"shape": cube.shape[1:], "stop": False}
+
+    def camera():                            # another program owns camwfs
+        k = 0
+        cam = Stream.create("camwfs", cube.shape[1:], cube.dtype)
+        while not state["stop"]:
+            if tuple(cam.shape) != tuple(state["shape"]):
+                cam.destroy()
+                cam = Stream.create("camwfs", state["shape"], cube.dtype)
+            frame = cube[k % len(cube)] if state["shape"] == cube.shape[1:] else \
+                np.full(state["shape"], 100, cube.dtype)
+            cam.write(frame)
+            k += 1
+            time.sleep(0.01)
+        cam.destroy()
+
+    t = threading.Thread(target=camera, daemon=True)
+    t.start()
+    try:
+        d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets,
+                                      camera={"driver": "stream"}))
+        d.wait_running()
+        rec = lambda: d.call("status")["processes"]["reconstructor"]   # noqa: E731
+        assert _wait(lambda: rec()["frames"] > 5)
+        state["shape"] = (100, 100)
+        assert _wait(lambda: rec()["bad_frames"] >= 1)
+        assert rec()["state"] == "running"
+        assert "re-created as (100, 100)" in d.logs()
+        state["shape"] = cube.shape[1:]
+        time.sleep(0.5)
+        n = rec()["frames"]
+        assert _wait(lambda: rec()["frames"] > n + 5)   # reading the right frames again
+        assert rec()["state"] == "running" and rec()["restarts"] == 0
+    finally:
+        state["stop"] = True
+        t.join(5)
