@@ -480,7 +480,10 @@ class Daemon:
                 "leak": ctl.get("leak"), "tt_gain": ctl.get("tt_gain"),
                 "reconstructor": rec.get("model"),
                 "frame_rate_hz": (cam.get("frames", 0) / cam["uptime_s"]
-                                  if cam.get("uptime_s") else None),
+                                  if cam.get("uptime_s") else
+                                  rec.get("frames", 0) / rec["uptime_s"]   # no camera process
+                                  if rec.get("uptime_s") else None),
+                "seconds_since_frame": rec.get("seconds_since_frame"),
                 "dropped": {"reconstructor": rec.get("missed"),
                             "controller": ctl.get("missed"),
                             "camera_skipped": cam.get("skipped")},

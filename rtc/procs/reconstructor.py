@@ -31,6 +31,9 @@ from ..worker import TimingRing, Worker
 
 log = logging.getLogger("rtcd.reconstructor")
 
+STALL_WARN_S = 1.0
+"""A camera that sends no frame for this long is logged (and shown by ``rtcctl status``)."""
+
 
 def attach_or_create(name: str, shape: tuple, dtype, mode: int, cbsize: int = 0) -> Stream:
     """The output stream: an existing one of that shape (another program's, e.g. the
@@ -79,6 +82,8 @@ class ReconstructorWorker(Worker):
         self.swaps = 0
         self.bad_frames = 0
         self._reopened = self.reader.reopened
+        self.last_frame_at = time.monotonic()
+        self.stall_warned = False
 
     # ---------------------------------------------------------------- model handling
     def _load(self, path: str):
@@ -172,7 +177,16 @@ class ReconstructorWorker(Worker):
             c = self.reader.wait(0.1)   # short, so staged swaps apply even with no frames
         except StreamTimeout:
             self.stalls += 1
+            age = time.monotonic() - self.last_frame_at
+            if age > STALL_WARN_S and not self.stall_warned:
+                self.stall_warned = True
+                log.warning("no camera frame on %s for %.1f s", self.names["input"], age)
             return
+        if self.stall_warned:
+            self.stall_warned = False
+            log.info("camera frames on %s again after %.1f s", self.names["input"],
+                     time.monotonic() - self.last_frame_at)
+        self.last_frame_at = time.monotonic()
         t0 = time.perf_counter()
         s = self.reader.stream
         if self.reader.reopened != self._reopened:   # the camera stream was re-created
@@ -239,5 +253,6 @@ class ReconstructorWorker(Worker):
         return {"model": self.model_path, "kind": self.model.kind, "n_modes": self.model.n_modes,
                 "missed": self.reader.missed_total, "swaps": self.swaps,
                 "bad_frames": self.bad_frames,
+                "seconds_since_frame": round(time.monotonic() - self.last_frame_at, 3),
                 "compute_us": self.compute_us.summary(), "process_us": self.total_us.summary(),
                 "input": self.names["input"], "output": self.names["modes"]}

@@ -97,42 +97,73 @@ def test_the_loop_does_not_close_while_a_process_it_needs_is_down(rtcd_factory, 
     assert d.call("loop", state="close")["closed"] is True
 
 
-def test_a_camera_stream_recreated_with_other_frames_is_skipped(rtcd_factory, rtc_env, assets,
-                                                                tmp_path):
-    cube = np.load(assets["cube"])
-    state = {"shape": cube.shape[1:], "stop": False}
+class ForeignCamera:
+    """Another program writing ``camwfs`` at about 100 Hz; ``shape`` re-creates it with
+    other frames, ``paused`` stops the frames."""
 
-    def camera():                            # another program owns camwfs
+    def __init__(self, cube):
+        self.cube, self.shape, self.paused, self.stop = cube, cube.shape[1:], False, False
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
         k = 0
-        cam = Stream.create("camwfs", cube.shape[1:], cube.dtype)
-        while not state["stop"]:
-            if tuple(cam.shape) != tuple(state["shape"]):
+        cam = Stream.create("camwfs", self.cube.shape[1:], self.cube.dtype)
+        while not self.stop:
+            if tuple(cam.shape) != tuple(self.shape):
                 cam.destroy()
-                cam = Stream.create("camwfs", state["shape"], cube.dtype)
-            frame = cube[k % len(cube)] if state["shape"] == cube.shape[1:] else \
-                np.full(state["shape"], 100, cube.dtype)
-            cam.write(frame)
-            k += 1
+                cam = Stream.create("camwfs", self.shape, self.cube.dtype)
+            if not self.paused:
+                frame = self.cube[k % len(self.cube)] if self.shape == self.cube.shape[1:] \
+                    else np.full(self.shape, 100, self.cube.dtype)
+                cam.write(frame)
+                k += 1
             time.sleep(0.01)
         cam.destroy()
 
-    t = threading.Thread(target=camera, daemon=True)
-    t.start()
+    def close(self):
+        self.stop = True
+        self.thread.join(5)
+
+
+def test_a_camera_stream_recreated_with_other_frames_is_skipped(rtcd_factory, assets, tmp_path):
+    cam = ForeignCamera(np.load(assets["cube"]))
     try:
         d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets,
                                       camera={"driver": "stream"}))
         d.wait_running()
         rec = lambda: d.call("status")["processes"]["reconstructor"]   # noqa: E731
         assert _wait(lambda: rec()["frames"] > 5)
-        state["shape"] = (100, 100)
+        cam.shape = (100, 100)
         assert _wait(lambda: rec()["bad_frames"] >= 1)
         assert rec()["state"] == "running"
         assert "re-created as (100, 100)" in d.logs()
-        state["shape"] = cube.shape[1:]
+        cam.shape = cam.cube.shape[1:]
         time.sleep(0.5)
         n = rec()["frames"]
         assert _wait(lambda: rec()["frames"] > n + 5)   # reading the right frames again
         assert rec()["state"] == "running" and rec()["restarts"] == 0
     finally:
-        state["stop"] = True
-        t.join(5)
+        cam.close()
+
+
+def test_a_camera_that_stops_sending_is_reported(rtcd_factory, assets, tmp_path):
+    import subprocess
+    import sys
+    cam = ForeignCamera(np.load(assets["cube"]))
+    try:
+        d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets,
+                                      camera={"driver": "stream"}))
+        d.wait_running()
+        assert _wait(lambda: (d.call("status")["frame_rate_hz"] or 0) > 10)
+        cam.paused = True
+        assert _wait(lambda: d.call("status")["seconds_since_frame"] > 1.2)
+        out = subprocess.run([sys.executable, "-m", "rtc.cli.rtcctl", "--instance", "test",
+                              "status"], capture_output=True, text=True, timeout=30).stdout
+        assert "NO CAMERA FRAME for" in out
+        assert "no camera frame on camwfs for" in d.logs()
+        cam.paused = False
+        assert _wait(lambda: d.call("status")["seconds_since_frame"] < 0.5)
+        assert _wait(lambda: "camera frames on camwfs again after" in d.logs())
+    finally:
+        cam.close()
