@@ -106,6 +106,11 @@ SCHEMA = Section({
                          minimum=0.1, maximum=100000),
         "cbsize": Field("int", 0, "circular-buffer frames of the camera stream", minimum=0,
                         maximum=100000),
+        "saturation_counts": Field("float", None, "a frame with more than 1% of its pixels "
+                                   "at or above this many counts is skipped as saturated "
+                                   "(default: the largest value of an integer camera's "
+                                   "dtype; none for a float camera)", nullable=True,
+                                   minimum=0),
         "replay": Section({
             "file": Field("path", None, "cube of frames (.npy or .fits), (n, rows, cols)",
                           nullable=True),

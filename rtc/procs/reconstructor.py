@@ -31,6 +31,9 @@ from ..worker import TimingRing, Worker
 
 log = logging.getLogger("rtcd.reconstructor")
 
+SATURATED_FRACTION = 0.01
+"""A frame with more than this fraction of its pixels saturated is skipped."""
+
 STALL_WARN_S = 1.0
 """A camera that sends no frame for this long is logged (and shown by ``rtcctl status``)."""
 
@@ -82,6 +85,12 @@ class ReconstructorWorker(Worker):
         self.swaps = 0
         self.bad_frames = 0
         self._reopened = self.reader.reopened
+        sat = self.cfg["camera"].get("saturation_counts")
+        if sat is None and np.issubdtype(self.frame.dtype, np.integer):
+            sat = np.iinfo(self.frame.dtype).max
+        # only on the camera's own frames (not, e.g., CACAO's preprocessed image)
+        self.saturation = sat if self.names["input"] == self.names["camera"] else None
+        self.saturated_frames = 0
         self.last_frame_at = time.monotonic()
         self.stall_warned = False
 
@@ -195,6 +204,9 @@ class ReconstructorWorker(Worker):
             self._reopened = self.reader.reopened
         _, c = s.copy_frame(self.frame)
         atime = s.atime_ns
+        if self.saturation is not None and self.frame.max() >= self.saturation \
+                and self._saturated(c):
+            return
         try:
             self.pre(self.frame, out=self.image)
         except ValueError as exc:        # e.g. no flux (shutter closed): write nothing
@@ -220,6 +232,19 @@ class ReconstructorWorker(Worker):
         self.compute_us.add(self.time_us[0])
         self.total_us.add((time.perf_counter() - t0) * 1e6)
         self.frames += 1
+
+    def _saturated(self, c: int) -> bool:
+        """Whether more than SATURATED_FRACTION of the frame's pixels are saturated (the
+        frame is then skipped, counted in ``bad_frames`` and logged now and then)."""
+        n = int(np.count_nonzero(self.frame >= self.saturation))
+        if n <= SATURATED_FRACTION * self.frame.size:
+            return False
+        self.bad_frames += 1
+        self.saturated_frames += 1
+        if self.saturated_frames in (1, 10, 100) or self.saturated_frames % 1000 == 0:
+            log.warning("frame %d skipped: %d pixels saturated (>= %g counts; %d such frames "
+                        "so far)", c, n, self.saturation, self.saturated_frames)
+        return True
 
     def _same_format(self, s) -> bool:
         """Whether the re-created camera stream has the frames this loop was made for;
@@ -252,7 +277,7 @@ class ReconstructorWorker(Worker):
             return {}
         return {"model": self.model_path, "kind": self.model.kind, "n_modes": self.model.n_modes,
                 "missed": self.reader.missed_total, "swaps": self.swaps,
-                "bad_frames": self.bad_frames,
+                "bad_frames": self.bad_frames, "saturated_frames": self.saturated_frames,
                 "seconds_since_frame": round(time.monotonic() - self.last_frame_at, 3),
                 "compute_us": self.compute_us.summary(), "process_us": self.total_us.summary(),
                 "input": self.names["input"], "output": self.names["modes"]}

@@ -167,3 +167,27 @@ def test_a_camera_that_stops_sending_is_reported(rtcd_factory, assets, tmp_path)
         assert _wait(lambda: "camera frames on camwfs again after" in d.logs())
     finally:
         cam.close()
+
+
+def test_saturated_frames_are_skipped(rtcd_factory, assets, tmp_path):
+    cam = ForeignCamera(np.load(assets["cube"]))
+    try:
+        d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets,
+                                      camera={"driver": "stream"}))
+        d.wait_running()
+        d.call("loop", state="close")
+        rec = lambda: d.call("status")["processes"]["reconstructor"]   # noqa: E731
+        ctl = lambda: d.call("status")["processes"]["controller"]   # noqa: E731
+        assert _wait(lambda: rec()["frames"] > 5) and rec()["saturated_frames"] == 0
+        assert _wait(lambda: ctl()["frames"] > 5)
+        cam.cube = np.full_like(cam.cube, 65535)          # the camera saturates
+        assert _wait(lambda: rec()["saturated_frames"] >= 10)
+        time.sleep(0.3)
+        first = ctl()
+        time.sleep(0.5)
+        then = ctl()                                      # no update: the commands hold
+        assert then["frames"] == first["frames"]
+        assert then["command_rms_nm"] == first["command_rms_nm"]
+        assert "pixels saturated" in d.logs()
+    finally:
+        cam.close()
