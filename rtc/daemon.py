@@ -367,14 +367,17 @@ class Daemon:
 
     def _check_children(self) -> None:
         for c, code in self.sup.poll():
-            self.event("process_exited", name=c.name, code=code, state=c.state)
+            how = describe_exit(code)
+            if code != 0 and not c.last_status.get("error"):
+                c.last_status["error"] = how     # what status shows for the dead process
+            self.event("process_exited", name=c.name, code=code, state=c.state, how=how)
             for wid, p in list(self._pending.items()):
                 if p[3] == c.name:
                     del self._pending[wid]
                     self._reply(p[0], protocol.reply_error(p[1], "failed",
                                                            f"the {c.name} process exited"))
             if c.name != "controller":
-                self._open_loop(f"the {c.name} process exited with code {code}")
+                self._open_loop(f"the {c.name} process {how}")
             if c.state == "crashed" and self.sup.may_restart(c):
                 c.restarts += 1
                 self.sup.spawn(c)
@@ -550,6 +553,25 @@ class Daemon:
 
 
 _DEFERRED = object()
+
+
+_SIGNAL_HINTS = {
+    signal.SIGBUS: "a shared-memory stream it maps was truncated or replaced?",
+    signal.SIGKILL: "out of memory, or killed by hand?",
+    signal.SIGSEGV: "a crash in native code",
+}
+
+
+def describe_exit(code: int) -> str:
+    """How a process ended, in words: its exit code, or the signal that killed it."""
+    if code is None or code >= 0:
+        return f"exited with code {code}"
+    try:
+        sig = signal.Signals(-code)
+    except ValueError:
+        return f"was killed by signal {-code}"
+    hint = _SIGNAL_HINTS.get(sig)
+    return f"was killed by signal {-code} ({sig.name}" + (f": {hint})" if hint else ")")
 
 
 def _record_path(out) -> str:

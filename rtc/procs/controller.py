@@ -216,6 +216,11 @@ class ControllerWorker(Worker):
         s.copy_frame(self.y)
         frame = s.cnt1
         atime = s.atime_ns
+        if frame < self.last_frame and self.loop_at is not None:
+            log.warning("camera frame numbers restarted (%d after %d: the camera stream was "
+                        "re-created?): the loop change scheduled for frame %d is cancelled",
+                        frame, self.last_frame, self.loop_at[1])
+            self.loop_at = None
         self.last_frame = frame
         self.frames += 1
         if self.loop_at is not None and frame >= self.loop_at[1]:

@@ -103,6 +103,7 @@ class ForeignCamera:
 
     def __init__(self, cube):
         self.cube, self.shape, self.paused, self.stop = cube, cube.shape[1:], False, False
+        self.recreate = False
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
 
@@ -110,9 +111,10 @@ class ForeignCamera:
         k = 0
         cam = Stream.create("camwfs", self.cube.shape[1:], self.cube.dtype)
         while not self.stop:
-            if tuple(cam.shape) != tuple(self.shape):
+            if tuple(cam.shape) != tuple(self.shape) or self.recreate:
                 cam.destroy()
                 cam = Stream.create("camwfs", self.shape, self.cube.dtype)
+                self.recreate = False
             if not self.paused:
                 frame = self.cube[k % len(self.cube)] if self.shape == self.cube.shape[1:] \
                     else np.full(self.shape, 100, self.cube.dtype)
@@ -191,3 +193,39 @@ def test_saturated_frames_are_skipped(rtcd_factory, assets, tmp_path):
         assert "pixels saturated" in d.logs()
     finally:
         cam.close()
+
+
+def test_a_restarted_frame_count_cancels_a_scheduled_loop_change(rtcd_factory, assets,
+                                                                 tmp_path):
+    cam = ForeignCamera(np.load(assets["cube"]))
+    try:
+        d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets,
+                                      camera={"driver": "stream"}))
+        d.wait_running()
+        ctl = lambda: d.call("status")["processes"]["controller"]   # noqa: E731
+        assert _wait(lambda: ctl()["last_frame"] > 20)
+        at = ctl()["last_frame"] + 100000
+        assert d.call("loop", state="close", at_frame=at)["at_frame"] == at
+        cam.recreate = True                  # the camera program restarts: cnt0 from 1
+        assert _wait(lambda: ctl()["loop_scheduled"] is None)
+        assert "scheduled for frame %d is cancelled" % at in d.logs()
+        assert d.call("status")["loop"] == "open"
+    finally:
+        cam.close()
+
+
+def test_a_process_killed_by_a_signal_is_named_in_status(rtcd_factory, assets, tmp_path):
+    import os
+    import signal
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    st = d.wait_running()
+    d.call("loop", state="close")
+    import resource
+    pid = st["processes"]["tweeter"]["pid"]
+    resource.prlimit(pid, resource.RLIMIT_CORE, (0, 0))   # SIGBUS dumps core: not here
+    os.kill(pid, signal.SIGBUS)
+    tw = lambda: d.call("status")["processes"]["tweeter"]   # noqa: E731
+    assert _wait(lambda: tw()["state"] == "crashed")
+    assert "SIGBUS" in tw()["error"] and "truncated" in tw()["error"]
+    events = d.call("status")["events"]
+    assert any(e["event"] == "loop_opened" and "SIGBUS" in e["reason"] for e in events)
