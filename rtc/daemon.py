@@ -248,7 +248,7 @@ class Daemon:
         """Refuse to close (now or scheduled) while a process the loop needs is not
         running, or a mirror refuses or has tripped: the integrator would wind up with
         nothing behind it."""
-        for name in ("camera", "reconstructor", "tweeter", "woofer"):
+        for name in ("camera", "reconstructor", "controller", "tweeter", "woofer"):
             c = self.sup.children.get(name)
             if c is None:
                 continue
@@ -256,6 +256,11 @@ class Daemon:
                 raise protocol.CommandError(
                     "not_ready", f"cannot close the loop: the {name} process is {c.state} "
                                  f"(rtcctl restart {name})")
+            if c.last_status.get("replaced_streams"):
+                raise protocol.CommandError(
+                    "not_ready", f"cannot close the loop: the {name}'s stream(s) "
+                                 f"{', '.join(c.last_status['replaced_streams'])} were deleted "
+                                 f"or re-created by another program (rtcctl restart {name})")
             if c.role == "dm" and (c.last_status.get("tripped") or
                                    c.last_status.get("refusing")):
                 why = "has tripped" if c.last_status.get("tripped") else \
@@ -314,6 +319,10 @@ class Daemon:
             elif msg.get("refusing") and c.role == "dm":
                 self._open_loop(f"the {name} refuses non-finite commands (a channel holds "
                                 "NaN or Inf); it holds its last good shape")
+            if msg.get("replaced_streams"):
+                self._open_loop(f"stream(s) {', '.join(msg['replaced_streams'])} of the {name} "
+                                f"were deleted or re-created by another program (rtcctl "
+                                f"restart {name})")
             return
         if "staged" in msg:
             return

@@ -129,6 +129,10 @@ class Worker:
         # process is reparented and stops, leaving its DM to its driver's safe close
         self.daemon_pid = int(spec.get("daemon_pid") or os.getppid())
         self.daemon_lost = False
+        # streams the loop meets other programs on: when one is deleted or re-created
+        # under this process, its reads or writes no longer reach them (checked each s)
+        self.watched_streams: list = []
+        self.replaced_streams: list = []
 
     # -------------------------------------------------------------- to override
     def setup(self) -> None:
@@ -184,7 +188,7 @@ class Worker:
         sock.setsockopt(zmq.IDENTITY, self.name.encode())
         sock.setsockopt(zmq.LINGER, 500)
         sock.connect(endpoint)
-        next_beat = 0.0
+        next_beat = next_watch = 0.0
         try:
             while not self._stop.is_set():
                 if os.getppid() != self.daemon_pid:
@@ -195,6 +199,9 @@ class Worker:
                     self._stop.set()
                     break
                 now = time.monotonic()
+                if now >= next_watch:
+                    self._check_streams()
+                    next_watch = now + 1.0
                 if now >= next_beat:
                     sock.send(protocol.encode(self._status_message("status")))
                     next_beat = now + heartbeat_s
@@ -220,6 +227,20 @@ class Worker:
                     pass
                 sock.send(protocol.encode(self._status_message("exit")))
             sock.close(linger=0 if self.daemon_lost else None)
+
+    def _check_streams(self) -> None:
+        """Note the watched streams that another program deleted or re-created."""
+        try:
+            gone = [s.name for s in list(self.watched_streams) if s.replaced()]
+        except (OSError, ValueError):      # a stream closed meanwhile: next time
+            return
+        new = [n for n in gone if n not in self.replaced_streams]
+        if new:
+            self.replaced_streams = gone
+            self._last_error = (f"stream(s) {', '.join(gone)} deleted or re-created by "
+                                f"another program: this process no longer meets them "
+                                f"(rtcctl restart {self.name})")
+            log.error("%s: %s", self.name, self._last_error)
 
     def _handle(self, msg: dict) -> dict:
         req_id, cmd, args = msg.get("id"), msg.get("cmd"), msg.get("args") or {}
@@ -248,6 +269,7 @@ class Worker:
         return {"v": protocol.VERSION, "type": kind, "name": self.name, "role": self.role,
                 "pid": os.getpid(), "frames": self.frames, "stalls": self.stalls,
                 "uptime_s": time.time() - self.started, "realtime": self.realtime,
+                "replaced_streams": list(self.replaced_streams),
                 "error": self._last_error, **st}
 
     # -------------------------------------------------------------- main

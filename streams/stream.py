@@ -577,6 +577,17 @@ class Stream:
         return None if got is None else got[0]
 
     # ------------------------------------------------------------------ lifetime
+    def replaced(self) -> bool:
+        """Whether the file at this stream's path is no longer the one mapped here: it
+        was deleted, or another program created a new stream in its place (whose
+        readers and writers then no longer meet this mapping)."""
+        try:
+            now = os.stat(self.path)
+        except FileNotFoundError:
+            return True
+        mine = os.fstat(self._fd)
+        return (now.st_ino, now.st_dev) != (mine.st_ino, mine.st_dev)
+
     def close(self) -> None:
         """Unmap the stream (the file stays)."""
         if self._closed:

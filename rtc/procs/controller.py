@@ -67,6 +67,8 @@ class ControllerWorker(Worker):
                 woofer_ramps(self.woofer.shape)
             self.tt_modes = np.ascontiguousarray(w, dtype=np.float32)
             self.tt_matrix = np.asarray(tt["matrix"], np.float32)
+        self.watched_streams = [self.tweeter, self.tt_stream, self.ack] + \
+            ([self.woofer] if self.tt_enabled else [])
         # state, all preallocated
         self.y = np.empty(n_modes, np.float32)
         self.c = np.zeros(n_modes, np.float32)

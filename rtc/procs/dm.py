@@ -85,6 +85,7 @@ class DMWorker(Worker):
         # lets a lockstep simulation know which commands the mirror shape contains
         self.sources = Stream.create(f"{d['name']}disp_src", (n,), np.uint64, mode=mode,
                                      cbsize=cb)
+        self.watched_streams = [*self.channels, self.out, self.sources]
         self.src = np.zeros(n, np.uint64)
         self.sum = np.zeros(self.shape, np.float32)
         self.sum64 = np.zeros(self.shape, np.float64)

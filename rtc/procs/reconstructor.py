@@ -79,6 +79,7 @@ class ReconstructorWorker(Worker):
         self.out_time = Stream.create(self.names["recon_time"], (1,), np.float32, mode=mode,
                                       cbsize=cb)
         self.time_us = np.zeros(1, np.float32)
+        self.watched_streams = [self.out, self.out_tt, self.out_time]
         self.model_path = rec["model"]
         self.compute_us = TimingRing()
         self.total_us = TimingRing()

@@ -229,3 +229,38 @@ def test_a_process_killed_by_a_signal_is_named_in_status(rtcd_factory, assets, t
     assert "SIGBUS" in tw()["error"] and "truncated" in tw()["error"]
     events = d.call("status")["events"]
     assert any(e["event"] == "loop_opened" and "SIGBUS" in e["reason"] for e in events)
+
+
+def test_a_stream_replaced_under_the_loop_opens_it_and_is_named(rtcd_factory, assets,
+                                                                tmp_path):
+    import os
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    d.wait_running()
+    d.call("loop", state="close")
+    # another program (a DM application restarting) re-creates the loop's channel
+    path = Stream.open("dm01disp03")
+    try:
+        shape = path.shape
+        file = path.path
+    finally:
+        path.close()
+    os.unlink(file)
+    new = Stream.create("dm01disp03", shape, np.float32)
+    try:
+        assert _wait(lambda: d.call("status")["loop"] == "open")
+        ctl = lambda: d.call("status")["processes"]["controller"]   # noqa: E731
+        assert _wait(lambda: "dm01disp03" in ctl()["replaced_streams"])   # checked each s
+        st = d.call("status")
+        assert "rtcctl restart controller" in st["processes"]["controller"]["error"]
+        assert any(e["event"] == "loop_opened" and "dm01disp03" in e["reason"]
+                   for e in st["events"])
+        with pytest.raises(protocol.CommandError, match="re-created by another program"):
+            d.call("loop", state="close")
+        for name in ("controller", "tweeter"):   # they meet the new stream again
+            d.call("restart", name=name)
+        d.wait_running()
+        assert _wait(lambda: not ctl().get("replaced_streams"))
+        assert d.call("loop", state="close")["closed"] is True
+        d.call("loop", state="open")
+    finally:
+        new.destroy()                        # ours, not rtcd's: rtcd leaves foreign streams

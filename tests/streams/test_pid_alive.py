@@ -1,4 +1,4 @@
-"""streams.pid_alive: live processes, and zombies counted as dead."""
+"""streams.pid_alive (zombies count as dead) and Stream.replaced."""
 
 
 def test_pid_alive_counts_a_zombie_as_dead():
@@ -17,3 +17,19 @@ def test_pid_alive_counts_a_zombie_as_dead():
         assert not pid_alive(pid)
     finally:
         os.waitpid(pid, 0)
+
+
+def test_a_stream_knows_when_its_file_was_replaced(tmp_path):
+    import numpy as np
+
+    from streams import Stream
+    s = Stream.create("replaced_probe", (4,), np.float32, directory=tmp_path)
+    try:
+        assert not s.replaced()
+        s.path.unlink()
+        assert s.replaced()                          # deleted
+        other = Stream.create("replaced_probe", (4,), np.float32, directory=tmp_path)
+        assert s.replaced() and not other.replaced()   # another in its place
+        other.destroy()
+    finally:
+        s.close()
