@@ -200,7 +200,10 @@ class Worker:
                     break
                 now = time.monotonic()
                 if now >= next_watch:
-                    self._check_streams()
+                    try:
+                        self._check_streams()
+                    except Exception:  # noqa: BLE001 - the control thread must live on
+                        log.exception("%s: checking the streams failed", self.name)
                     next_watch = now + 1.0
                 if now >= next_beat:
                     sock.send(protocol.encode(self._status_message("status")))

@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-from streams import Reader, Stream, StreamTimeout
+from streams import Reader, Stream, StreamError, StreamTimeout
 
 from .. import protocol
 from ..config import loop_streams
@@ -67,8 +67,9 @@ class ControllerWorker(Worker):
                 woofer_ramps(self.woofer.shape)
             self.tt_modes = np.ascontiguousarray(w, dtype=np.float32)
             self.tt_matrix = np.asarray(tt["matrix"], np.float32)
-        self.watched_streams = [self.tweeter, self.tt_stream, self.ack] + \
+        self.watched_streams = [self.tweeter, self.ack] + \
             ([self.woofer] if self.tt_enabled else [])
+        self._inputs_replaced = False   # set by the control thread, acted on between frames
         # state, all preallocated
         self.y = np.empty(n_modes, np.float32)
         self.c = np.zeros(n_modes, np.float32)
@@ -214,6 +215,8 @@ class ControllerWorker(Worker):
             self.stalls += 1
             return
         t0 = time.perf_counter()
+        if self._inputs_replaced:
+            self._reopen_inputs()
         s = self.reader.stream
         s.copy_frame(self.y)
         frame = s.cnt1
@@ -264,6 +267,36 @@ class ControllerWorker(Worker):
         self.compute_us.add((time.perf_counter() - t0) * 1e6)
         self.latency_us.add(latency)
         self.overhead_us.add(latency - float(self.recon_us[0]) - self.project_us.last)
+
+    def _check_streams(self) -> None:
+        """Besides the watched outputs: the reconstructor's tip-tilt and timing streams,
+        which a restarted reconstructor re-creates, are re-opened (between frames)."""
+        super()._check_streams()
+        inputs = [getattr(self, a, None) for a in ("tt_stream", "time_stream")]
+        if None in inputs or not hasattr(self, "_inputs_replaced"):   # setup not done yet
+            return
+        try:
+            if any(s.replaced() for s in inputs):
+                self._inputs_replaced = True
+        except (OSError, ValueError):
+            pass
+
+    def _reopen_inputs(self) -> None:
+        for attr, key in (("tt_stream", "tip_tilt"), ("time_stream", "recon_time")):
+            old = getattr(self, attr)
+            try:
+                new = Stream.open(self.names[key])
+            except StreamError:
+                return                       # not there yet: the next check tries again
+            if new.shape != old.shape or new.dtype != old.dtype:
+                new.close()
+                log.error("stream %s re-created as %s %s (was %s %s): not re-opened",
+                          self.names[key], new.shape, new.dtype, old.shape, old.dtype)
+                continue
+            setattr(self, attr, new)
+            old.close()
+            log.info("re-opened %s (re-created by its writer)", self.names[key])
+        self._inputs_replaced = False
 
     def _bad_input(self, frame: int, what: str) -> None:
         """A non-finite input vector: this frame's update is skipped (the commands

@@ -264,3 +264,14 @@ def test_a_stream_replaced_under_the_loop_opens_it_and_is_named(rtcd_factory, as
         d.call("loop", state="open")
     finally:
         new.destroy()                        # ours, not rtcd's: rtcd leaves foreign streams
+
+
+def test_the_controller_reopens_the_tip_tilt_stream_of_a_restarted_reconstructor(
+        rtcd_factory, assets, tmp_path):
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    d.wait_running()
+    d.call("restart", name="reconstructor")   # it re-creates aol1_ttWFS and the timing stream
+    d.wait_running()
+    assert _wait(lambda: "re-opened aol1_ttWFS" in d.logs())
+    assert not d.call("status")["processes"]["controller"]["replaced_streams"]
+    assert d.call("loop", state="close")["closed"] is True
