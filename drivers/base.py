@@ -29,6 +29,13 @@ class DriverError(Exception):
     """A hardware driver failed: the device, its SDK or its configuration."""
 
 
+def worth_logging(count: int) -> bool:
+    """Whether the ``count``-th occurrence of a recurring problem is logged: the 1st,
+    10th and 100th, then every 1000th, so a persistent one neither floods the log
+    nor goes quiet."""
+    return count in (1, 10, 100) or count % 1000 == 0
+
+
 class DriverUnavailable(DriverError):
     """The vendor SDK a driver needs cannot be imported or loaded."""
 

@@ -31,7 +31,7 @@ import numpy as np
 
 from streams import Stream, StreamError
 
-from .base import CameraDriver, CameraFrame, DriverError
+from .base import CameraDriver, CameraFrame, DriverError, worth_logging
 
 log = logging.getLogger("rtcd.simcam")
 
@@ -41,25 +41,36 @@ SIM_KEYS = ("lockstep", "loop_delay", "lockstep_timeout_s", "turbulence_channel"
             "turbulence_ramp_s")
 
 
+class SimConfigError(DriverError):
+    """A ``camera.sim`` value is wrong; ``key`` (the full config key), ``value`` and
+    ``expected`` name it, for the configuration check to report as its own."""
+
+    def __init__(self, key: str, value, expected: str):
+        self.key, self.value, self.expected = key, value, expected
+        super().__init__(f"{key} = {value!r}: expected {expected}")
+
+
 def bench_config_from(sim: dict, rate_hz: float):
     """BenchConfig from the ``camera.sim`` section (unknown keys are an error)."""
-    from .bench.bench import BenchConfig
+    from .bench.bench import BenchConfig, BenchConfigError
     fields = {f.name: f for f in dataclasses.fields(BenchConfig)}
     opts = {k: v for k, v in (sim or {}).items() if k not in SIM_KEYS}
     unknown = sorted(set(opts) - set(fields))
     if unknown:
-        raise DriverError(f"camera.sim: unknown key(s) {unknown}; known: "
-                          f"{sorted(set(fields) | set(SIM_KEYS))}")
+        raise SimConfigError("camera.sim", sorted(sim), f"only known keys: "
+                             f"{sorted(set(fields) | set(SIM_KEYS))} (unknown: {unknown})")
     for k, v in opts.items():       # numbers must be numbers, and finite
         if fields[k].type in ("float", "int") and not _finite_number(v, fields[k].type == "int"):
-            raise DriverError(f"camera.sim.{k} = {v!r}: expected a finite "
-                              f"{'integer' if fields[k].type == 'int' else 'number'}")
+            raise SimConfigError(f"camera.sim.{k}", v, "a finite " + (
+                "integer" if fields[k].type == "int" else "number"))
         if fields[k].type == "bool" and not isinstance(v, bool):
-            raise DriverError(f"camera.sim.{k} = {v!r}: expected true or false")
+            raise SimConfigError(f"camera.sim.{k}", v, "true or false")
     opts.setdefault("frame_rate_hz", rate_hz)
     opts.setdefault("wfs_dtype", "uint16")
     try:
         return BenchConfig(**opts)
+    except BenchConfigError as exc:
+        raise SimConfigError(f"camera.sim.{exc.key}", exc.value, exc.expected) from None
     except (TypeError, ValueError) as exc:
         raise DriverError(f"camera.sim: {exc}") from None
 
@@ -220,7 +231,7 @@ class SimCamera(CameraDriver):
 
     def _timed_out(self, what: str) -> None:
         self.lockstep_timeouts += 1
-        if self.lockstep_timeouts in (1, 10, 100) or self.lockstep_timeouts % 1000 == 0:
+        if worth_logging(self.lockstep_timeouts):
             log.warning("lockstep: no answer from %s within %.1f s (%d times); going on",
                         what, self.timeout_s, self.lockstep_timeouts)
 
@@ -308,19 +319,19 @@ def check_sim_camera(cfg: dict):
                           "(dms.woofer.shape, dms.tweeter.shape)")
     bc = bench_config_from(sim, cam["rate_hz"])
     if "lockstep" in sim and not isinstance(sim["lockstep"], bool):
-        raise DriverError(f"camera.sim.lockstep = {sim['lockstep']!r}: expected true or false")
+        raise SimConfigError("camera.sim.lockstep", sim["lockstep"], "true or false")
     for key, integer, lo in (("loop_delay", True, 1), ("lockstep_timeout_s", False, 1e-9),
                              ("turbulence_ramp_s", False, 0.0)):
         if key in sim and not (_finite_number(sim[key], integer) and sim[key] >= lo):
-            raise DriverError(f"camera.sim.{key} = {sim[key]!r}: expected a finite "
-                              f"{'integer' if integer else 'number'} >= {lo:g}")
+            raise SimConfigError(f"camera.sim.{key}", sim[key], "a finite " + (
+                "integer" if integer else "number") + f" >= {lo:g}")
     n = cfg["dms"]["channels"]
     ch = sim.get("turbulence_channel", 10)
     loop_ch = cfg["controller"]["tweeter_channel"]
     if not (_finite_number(ch, True) and 0 <= ch < n and ch != loop_ch):
-        raise DriverError(f"camera.sim.turbulence_channel = {ch!r}: expected a DM channel "
-                          f"in 0..{n - 1} (dms.channels) other than the loop's "
-                          f"(controller.tweeter_channel {loop_ch})")
+        raise SimConfigError("camera.sim.turbulence_channel", ch,
+                             f"a DM channel in 0..{n - 1} (dms.channels) other than the "
+                             f"loop's (controller.tweeter_channel {loop_ch})")
     return bc
 
 

@@ -440,14 +440,16 @@ def check_config(cfg: dict) -> None:
                                               "ALPAO 97)")
         try:
             from drivers.base import DriverError
-            from drivers.simcam import check_sim_camera
+            from drivers.simcam import SimConfigError, check_sim_camera
             check_sim_camera(cfg)
         except ImportError as exc:
             raise ConfigError("camera.driver", "sim", f"the simulated bench's packages "
                                                       f"(pip install -e '.[bench]'): {exc}") \
                 from None
+        except SimConfigError as exc:
+            raise ConfigError(exc.key, exc.value, exc.expected) from None
         except DriverError as exc:
-            raise _sim_error(str(exc), cam.get("sim") or {}) from None
+            raise ConfigError("camera.sim", cam.get("sim"), str(exc)) from None
     if cam["driver"] == "replay":
         f = (cam["replay"] or {}).get("file")
         if f is None:
@@ -522,20 +524,6 @@ def check_config(cfg: dict) -> None:
             raise ConfigError("reconstructor.dark", cfg["reconstructor"]["dark"],
                               f"a frame of shape {cam['shape']}, got {dark.shape}")
     check_model_fits(cfg, cfg["reconstructor"]["model"], m2c.shape[0], m2c=m2c)
-
-
-def _sim_error(message: str, sim: dict) -> ConfigError:
-    """A ConfigError naming the ``camera.sim`` key that the simulator's message is about."""
-    import re
-    m = re.match(r"(?:camera\.sim: )?(?:camera\.sim\.|BenchConfig\.)(\w+) = .*?: expected "
-                 r"(.*)", message, re.S)
-    if m and m.group(1) in sim:
-        return ConfigError(f"camera.sim.{m.group(1)}", sim[m.group(1)], m.group(2))
-    m = re.match(r"camera\.sim: unknown key\(s\) (\[.*?\]); known: (.*)", message, re.S)
-    if m:
-        return ConfigError("camera.sim", sorted(sim), f"only known keys: {m.group(2)} "
-                                                      f"(unknown: {m.group(1)})")
-    return ConfigError("camera.sim", sim, message)
 
 
 def check_model_fits(cfg: dict, model_path: str, n_modes: int | None,

@@ -34,6 +34,14 @@ STATIC_ABERRATION_MODES = 1000
 """The static aberration lives in the loop's 1000 Fourier modes (correctable)."""
 
 
+class BenchConfigError(ValueError):
+    """A BenchConfig value is wrong; ``key``, ``value`` and ``expected`` name it."""
+
+    def __init__(self, key: str, value, expected: str):
+        self.key, self.value, self.expected = key, value, expected
+        super().__init__(f"BenchConfig.{key} = {value!r}: expected {expected}")
+
+
 @dataclass
 class BenchConfig:
     """Configuration of the simulated bench.
@@ -134,7 +142,7 @@ class BenchConfig:
     def __post_init__(self):
         def require(ok, key, expected):
             if not ok:
-                raise ValueError(f"BenchConfig.{key} = {getattr(self, key)!r}: expected {expected}")
+                raise BenchConfigError(key, getattr(self, key), expected)
 
         require(self.turbulence_mode in TURBULENCE_MODES, "turbulence_mode", f"one of {TURBULENCE_MODES}")
         require(self.nd >= 0, "nd", "an optical density >= 0 (2 for ND2, 5 for ND5)")

@@ -51,9 +51,8 @@ def load_gains(path: str) -> np.ndarray:
     try:
         g = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError) as exc:
-        raise ValueError(f"cannot be read as a .npy array: {exc}".replace(
-            "If you trust the file you can load it unsafely using the `allow_pickle=` "
-            "keyword argument or `pickle.load()`.", "").strip()) from None
+        why = "it holds Python objects, not numbers" if "pickled" in str(exc) else str(exc)
+        raise ValueError(f"cannot be read as a .npy array: {why}") from None
     if not (np.issubdtype(g.dtype, np.integer) or np.issubdtype(g.dtype, np.floating)):
         raise ValueError(f"holds {g.dtype} values; gains must be real numbers")
     if g.ndim != 1:

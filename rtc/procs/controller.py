@@ -22,6 +22,7 @@ import time
 
 import numpy as np
 
+from drivers.base import worth_logging
 from streams import Reader, Stream, StreamError, StreamTimeout
 
 from .. import protocol
@@ -34,6 +35,7 @@ log = logging.getLogger("rtcd.controller")
 
 class ControllerWorker(Worker):
     role = "controller"
+    _inputs_replaced = False   # set by the control thread's stream watch, acted on between frames
 
     def setup(self) -> None:
         cfg = self.cfg
@@ -69,7 +71,6 @@ class ControllerWorker(Worker):
             self.tt_matrix = np.asarray(tt["matrix"], np.float32)
         self.watched_streams = [self.tweeter, self.ack] + \
             ([self.woofer] if self.tt_enabled else [])
-        self._inputs_replaced = False   # set by the control thread, acted on between frames
         # state, all preallocated
         self.y = np.empty(n_modes, np.float32)
         self.c = np.zeros(n_modes, np.float32)
@@ -273,7 +274,7 @@ class ControllerWorker(Worker):
         which a restarted reconstructor re-creates, are re-opened (between frames)."""
         super()._check_streams()
         inputs = [getattr(self, a, None) for a in ("tt_stream", "time_stream")]
-        if None in inputs or not hasattr(self, "_inputs_replaced"):   # setup not done yet
+        if None in inputs:                       # setup not done yet
             return
         try:
             if any(s.replaced() for s in inputs):
@@ -282,12 +283,17 @@ class ControllerWorker(Worker):
             pass
 
     def _reopen_inputs(self) -> None:
+        # once per flag: a stream not there yet is flagged again by the next watch (1 s),
+        # not retried on every frame
+        self._inputs_replaced = False
         for attr, key in (("tt_stream", "tip_tilt"), ("time_stream", "recon_time")):
             old = getattr(self, attr)
+            if not old.replaced():
+                continue
             try:
                 new = Stream.open(self.names[key])
             except StreamError:
-                return                       # not there yet: the next check tries again
+                continue
             if new.shape != old.shape or new.dtype != old.dtype:
                 new.close()
                 log.error("stream %s re-created as %s %s (was %s %s): not re-opened",
@@ -296,13 +302,12 @@ class ControllerWorker(Worker):
             setattr(self, attr, new)
             old.close()
             log.info("re-opened %s (re-created by its writer)", self.names[key])
-        self._inputs_replaced = False
 
     def _bad_input(self, frame: int, what: str) -> None:
         """A non-finite input vector: this frame's update is skipped (the commands
         hold), counted and logged now and then."""
         self.bad_inputs += 1
-        if self.bad_inputs in (1, 10, 100) or self.bad_inputs % 1000 == 0:
+        if worth_logging(self.bad_inputs):
             log.warning("frame %d: the %s input holds NaN or Inf; update skipped, the "
                         "commands hold (%d so far)", frame, what, self.bad_inputs)
 

@@ -20,6 +20,7 @@ import time
 
 import numpy as np
 
+from drivers.base import worth_logging
 from models.errors import ModelError
 from models.onnx_backend import check_output, load_reconstructor
 from models.preprocess import Preprocessor, pupil_fluxes
@@ -92,7 +93,7 @@ class ReconstructorWorker(Worker):
         # only on the camera's own frames (not, e.g., CACAO's preprocessed image)
         self.saturation = sat if self.names["input"] == self.names["camera"] else None
         self.saturated_frames = 0
-        self.last_frame_at = time.monotonic()
+        self.last_frame_at = time.perf_counter()
         self.stall_warned = False
 
     # ---------------------------------------------------------------- model handling
@@ -187,17 +188,17 @@ class ReconstructorWorker(Worker):
             c = self.reader.wait(0.1)   # short, so staged swaps apply even with no frames
         except StreamTimeout:
             self.stalls += 1
-            age = time.monotonic() - self.last_frame_at
+            age = time.perf_counter() - self.last_frame_at
             if age > STALL_WARN_S and not self.stall_warned:
                 self.stall_warned = True
                 log.warning("no camera frame on %s for %.1f s", self.names["input"], age)
             return
+        t0 = time.perf_counter()
         if self.stall_warned:
             self.stall_warned = False
             log.info("camera frames on %s again after %.1f s", self.names["input"],
-                     time.monotonic() - self.last_frame_at)
-        self.last_frame_at = time.monotonic()
-        t0 = time.perf_counter()
+                     t0 - self.last_frame_at)
+        self.last_frame_at = t0
         s = self.reader.stream
         if self.reader.reopened != self._reopened:   # the camera stream was re-created
             if not self._same_format(s):
@@ -212,7 +213,7 @@ class ReconstructorWorker(Worker):
             self.pre(self.frame, out=self.image)
         except ValueError as exc:        # e.g. no flux (shutter closed): write nothing
             self.bad_frames += 1
-            if self.bad_frames in (1, 10, 100) or self.bad_frames % 1000 == 0:
+            if worth_logging(self.bad_frames):
                 log.warning("frame %d skipped (%d so far): %s", c, self.bad_frames, exc)
             return
         t1 = time.perf_counter()
@@ -242,7 +243,7 @@ class ReconstructorWorker(Worker):
             return False
         self.bad_frames += 1
         self.saturated_frames += 1
-        if self.saturated_frames in (1, 10, 100) or self.saturated_frames % 1000 == 0:
+        if worth_logging(self.saturated_frames):
             log.warning("frame %d skipped: %d pixels saturated (>= %g counts; %d such frames "
                         "so far)", c, n, self.saturation, self.saturated_frames)
         return True
@@ -256,7 +257,7 @@ class ReconstructorWorker(Worker):
                      self.names["input"], tuple(s.shape), np.dtype(s.dtype))
             return True
         self.bad_frames += 1
-        if self.bad_frames in (1, 10, 100) or self.bad_frames % 1000 == 0:
+        if worth_logging(self.bad_frames):
             log.warning("the camera stream %s was re-created as %s %s; this loop reads %s %s: "
                         "frames skipped (%d so far)", self.names["input"], tuple(s.shape),
                         np.dtype(s.dtype), tuple(self.frame.shape), self.frame.dtype,
@@ -279,6 +280,6 @@ class ReconstructorWorker(Worker):
         return {"model": self.model_path, "kind": self.model.kind, "n_modes": self.model.n_modes,
                 "missed": self.reader.missed_total, "swaps": self.swaps,
                 "bad_frames": self.bad_frames, "saturated_frames": self.saturated_frames,
-                "seconds_since_frame": round(time.monotonic() - self.last_frame_at, 3),
+                "seconds_since_frame": round(time.perf_counter() - self.last_frame_at, 3),
                 "compute_us": self.compute_us.summary(), "process_us": self.total_us.summary(),
                 "input": self.names["input"], "output": self.names["modes"]}

@@ -1,8 +1,14 @@
 """Helpers shared by the daemon tests (a unique module name: conftest is not importable)."""
 
 import os
+import signal
+import subprocess
+import sys
+import time
 
 import yaml
+
+from rtc.client import Client, TransportError
 
 
 def write_config(path, assets, **sections):
@@ -52,3 +58,66 @@ def processes_mentioning(text):
         if text in cmd:
             found.append((int(pid), cmd))
     return found
+
+
+class Rtcd:
+    """An rtcd subprocess for one test."""
+
+    def __init__(self, config, env_dirs, extra_args=()):
+        self.env = env_dirs
+        self.log_path = os.path.join(env_dirs["root"], "rtcd.log")
+        self.log = open(self.log_path, "w")
+        self.proc = subprocess.Popen([sys.executable, "-m", "rtc.cli.rtcd", "start", "--config",
+                                      config, *extra_args], stdout=self.log,
+                                     stderr=subprocess.STDOUT)
+        self.client = Client(instance="test", timeout_s=10)
+        self.pids = set()
+
+    def wait_running(self, timeout=40):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"rtcd exited with {self.proc.returncode}:\n{self.logs()}")
+            try:
+                st = self.client.call("status", timeout_s=2)
+                self.pids |= {p["pid"] for p in st["processes"].values() if p.get("pid")}
+                if all(p["state"] == "running" for p in st["processes"].values()):
+                    return st
+            except TransportError:
+                pass
+            time.sleep(0.1)
+        raise RuntimeError(f"rtcd did not get running:\n{self.logs()}")
+
+    def call(self, cmd, **args):
+        return self.client.call(cmd, **args)
+
+    def logs(self):
+        self.log.flush()
+        with open(self.log_path) as f:
+            return f.read()
+
+    def stop(self):
+        if self.proc.poll() is None:
+            try:
+                self.client.call("stop", timeout_s=5)
+            except Exception:  # noqa: BLE001
+                self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        self.log.close()
+
+
+def pid_alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie is gone for our purposes
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] != "Z"
+    except OSError:
+        return False

@@ -283,7 +283,7 @@ def test_a_crash_cancels_a_scheduled_close(rtcd_factory, assets, tmp_path):
 
 def test_processes_stop_when_the_daemon_is_killed(rtc_env, assets, tmp_path):
     """SIGKILL to rtcd: nothing can stop its children, so each one notices and stops."""
-    from conftest import Rtcd, pid_alive
+    from rtc_helpers import Rtcd, pid_alive
     d = Rtcd(write_config(tmp_path / "rtcd.yaml", assets), rtc_env)
     try:
         st = d.wait_running()

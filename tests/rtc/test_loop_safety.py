@@ -22,6 +22,10 @@ def _wait(cond, timeout=5.0):
     return False
 
 
+def _proc(d, name):
+    return d.call("status")["processes"][name]
+
+
 def _finite(name):
     s = Stream.open(name)
     try:
@@ -38,11 +42,15 @@ def test_nan_on_the_modal_stream_is_skipped_not_integrated(rtcd_factory, assets,
     try:
         bad = np.zeros(modes.shape, np.float32)
         bad[3] = np.nan
-        modes.write(bad)                     # another program writes garbage once
+        # another program writes garbage, between the reconstructor's frames (which may
+        # overwrite one before the controller reads it: a few writes, until one is read)
+        deadline = time.monotonic() + 5
+        while _proc(d, "controller").get("bad_inputs", 0) < 1 and time.monotonic() < deadline:
+            modes.write(bad)
+            time.sleep(0.05)
     finally:
         modes.close()
-    ctl = lambda: d.call("status")["processes"]["controller"]   # noqa: E731
-    assert _wait(lambda: ctl().get("bad_inputs", 0) >= 1)
+    assert _wait(lambda: _proc(d, "controller").get("bad_inputs", 0) >= 1)
     time.sleep(0.3)                          # the loop goes on with good frames
     assert _finite("dm01disp03") and _finite("dm01disp")
     st = d.call("status")
@@ -72,7 +80,7 @@ def test_a_mirror_refusing_nan_opens_the_loop_and_keeps_its_shape(rtcd_factory, 
             channel.write(np.zeros(channel.shape, np.float32))
         finally:
             channel.close()
-        assert _wait(lambda: not d.call("status")["processes"]["tweeter"].get("refusing"))
+        assert _wait(lambda: not _proc(d, "tweeter").get("refusing"))
         assert d.call("loop", state="close")["closed"] is True
         assert np.all(np.isfinite(shape.copy_frame()[0])) and before.shape == shape.shape
     finally:
@@ -86,7 +94,7 @@ def test_the_loop_does_not_close_while_a_process_it_needs_is_down(rtcd_factory, 
     d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
     st = d.wait_running()
     os.kill(st["processes"]["tweeter"]["pid"], signal.SIGKILL)
-    assert _wait(lambda: d.call("status")["processes"]["tweeter"]["state"] != "running")
+    assert _wait(lambda: _proc(d, "tweeter")["state"] != "running")
     for args in ({"state": "close"}, {"state": "close", "at_frame": 10 ** 9}):
         with pytest.raises(protocol.CommandError, match="the tweeter process is") as e:
             d.call("loop", **args)
@@ -128,90 +136,78 @@ class ForeignCamera:
         self.thread.join(5)
 
 
-def test_a_camera_stream_recreated_with_other_frames_is_skipped(rtcd_factory, assets, tmp_path):
+@pytest.fixture
+def foreign_camera_loop(rtcd_factory, assets, tmp_path):
+    """A running rtcd whose camera stream another program (a ForeignCamera) writes."""
     cam = ForeignCamera(np.load(assets["cube"]))
     try:
         d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets,
                                       camera={"driver": "stream"}))
         d.wait_running()
-        rec = lambda: d.call("status")["processes"]["reconstructor"]   # noqa: E731
-        assert _wait(lambda: rec()["frames"] > 5)
-        cam.shape = (100, 100)
-        assert _wait(lambda: rec()["bad_frames"] >= 1)
-        assert rec()["state"] == "running"
-        assert "re-created as (100, 100)" in d.logs()
-        cam.shape = cam.cube.shape[1:]
-        time.sleep(0.5)
-        n = rec()["frames"]
-        assert _wait(lambda: rec()["frames"] > n + 5)   # reading the right frames again
-        assert rec()["state"] == "running" and rec()["restarts"] == 0
+        yield d, cam
     finally:
         cam.close()
 
 
-def test_a_camera_that_stops_sending_is_reported(rtcd_factory, assets, tmp_path):
+def test_a_camera_stream_recreated_with_other_frames_is_skipped(foreign_camera_loop):
+    d, cam = foreign_camera_loop
+    rec = lambda: _proc(d, "reconstructor")   # noqa: E731
+    assert _wait(lambda: rec()["frames"] > 5)
+    cam.shape = (100, 100)
+    assert _wait(lambda: rec()["bad_frames"] >= 1)
+    assert rec()["state"] == "running"
+    assert "re-created as (100, 100)" in d.logs()
+    cam.shape = cam.cube.shape[1:]
+    time.sleep(0.5)
+    n = rec()["frames"]
+    assert _wait(lambda: rec()["frames"] > n + 5)   # reading the right frames again
+    assert rec()["state"] == "running" and rec()["restarts"] == 0
+
+
+def test_a_camera_that_stops_sending_is_reported(foreign_camera_loop):
     import subprocess
     import sys
-    cam = ForeignCamera(np.load(assets["cube"]))
-    try:
-        d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets,
-                                      camera={"driver": "stream"}))
-        d.wait_running()
-        assert _wait(lambda: (d.call("status")["frame_rate_hz"] or 0) > 10)
-        cam.paused = True
-        assert _wait(lambda: d.call("status")["seconds_since_frame"] > 1.2)
-        out = subprocess.run([sys.executable, "-m", "rtc.cli.rtcctl", "--instance", "test",
-                              "status"], capture_output=True, text=True, timeout=30).stdout
-        assert "NO CAMERA FRAME for" in out
-        assert "no camera frame on camwfs for" in d.logs()
-        cam.paused = False
-        assert _wait(lambda: d.call("status")["seconds_since_frame"] < 0.5)
-        assert _wait(lambda: "camera frames on camwfs again after" in d.logs())
-    finally:
-        cam.close()
+    d, cam = foreign_camera_loop
+    assert _wait(lambda: (d.call("status")["frame_rate_hz"] or 0) > 10)
+    cam.paused = True
+    assert _wait(lambda: d.call("status")["seconds_since_frame"] > 1.2)
+    out = subprocess.run([sys.executable, "-m", "rtc.cli.rtcctl", "--instance", "test",
+                          "status"], capture_output=True, text=True, timeout=30).stdout
+    assert "NO CAMERA FRAME for" in out
+    assert "no camera frame on camwfs for" in d.logs()
+    cam.paused = False
+    assert _wait(lambda: d.call("status")["seconds_since_frame"] < 0.5)
+    assert _wait(lambda: "camera frames on camwfs again after" in d.logs())
 
 
-def test_saturated_frames_are_skipped(rtcd_factory, assets, tmp_path):
-    cam = ForeignCamera(np.load(assets["cube"]))
-    try:
-        d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets,
-                                      camera={"driver": "stream"}))
-        d.wait_running()
-        d.call("loop", state="close")
-        rec = lambda: d.call("status")["processes"]["reconstructor"]   # noqa: E731
-        ctl = lambda: d.call("status")["processes"]["controller"]   # noqa: E731
-        assert _wait(lambda: rec()["frames"] > 5) and rec()["saturated_frames"] == 0
-        assert _wait(lambda: ctl()["frames"] > 5)
-        cam.cube = np.full_like(cam.cube, 65535)          # the camera saturates
-        assert _wait(lambda: rec()["saturated_frames"] >= 10)
-        time.sleep(0.3)
-        first = ctl()
-        time.sleep(0.5)
-        then = ctl()                                      # no update: the commands hold
-        assert then["frames"] == first["frames"]
-        assert then["command_rms_nm"] == first["command_rms_nm"]
-        assert "pixels saturated" in d.logs()
-    finally:
-        cam.close()
+def test_saturated_frames_are_skipped(foreign_camera_loop):
+    d, cam = foreign_camera_loop
+    d.call("loop", state="close")
+    rec = lambda: _proc(d, "reconstructor")   # noqa: E731
+    ctl = lambda: _proc(d, "controller")   # noqa: E731
+    assert _wait(lambda: rec()["frames"] > 5) and rec()["saturated_frames"] == 0
+    assert _wait(lambda: ctl()["frames"] > 5)
+    cam.cube = np.full_like(cam.cube, 65535)          # the camera saturates
+    assert _wait(lambda: rec()["saturated_frames"] >= 10)
+    time.sleep(0.3)
+    first = ctl()
+    time.sleep(0.5)
+    then = ctl()                                      # no update: the commands hold
+    assert then["frames"] == first["frames"]
+    assert then["command_rms_nm"] == first["command_rms_nm"]
+    assert "pixels saturated" in d.logs()
 
 
-def test_a_restarted_frame_count_cancels_a_scheduled_loop_change(rtcd_factory, assets,
-                                                                 tmp_path):
-    cam = ForeignCamera(np.load(assets["cube"]))
-    try:
-        d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets,
-                                      camera={"driver": "stream"}))
-        d.wait_running()
-        ctl = lambda: d.call("status")["processes"]["controller"]   # noqa: E731
-        assert _wait(lambda: ctl()["last_frame"] > 20)
-        at = ctl()["last_frame"] + 100000
-        assert d.call("loop", state="close", at_frame=at)["at_frame"] == at
-        cam.recreate = True                  # the camera program restarts: cnt0 from 1
-        assert _wait(lambda: ctl()["loop_scheduled"] is None)
-        assert "scheduled for frame %d is cancelled" % at in d.logs()
-        assert d.call("status")["loop"] == "open"
-    finally:
-        cam.close()
+def test_a_restarted_frame_count_cancels_a_scheduled_loop_change(foreign_camera_loop):
+    d, cam = foreign_camera_loop
+    ctl = lambda: _proc(d, "controller")   # noqa: E731
+    assert _wait(lambda: ctl()["last_frame"] > 20)
+    at = ctl()["last_frame"] + 100000
+    assert d.call("loop", state="close", at_frame=at)["at_frame"] == at
+    cam.recreate = True                  # the camera program restarts: cnt0 from 1
+    assert _wait(lambda: ctl()["loop_scheduled"] is None)
+    assert "scheduled for frame %d is cancelled" % at in d.logs()
+    assert d.call("status")["loop"] == "open"
 
 
 def test_a_process_killed_by_a_signal_is_named_in_status(rtcd_factory, assets, tmp_path):
@@ -224,7 +220,7 @@ def test_a_process_killed_by_a_signal_is_named_in_status(rtcd_factory, assets, t
     pid = st["processes"]["tweeter"]["pid"]
     resource.prlimit(pid, resource.RLIMIT_CORE, (0, 0))   # SIGBUS dumps core: not here
     os.kill(pid, signal.SIGBUS)
-    tw = lambda: d.call("status")["processes"]["tweeter"]   # noqa: E731
+    tw = lambda: _proc(d, "tweeter")   # noqa: E731
     assert _wait(lambda: tw()["state"] == "crashed")
     assert "SIGBUS" in tw()["error"] and "truncated" in tw()["error"]
     events = d.call("status")["events"]
@@ -248,7 +244,7 @@ def test_a_stream_replaced_under_the_loop_opens_it_and_is_named(rtcd_factory, as
     new = Stream.create("dm01disp03", shape, np.float32)
     try:
         assert _wait(lambda: d.call("status")["loop"] == "open")
-        ctl = lambda: d.call("status")["processes"]["controller"]   # noqa: E731
+        ctl = lambda: _proc(d, "controller")   # noqa: E731
         assert _wait(lambda: "dm01disp03" in ctl()["replaced_streams"])   # checked each s
         st = d.call("status")
         assert "rtcctl restart controller" in st["processes"]["controller"]["error"]
@@ -273,5 +269,5 @@ def test_the_controller_reopens_the_tip_tilt_stream_of_a_restarted_reconstructor
     d.call("restart", name="reconstructor")   # it re-creates aol1_ttWFS and the timing stream
     d.wait_running()
     assert _wait(lambda: "re-opened aol1_ttWFS" in d.logs())
-    assert not d.call("status")["processes"]["controller"]["replaced_streams"]
+    assert not _proc(d, "controller")["replaced_streams"]
     assert d.call("loop", state="close")["closed"] is True

@@ -137,7 +137,7 @@ def test_an_abandoned_recording_is_cancelled(rtcd_factory, assets, tmp_path):
 
 def test_after_a_killed_daemon_rtcctl_says_so_and_the_next_one_cleans_up(
         rtcd_factory, rtc_env, assets, tmp_path):
-    from conftest import Rtcd, pid_alive
+    from rtc_helpers import Rtcd, pid_alive
     config = write_config(tmp_path / "rtcd.yaml", assets)
     first = Rtcd(config, rtc_env)
     try:
