@@ -352,7 +352,7 @@ def main(argv=None) -> int:
                         "model's matrix as float16")
     p.add_argument("src")
     p.add_argument("dst")
-    p.add_argument("--block", type=int, default=NBITS_BLOCK,
+    p.add_argument("--block", type=int, default=None,
                    help=f"int4: input pixels per scale (power of 2 >= 16, default {NBITS_BLOCK})")
     p.add_argument("--no-scale-search", action="store_true",
                    help="int4: each block's scale from its largest weight (default: the "
@@ -370,11 +370,15 @@ def main(argv=None) -> int:
                 hessian = np.load(args.hessian, mmap_mode="r")
             except (OSError, ValueError) as exc:
                 raise ValueError(f"--hessian {args.hessian}: {exc}") from None
-        return quantize_onnx_nbits(src, dst, block=args.block,
+        return quantize_onnx_nbits(src, dst, block=args.block or NBITS_BLOCK,
                                    search=not args.no_scale_search, hessian=hessian)
 
-    if args.hessian and args.kind != "int4":
-        p.error("--hessian is for int4")
+    if args.kind != "int4":      # options of the 4-bit layer only: refuse, not ignore
+        given = [o for o, v in (("--block", args.block is not None),
+                                ("--no-scale-search", args.no_scale_search),
+                                ("--hessian", args.hessian)) if v]
+        if given:
+            p.error(f"{', '.join(given)}: only for int4, not {args.kind}")
     try:
         check_out_file(args.dst, args.src)
     except ValueError as exc:

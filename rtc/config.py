@@ -184,11 +184,12 @@ SCHEMA = Section({
     "supervision": Section({
         "restart": Field("choice", "never", "restart a crashed process",
                          choices=("never", "on-failure")),
-        "max_restarts": Field("int", 3, "restarts allowed per process", minimum=0),
+        "max_restarts": Field("int", 3, "restarts allowed per process", minimum=0,
+                              maximum=1000),
         "heartbeat_s": Field("float", 0.5, "status report period of each process, s",
                              minimum=0.05, maximum=10),
         "start_timeout_s": Field("float", 30.0, "time a process may take to report ready, s",
-                                 minimum=1),
+                                 minimum=1, maximum=3600),
     }, doc="process supervision"),
 }, doc="rtcd instrument configuration")
 
@@ -523,6 +524,14 @@ def check_config(cfg: dict) -> None:
         if list(dark.shape) != cam["shape"]:
             raise ConfigError("reconstructor.dark", cfg["reconstructor"]["dark"],
                               f"a frame of shape {cam['shape']}, got {dark.shape}")
+        if not np.issubdtype(dark.dtype, np.number) or np.iscomplexobj(dark):
+            raise ConfigError("reconstructor.dark", cfg["reconstructor"]["dark"],
+                              f"a frame of real numbers, got dtype {dark.dtype}")
+        bad = np.argwhere(~np.isfinite(dark))
+        if len(bad):
+            raise ConfigError("reconstructor.dark", cfg["reconstructor"]["dark"],
+                              f"finite counts everywhere; {len(bad)} pixels are NaN or "
+                              f"infinite, the first at (row, col) {tuple(int(i) for i in bad[0])}")
     check_model_fits(cfg, cfg["reconstructor"]["model"], m2c.shape[0], m2c=m2c)
 
 

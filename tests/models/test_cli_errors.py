@@ -62,6 +62,14 @@ def test_outputs_are_checked_before_the_work(tmp_path):
     assert code == 2 and "does not exist" in err
 
 
+def test_compact_refuses_options_of_another_kind(tmp_path):
+    for kind, opts in (("int8", ["--block", "64"]), ("fp16", ["--no-scale-search"]),
+                       ("linear", ["--hessian", "g.npy", "--block", "16"])):
+        code, err = run("models.compact", kind, *opts, CNN, str(tmp_path / "o"))
+        assert code == 2 and "only for int4, not " + kind in err, err
+        assert not os.path.exists(tmp_path / "o")
+
+
 def test_a_model_file_of_random_bytes_is_named(tmp_path):
     pytest.importorskip("onnx")
     bad = tmp_path / "rand.onnx"

@@ -59,6 +59,8 @@ def test_valid_config_fills_defaults_and_resolves_paths(tmp_path, assets):
     ({"camera": {"stream": "../../tmp/evil"}}, "camera.stream", "without '/'"),
     ({"instance": "a/b"}, "instance", "without '/'"),
     ({"dms": {"channels": 2}}, "controller.tweeter_channel", "a channel in 0..1"),
+    ({"supervision": {"max_restarts": 10 ** 9}}, "supervision.max_restarts", "<= 1000"),
+    ({"supervision": {"start_timeout_s": 1.0e9}}, "supervision.start_timeout_s", "<= 3600"),
 ])
 def test_bad_values_name_key_value_and_expectation(tmp_path, assets, sections, key, fragment):
     with pytest.raises(ConfigError) as e:
@@ -126,6 +128,22 @@ def test_m2c_shape_against_tweeter_and_model(tmp_path, assets):
     np.save(wrong_modes, np.zeros((30, 2500), np.float32))
     with pytest.raises(ConfigError, match="30 modes .* got a model with 20"):
         load_config(_cfg(tmp_path, assets, controller={"m2c": str(wrong_modes)}))
+
+
+def test_the_dark_frame_must_be_finite_numbers(tmp_path, assets):
+    dark = np.zeros((120, 120), np.float32)
+    dark[3, 4] = np.nan
+    dark[7, 1] = np.inf
+    np.save(tmp_path / "dark.npy", dark)
+    with pytest.raises(ConfigError, match=r"2 pixels are NaN or infinite, the first at "
+                                          r"\(row, col\) \(3, 4\)") as e:
+        load_config(_cfg(tmp_path, assets, reconstructor={"dark": str(tmp_path / "dark.npy")}))
+    assert e.value.key == "reconstructor.dark"
+    np.save(tmp_path / "dark_s.npy", np.full((120, 120), "x"))
+    with pytest.raises(ConfigError, match="a frame of real numbers, got dtype <U1"):
+        load_config(_cfg(tmp_path, assets, reconstructor={"dark": str(tmp_path / "dark_s.npy")}))
+    np.save(tmp_path / "dark_ok.npy", np.full((120, 120), 3.0, np.float32))
+    load_config(_cfg(tmp_path, assets, reconstructor={"dark": str(tmp_path / "dark_ok.npy")}))
 
 
 def test_crop_outside_the_frame(tmp_path, assets):
