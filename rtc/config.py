@@ -427,6 +427,54 @@ def _check_names(cfg: dict) -> None:
                                   f"a stream other than the {which}'s DM streams")
 
 
+PROCESS_KEYS = ("camera", "reconstructor", "controller", "dms.woofer", "dms.tweeter")
+
+
+def machine_warnings(cfg: dict) -> list[str]:
+    """What this machine will refuse of the process sections (cpus, rt_priority, mlock)
+    or cannot give (threads): each process runs anyway, so these are warnings, not
+    errors (an instrument's configuration stays usable on a laptop). One line each,
+    naming the key."""
+    import resource
+    usable = sorted(os.sched_getaffinity(0))
+    rtprio = resource.getrlimit(resource.RLIMIT_RTPRIO)[0]
+    root = os.geteuid() == 0
+    out = []
+    for key in PROCESS_KEYS:
+        section = cfg
+        for part in key.split("."):
+            section = section[part]
+        proc = section["process"]
+        if proc["cpus"]:
+            missing = sorted(set(proc["cpus"]) - set(usable))
+            if missing:
+                kept = sorted(set(proc["cpus"]) & set(usable))
+                out.append(f"{key}.process.cpus: CPUs {missing} are not usable here (this "
+                           f"process may use {_cpu_ranges(usable)}); " +
+                           (f"it will run on {kept} alone" if kept else
+                            "the affinity will be refused and it runs on any CPU"))
+        if proc["threads"] > len(usable):
+            out.append(f"{key}.process.threads: {proc['threads']} threads on the "
+                       f"{len(usable)} CPUs this process may use: they will share them")
+        prio = proc["rt_priority"]
+        if prio > 0 and not root and rtprio != resource.RLIM_INFINITY and prio > rtprio:
+            out.append(f"{key}.process.rt_priority: {prio} is above this user's limit "
+                       f"(RLIMIT_RTPRIO {rtprio}); SCHED_FIFO will be refused")
+    return out
+
+
+def _cpu_ranges(cpus: list[int]) -> str:
+    """[0, 1, 2, 5] -> '0-2,5'."""
+    parts, start = [], None
+    for i, c in enumerate(cpus):
+        if start is None:
+            start = c
+        if i + 1 == len(cpus) or cpus[i + 1] != c + 1:
+            parts.append(str(start) if start == c else f"{start}-{c}")
+            start = None
+    return ",".join(parts)
+
+
 def check_config(cfg: dict) -> None:
     """Checks that involve several keys or the files they name."""
     cam = cfg["camera"]

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import yaml
 
-from rtc.config import ConfigError, load_config, schema_doc
+from rtc.config import ConfigError, load_config, machine_warnings, schema_doc
 
 from rtc_helpers import write_config
 
@@ -236,3 +236,24 @@ def test_the_replay_cube_matches_the_camera(tmp_path, assets):
     np.save(tmp_path / "cube.npy", np.zeros((3, 130, 130), np.uint16))
     with pytest.raises(ConfigError, match=r"camera.replay.file.*\[120, 120\] frames.*130, 130"):
         load_config(_cfg(tmp_path, assets, camera={"replay": {"file": str(tmp_path / "cube.npy")}}))
+
+
+def test_what_this_machine_refuses_is_a_warning_naming_the_key(tmp_path, assets):
+    usable = sorted(os.sched_getaffinity(0))
+    cfg = load_config(_cfg(tmp_path, assets,
+                           camera={"process": {"cpus": [usable[0], 4095]}},
+                           controller={"process": {"cpus": [4095]}},
+                           reconstructor={"process": {"threads": len(usable) + 1}},
+                           dms={"tweeter": {"process": {"cpus": usable}}}))
+    warnings = machine_warnings(cfg)
+    assert len(warnings) == 3, warnings
+    assert warnings[0].startswith("camera.process.cpus: CPUs [4095] are not usable here")
+    assert warnings[0].endswith(f"it will run on [{usable[0]}] alone")
+    assert warnings[1].startswith("reconstructor.process.threads: ")
+    assert warnings[2].startswith("controller.process.cpus: CPUs [4095]")
+    assert "the affinity will be refused and it runs on any CPU" in warnings[2]
+    r = _rtcd("check", "--config", _cfg(tmp_path, assets, camera={"process": {"cpus": [4095]}}))
+    assert r.returncode == 0, r.stderr
+    assert "rtcd: warning: camera.process.cpus: CPUs [4095]" in r.stderr
+    assert "valid, with 1 warning(s) about this machine" in r.stdout
+    assert machine_warnings(load_config(_cfg(tmp_path, assets))) == []
