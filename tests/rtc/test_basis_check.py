@@ -39,3 +39,29 @@ def test_a_swap_to_a_model_of_other_modes_is_refused(rtcd_factory, assets, tmp_p
     assert e.value.code == "bad_value"
     assert d.call("status")["reconstructor"] == assets["model"]
     assert d.call("swap", path=assets["model"])["model"] == assets["model"]   # the same: fine
+
+
+def test_a_network_built_elsewhere_and_stamped_runs_in_the_loop(rtcd_factory, assets,
+                                                                tmp_path):
+    """models.stamp with the loop's m2c: accepted at start and on a swap; stamped with
+    other modes' m2c, refused by the same check."""
+    pytest.importorskip("onnx")
+    from foreign_nets import pooled_linear_net
+
+    from models.stamp import stamp_onnx
+    from rtc.config import ConfigError, load_config
+    ref = LinearModel.load(assets["model"])
+    m2c = np.load(assets["m2c"])
+    pooled_linear_net(tmp_path / "net.onnx", ref.n_modes, crop_size=ref.preprocess_params.crop_size,
+                      weights=np.zeros((4, ref.n_modes), np.float32))
+    good, bad = str(tmp_path / "good.onnx"), str(tmp_path / "bad.onnx")
+    stamp_onnx(str(tmp_path / "net.onnx"), good, assets["model"], m2c=m2c)
+    stamp_onnx(str(tmp_path / "net.onnx"), bad, assets["model"], m2c=m2c[::-1])
+    with pytest.raises(ConfigError, match="a model of the loop's modes"):
+        load_config(write_config(tmp_path / "bad.yaml", assets, reconstructor={"model": bad}))
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    d.wait_running()
+    assert d.call("swap", path=good)["model"] == good
+    assert d.call("status")["reconstructor"] == good
+    with pytest.raises(protocol.CommandError, match="not a model of the loop's modes"):
+        d.call("swap", path=bad)

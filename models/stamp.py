@@ -1,0 +1,222 @@
+"""Make an ONNX network built elsewhere into an rtcd reconstructor file.
+
+A researcher's own network (trained in any framework and exported to ONNX)
+runs in rtcd's reconstructor process once it carries the metadata that the
+process needs to feed it and to read it (see :mod:`models.onnx_backend`):
+the preprocessing (crop centres and size, normalisation, dark frame) and
+the mode basis of its outputs. ``python -m models.stamp SRC DST --like REF``
+copies those from a reconstructor of the same loop (an rtcd ``.onnx`` or
+linear ``.npz``, e.g. the shipped one or the loop's calibration), checks
+that the network fits them (one float32 input ``(1 or batch, 4, S, S)``
+with S the crop size, one float32 output ``(1 or batch, n_modes)`` in nm),
+writes DST and loads it back the way the loop does, running it once on a
+flat image: a network that does not load, or gives a non-finite or
+mis-shaped output, is refused and nothing is written.
+
+``--m2c M2C.npy`` describes the modes by the loop's mode-to-command matrix
+instead (its basis fingerprint, which rtcd compares with
+``controller.m2c`` at start and on a swap), for a network with another
+number of modes than REF. The network's own metadata properties are kept,
+except those of rtcd (``rtcd.*``), which are replaced.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+import numpy as np
+
+from .errors import ModelError, check_out_file
+from .metadata import mode_description, to_json, utc_now
+
+__all__ = ["stamp_onnx"]
+
+
+def _network_io(model) -> tuple[list, list]:
+    """The graph's real inputs (not initialisers) and its outputs, as (name, elem_type,
+    dims) with a dim given as an int or as its symbolic name."""
+    init = {t.name for t in model.graph.initializer}
+
+    def describe(v):
+        t = v.type.tensor_type
+        dims = [d.dim_value if d.HasField("dim_value") else (d.dim_param or "?")
+                for d in t.shape.dim]
+        return v.name, t.elem_type, dims
+
+    return ([describe(v) for v in model.graph.input if v.name not in init],
+            [describe(v) for v in model.graph.output])
+
+
+def _check_network(src: str, model, crop_size: int) -> int:
+    """The network's number of modes; ModelError naming what does not fit rtcd."""
+    from onnx import TensorProto
+    inputs, outputs = _network_io(model)
+    if len(inputs) != 1 or len(outputs) != 1:
+        raise ModelError(f"{src}: rtcd feeds one input and reads one output; this network "
+                         f"has inputs {[i[0] for i in inputs]} and outputs "
+                         f"{[o[0] for o in outputs]}")
+    (iname, itype, idims), (oname, otype, odims) = inputs[0], outputs[0]
+    for what, name, t in (("input", iname, itype), ("output", oname, otype)):
+        if t != TensorProto.FLOAT:
+            raise ModelError(f"{src}: {what} {name!r} is {TensorProto.DataType.Name(t)}; rtcd "
+                             "needs float32 (export the network in float32; models.compact can "
+                             "then store its weights smaller)")
+
+    def batch_ok(d):
+        return d == 1 or isinstance(d, str)
+
+    if len(idims) != 4 or not batch_ok(idims[0]) or idims[1:] != [4, crop_size, crop_size]:
+        raise ModelError(f"{src}: input {iname!r} has shape {idims}; rtcd feeds (1 or batch, "
+                         f"4, {crop_size}, {crop_size}): the four pupil crops of the reference "
+                         "model's crop size")
+    if len(odims) != 2 or not batch_ok(odims[0]) or not isinstance(odims[1], int) \
+            or odims[1] < 1:
+        raise ModelError(f"{src}: output {oname!r} has shape {odims}; rtcd reads (1 or batch, "
+                         "n_modes) with a fixed number of modes")
+    return int(odims[1])
+
+
+def _flat_image(reference) -> np.ndarray:
+    """A flat-wavefront-like input for the check run: the linear model's reference image,
+    or uniform crops normalised as the loop normalises a frame."""
+    ref = getattr(reference, "reference", None)
+    shape = (4, reference.preprocess_params.crop_size, reference.preprocess_params.crop_size)
+    if ref is not None and np.shape(ref) == shape:
+        return np.asarray(ref, np.float32)
+    p = reference.preprocess_params
+    value = (p.norm_constant / np.prod(shape)) if p.flux_normalise else 1.0
+    return np.full(shape, value, np.float32)
+
+
+def stamp_onnx(src: str, dst: str, like: str, *, m2c: np.ndarray | None = None,
+               basis: str | None = None, training_flux_photons: float | None = None,
+               extra: dict | None = None) -> dict:
+    """Write ``dst``: the network ``src`` with rtcd's metadata, taken from the
+    reconstructor file ``like`` (see the module docstring). Returns a summary.
+
+    Raises ModelError (or ValueError for arguments) naming what was wrong; on any
+    error nothing is left at ``dst``.
+    """
+    import onnx
+    from google.protobuf.message import DecodeError
+
+    from .onnx_backend import METADATA_PREFIX, ONNX_FORMAT_VERSION, check_output, \
+        load_reconstructor
+    check_out_file(dst, src, like)
+    if not os.path.isfile(src):
+        raise ModelError(f"{src}: no such file")
+    reference = load_reconstructor(like)
+    params = reference.preprocess_params
+    try:
+        model = onnx.load(src)
+    except (DecodeError, OSError, ValueError) as exc:
+        raise ModelError(f"{src}: not a readable ONNX model ({type(exc).__name__}: "
+                         f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
+    n_modes = _check_network(src, model, params.crop_size)
+    ref_modes = dict(reference.modes)
+    if m2c is not None:
+        m2c = np.asarray(m2c)
+        if m2c.ndim != 2 or m2c.shape[0] != n_modes:
+            raise ModelError(f"{src}: the network has {n_modes} outputs; --m2c has shape "
+                             f"{m2c.shape}, expected ({n_modes}, n_actuators)")
+        modes = mode_description(basis or ref_modes.get("basis", "unknown"), n_modes, m2c=m2c)
+    else:
+        if n_modes != reference.n_modes:
+            raise ModelError(f"{src}: the network has {n_modes} outputs and {like} "
+                             f"reconstructs {reference.n_modes} modes; give the loop's "
+                             "mode-to-command matrix (--m2c) for a network of other modes")
+        modes = dict(ref_modes)
+        if basis:
+            modes["basis"] = basis
+    ref_meta = getattr(reference, "metadata", {}) or {}
+    flux = training_flux_photons if training_flux_photons is not None else \
+        ref_meta.get("training_flux_photons")
+    props = {
+        "format_version": ONNX_FORMAT_VERSION,
+        **params.to_dict(),
+        "modes": modes,
+        "units": modes["units"],
+        "training_flux_photons": None if flux is None else float(flux),
+        "frame_shape": ref_meta.get("frame_shape"),
+        "created": utc_now(),
+        "extra": {**(extra or {}), "stamped_from": os.path.basename(src),
+                  "metadata_like": os.path.basename(like)},
+    }
+    if params.dark is not None:
+        from .metadata import encode_array
+        props["dark"] = encode_array(params.dark)
+    kept = [p for p in model.metadata_props if not p.key.startswith(METADATA_PREFIX)]
+    replaced = sorted(p.key for p in model.metadata_props if p.key.startswith(METADATA_PREFIX))
+    del model.metadata_props[:]
+    for p in kept:
+        model.metadata_props.add(key=p.key, value=p.value)
+    for k, v in props.items():
+        model.metadata_props.add(key=METADATA_PREFIX + k, value=to_json(v))
+    tmp = dst + ".tmp.onnx"
+    try:
+        onnx.save(model, tmp)
+        stamped = load_reconstructor(tmp)
+        out = check_output(stamped, _flat_image(reference))
+        if out.shape != (n_modes,):
+            raise ModelError(f"{src}: gave {out.shape} on a flat image, expected ({n_modes},)")
+        os.replace(tmp, dst)
+    except ModelError as exc:   # the loader names the temporary file: name the network
+        raise ModelError(f"{str(exc).replace(tmp, src)} (nothing written to {dst})") from None
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return {"out": dst, "n_modes": n_modes, "crop_size": params.crop_size,
+            "basis": modes.get("basis"), "fingerprint": "m2c_fingerprint" in modes,
+            "replaced_rtcd_keys": replaced,
+            "flat_image_output_rms_nm": float(np.sqrt(np.mean(out.astype(np.float64) ** 2)))}
+
+
+def main(argv=None) -> int:
+    """``python -m models.stamp SRC DST --like REF [--m2c M2C.npy]``."""
+    import argparse
+    p = argparse.ArgumentParser(prog="python -m models.stamp",
+                                description="give an ONNX network built elsewhere the metadata "
+                                            "of an rtcd reconstructor (from --like), check it "
+                                            "and write it")
+    p.add_argument("src", help="the network (.onnx): input (1 or batch, 4, S, S) float32, "
+                               "output (1 or batch, n_modes) float32 in nm")
+    p.add_argument("dst", help="the rtcd reconstructor file to write (.onnx)")
+    p.add_argument("--like", required=True, metavar="REF",
+                   help="a reconstructor of the same loop (.onnx or linear .npz) whose "
+                        "preprocessing and modes the network uses")
+    p.add_argument("--m2c", metavar="M2C.npy",
+                   help="the loop's mode-to-command matrix: describe the outputs by it "
+                        "(needed when the network has another number of modes than REF)")
+    p.add_argument("--basis", help="name of the mode basis (default REF's)")
+    p.add_argument("--training-flux-photons", type=float,
+                   help="photons per frame of the network's training data (default REF's)")
+    p.add_argument("--extra", metavar="JSON", help="free-form JSON object stored with it")
+    args = p.parse_args(argv)
+    if not args.dst.endswith(".onnx"):
+        p.error(f"{args.dst}: the output must be an .onnx file")
+    extra = None
+    if args.extra:
+        try:
+            extra = json.loads(args.extra)
+        except json.JSONDecodeError as exc:
+            p.error(f"--extra is not JSON: {exc}")
+        if not isinstance(extra, dict):
+            p.error("--extra must be a JSON object")
+    m2c = None
+    if args.m2c:
+        from rtc.config import ConfigError, _load_npy
+        try:
+            m2c = _load_npy("--m2c", args.m2c)
+        except ConfigError as exc:
+            p.error(f"--m2c {args.m2c}: {exc.expected}")
+    print(json.dumps(stamp_onnx(args.src, args.dst, args.like, m2c=m2c, basis=args.basis,
+                                training_flux_photons=args.training_flux_photons,
+                                extra=extra)))
+    return 0
+
+
+if __name__ == "__main__":
+    from .errors import run_cli
+    sys.exit(run_cli(main, "models.stamp"))

@@ -1,0 +1,112 @@
+"""models.stamp: a network built elsewhere becomes an rtcd reconstructor, or is refused
+with a message naming what does not fit, and nothing is written."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from foreign_nets import pooled_linear_net
+
+pytest.importorskip("onnx")
+pytest.importorskip("onnxruntime")
+
+from models.errors import ModelError  # noqa: E402
+from models.metadata import basis_fingerprint, fingerprint_mismatch  # noqa: E402
+from models.onnx_backend import load_reconstructor  # noqa: E402
+from models.stamp import stamp_onnx  # noqa: E402
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+LINEAR = os.path.join(ROOT, "models", "shipped", "linear.npz")
+
+
+@pytest.fixture(scope="module")
+def reference():
+    return load_reconstructor(LINEAR)
+
+
+def test_a_stamped_network_runs_with_the_reference_preprocessing_and_modes(tmp_path,
+                                                                         reference):
+    src, dst = tmp_path / "net.onnx", tmp_path / "rtcd_net.onnx"
+    w = pooled_linear_net(src, reference.n_modes,
+                          metadata={"author": "me", "rtcd.units": '"um"'})
+    summary = stamp_onnx(str(src), str(dst), LINEAR)
+    assert summary["n_modes"] == reference.n_modes and summary["replaced_rtcd_keys"] == \
+        ["rtcd.units"]
+    model = load_reconstructor(dst)
+    assert model.kind == "onnx" and model.n_modes == reference.n_modes
+    assert model.preprocess_params.to_dict() == reference.preprocess_params.to_dict()
+    assert model.modes == reference.modes
+    assert model.metadata["extra"]["stamped_from"] == "net.onnx"
+    import onnx
+    props = {p.key: p.value for p in onnx.load(str(dst)).metadata_props}
+    assert props["author"] == "me" and json.loads(props["rtcd.units"]) == "nm"
+    image = np.random.default_rng(1).random((4, 64, 64), dtype=np.float32)
+    np.testing.assert_allclose(model.apply(image), image.mean(axis=(1, 2)) @ w, rtol=1e-4)
+
+
+def test_other_modes_need_the_m2c_and_carry_its_fingerprint(tmp_path, reference):
+    src, dst = tmp_path / "net50.onnx", tmp_path / "rtcd50.onnx"
+    pooled_linear_net(src, 50)
+    with pytest.raises(ModelError, match="network has 50 outputs and .*linear.npz "
+                                         "reconstructs 1000 modes.*--m2c"):
+        stamp_onnx(str(src), str(dst), LINEAR)
+    m2c = np.random.default_rng(2).standard_normal((50, 2500)).astype(np.float32)
+    with pytest.raises(ModelError, match=r"--m2c has shape \(40, 2500\), expected \(50, "):
+        stamp_onnx(str(src), str(dst), LINEAR, m2c=m2c[:40])
+    assert not dst.exists()
+    stamp_onnx(str(src), str(dst), LINEAR, m2c=m2c, basis="zonal-test")
+    modes = load_reconstructor(dst).modes
+    assert modes["basis"] == "zonal-test" and modes["n_modes"] == 50
+    assert fingerprint_mismatch(modes["m2c_fingerprint"], m2c) is None
+    assert fingerprint_mismatch(modes["m2c_fingerprint"], m2c[::-1]) is not None
+    assert modes["m2c_fingerprint"] == json.loads(json.dumps(basis_fingerprint(m2c)))
+
+
+@pytest.mark.parametrize("kwargs, words", [
+    ({"crop_size": 32}, "has shape ['batch', 4, 32, 32]; rtcd feeds (1 or batch, 4, 64, 64)"),
+    ({"batch": 8}, "has shape [8, 4, 64, 64]"),
+    ({"elem_type": 11}, "is DOUBLE; rtcd needs float32"),
+    ({"extra_output": True}, "outputs ['y', 'm']"),
+    ({"weights": np.full((4, 1000), np.nan, np.float32)}, "not finite"),
+])
+def test_a_network_that_does_not_fit_is_refused_and_nothing_is_written(tmp_path, kwargs,
+                                                                       words):
+    src, dst = tmp_path / "net.onnx", tmp_path / "out.onnx"
+    pooled_linear_net(src, 1000, **kwargs)
+    with pytest.raises(ModelError) as e:
+        stamp_onnx(str(src), str(dst), LINEAR)
+    assert words in str(e.value) and "net.onnx" in str(e.value)
+    assert sorted(os.listdir(tmp_path)) == ["net.onnx"]
+
+
+def test_the_command_line(tmp_path):
+    src, dst = tmp_path / "net.onnx", tmp_path / "rtcd.onnx"
+    pooled_linear_net(src, 1000)
+
+    def run(*args):
+        r = subprocess.run([sys.executable, "-m", "models.stamp", *args], capture_output=True,
+                           text=True, timeout=120, cwd=ROOT)
+        assert "Traceback" not in r.stderr, r.stderr
+        return r
+    r = run(str(src), str(dst), "--like", LINEAR, "--extra", '{"run": 7}')
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["n_modes"] == 1000
+    assert load_reconstructor(dst).metadata["extra"]["run"] == 7
+    (tmp_path / "junk.onnx").write_bytes(os.urandom(300))
+    for args, code, words in (
+            ([str(tmp_path / "junk.onnx"), str(tmp_path / "o.onnx"), "--like", LINEAR], 2,
+             "not a readable ONNX model"),
+            ([str(src), str(src), "--like", LINEAR], 2, "also the input file"),
+            ([str(src), str(tmp_path / "o.onnx"), "--like", str(src)], 2, "not an rtcd model"),
+            ([str(src), str(tmp_path / "o.npz"), "--like", LINEAR], 2, "must be an .onnx"),
+            ([str(src), str(tmp_path / "o.onnx"), "--like", LINEAR, "--extra", "[1]"], 2,
+             "a JSON object"),
+            ([str(src), str(tmp_path / "o.onnx"), "--like", LINEAR, "--m2c", str(src)], 2,
+             "no numpy header")):
+        r = run(*args)
+        assert r.returncode == code and words in r.stderr, (args, r.stderr)
+    assert not (tmp_path / "o.onnx").exists()
