@@ -403,7 +403,10 @@ class Daemon:
     """Recordings may hold at most this fraction of the memory available (all together)."""
 
     def _record(self, ident, req_id, args):
-        from .telemetry import TelemetryError, memory_available_bytes, record, record_bytes
+        from streams import shm_dir
+
+        from . import record_job
+        from .telemetry import TelemetryError, memory_available_bytes, record_bytes
         n = args.get("frames")
         out = args.get("out")
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
@@ -448,7 +451,9 @@ class Daemon:
 
         def job():
             try:
-                res = record(names, n, out, timeout_s=5.0, cancel=cancel)
+                # in a child process: a stream truncated under it kills that, not rtcd
+                res = record_job.run(names, n, out, directory=str(shm_dir()), timeout_s=5.0,
+                                     cancel=cancel)
                 return protocol.reply_ok(req_id, res)
             except Exception as exc:  # noqa: BLE001 - reported to the client
                 return protocol.reply_error(req_id, "failed", f"record: {exc}")

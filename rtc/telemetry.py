@@ -71,6 +71,7 @@ class RecordCancelled(TelemetryError):
 
     def __init__(self, got: int, n_frames: int):
         self.stream = None
+        self.got = got
         self.problem = f"recording cancelled after {got} of {n_frames} frames; nothing written"
         RuntimeError.__init__(self, f"telemetry: {self.problem}")
 
@@ -147,6 +148,9 @@ class _Collector:
         deadline = time.monotonic() + self.timeout_s
         r = self.reader
         while True:
+            if r.stream.truncated():   # reading its frames now would be a SIGBUS
+                raise TelemetryError(self.name, f"the stream file was truncated by another "
+                                                f"program (after {self.got} of {self.n} frames)")
             remaining = deadline - time.monotonic()
             try:
                 limit = max(min(remaining, _POLL_S), 0.0)

@@ -8,9 +8,9 @@ an 8-byte boundary. All integers are little-endian (x86-64).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
+import math
 import struct
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -112,6 +112,11 @@ def align8(n: int) -> int:
     return (n + 7) & ~7
 
 
+MAX_STREAM_BYTES = 1 << 46
+"""Largest frame data (with its circular buffer) a stream may hold, 64 TiB: larger
+headers are corrupt (their sizes would overflow the offsets)."""
+
+
 def datatype_code(dtype) -> int:
     """ImageStreamIO datatype code of a numpy dtype.
 
@@ -153,7 +158,7 @@ class Layout:
 
     @property
     def nelement(self) -> int:
-        return int(np.prod(self.shape))
+        return math.prod(self.shape)     # Python ints: np.prod wraps at 2^63
 
     @property
     def frame_bytes(self) -> int:
@@ -199,7 +204,11 @@ def compute_layout(shape, dtype, nbkw: int = DEFAULT_NBKW, nsem: int = DEFAULT_N
         raise ValueError(f"nsem must be 1..65535, got {nsem}")
     if cbsize < 0:
         raise ValueError(f"cbsize must be >= 0, got {cbsize}")
-    frame_bytes = int(np.prod(shape)) * dt.itemsize
+    frame_bytes = math.prod(shape) * dt.itemsize
+    if frame_bytes * (1 + max(int(cbsize), 0)) > MAX_STREAM_BYTES:
+        raise ValueError(f"shape {shape} of {dt} with {cbsize} circular-buffer frames needs "
+                         f"{frame_bytes * (1 + cbsize)} bytes, more than a stream may hold "
+                         f"({MAX_STREAM_BYTES})")
     off = HEADER_SIZE
     data = off
     off = align8(off + frame_bytes)

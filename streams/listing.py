@@ -43,13 +43,24 @@ def list_streams(directory=None, rate_window_s: float = 0.2) -> list:
         except (StreamError, OSError) as exc:
             rows.append({"name": name, "error": str(exc)})
             continue
+        try:
+            summary = stream_summary(s)
+        except Exception as exc:  # noqa: BLE001 - one odd file must not hide the others
+            s.close()
+            rows.append({"name": name, "error": f"stream '{name}': unreadable header "
+                                                f"({type(exc).__name__}: {exc})"})
+            continue
         opened.append((s, len(rows), s.cnt0))
-        rows.append(stream_summary(s))
+        rows.append(summary)
     if opened and rate_window_s > 0:
         t0 = time.monotonic()
         time.sleep(rate_window_s)
         dt = time.monotonic() - t0
         for s, i, c0 in opened:
+            if s.truncated():    # cut short during the window: its pages are gone
+                rows[i] = {"name": s.name, "error": f"stream '{s.name}': the file was "
+                                                    "truncated while being listed"}
+                continue
             rows[i]["cnt0"] = s.cnt0
             rows[i]["rate_hz"] = (s.cnt0 - c0) / dt
     for s, _, _ in opened:

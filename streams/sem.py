@@ -98,11 +98,12 @@ class SemaphoreSet:
         """Take one post without blocking; False when there was none."""
         return _sem_trywait(self.addrs[i]) == 0
 
-    def drain(self, i: int) -> int:
-        """Take every pending post; return how many there were."""
+    def drain(self, i: int, limit: int = 1 << 20) -> int:
+        """Take the pending posts, at most ``limit`` (a corrupt file's semaphore may hold
+        2^31, minutes of draining); return how many were taken."""
         n = 0
         addr = self.addrs[i]
-        while _sem_trywait(addr) == 0:
+        while n < limit and _sem_trywait(addr) == 0:
             n += 1
         return n
 

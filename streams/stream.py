@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import mmap
 import os
+import struct
 import time
 from pathlib import Path
 
@@ -69,6 +70,31 @@ def pid_alive(pid: int) -> bool:
     except (OSError, IndexError):
         return True
 
+
+
+def check_semaphores(raw: bytes) -> str | None:
+    """What is wrong with the ``sem_t`` records of a stream file (its semaphores, then
+    its semlog), or None. glibc's process-shared semaphore (x86-64 and aarch64): a
+    64-bit word whose low half is the value (at most SEM_VALUE_MAX), then an int
+    ``private`` that is 0 (FUTEX_SHARED) or 128 (FUTEX_PRIVATE). Garbage there makes
+    the futex calls fail, and glibc aborts the process; a value near SEM_VALUE_MAX
+    makes a reader's drain of stale posts take minutes."""
+    n = len(raw) // L.SEM_T_SIZE
+    for i in range(n):
+        data, private = struct.unpack_from("<Qi", raw, i * L.SEM_T_SIZE)
+        value = data & 0xFFFFFFFF
+        which = "semlog" if i == n - 1 else f"semaphore {i}"
+        if private not in (0, 128):
+            return f"{which} is not a POSIX semaphore (its futex flag is {private})"
+        if value > MAX_SEM_VALUE:
+            return (f"{which} holds {value} posts (a writer leaves at most "
+                    f"{L.SEM_POST_CEILING}; this library accepts up to {MAX_SEM_VALUE})")
+    return None
+
+
+MAX_SEM_VALUE = 1 << 20
+"""Posts a stream's semaphore may hold when it is opened: writers stop posting at
+SEM_POST_CEILING, so more is a corrupt file (draining 2^31 stale posts takes minutes)."""
 
 
 class Stream:
@@ -220,7 +246,12 @@ class Stream:
         except BaseException:
             os.close(fd)
             raise
-        return cls(path, fd, mm, lay, name)
+        try:
+            return cls(path, fd, mm, lay, name)
+        except (ValueError, TypeError, OverflowError) as exc:   # a header no check foresaw
+            mm.close()
+            os.close(fd)
+            raise StreamFormatError(name, f"bad header in {path}: {exc}") from None
 
     @classmethod
     def wait_open(cls, name: str, timeout: float, directory=None, poll_s: float = 0.01) -> "Stream":
@@ -256,7 +287,7 @@ class Stream:
                                           f"{L.VERSION!r}")
         try:
             lay = L.layout_from_header(hdr)
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, OverflowError) as exc:
             raise StreamFormatError(name, f"bad header in {path}: {exc}") from None
         if int(hdr["nelement"]) != lay.nelement:
             raise StreamFormatError(name, f"header nelement {int(hdr['nelement'])} does not "
@@ -267,6 +298,11 @@ class Stream:
         if st.st_size != lay.file_size:
             raise StreamFormatError(name, f"{path} is {st.st_size} bytes but its header "
                                           f"implies {lay.file_size}")
+        problem = check_semaphores(os.pread(fd, (lay.nsem + 1) * L.SEM_T_SIZE, lay.semaphores))
+        if problem:
+            raise StreamFormatError(name, f"{path}: {problem}; waiting on it would abort or "
+                                          "stall the process (a corrupt file, or not one "
+                                          "ImageStreamIO wrote)")
         mm = mmap.mmap(fd, lay.file_size, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE)
         return lay, mm
 
@@ -316,6 +352,15 @@ class Stream:
         try:
             return os.stat(self.path).st_ino != self.inode
         except FileNotFoundError:
+            return True
+
+    def truncated(self) -> bool:
+        """True when the mapped file is now shorter than the stream (another program
+        truncated it): touching the missing pages would kill this process with SIGBUS,
+        so a reader outside the loop (a recorder, a listing) checks this first."""
+        try:
+            return os.fstat(self._fd).st_size < self.layout.file_size
+        except OSError:
             return True
 
     def reader_pids(self) -> list:
@@ -373,7 +418,7 @@ class Stream:
                 continue
             out.append({
                 "name": bytes(rec["name"]).split(b"\0", 1)[0].decode(errors="replace"),
-                "type": kind.decode(),
+                "type": kind.decode("ascii", errors="replace"),   # a foreign file's byte
                 "value": self._kw_value(slot, kind),
                 "cnt": int(rec["cnt"]),
                 "comment": bytes(rec["comment"]).split(b"\0", 1)[0].decode(errors="replace"),

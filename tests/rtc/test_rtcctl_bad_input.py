@@ -159,3 +159,43 @@ def test_after_a_killed_daemon_rtcctl_says_so_and_the_next_one_cleans_up(
     second = rtcd_factory(config)
     second.wait_running()
     assert "did not stop cleanly" in second.logs()
+
+
+WRITER = """
+import sys, time
+import numpy as np
+from streams import Stream
+s = Stream.create("victim", (64, 64), np.float32)
+print("ready", flush=True)
+while True:
+    s.write(np.zeros((64, 64), np.float32))
+    time.sleep(0.002)
+"""
+
+
+def test_a_stream_truncated_under_a_recording_fails_the_recording_not_rtcd(
+        rtcd_factory, assets, tmp_path, rtc_env):
+    """The daemon used to record in its own process: a stream file truncated by another
+    program killed it with SIGBUS (the loop lost its supervisor, every file was left)."""
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    d.wait_running()
+    writer = subprocess.Popen([sys.executable, "-c", WRITER], stdout=subprocess.PIPE,
+                              text=True, env={**os.environ, "MILK_SHM_DIR": rtc_env["shm"]})
+    try:
+        assert writer.stdout.readline().strip() == "ready"
+        out = tmp_path / "victim.fits"
+        p = subprocess.Popen([sys.executable, "-m", "rtc.cli.rtcctl", "--instance", "test",
+                              "record", "100000", "--out", str(out), "--streams", "victim"],
+                             stderr=subprocess.PIPE, text=True)
+        time.sleep(2.0)
+        os.truncate(os.path.join(rtc_env["shm"], "victim.im.shm"), 0)
+        _, err = p.communicate(timeout=30)
+        assert p.returncode == 3, err
+        assert "victim" in err and ("truncated" in err or "SIGBUS" in err), err
+        assert not out.exists()
+        st = d.call("status")
+        assert all(q["state"] == "running" for q in st["processes"].values())
+    finally:
+        writer.kill()
+        writer.wait(10)
+        os.unlink(os.path.join(rtc_env["shm"], "victim.im.shm"))

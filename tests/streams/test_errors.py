@@ -6,6 +6,7 @@ import struct
 import numpy as np
 import pytest
 
+from streams import layout as L
 from streams import (Reader, Stream, StreamFormatError, StreamNotFound, StreamShapeError,
                      TooManyReaders)
 
@@ -123,3 +124,62 @@ def test_slot_of_a_dead_process_is_reclaimed(shm_dir):
 def test_invalid_stream_name(shm_dir):
     with pytest.raises(ValueError, match="invalid stream name"):
         Stream.create("a/b", (1,), np.uint8)
+
+
+def test_sizes_whose_product_overflows_are_a_format_error(shm_dir):
+    """naxis 3 of 2^31 each with nelement 0: np.prod wraps to 0 and every size check
+    passed; then numpy refused the array with an error that was not a StreamError."""
+    s = Stream.create("wrap", (4,), np.float32)
+    _corrupt(s.path, 112, bytes([3]))
+    _corrupt(s.path, 116, struct.pack("<3I", 2 ** 31, 2 ** 31, 2 ** 31))
+    _corrupt(s.path, 128, struct.pack("<Q", 0))
+    _corrupt(s.path, 312, struct.pack("<Q", 0))
+    with pytest.raises(StreamFormatError, match="stream 'wrap': bad header .*more than a "
+                                                "stream may hold"):
+        Stream.open("wrap")
+    s.destroy()
+
+
+def _sem_record(s, i):
+    return s.layout.semaphores + i * 32
+
+
+@pytest.mark.parametrize("i, record, words", [
+    (3, struct.pack("<Qi", 0, 0x41414141), "semaphore 3 is not a POSIX semaphore"),
+    (10, struct.pack("<Qi", 0, -1), "semlog is not a POSIX semaphore"),
+    (0, struct.pack("<Qi", 2 ** 31 - 1, 128), "semaphore 0 holds 2147483647 posts"),
+])
+def test_a_semaphore_that_would_abort_or_stall_a_reader_is_refused(shm_dir, i, record, words):
+    """Garbage in a sem_t made glibc abort the process that waited on it (the daemon
+    itself, recording that stream); a legal but huge value made a reader drain 2^31
+    stale posts, minutes at 100% CPU."""
+    s = Stream.create("sem", (4,), np.float32)
+    _corrupt(s.path, _sem_record(s, i), record)
+    with pytest.raises(StreamFormatError, match=f"stream 'sem': .*{words}"):
+        Stream.open("sem")
+    with pytest.raises(StreamFormatError, match=words):
+        Reader("sem")
+    s.destroy()
+
+
+def test_a_drain_is_bounded(shm_dir):
+    s = Stream.create("drain", (4,), np.float32)
+    for _ in range(5):
+        s.write(np.zeros(4, np.float32))     # posts each semaphore up to the ceiling
+    v0 = s.sems.value(0)
+    assert v0 >= 5
+    assert s.sems.drain(0, limit=3) == 3 and s.sems.value(0) == v0 - 3
+    assert s.sems.drain(0) == v0 - 3 and s.sems.value(0) == 0
+    s.destroy()
+
+
+def test_a_keyword_of_unknown_type_is_shown_not_fatal(shm_dir):
+    s = Stream.create("kw", (4,), np.float32)
+    s.set_keyword("GAIN", 1.5)
+    rec_type = L.KEYWORD_DTYPE.fields["type"][1]
+    _corrupt(s.path, s.layout.keywords + rec_type, b"\xff")
+    t = Stream.open("kw")
+    (rec,) = t.keyword_records()
+    assert rec["name"] == "GAIN" and rec["type"] == "\ufffd" and rec["value"] is None
+    t.close()
+    s.destroy()
