@@ -133,6 +133,8 @@ class Daemon:
             signal.signal(signal.SIGTERM, lambda *a: self._stop.set())
             signal.signal(signal.SIGINT, lambda *a: self._stop.set())
         self._bind()
+        self._note_pid(os.getpid(), first=True)
+        self.sup.on_spawn = self._note_pid
         log.info("rtcd %s: requests on %s", self.cfg["instance"], self.ep["request"])
         try:
             for child in self.sup.children.values():
@@ -516,6 +518,8 @@ class Daemon:
             spec = os.path.join(self.ep["runtime_dir"], f"{self.cfg['instance']}.{c.name}.json")
             if os.path.exists(spec):
                 os.unlink(spec)
+        if os.path.exists(self._pid_file()):
+            os.unlink(self._pid_file())
         self._close_sockets()
         log.info("stopped")
 
@@ -534,6 +538,7 @@ class Daemon:
         left and nothing listens on it): the streams of ours whose creator is dead are
         its leftovers. Our processes reuse them; note them so that they are removed at
         our stop like the ones we create."""
+        previous = self._read_pid_file()
         for name in sorted(self._stream_names()):
             try:
                 s = Stream.open(name)
@@ -543,12 +548,32 @@ class Daemon:
                 pid = int(s.header["creatorPID"])
             finally:
                 s.close()
-            if not pid_alive(pid):
+            # only what that rtcd's own processes created: a dead creator alone may be a
+            # foreign program's (a milk stream outlives the process that made it)
+            if pid in previous and not pid_alive(pid):
                 self._stale_streams[name] = pid
         if self._stale_streams:
             log.warning("a previous rtcd %s did not stop cleanly; reusing its streams %s "
                         "(removed at stop)", self.cfg["instance"],
                         ", ".join(self._stale_streams))
+
+    def _pid_file(self) -> str:
+        return os.path.join(self.ep["runtime_dir"], f"{self.cfg['instance']}.pids")
+
+    def _read_pid_file(self) -> set:
+        """The PIDs a previous rtcd of this instance and its processes had (see
+        :meth:`_note_pid`); empty when it left none."""
+        try:
+            with open(self._pid_file()) as f:
+                return {int(x) for x in f.read().split() if x.strip().isdigit()}
+        except OSError:
+            return set()
+
+    def _note_pid(self, pid: int, first: bool = False) -> None:
+        """Keep the PIDs of this rtcd and every process it starts in the runtime folder:
+        after a crash, the next rtcd takes over the streams those made, and only those."""
+        with open(self._pid_file(), "w" if first else "a") as f:
+            f.write(f"{pid}\n")
 
     def _remove_streams(self) -> None:
         """Delete the stream files our processes created, and those a previous rtcd of

@@ -72,6 +72,7 @@ class Supervisor:
         self.instance = instance
         self.restart_policy = restart_policy
         self.max_restarts = max_restarts
+        self.on_spawn = None     # called with each new child's PID
 
     def spawn(self, child: Child) -> None:
         spec_path = self.runtime_dir / f"{self.instance}.{child.name}.json"
@@ -89,6 +90,8 @@ class Supervisor:
         child.popen = subprocess.Popen([sys.executable, "-m", "rtc.worker", str(spec_path)],
                                        env=env, stdin=subprocess.DEVNULL)
         child.pids.append(child.popen.pid)
+        if self.on_spawn is not None:
+            self.on_spawn(child.popen.pid)
         child.state = "starting"
         child.exit_code = None
         child.started_at = time.monotonic()

@@ -199,3 +199,46 @@ def test_a_stream_truncated_under_a_recording_fails_the_recording_not_rtcd(
         writer.kill()
         writer.wait(10)
         os.unlink(os.path.join(rtc_env["shm"], "victim.im.shm"))
+
+
+FOREIGN = """
+import sys
+import numpy as np
+from streams import Stream
+Stream.create("aol1_modevalWFS", (int(sys.argv[1]),), np.float32).close()
+"""
+
+
+def test_after_a_killed_daemon_the_next_one_removes_only_what_its_processes_made(
+        rtcd_factory, rtc_env, assets, tmp_path):
+    """A stream of one of our names whose creator is dead may be a foreign program's (a
+    milk stream outlives its creator; CACAO's modal stream): the next rtcd used to take
+    it for the killed one's and delete it at its stop."""
+    from models.linear import LinearModel
+    from rtc_helpers import Rtcd, pid_alive
+    n_modes = LinearModel.load(assets["model"]).n_modes
+    env = {**os.environ, "MILK_SHM_DIR": rtc_env["shm"]}
+    subprocess.run([sys.executable, "-c", FOREIGN, str(n_modes)], env=env, check=True,
+                   timeout=60)
+    foreign = os.path.join(rtc_env["shm"], "aol1_modevalWFS.im.shm")
+    config = write_config(tmp_path / "rtcd.yaml", assets)
+    first = Rtcd(config, rtc_env)
+    try:
+        first.wait_running()
+        assert "writing the existing stream aol1_modevalWFS" in first.logs()
+        first.proc.kill()
+        first.proc.wait(10)
+        deadline = time.monotonic() + 10
+        while any(pid_alive(p) for p in first.pids) and time.monotonic() < deadline:
+            time.sleep(0.1)
+    finally:
+        first.log.close()
+    second = rtcd_factory(config)
+    second.wait_running()
+    logs = second.logs()
+    assert "did not stop cleanly" in logs and "camwfs" in logs
+    adopted = [ln for ln in logs.splitlines() if "did not stop cleanly" in ln][0]
+    assert "aol1_modevalWFS" not in adopted
+    second.stop()
+    assert os.path.exists(foreign), "the foreign stream was deleted"
+    os.unlink(foreign)
