@@ -389,6 +389,13 @@ class Daemon:
                                                            f"the {c.name} process exited"))
             if c.name != "controller":
                 self._open_loop(f"the {c.name} process {how}")
+            elif c.last_status.get("loop") == "closed" or c.last_status.get("loop_scheduled"):
+                # nothing integrates any more: the loop is open, the mirrors hold their
+                # last commands (a restarted controller starts open unless closed_at_start)
+                c.last_status["loop"] = "open"
+                c.last_status["loop_scheduled"] = None
+                self.event("loop_opened", reason=f"the controller process {how}; the "
+                                                 "mirrors hold their last commands")
             if c.state == "crashed" and self.sup.may_restart(c):
                 c.restarts += 1
                 self.sup.spawn(c)

@@ -271,3 +271,27 @@ def test_the_controller_reopens_the_tip_tilt_stream_of_a_restarted_reconstructor
     assert _wait(lambda: "re-opened aol1_ttWFS" in d.logs())
     assert not _proc(d, "controller")["replaced_streams"]
     assert d.call("loop", state="close")["closed"] is True
+
+
+def test_a_dead_controller_leaves_the_loop_open_in_status(rtcd_factory, assets, tmp_path):
+    """status kept the dead controller's last heartbeat: 'loop closed' with nothing
+    integrating, and no loop_opened event."""
+    import os
+    import signal
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    st = d.wait_running()
+    d.call("loop", state="close")
+    assert _wait(lambda: d.call("status")["loop"] == "closed")
+    os.kill(st["processes"]["controller"]["pid"], signal.SIGKILL)
+    assert _wait(lambda: _proc(d, "controller")["state"] == "crashed")
+    st = d.call("status")
+    assert st["loop"] == "open"
+    assert any(e["event"] == "loop_opened" and "controller" in e["reason"] and "SIGKILL" in
+               e["reason"] for e in st["events"])
+    with pytest.raises(protocol.CommandError, match="controller process is crashed"):
+        d.call("loop", state="close")
+    d.call("restart", name="controller")
+    d.wait_running()
+    assert d.call("status")["loop"] == "open"
+    d.call("loop", state="close")
+    assert _wait(lambda: d.call("status")["loop"] == "closed")
