@@ -261,8 +261,9 @@ class Daemon:
             if c.last_status.get("replaced_streams"):
                 raise protocol.CommandError(
                     "not_ready", f"cannot close the loop: the {name}'s stream(s) "
-                                 f"{', '.join(c.last_status['replaced_streams'])} were deleted "
-                                 f"or re-created by another program (rtcctl restart {name})")
+                                 f"{', '.join(c.last_status['replaced_streams'])} were deleted, "
+                                 f"re-created or overwritten by another program (rtcctl "
+                                 f"restart {name})")
             if c.role == "dm" and (c.last_status.get("tripped") or
                                    c.last_status.get("refusing")):
                 why = "has tripped" if c.last_status.get("tripped") else \
@@ -323,8 +324,8 @@ class Daemon:
                                 "NaN or Inf); it holds its last good shape")
             if msg.get("replaced_streams"):
                 self._open_loop(f"stream(s) {', '.join(msg['replaced_streams'])} of the {name} "
-                                f"were deleted or re-created by another program (rtcctl "
-                                f"restart {name})")
+                                f"were deleted, re-created or overwritten by another program "
+                                f"(rtcctl restart {name})")
             return
         if "staged" in msg:
             return

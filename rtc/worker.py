@@ -232,17 +232,30 @@ class Worker:
             sock.close(linger=0 if self.daemon_lost else None)
 
     def _check_streams(self) -> None:
-        """Note the watched streams that another program deleted or re-created."""
+        """Note the watched streams that another program deleted, re-created,
+        truncated or overwrote the header of."""
+        gone, spoilt = [], []
         try:
-            gone = [s.name for s in list(self.watched_streams) if s.replaced()]
-        except (OSError, ValueError):      # a stream closed meanwhile: next time
+            for s in list(self.watched_streams):
+                if s.replaced():
+                    gone.append(s.name)
+                else:
+                    problem = s.header_problem()
+                    if problem:
+                        spoilt.append(f"{s.name} ({problem})")
+        except (OSError, ValueError, AttributeError, TypeError):  # closed meanwhile: next time
             return
-        new = [n for n in gone if n not in self.replaced_streams]
+        names = gone + [p.split(" (", 1)[0] for p in spoilt]
+        new = [n for n in names if n not in self.replaced_streams]
         if new:
-            self.replaced_streams = gone
-            self._last_error = (f"stream(s) {', '.join(gone)} deleted or re-created by "
-                                f"another program: this process no longer meets them "
-                                f"(rtcctl restart {self.name})")
+            self.replaced_streams = names
+            parts = []
+            if gone:
+                parts.append(f"stream(s) {', '.join(gone)} deleted or re-created by another "
+                             "program: this process no longer meets them")
+            if spoilt:
+                parts.append(f"stream(s) {', '.join(spoilt)} overwritten by another program")
+            self._last_error = "; ".join(parts) + f" (rtcctl restart {self.name})"
             log.error("%s: %s", self.name, self._last_error)
 
     def _handle(self, msg: dict) -> dict:

@@ -269,7 +269,9 @@ class Stream:
                 return cls.open(name, directory)
             except (StreamNotFound, StreamFormatError) as exc:
                 if time.monotonic() >= deadline:
-                    raise StreamTimeout(name, f"stream did not appear within {timeout:g} s "
+                    what = ("did not appear" if isinstance(exc, StreamNotFound) else
+                            "is there but not a valid stream")
+                    raise StreamTimeout(name, f"stream {what} within {timeout:g} s "
                                               f"({exc.problem})") from None
             time.sleep(poll_s)
 
@@ -500,11 +502,11 @@ class Stream:
         semaphore below 10 posted.
         """
         now = time.clock_gettime_ns(time.CLOCK_REALTIME)
-        cnt0 = int(self._cnt0[0]) + 1
+        cnt0 = (int(self._cnt0[0]) + 1) & 0xFFFFFFFFFFFFFFFF   # uint64 in the file
         if cnt1 is not None:
             self._cnt1[0] = cnt1
         if self.cb_data is not None:
-            slot = (int(self._cbindex[0]) + 1) % self.layout.cbsize
+            slot = (int(self._cbindex[0]) + 1) % self.layout.cbsize   # even if overwritten
             if slot == 0:
                 self._cbcycle[0] += 1
             np.copyto(self.cb_data[slot], self.data)
@@ -632,6 +634,24 @@ class Stream:
             return True
         mine = os.fstat(self._fd)
         return (now.st_ino, now.st_dev) != (mine.st_ino, mine.st_dev)
+
+    def header_problem(self) -> str | None:
+        """What in the mapped header no longer matches this stream's layout (another
+        program overwrote it), or None. Checked by the processes' stream watch once a
+        second, with :meth:`replaced`."""
+        h, lay = self.header, self.layout
+        version = bytes(h["version"]).split(b"\0", 1)[0]
+        if version != L.VERSION:
+            return f"version string now {version[:16]!r}"
+        now = (int(h["naxis"]), tuple(int(x) for x in h["size"]), int(h["sem"]),
+               int(h["NBkw"]), int(h["CBsize"]))
+        was = (lay.naxis, lay.size, lay.nsem, lay.nbkw, lay.cbsize)
+        if now != was or int(h["datatype"]) != L.datatype_code(lay.dtype):
+            return (f"header now says naxis/size/sem/NBkw/CBsize {now} and datatype "
+                    f"{int(h['datatype'])}; it was created {was}, {lay.dtype}")
+        if self.truncated():
+            return "the file was truncated"
+        return None
 
     def close(self) -> None:
         """Unmap the stream (the file stays)."""

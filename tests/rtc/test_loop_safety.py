@@ -250,7 +250,7 @@ def test_a_stream_replaced_under_the_loop_opens_it_and_is_named(rtcd_factory, as
         assert "rtcctl restart controller" in st["processes"]["controller"]["error"]
         assert any(e["event"] == "loop_opened" and "dm01disp03" in e["reason"]
                    for e in st["events"])
-        with pytest.raises(protocol.CommandError, match="re-created by another program"):
+        with pytest.raises(protocol.CommandError, match="re-created or overwritten by another"):
             d.call("loop", state="close")
         for name in ("controller", "tweeter"):   # they meet the new stream again
             d.call("restart", name=name)
@@ -295,3 +295,37 @@ def test_a_dead_controller_leaves_the_loop_open_in_status(rtcd_factory, assets, 
     assert d.call("status")["loop"] == "open"
     d.call("loop", state="close")
     assert _wait(lambda: d.call("status")["loop"] == "closed")
+
+
+def test_a_header_overwritten_under_the_loop_opens_it_and_is_named(rtcd_factory, assets,
+                                                                   tmp_path):
+    """384 bytes of 0xff over the loop channel's header: the controller died on the
+    wrapped cnt0 without naming the stream, the tweeter went on with nothing said."""
+    import os
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    d.wait_running()
+    d.call("loop", state="close")
+    s = Stream.open("dm01disp03")
+    path = s.path
+    s.close()
+    with open(path, "r+b") as f:
+        f.write(b"\xff" * 384)
+
+    def spoilt():
+        return [n for n in ("controller", "tweeter")
+                if "dm01disp03" in (_proc(d, n).get("replaced_streams") or [])]
+    assert _wait(lambda: spoilt())
+    st = d.call("status")
+    assert st["loop"] == "open"
+    who = spoilt()[0]
+    assert "overwritten by another program" in _proc(d, who)["error"]
+    assert "version string now" in _proc(d, who)["error"]
+    assert all(p["state"] == "running" for p in st["processes"].values()), st["processes"]
+    with pytest.raises(protocol.CommandError, match="overwritten"):
+        d.call("loop", state="close")
+    for name in ("tweeter", "controller"):     # the tweeter re-creates its channels
+        d.call("restart", name=name)
+        d.wait_running()
+    d.call("loop", state="close")
+    assert _wait(lambda: d.call("status")["loop"] == "closed")
+    assert os.path.exists(path)
