@@ -26,6 +26,8 @@ from .stream import Stream, pid_alive
 _claimed_here: set = set()
 
 POLL_SLICE_S = 0.1
+NO_SEMAPHORE_POLL_S = 0.0005
+"""cnt0 polling period of a reader whose re-opened stream had no free semaphore."""
 
 
 class Reader:
@@ -54,6 +56,11 @@ class Reader:
         Frames skipped since the reader was made.
     reopened : int
         Times the stream was re-created and re-opened under this reader.
+    problem : str or None
+        Set while the re-created stream has no free semaphore for this reader
+        (every one claimed by a live process): it then polls cnt0 (frames come
+        within about 0.5 ms, at some CPU cost) and claims one as soon as it is
+        free.
     """
 
     def __init__(self, stream, preferred: int | None = None, directory=None,
@@ -73,6 +80,8 @@ class Reader:
         self.missed_total = 0
         self.reopened = 0
         self.spin_s = float(spin_s)
+        self.problem = None      # why this reader is degraded (no semaphore), or None
+        self._next_claim = 0.0
         self._claim()
         self.last_cnt0 = self.stream.cnt0
 
@@ -135,9 +144,21 @@ class Reader:
             self.stream.close()
         self.stream = new
         self._owns_stream = True
-        self._claim()
         self.last_cnt0 = 0
         self.reopened += 1
+        self._try_claim()   # every semaphore taken: read by polling cnt0 until one frees
+        return True
+
+    def _try_claim(self) -> bool:
+        """Claim a semaphore of the (re-opened) stream; on TooManyReaders note it in
+        ``problem`` and return False (:meth:`wait` then polls cnt0 and tries again)."""
+        try:
+            self._claim()
+        except TooManyReaders as exc:
+            if self.problem is None:
+                self.problem = exc.problem + "; reading it by polling until one is free"
+            return False
+        self.problem = None
         return True
 
     # ------------------------------------------------------------------ waiting
@@ -155,6 +176,9 @@ class Reader:
         """
         deadline = time.monotonic() + timeout
         while True:
+            if self.index < 0 and time.monotonic() >= self._next_claim \
+                    and not self._try_claim():   # degraded (see ``problem``): try again
+                self._next_claim = time.monotonic() + POLL_SLICE_S
             s = self.stream
             c = s.cnt0
             if c != self.last_cnt0 and not s.writing:
@@ -169,6 +193,11 @@ class Reader:
             if remaining <= 0:
                 raise StreamTimeout(self.name, f"no new frame within {timeout:g} s "
                                                f"(cnt0 = {c})")
+            if self.index < 0:                   # no semaphore of the re-created stream
+                time.sleep(min(remaining, NO_SEMAPHORE_POLL_S))
+                if s.is_stale():
+                    self._reopen(deadline)
+                continue
             if s.sems.timedwait(self.index, min(remaining, POLL_SLICE_S)):
                 c = s.cnt0
                 if c == self.last_cnt0:

@@ -184,7 +184,10 @@ class Stream:
             base = np.frombuffer(mm, dtype=np.uint8).ctypes.data
             for i in range(lay.nsem + 1):  # the stream's semaphores, then semlog
                 sem_init(base + lay.semaphores + i * L.SEM_T_SIZE, 0)
-            os.rename(tmp, path)
+            try:
+                os.rename(tmp, path)
+            except OSError as exc:   # a directory (or a mount point) in the way
+                raise StreamError(name, f"cannot create {path}: {exc.strerror}") from None
         except BaseException:
             os.close(fd)
             try:

@@ -48,6 +48,7 @@ class CameraWorker(Worker):
         self.driver.open()
         self.out = Stream.create(cam["stream"], tuple(cam["shape"]), np.dtype(cam["dtype"]),
                                  cbsize=cam["cbsize"], mode=self.cfg["stream_mode"])
+        self.watched_streams = [self.out]   # deleted or replaced: no one sees the frames
         self.skipped = 0
         self.write_us = TimingRing()
 

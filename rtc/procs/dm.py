@@ -22,7 +22,7 @@ import time
 import numpy as np
 
 from drivers.base import DriverError, SimDMDriver
-from streams import Reader, Stream, StreamError
+from streams import Reader, Stream, StreamError, StreamNotFound
 
 from ..worker import TimingRing, Worker
 
@@ -72,7 +72,10 @@ class DMWorker(Worker):
                 if s.shape != self.shape or s.dtype != np.float32:
                     raise DriverError(f"existing channel {name} has shape {s.shape} "
                                       f"{s.dtype}, expected {self.shape} float32")
-            except StreamError:
+            except StreamNotFound:
+                s = Stream.create(name, self.shape, np.float32, mode=mode, cbsize=cb)
+            except StreamError as exc:   # a corrupt file there: say so, then replace it
+                log.warning("replacing %s, not a valid stream: %s", name, exc.problem)
                 s = Stream.create(name, self.shape, np.float32, mode=mode, cbsize=cb)
             self.channels.append(s)
         self.loop_index = (self.cfg["controller"]["tweeter_channel"] if self.which == "tweeter"

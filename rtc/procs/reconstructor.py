@@ -24,7 +24,7 @@ from drivers.base import worth_logging
 from models.errors import ModelError
 from models.onnx_backend import check_output, load_reconstructor
 from models.preprocess import Preprocessor, pupil_fluxes
-from streams import Reader, Stream, StreamError, StreamTimeout
+from streams import Reader, Stream, StreamError, StreamNotFound, StreamTimeout
 
 from .. import protocol
 from ..config import basis_problem, loop_streams
@@ -44,7 +44,10 @@ def attach_or_create(name: str, shape: tuple, dtype, mode: int, cbsize: int = 0)
     stream CACAO's modal filter reads) is written in place; otherwise it is created."""
     try:
         s = Stream.open(name)
-    except StreamError:
+    except StreamNotFound:
+        return Stream.create(name, shape, dtype, mode=mode, cbsize=cbsize)
+    except StreamError as exc:   # a corrupt file, or another library's format: say so
+        log.warning("replacing %s, not a valid stream: %s", name, exc.problem)
         return Stream.create(name, shape, dtype, mode=mode, cbsize=cbsize)
     if s.shape != tuple(shape) or s.dtype != np.dtype(dtype):
         s.close()
@@ -204,6 +207,8 @@ class ReconstructorWorker(Worker):
             if not self._same_format(s):
                 return
             self._reopened = self.reader.reopened
+            if self.reader.problem:
+                log.warning("camera stream %s: %s", self.names["input"], self.reader.problem)
         _, c = s.copy_frame(self.frame)
         atime = s.atime_ns
         if self.saturation is not None and self.frame.max() >= self.saturation \
@@ -278,7 +283,8 @@ class ReconstructorWorker(Worker):
         if not hasattr(self, "reader"):
             return {}
         return {"model": self.model_path, "kind": self.model.kind, "n_modes": self.model.n_modes,
-                "missed": self.reader.missed_total, "swaps": self.swaps,
+                "missed": self.reader.missed_total, "input_problem": self.reader.problem,
+                "swaps": self.swaps,
                 "bad_frames": self.bad_frames, "saturated_frames": self.saturated_frames,
                 "seconds_since_frame": round(time.perf_counter() - self.last_frame_at, 3),
                 "compute_us": self.compute_us.summary(), "process_us": self.total_us.summary(),

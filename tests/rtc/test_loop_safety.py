@@ -329,3 +329,39 @@ def test_a_header_overwritten_under_the_loop_opens_it_and_is_named(rtcd_factory,
     d.call("loop", state="close")
     assert _wait(lambda: d.call("status")["loop"] == "closed")
     assert os.path.exists(path)
+
+
+def test_a_deleted_camera_stream_is_noticed_and_a_camera_restart_recovers(
+        rtcd_factory, assets, tmp_path):
+    """The camera went on writing the unlinked file: no other program could see the
+    frames, status said nothing, and rtcctl record found no camwfs."""
+    import os
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    d.wait_running()
+    d.call("loop", state="close")
+    os.unlink(Stream.open("camwfs").path)
+    cam = lambda: _proc(d, "camera")   # noqa: E731
+    assert _wait(lambda: "camwfs" in (cam().get("replaced_streams") or []))
+    assert "rtcctl restart camera" in cam()["error"]
+    assert _wait(lambda: d.call("status")["loop"] == "open")
+    d.call("restart", name="camera")
+    d.wait_running()
+    rec = lambda: _proc(d, "reconstructor")   # noqa: E731
+    frames = rec()["frames"]
+    assert _wait(lambda: rec()["frames"] > frames + 5)    # it reads the new stream
+    d.call("loop", state="close")
+    assert _wait(lambda: d.call("status")["loop"] == "closed")
+
+
+def test_corrupt_files_at_the_loop_names_are_replaced_with_a_word(rtcd_factory, assets,
+                                                                  tmp_path, rtc_env):
+    import os
+    for name in ("dm01disp05", "aol1_modevalWFS"):
+        with open(os.path.join(rtc_env["shm"], f"{name}.im.shm"), "wb") as f:
+            f.write(os.urandom(4096))
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    d.wait_running()
+    logs = d.logs()
+    for name in ("dm01disp05", "aol1_modevalWFS"):
+        assert f"replacing {name}, not a valid stream" in logs, logs
+        Stream.open(name).close()     # a valid stream now

@@ -2,13 +2,14 @@
 
 import os
 import struct
+import time
 
 import numpy as np
 import pytest
 
 from streams import layout as L
-from streams import (Reader, Stream, StreamFormatError, StreamNotFound, StreamShapeError,
-                     TooManyReaders)
+from streams import (Reader, Stream, StreamError, StreamFormatError, StreamNotFound,
+                     StreamShapeError, TooManyReaders)
 
 
 def test_missing_file(shm_dir):
@@ -183,3 +184,39 @@ def test_a_keyword_of_unknown_type_is_shown_not_fatal(shm_dir):
     assert rec["name"] == "GAIN" and rec["type"] == "\ufffd" and rec["value"] is None
     t.close()
     s.destroy()
+
+
+def test_a_re_created_stream_with_every_semaphore_taken_is_read_by_polling(shm_dir):
+    """A re-created camera stream whose semaphores were all claimed (many viewers on
+    MagAO-X's camwfs) crashed the reconstructor with TooManyReaders."""
+    s = Stream.create("cam", (4,), np.float32)
+    r = Reader("cam")
+    s.write(np.ones(4, np.float32))
+    assert r.wait(1.0) == 1
+    s.destroy()
+    s2 = Stream.create("cam", (4,), np.float32)
+    s2.sem_read_pid[:] = 1                  # every semaphore held by a live process
+    s2.write(np.full(4, 2, np.float32))
+    assert r.wait(2.0) == 1 and r.reopened == 1
+    assert r.index == -1 and "all 10 semaphores are claimed" in r.problem
+    np.testing.assert_array_equal(r.stream.data, 2)
+    s2.write(np.full(4, 3, np.float32))
+    assert r.wait(1.0) == 2 and r.problem is not None
+    s2.sem_read_pid[4] = -1                 # one frees up: claimed within a poll slice
+    time.sleep(0.15)
+    s2.write(np.full(4, 4, np.float32))
+    assert r.wait(1.0) == 3
+    s2.write(np.full(4, 5, np.float32))
+    assert r.wait(1.0) == 4
+    assert r.index == 4 and r.problem is None
+    r.close()
+    s2.destroy()
+
+
+def test_a_directory_in_the_way_of_a_new_stream_is_a_stream_error(shm_dir):
+    os.mkdir(os.path.join(shm_dir, "dirty.im.shm"))
+    with pytest.raises(StreamError, match="stream 'dirty': cannot create .*dirty.im.shm: Is a "
+                                          "directory"):
+        Stream.create("dirty", (4,), np.float32)
+    assert sorted(os.listdir(shm_dir)) == ["dirty.im.shm"]    # no temporary file left
+    os.rmdir(os.path.join(shm_dir, "dirty.im.shm"))
