@@ -123,6 +123,12 @@ SCHEMA = Section({
     "reconstructor": Section({
         "model": Field("path", doc="reconstructor file: linear .npz or ONNX .onnx; null runs "
                        "only the camera and the DMs (for calibration)", nullable=True),
+        "external": Field("bool", False, "another program is the reconstructor: it reads the "
+                          "camera stream and writes the modal stream (reconstructor.output) "
+                          "and, with the tip-tilt loop, <loop>_ttWFS; rtcd runs no "
+                          "reconstructor process, the controller creates those streams and "
+                          "integrates what that program writes (model must be null; see "
+                          "rtc.external)"),
         "input": Field("str", None, "input stream (default: camera.stream)", nullable=True),
         "output": Field("str", None, "modal output stream (default <loop>_modevalWFS)",
                         nullable=True),
@@ -525,13 +531,25 @@ def check_config(cfg: dict) -> None:
         d = cfg[key]
         if d is not None and os.path.exists(d) and not os.path.isdir(d):
             raise ConfigError(key, d, "a directory (this is a file)")
-    if cfg["reconstructor"]["model"] is None:
+    rec = cfg["reconstructor"]
+    if rec["external"]:
+        for key, value, want in (
+                ("reconstructor.model", rec["model"], None),
+                ("reconstructor.dark", rec["dark"], None),
+                ("controller.enabled", cfg["controller"]["enabled"], True)):
+            if value != want:
+                raise ConfigError(key, value, f"{'null' if want is None else 'true'} with "
+                                              "reconstructor.external: true (the other program "
+                                              "is the reconstructor, rtcd's controller "
+                                              "integrates what it writes)")
+    elif rec["model"] is None:
         return   # camera and DMs only: no loop to check
-    if not cfg["controller"]["enabled"]:
-        _need_file("reconstructor.model", cfg["reconstructor"]["model"])
-        check_model_fits(cfg, cfg["reconstructor"]["model"], None)
+    elif not cfg["controller"]["enabled"]:
+        _need_file("reconstructor.model", rec["model"])
+        check_model_fits(cfg, rec["model"], None)
         return   # the reconstructor alone
-    _need_file("reconstructor.model", cfg["reconstructor"]["model"])
+    else:
+        _need_file("reconstructor.model", rec["model"])
     if cfg["controller"]["m2c"] is None:
         raise ConfigError("controller.m2c", None, "a mode-to-command matrix file (.npy) for "
                                                   "the loop")
@@ -580,7 +598,8 @@ def check_config(cfg: dict) -> None:
             raise ConfigError("reconstructor.dark", cfg["reconstructor"]["dark"],
                               f"finite counts everywhere; {len(bad)} pixels are NaN or "
                               f"infinite, the first at (row, col) {tuple(int(i) for i in bad[0])}")
-    check_model_fits(cfg, cfg["reconstructor"]["model"], m2c.shape[0], m2c=m2c)
+    if not rec["external"]:
+        check_model_fits(cfg, rec["model"], m2c.shape[0], m2c=m2c)
 
 
 def check_model_fits(cfg: dict, model_path: str, n_modes: int | None,

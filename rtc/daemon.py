@@ -207,6 +207,10 @@ class Daemon:
         if cmd in CONTROLLER_CMDS:
             return self._forward("controller", ident, req_id, cmd, args)
         if cmd == "swap":
+            if self.cfg["reconstructor"]["external"]:
+                raise protocol.CommandError(
+                    "not_ready", f"the reconstructor is external (reconstructor.external): "
+                                 f"change it in the program that writes {self.streams['modes']}")
             path = args.get("path")
             if not isinstance(path, str) or not path.strip():
                 raise protocol.CommandError("bad_value", f"swap needs 'path', a model file "
@@ -250,6 +254,14 @@ class Daemon:
         """Refuse to close (now or scheduled) while a process the loop needs is not
         running, or a mirror refuses or has tripped: the integrator would wind up with
         nothing behind it."""
+        ctl = self.sup.children.get("controller")
+        if self.cfg["reconstructor"]["external"] and ctl is not None and ctl.alive():
+            since = ctl.last_status.get("seconds_since_input")
+            if since is None or since > EXTERNAL_STALE_S:
+                raise protocol.CommandError(
+                    "not_ready", f"cannot close the loop: the external reconstructor has "
+                                 f"written no frame to {self.streams['modes']} "
+                                 + ("yet" if since is None else f"for {since:.1f} s"))
         for name in ("camera", "reconstructor", "controller", "tweeter", "woofer"):
             c = self.sup.children.get(name)
             if c is None:
@@ -505,12 +517,14 @@ class Daemon:
                 "simulated": self.cfg.get("simulated", False), "uptime_s": up,
                 "loop": ctl.get("loop", "unknown"), "gain": ctl.get("gain"),
                 "leak": ctl.get("leak"), "tt_gain": ctl.get("tt_gain"),
-                "reconstructor": rec.get("model"),
+                "reconstructor": (f"external ({self.streams['modes']})"
+                                  if self.cfg["reconstructor"]["external"] else rec.get("model")),
                 "frame_rate_hz": (cam.get("frames", 0) / cam["uptime_s"]
                                   if cam.get("uptime_s") else
                                   rec.get("frames", 0) / rec["uptime_s"]   # no camera process
                                   if rec.get("uptime_s") else None),
-                "seconds_since_frame": rec.get("seconds_since_frame"),
+                "seconds_since_frame": rec.get("seconds_since_frame",
+                                               ctl.get("seconds_since_input")),
                 "dropped": {"reconstructor": rec.get("missed"),
                             "controller": ctl.get("missed"),
                             "camera_skipped": cam.get("skipped")},
@@ -600,6 +614,10 @@ class Daemon:
 
 
 _DEFERRED = object()
+
+EXTERNAL_STALE_S = 2.0
+"""The loop closes on an external reconstructor only if it wrote a frame this recently
+(the controller's status, sent every heartbeat, says when it last did)."""
 
 
 _SIGNAL_HINTS = {

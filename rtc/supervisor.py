@@ -50,12 +50,14 @@ def child_specs(cfg: dict, ep: dict) -> list:
         if cfg["dms"][which]["driver"] != "external":   # external: another program's DM app
             out.append({**common, "name": which, "role": "dm", "dm": which,
                         "process": cfg["dms"][which]["process"]})
-    if cfg["reconstructor"]["model"] is not None:   # null: camera and DMs only
+    rec = cfg["reconstructor"]
+    if rec["model"] is not None or rec["external"]:   # neither: camera and DMs only
         if cfg["controller"]["enabled"]:
             out.append({**common, "name": "controller", "role": "controller",
                         "process": cfg["controller"]["process"]})
-        out.append({**common, "name": "reconstructor", "role": "reconstructor",
-                    "process": cfg["reconstructor"]["process"]})
+        if not rec["external"]:          # external: another program reconstructs
+            out.append({**common, "name": "reconstructor", "role": "reconstructor",
+                        "process": rec["process"]})
     if cfg["camera"]["driver"] != "stream":
         out.append({**common, "name": "camera", "role": "camera",
                     "process": cfg["camera"]["process"]})

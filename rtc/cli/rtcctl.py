@@ -94,7 +94,9 @@ def _print_status(st: dict) -> None:
     print(f"reconstructor {st['reconstructor']}")
     age = st.get("seconds_since_frame")
     if age is not None and age > 1.0:
-        print(f"NO CAMERA FRAME for {age:.1f} s")
+        print(f"NO FRAME FROM THE EXTERNAL RECONSTRUCTOR for {age:.1f} s"
+              if str(st.get("reconstructor", "")).startswith("external") else
+              f"NO CAMERA FRAME for {age:.1f} s")
     print(f"dropped {st['dropped']}")
     print(f"{'process':<14} {'state':<9} {'pid':>7} {'frames':>9} {'restarts':>8}  notes")
     for name, p in st["processes"].items():

@@ -29,6 +29,7 @@ from .. import protocol
 from ..config import loop_streams
 from ..control import integrate, project, woofer_ramps
 from ..worker import TimingRing, Worker
+from . import attach_or_create
 
 log = logging.getLogger("rtcd.controller")
 
@@ -44,13 +45,24 @@ class ControllerWorker(Worker):
         t_start = cfg["supervision"]["start_timeout_s"]
         self.m2c = np.ascontiguousarray(np.load(ctl["m2c"]), dtype=np.float32)
         n_modes = self.m2c.shape[0]
-        self.reader = Reader.wait_for(self.names["modes"], t_start)
+        self.external = cfg["reconstructor"]["external"]
+        if self.external:   # another program reconstructs: the streams it writes are ours
+            mode, cb = cfg["stream_mode"], cfg["stream_cb_frames"]
+            self.reader = Reader(attach_or_create(self.names["modes"], (n_modes,), np.float32,
+                                                  mode, cb, who="the external reconstructor"))
+            self.reader._owns_stream = True
+            self.tt_stream = attach_or_create(self.names["tip_tilt"], (2,), np.float32, mode,
+                                              cb, who="the external reconstructor")
+            self.time_stream = attach_or_create(self.names["recon_time"], (1,), np.float32,
+                                                mode, cb, who="the external reconstructor")
+        else:
+            self.reader = Reader.wait_for(self.names["modes"], t_start)
+            self.tt_stream = Stream.wait_open(self.names["tip_tilt"], t_start)
+            self.time_stream = Stream.wait_open(self.names["recon_time"], t_start)
         self.reader.spin_s = self.spec["process"]["spin_us"] * 1e-6
         if self.reader.stream.shape != (n_modes,):
             raise RuntimeError(f"stream {self.names['modes']} has shape "
                                f"{self.reader.stream.shape}, controller.m2c has {n_modes} modes")
-        self.tt_stream = Stream.wait_open(self.names["tip_tilt"], t_start)
-        self.time_stream = Stream.wait_open(self.names["recon_time"], t_start)
         # after each frame: [camera frame, tweeter loop channel cnt0, woofer loop channel cnt0]
         self.ack = Stream.create(self.names["ack"], (3,), np.int64, mode=cfg["stream_mode"],
                                  cbsize=cfg["stream_cb_frames"])
@@ -69,6 +81,8 @@ class ControllerWorker(Worker):
                 woofer_ramps(self.woofer.shape)
             self.tt_modes = np.ascontiguousarray(w, dtype=np.float32)
             self.tt_matrix = np.asarray(tt["matrix"], np.float32)
+        # (the inputs are followed instead: the reader re-opens a re-created modal stream,
+        # _reopen_inputs the tip-tilt and timing streams)
         self.watched_streams = [self.tweeter, self.ack] + \
             ([self.woofer] if self.tt_enabled else [])
         # state, all preallocated
@@ -103,6 +117,7 @@ class ControllerWorker(Worker):
         self.overhead_us = TimingRing()
         self.project_us = TimingRing()
         self.last_frame = 0
+        self.last_input_at = None   # perf_counter of the last modal frame
         self.bad_inputs = 0
         self.loop_at = None        # (closed, camera frame) of a scheduled loop change
 
@@ -216,6 +231,7 @@ class ControllerWorker(Worker):
             self.stalls += 1
             return
         t0 = time.perf_counter()
+        self.last_input_at = t0
         if self._inputs_replaced:
             self._reopen_inputs()
         s = self.reader.stream
@@ -337,7 +353,9 @@ class ControllerWorker(Worker):
                 "leak": self.leak, "tt_gain": self.tt_gain, "tt_leak": self.tt_leak,
                 "modal_gains_mean": float(self.modal_gains.mean()),
                 "missed": self.reader.missed_total, "input_problem": self.reader.problem,
-                "last_frame": self.last_frame,
+                "last_frame": self.last_frame, "external_reconstructor": self.external,
+                "seconds_since_input": None if self.last_input_at is None else
+                round(time.perf_counter() - self.last_input_at, 3),
                 "bad_inputs": self.bad_inputs,
                 "command_rms_nm": float(np.sqrt(np.mean(self.c ** 2))),
                 "latency_us": self.latency_us.summary(),

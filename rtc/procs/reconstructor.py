@@ -24,11 +24,12 @@ from drivers.base import worth_logging
 from models.errors import ModelError
 from models.onnx_backend import check_output, load_reconstructor
 from models.preprocess import Preprocessor, pupil_fluxes
-from streams import Reader, Stream, StreamError, StreamNotFound, StreamTimeout
+from streams import Reader, Stream, StreamTimeout
 
 from .. import protocol
 from ..config import basis_problem, loop_streams
 from ..worker import TimingRing, Worker
+from . import attach_or_create
 
 log = logging.getLogger("rtcd.reconstructor")
 
@@ -37,25 +38,6 @@ SATURATED_FRACTION = 0.01
 
 STALL_WARN_S = 1.0
 """A camera that sends no frame for this long is logged (and shown by ``rtcctl status``)."""
-
-
-def attach_or_create(name: str, shape: tuple, dtype, mode: int, cbsize: int = 0) -> Stream:
-    """The output stream: an existing one of that shape (another program's, e.g. the
-    stream CACAO's modal filter reads) is written in place; otherwise it is created."""
-    try:
-        s = Stream.open(name)
-    except StreamNotFound:
-        return Stream.create(name, shape, dtype, mode=mode, cbsize=cbsize)
-    except StreamError as exc:   # a corrupt file, or another library's format: say so
-        log.warning("replacing %s, not a valid stream: %s", name, exc.problem)
-        return Stream.create(name, shape, dtype, mode=mode, cbsize=cbsize)
-    if s.shape != tuple(shape) or s.dtype != np.dtype(dtype):
-        s.close()
-        raise RuntimeError(f"existing stream {name} has shape {s.shape} {s.dtype}; the "
-                           f"reconstructor writes {tuple(shape)} {np.dtype(dtype)}")
-    log.info("writing the existing stream %s (created by PID %d)", name,
-             int(s.header["creatorPID"]))
-    return s
 
 
 class ReconstructorWorker(Worker):
