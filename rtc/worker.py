@@ -251,8 +251,9 @@ class Worker:
             self.replaced_streams = names
             parts = []
             if gone:
-                parts.append(f"stream(s) {', '.join(gone)} deleted or re-created by another "
-                             "program: this process no longer meets them")
+                parts.append(f"stream(s) {', '.join(gone)} deleted or re-created (by another "
+                             "program, or by a restart of the process that makes them): this "
+                             "process no longer meets them")
             if spoilt:
                 parts.append(f"stream(s) {', '.join(spoilt)} overwritten by another program")
             self._last_error = "; ".join(parts) + f" (rtcctl restart {self.name})"

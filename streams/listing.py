@@ -39,7 +39,7 @@ def list_streams(directory=None, rate_window_s: float = 0.2) -> list:
     for path in sorted(directory.glob(f"*{SUFFIX}")):
         name = path.name[: -len(SUFFIX)]
         try:
-            s = Stream.open(name, directory)
+            s = Stream.open(name, directory, readonly=True)
         except (StreamError, OSError) as exc:
             rows.append({"name": name, "error": str(exc)})
             continue

@@ -70,6 +70,8 @@ class Reader:
             self._owns_stream = True
         else:
             self._owns_stream = False
+        if stream.readonly:   # a reader claims a semaphore and waits on it: both write
+            raise StreamError(stream.name, "opened read-only: a Reader needs it read-write")
         self.stream = stream
         self.name = stream.name
         self._directory = stream.path.parent

@@ -138,6 +138,7 @@ class Stream:
         self.inode = int(self.header["inode"])
         self._pid = os.getpid()
         self._closed = False
+        self.readonly = False
 
     # ------------------------------------------------------------------ create/open
     @classmethod
@@ -226,8 +227,13 @@ class Stream:
             np.ndarray((lay.nsem,), np.int32, buffer=mm, offset=off)[:] = -1
 
     @classmethod
-    def open(cls, name: str, directory=None) -> "Stream":
+    def open(cls, name: str, directory=None, readonly: bool = False) -> "Stream":
         """Map an existing stream, checking its version and size.
+
+        ``readonly`` maps it for inspection only (listing, printing a header): a stream
+        this user may read but not write opens, and nothing in it can be changed (its
+        arrays are read-only; it cannot be written or read through a :class:`Reader`,
+        which claims a semaphore).
 
         Raises
         ------
@@ -239,18 +245,20 @@ class Stream:
         """
         path = stream_path(name, directory)
         try:
-            fd = os.open(path, os.O_RDWR)
+            fd = os.open(path, os.O_RDONLY if readonly else os.O_RDWR)
         except FileNotFoundError:
             raise StreamNotFound(name, f"no stream file {path}") from None
         except OSError as exc:
             raise StreamError(name, f"cannot open {path}: {exc.strerror}") from None
         try:
-            lay, mm = cls._map_checked(name, path, fd)
+            lay, mm = cls._map_checked(name, path, fd, readonly)
         except BaseException:
             os.close(fd)
             raise
         try:
-            return cls(path, fd, mm, lay, name)
+            stream = cls(path, fd, mm, lay, name)
+            stream.readonly = readonly
+            return stream
         except (ValueError, TypeError, OverflowError) as exc:   # a header no check foresaw
             mm.close()
             os.close(fd)
@@ -279,7 +287,7 @@ class Stream:
             time.sleep(poll_s)
 
     @staticmethod
-    def _map_checked(name: str, path: Path, fd: int):
+    def _map_checked(name: str, path: Path, fd: int, readonly: bool = False):
         st = os.fstat(fd)
         if st.st_size < L.HEADER_SIZE:
             raise StreamFormatError(name, f"{path} is {st.st_size} bytes, shorter than the "
@@ -308,7 +316,8 @@ class Stream:
             raise StreamFormatError(name, f"{path}: {problem}; waiting on it would abort or "
                                           "stall the process (a corrupt file, or not one "
                                           "ImageStreamIO wrote)")
-        mm = mmap.mmap(fd, lay.file_size, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE)
+        mm = mmap.mmap(fd, lay.file_size, mmap.MAP_SHARED,
+                       mmap.PROT_READ if readonly else mmap.PROT_READ | mmap.PROT_WRITE)
         return lay, mm
 
     # ------------------------------------------------------------------ properties

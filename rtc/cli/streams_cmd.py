@@ -32,7 +32,7 @@ def cmd_streams(args) -> int:
 
 def cmd_stream(args) -> int:
     try:
-        s = Stream.open(args.name, args.dir)
+        s = Stream.open(args.name, args.dir, readonly=True)
     except ValueError as exc:           # not a stream name at all
         print(f"rtcctl: stream {args.name!r}: {exc}", file=sys.stderr)
         return 2

@@ -220,3 +220,19 @@ def test_a_directory_in_the_way_of_a_new_stream_is_a_stream_error(shm_dir):
         Stream.create("dirty", (4,), np.float32)
     assert sorted(os.listdir(shm_dir)) == ["dirty.im.shm"]    # no temporary file left
     os.rmdir(os.path.join(shm_dir, "dirty.im.shm"))
+
+
+def test_a_read_only_open_inspects_without_touching(shm_dir):
+    s = Stream.create("ro", (4,), np.float32)
+    s.set_keyword("GAIN", 2)
+    s.write(np.ones(4, np.float32))
+    os.chmod(s.path, 0o444)
+    t = Stream.open("ro", readonly=True)
+    assert t.cnt0 == 1 and t.keywords == {"GAIN": 2} and not t.data.flags.writeable
+    with pytest.raises(ValueError, match="read-only"):
+        t.write(np.zeros(4, np.float32))
+    with pytest.raises(StreamError, match="opened read-only"):
+        Reader(t)
+    np.testing.assert_array_equal(s.data, 1)
+    t.close()
+    s.destroy()
