@@ -121,3 +121,13 @@ def pid_alive(pid):
             return f.read().split()[2] != "Z"
     except OSError:
         return False
+
+
+def wait_until(cond, timeout=5.0) -> bool:
+    """Poll ``cond()`` every 50 ms until it is true (True) or ``timeout`` s pass (False)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return False

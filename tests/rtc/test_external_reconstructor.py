@@ -4,7 +4,6 @@ it writes; the loop closes only while it writes."""
 import os
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -12,7 +11,7 @@ import pytest
 from rtc import protocol
 from rtc.config import ConfigError, load_config
 
-from rtc_helpers import write_config
+from rtc_helpers import wait_until, write_config
 
 EXTERNAL = """
 import sys
@@ -60,12 +59,7 @@ def test_an_external_reconstructor_excludes_rtcd_s_own(tmp_path, assets, more, k
 
 
 def _wait(cond, timeout=10.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.05)
-    return False
+    return wait_until(cond, timeout)
 
 
 def test_the_loop_runs_on_another_program_s_modes(rtcd_factory, assets, tmp_path, rtc_env):

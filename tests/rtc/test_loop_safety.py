@@ -10,16 +10,11 @@ import pytest
 from rtc import protocol
 from streams import Stream
 
-from rtc_helpers import write_config
+from rtc_helpers import wait_until, write_config
 
 
 def _wait(cond, timeout=5.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.05)
-    return False
+    return wait_until(cond, timeout)
 
 
 def _proc(d, name):
