@@ -37,6 +37,6 @@ def check_out_file(path: str, *sources: str) -> None:
     parent = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(parent):
         raise ValueError(f"{path}: the folder {parent} does not exist")
-    for src in sources:
-        if src and os.path.abspath(src) == os.path.abspath(path):
-            raise ValueError(f"{path} is also the input file; write to another file")
+    for src in sources:   # the real files: a link or another spelling is the same one
+        if src and os.path.realpath(src) == os.path.realpath(path):
+            raise ValueError(f"{path} is also the input file {src}; write to another file")

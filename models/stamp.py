@@ -23,8 +23,10 @@ except those of rtcd (``rtcd.*``), which are replaced.
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
+import tempfile
 
 import numpy as np
 
@@ -100,24 +102,31 @@ def stamp_onnx(src: str, dst: str, like: str, *, m2c: np.ndarray | None = None,
     error nothing is left at ``dst``.
     """
     import onnx
-    from google.protobuf.message import DecodeError
 
     from .onnx_backend import METADATA_PREFIX, ONNX_FORMAT_VERSION, check_output, \
         load_reconstructor
     check_out_file(dst, src, like)
     if not os.path.isfile(src):
         raise ModelError(f"{src}: no such file")
+    if training_flux_photons is not None and not (math.isfinite(training_flux_photons)
+                                                  and training_flux_photons > 0):
+        raise ValueError(f"training_flux_photons must be a finite number > 0, got "
+                         f"{training_flux_photons!r}")
     reference = load_reconstructor(like)
     params = reference.preprocess_params
     try:
         model = onnx.load(src)
-    except (DecodeError, OSError, ValueError) as exc:
+    except Exception as exc:  # noqa: BLE001 - protobuf, onnx and OS errors alike: named
         raise ModelError(f"{src}: not a readable ONNX model ({type(exc).__name__}: "
                          f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
     n_modes = _check_network(src, model, params.crop_size)
     ref_modes = dict(reference.modes)
     if m2c is not None:
         m2c = np.asarray(m2c)
+        if not np.issubdtype(m2c.dtype, np.number) or np.iscomplexobj(m2c) \
+                or not np.all(np.isfinite(m2c)) or not np.any(m2c):
+            raise ModelError(f"the m2c must hold finite real numbers, not all zero (dtype "
+                             f"{m2c.dtype})")
         if m2c.ndim != 2 or m2c.shape[0] != n_modes:
             raise ModelError(f"{src}: the network has {n_modes} outputs; --m2c has shape "
                              f"{m2c.shape}, expected ({n_modes}, n_actuators)")
@@ -154,13 +163,23 @@ def stamp_onnx(src: str, dst: str, like: str, *, m2c: np.ndarray | None = None,
         model.metadata_props.add(key=p.key, value=p.value)
     for k, v in props.items():
         model.metadata_props.add(key=METADATA_PREFIX + k, value=to_json(v))
-    tmp = dst + ".tmp.onnx"
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(dst)),
+                               prefix=f".{os.path.basename(dst)}.", suffix=".tmp.onnx")
+    os.close(fd)
     try:
-        onnx.save(model, tmp)
+        try:
+            onnx.save(model, tmp)
+        except Exception as exc:  # noqa: BLE001 - e.g. over protobuf's 2 GB
+            raise ModelError(f"{src}: cannot be written as one ONNX file ({type(exc).__name__}: "
+                             f"{str(exc).splitlines()[0] if str(exc) else ''}); networks over "
+                             "2 GB are not supported") from None
         stamped = load_reconstructor(tmp)
         out = check_output(stamped, _flat_image(reference))
         if out.shape != (n_modes,):
             raise ModelError(f"{src}: gave {out.shape} on a flat image, expected ({n_modes},)")
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)   # as an ordinary new file (mkstemp's is 0600)
         os.replace(tmp, dst)
     except ModelError as exc:   # the loader names the temporary file: name the network
         raise ModelError(f"{str(exc).replace(tmp, src)} (nothing written to {dst})") from None
@@ -198,12 +217,18 @@ def main(argv=None) -> int:
         p.error(f"{args.dst}: the output must be an .onnx file")
     extra = None
     if args.extra:
+        def no_constant(name):
+            raise ValueError(f"{name} is not a JSON number")
         try:
-            extra = json.loads(args.extra)
-        except json.JSONDecodeError as exc:
+            extra = json.loads(args.extra, parse_constant=no_constant)
+        except ValueError as exc:
             p.error(f"--extra is not JSON: {exc}")
         if not isinstance(extra, dict):
             p.error("--extra must be a JSON object")
+    if args.training_flux_photons is not None and not (
+            math.isfinite(args.training_flux_photons) and args.training_flux_photons > 0):
+        p.error(f"--training-flux-photons must be a finite number > 0, got "
+                f"{args.training_flux_photons}")
     m2c = None
     if args.m2c:
         from rtc.config import ConfigError, _load_npy

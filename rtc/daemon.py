@@ -64,6 +64,7 @@ class Daemon:
         self._pending = {}   # forwarded request id -> (client identity, client request id, deadline)
         self._jobs: queue.Queue = queue.Queue()
         self._recordings = {}   # token -> (cancel event, deadline, bytes held)
+        self._record_threads = []
         self._stale_streams = {}   # name -> creator PID, left by a previous rtcd that died
         self.events = []
         self.started = time.time()
@@ -215,8 +216,13 @@ class Daemon:
             if not isinstance(path, str) or not path.strip():
                 raise protocol.CommandError("bad_value", f"swap needs 'path', a model file "
                                                          f"name, got {path!r}")
-            args = {"path": os.path.abspath(path)}
-            return self._forward("reconstructor", ident, req_id, cmd, args)
+            limit = args.get("load_timeout_s", FORWARD_TIMEOUT_S["swap"])
+            if isinstance(limit, bool) or not isinstance(limit, (int, float)) \
+                    or not 1 <= limit <= 3600:
+                raise protocol.CommandError("bad_value", f"load_timeout_s must be 1..3600 s, "
+                                                         f"got {limit!r}")
+            args = {"path": os.path.abspath(path), "timeout_s": float(limit)}
+            return self._forward("reconstructor", ident, req_id, cmd, args, timeout_s=limit)
         if cmd == "reset_stats":
             for name in ("reconstructor", "controller"):
                 c = self.sup.children.get(name)
@@ -286,7 +292,8 @@ class Daemon:
     def _send_worker(self, name: str, msg: dict) -> None:
         self.wk.send_multipart([name.encode(), protocol.encode(msg)])
 
-    def _forward(self, name: str, ident, req_id, cmd: str, args: dict):
+    def _forward(self, name: str, ident, req_id, cmd: str, args: dict,
+                 timeout_s: float | None = None):
         c = self.sup.children.get(name)
         if c is None:
             raise protocol.CommandError("not_ready", f"no {name} process: the configuration "
@@ -295,7 +302,7 @@ class Daemon:
             state = c.state
             raise protocol.CommandError("not_ready", f"the {name} process is {state}")
         wid = uuid.uuid4().hex
-        deadline = time.monotonic() + FORWARD_TIMEOUT_S.get(cmd, 10.0)
+        deadline = time.monotonic() + (timeout_s or FORWARD_TIMEOUT_S.get(cmd, 10.0))
         self._pending[wid] = (ident, req_id, deadline, name, cmd)
         self._send_worker(name, {"v": protocol.VERSION, "id": wid, "cmd": cmd, "args": args})
         return _DEFERRED
@@ -431,8 +438,9 @@ class Daemon:
         from .telemetry import TelemetryError, memory_available_bytes, record_bytes
         n = args.get("frames")
         out = args.get("out")
-        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            raise protocol.CommandError("bad_value", f"record needs frames >= 1, got {n!r}")
+        if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_RECORD_FRAMES:
+            raise protocol.CommandError("bad_value", f"record needs frames in 1.."
+                                                     f"{MAX_RECORD_FRAMES}, got {n!r}")
         out = _record_path(out)
         names = args.get("streams")
         if names is None:
@@ -480,8 +488,9 @@ class Daemon:
             except Exception as exc:  # noqa: BLE001 - reported to the client
                 return protocol.reply_error(req_id, "failed", f"record: {exc}")
 
-        threading.Thread(target=lambda: self._jobs.put((ident, token, job())),
-                         daemon=True).start()
+        t = threading.Thread(target=lambda: self._jobs.put((ident, token, job())), daemon=True)
+        t.start()
+        self._record_threads = [r for r in self._record_threads if r.is_alive()] + [t]
         return _DEFERRED
 
     def _expire_recordings(self) -> None:
@@ -533,6 +542,7 @@ class Daemon:
     # ------------------------------------------------------------------ shutdown
     def _shutdown(self) -> None:
         log.info("stopping")
+        self._stop_recordings()
         self.sup.terminate_all(["camera", "reconstructor", "controller", "tweeter", "woofer"])
         if not self.cfg["keep_streams"]:
             self._remove_streams()
@@ -544,6 +554,16 @@ class Daemon:
             os.unlink(self._pid_file())
         self._close_sockets()
         log.info("stopped")
+
+    def _stop_recordings(self) -> None:
+        """Cancel the recordings still running and answer their clients (a recording
+        child must not outlive rtcd, nor its client wait for a reply that never comes)."""
+        for cancel, _, _ in self._recordings.values():
+            cancel.set()
+        deadline = time.monotonic() + 6.0
+        for t in self._record_threads:
+            t.join(max(0.0, deadline - time.monotonic()))
+        self._finish_jobs()
 
     def _stream_names(self) -> set:
         """Every stream name this configuration's processes may create."""
@@ -614,6 +634,9 @@ class Daemon:
 
 
 _DEFERRED = object()
+
+MAX_RECORD_FRAMES = 10 ** 9
+"""Frames one recording may ask for (about six days at 2 kHz; memory limits it first)."""
 
 EXTERNAL_STALE_S = 2.0
 """The loop closes on an external reconstructor only if it wrote a frame this recently

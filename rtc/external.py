@@ -104,6 +104,7 @@ class ExternalReconstructor:
             self._pre = Preprocessor(params, self._frame.shape)
             self._image = np.empty(self._pre.output_shape, np.float32)
         self._time_us = np.zeros(1, np.float32)
+        self._next_check = time.monotonic() + 1.0
 
     def _open(self, key: str, shape: tuple, timeout_s: float) -> Stream:
         s = Stream.wait_open(self.names[key], timeout_s)
@@ -112,6 +113,24 @@ class ExternalReconstructor:
             raise ValueError(f"stream {self.names[key]} is {s.shape} {s.dtype}; this loop "
                              f"needs {shape} float32")
         return s
+
+    def _follow_outputs(self) -> None:
+        """Once a second: an output stream that rtcd re-created (a restarted controller or
+        daemon) is re-opened, so the frames go where the controller reads; one that is
+        gone (rtcd stopped) raises streams.StreamNotFound naming it."""
+        for attr, key, shape in (("modes", "modes", (self.n_modes,)), ("tt", "tip_tilt", (2,)),
+                                 ("timing", "recon_time", (1,))):
+            old = getattr(self, attr)
+            if not old.replaced():
+                continue
+            new = Stream.open(self.names[key])      # StreamNotFound when it is gone
+            if new.shape != shape or new.dtype != np.float32:
+                new.close()
+                raise ValueError(f"stream {self.names[key]} was re-created as {new.shape} "
+                                 f"{new.dtype}; this loop needs {shape} float32")
+            self._streams = [new if s is old else s for s in self._streams]
+            old.close()
+            setattr(self, attr, new)
 
     def next_frame(self, timeout_s: float = 1.0) -> Frame:
         """Wait for the next camera frame (streams.StreamTimeout after ``timeout_s``)."""
@@ -141,6 +160,9 @@ class ExternalReconstructor:
         frame = frame or self._last
         if frame is None:
             raise ValueError("write follows next_frame: no camera frame read yet")
+        if time.monotonic() >= self._next_check:
+            self._follow_outputs()
+            self._next_check = time.monotonic() + 1.0
         modes = np.asarray(modes, np.float32)
         if modes.shape != (self.n_modes,):
             raise ValueError(f"modes must have shape ({self.n_modes},), got {modes.shape}")

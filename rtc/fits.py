@@ -338,7 +338,14 @@ def write_fits(path, hdus) -> Path:
         prepared.append((_hdu_header(i, extname, data, header), data))
 
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: its folder {path.parent} no longer exists; "
+                                "nothing written") from None
+    except OSError as exc:
+        raise OSError(exc.errno, f"{path}: cannot write in {path.parent} ({exc.strerror}); "
+                                 "nothing written") from None
     try:
         with os.fdopen(fd, "wb") as f:
             for head, data in prepared:

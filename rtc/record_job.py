@@ -19,6 +19,9 @@ import threading
 import time
 
 _CANCELLED_RC = 4
+KILL_AFTER_S = 3.0
+"""A recording told to stop that is still running this long after is killed."""
+PR_SET_PDEATHSIG = 1
 
 
 def run(names: list, n_frames: int, out: str, *, directory: str, timeout_s: float = 5.0,
@@ -34,7 +37,8 @@ def run(names: list, n_frames: int, out: str, *, directory: str, timeout_s: floa
     """
     from .telemetry import RecordCancelled
     args = json.dumps({"names": names, "frames": int(n_frames), "out": out,
-                       "directory": directory, "timeout_s": timeout_s})
+                       "directory": directory, "timeout_s": timeout_s,
+                       "parent": os.getpid()})
     env = dict(os.environ, MILK_SHM_DIR=directory, OPENBLAS_NUM_THREADS="1",
                OMP_NUM_THREADS="1")
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -42,17 +46,20 @@ def run(names: list, n_frames: int, out: str, *, directory: str, timeout_s: floa
     child = subprocess.Popen([sys.executable, "-m", "rtc.record_job", args], env=env,
                              stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True)
-    stopped = False
+    stopped = None
     while child.poll() is None:
-        if cancel is not None and cancel.is_set() and not stopped:
+        if cancel is not None and cancel.is_set() and stopped is None:
             child.send_signal(signal.SIGTERM)
-            stopped = True
+            stopped = time.monotonic()
+        elif stopped is not None and time.monotonic() - stopped > KILL_AFTER_S:
+            child.kill()        # stopped (SIGSTOP) or stuck: it must not outlive the request
         time.sleep(0.05)
     out_text, err_text = child.communicate()
     code = child.returncode
     if code == 0:
         return json.loads(out_text.strip().splitlines()[-1])
-    if code == _CANCELLED_RC or (stopped and code == -signal.SIGTERM):
+    if code == _CANCELLED_RC or (stopped is not None and code in (-signal.SIGTERM,
+                                                                  -signal.SIGKILL)):
         raise RecordCancelled(*_progress(err_text, n_frames))
     if code < 0:
         from .daemon import describe_exit
@@ -75,9 +82,14 @@ def _progress(err_text: str, n_frames: int) -> tuple:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     a = json.loads(argv[0])
-    from .telemetry import RecordCancelled, record
     cancel = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: cancel.set())
+    # the daemon gone (killed, even by SIGKILL), the recording stops: nobody would get it
+    import ctypes
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+    if os.getppid() != a.get("parent", os.getppid()):
+        return _CANCELLED_RC     # it died before the request above took effect
+    from .telemetry import RecordCancelled, record
     try:
         res = record(a["names"], a["frames"], a["out"], directory=a["directory"],
                      timeout_s=a["timeout_s"], cancel=cancel)

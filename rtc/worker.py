@@ -235,20 +235,20 @@ class Worker:
         """Note the watched streams that another program deleted, re-created,
         truncated or overwrote the header of."""
         gone, spoilt = [], []
-        try:
-            for s in list(self.watched_streams):
+        for s in list(self.watched_streams):
+            try:
                 if s.replaced():
                     gone.append(s.name)
                 else:
                     problem = s.header_problem()
                     if problem:
                         spoilt.append(f"{s.name} ({problem})")
-        except (OSError, ValueError, AttributeError, TypeError):  # closed meanwhile: next time
-            return
+            except (OSError, ValueError, AttributeError, TypeError):  # closed meanwhile
+                continue
         names = gone + [p.split(" (", 1)[0] for p in spoilt]
         new = [n for n in names if n not in self.replaced_streams]
-        if new:
-            self.replaced_streams = names
+        if new:   # kept until a restart: what a process no longer meets stays lost
+            self.replaced_streams = self.replaced_streams + new
             parts = []
             if gone:
                 parts.append(f"stream(s) {', '.join(gone)} deleted or re-created (by another "

@@ -29,3 +29,30 @@ def pooled_linear_net(path, n_modes, crop_size=64, weights=None, batch="batch",
         model.metadata_props.add(key=k, value=v)
     onnx.save(model, str(path))
     return w
+
+
+def slow_net(path, n_modes, crop_size=64, repeats=60, width=1024, rows=256):
+    """A network whose every call costs ``repeats`` (rows x width) @ (width x width)
+    products (about 0.2 s on one core with the defaults); output zeros."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+    f = TensorProto.FLOAT
+    inits = [numpy_helper.from_array(np.zeros((4, width), np.float32), "W1"),
+             numpy_helper.from_array(np.full((width, width), 1e-3, np.float32), "W"),
+             numpy_helper.from_array(np.zeros((width, n_modes), np.float32), "W2"),
+             numpy_helper.from_array(np.array([rows, width], np.int64), "shape")]
+    nodes = [helper.make_node("ReduceMean", ["x"], ["m"], axes=[2, 3], keepdims=0),
+             helper.make_node("MatMul", ["m", "W1"], ["h0"]),
+             helper.make_node("Expand", ["h0", "shape"], ["e0"])]
+    prev = "e0"
+    for k in range(repeats):
+        nodes.append(helper.make_node("MatMul", [prev, "W"], [f"e{k + 1}"]))
+        prev = f"e{k + 1}"
+    nodes += [helper.make_node("ReduceMean", [prev], ["r"], axes=[0], keepdims=1),
+              helper.make_node("MatMul", ["r", "W2"], ["y"])]
+    graph = helper.make_graph(nodes, "slow", [helper.make_tensor_value_info(
+        "x", f, [1, 4, crop_size, crop_size])], [helper.make_tensor_value_info(
+            "y", f, [1, n_modes])], initializer=inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.save(model, str(path))

@@ -93,10 +93,15 @@ def _print_status(st: dict) -> None:
           f"loop {st['loop']}  gain {st['gain']}  leak {st['leak']}  tt-gain {st['tt_gain']}")
     print(f"reconstructor {st['reconstructor']}")
     age = st.get("seconds_since_frame")
-    if age is not None and age > 1.0:
-        print(f"NO FRAME FROM THE EXTERNAL RECONSTRUCTOR for {age:.1f} s"
-              if str(st.get("reconstructor", "")).startswith("external") else
+    external = str(st.get("reconstructor", "")).startswith("external")
+    if external and age is None:
+        print("NO FRAME FROM THE EXTERNAL RECONSTRUCTOR yet")
+    elif age is not None and age > 1.0:
+        print(f"NO FRAME FROM THE EXTERNAL RECONSTRUCTOR for {age:.1f} s" if external else
               f"NO CAMERA FRAME for {age:.1f} s")
+    sched = (st["processes"].get("controller") or {}).get("loop_scheduled")
+    if sched:
+        print(f"loop {sched['state']} scheduled at frame {sched['at_frame']}")
     print(f"dropped {st['dropped']}")
     print(f"{'process':<14} {'state':<9} {'pid':>7} {'frames':>9} {'restarts':>8}  notes")
     for name, p in st["processes"].items():
@@ -106,6 +111,11 @@ def _print_status(st: dict) -> None:
                 notes.append(f"{key} p50 {p[key]['p50']:.0f} p99 {p[key]['p99']:.0f}")
         if p.get("tripped"):
             notes.append("SATURATION TRIP")
+        for key in ("bad_inputs", "bad_frames", "duplicate_frames"):
+            if p.get(key):
+                notes.append(f"{key} {p[key]}")
+        if p.get("input_problem"):
+            notes.append(f"input: {p['input_problem']}")
         if p.get("error"):
             notes.append(f"error: {p['error']}")
         if p.get("exit_code") not in (None, 0):
@@ -151,6 +161,10 @@ def build_parser() -> argparse.ArgumentParser:
                                                "status)")
     p = sub.add_parser("swap-reconstructor", help="load a new reconstructor (.npz or .onnx)")
     p.add_argument("file")
+    p.add_argument("--load-timeout", type=_seconds, default=60.0,
+                   help="how long loading, checking and warming the model may take, s "
+                        "(default 60); past it the swap is refused and the loop keeps its "
+                        "model")
     p = sub.add_parser("record", help="record telemetry of streams to FITS")
     p.add_argument("frames", type=int)
     p.add_argument("--out", required=True, help="FITS file")
@@ -317,7 +331,13 @@ def main(argv=None) -> int:
                 n = args.n_modes
                 if n is None:
                     st = client.call("status")
-                    n = st["processes"].get("reconstructor", {}).get("n_modes")
+                    procs = st["processes"]   # the controller's: also with an external one
+                    n = (procs.get("controller", {}).get("n_modes")
+                         or procs.get("reconstructor", {}).get("n_modes"))
+                if n is None:
+                    print("rtcctl: --blocks: the running rtcd reports no number of modes "
+                          "(no controller running?); give --n-modes", file=sys.stderr)
+                    return 2
                 try:
                     gains = parse_blocks(args.blocks, int(n))
                 except (TypeError, ValueError) as exc:
@@ -327,11 +347,13 @@ def main(argv=None) -> int:
         elif cmd == "swap-reconstructor":
             if not args.file.strip():
                 ap.error("swap-reconstructor needs a model file (.npz or .onnx)")
-            res = client.call("swap", timeout_s=max(args.timeout, 90.0),
-                              path=os.path.abspath(args.file))
+            res = client.call("swap", timeout_s=max(args.timeout, args.load_timeout + 30.0),
+                              path=os.path.abspath(args.file), load_timeout_s=args.load_timeout)
         elif cmd == "record":
             if not args.out.strip():
                 ap.error("record --out needs a FITS file name")
+            if not 1 <= args.frames <= 10 ** 9:
+                ap.error(f"record: frames must be 1..1000000000, got {args.frames}")
             res = _record(client, args)
         elif cmd == "restart":
             res = client.call("restart", name=args.name)

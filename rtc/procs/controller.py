@@ -81,10 +81,12 @@ class ControllerWorker(Worker):
                 woofer_ramps(self.woofer.shape)
             self.tt_modes = np.ascontiguousarray(w, dtype=np.float32)
             self.tt_matrix = np.asarray(tt["matrix"], np.float32)
-        # (the inputs are followed instead: the reader re-opens a re-created modal stream,
-        # _reopen_inputs the tip-tilt and timing streams)
+        # rtcd's own reconstructor's outputs are followed instead (the reader re-opens a
+        # re-created modal stream, _reopen_inputs the tip-tilt and timing streams); an
+        # external program's are this process's streams, which it must see deleted
         self.watched_streams = [self.tweeter, self.ack] + \
-            ([self.woofer] if self.tt_enabled else [])
+            ([self.woofer] if self.tt_enabled else []) + \
+            ([self.reader.stream, self.tt_stream, self.time_stream] if self.external else [])
         # state, all preallocated
         self.y = np.empty(n_modes, np.float32)
         self.c = np.zeros(n_modes, np.float32)
@@ -119,6 +121,10 @@ class ControllerWorker(Worker):
         self.last_frame = 0
         self.last_input_at = None   # perf_counter of the last modal frame
         self.bad_inputs = 0
+        self.duplicate_frames = 0
+        self._reopened = self.reader.reopened
+        self._format_problem = None
+        self.tt_seen = self.tt_stream.cnt0   # a tip-tilt signal is integrated once
         self.loop_at = None        # (closed, camera frame) of a scheduled loop change
 
     def _recompute(self) -> None:
@@ -194,6 +200,11 @@ class ControllerWorker(Worker):
 
     def _schedule_loop(self, closed: bool, at_frame: int):
         """Close or open the loop on camera frame ``at_frame`` (its command is the first)."""
+        if self.frames > 0 and self.last_frame == 0:
+            raise protocol.CommandError(
+                "not_ready", f"the modal frames on {self.names['modes']} carry no camera frame "
+                             "numbers (cnt1 is 0): a change scheduled for a frame would never "
+                             "come; close or open now")
         if at_frame <= self.last_frame:
             raise protocol.CommandError(
                 "too_late", f"loop {'close' if closed else 'open'} at frame {at_frame}: the "
@@ -231,13 +242,18 @@ class ControllerWorker(Worker):
             self.stalls += 1
             return
         t0 = time.perf_counter()
-        self.last_input_at = t0
         if self._inputs_replaced:
             self._reopen_inputs()
         s = self.reader.stream
+        if self.reader.reopened != self._reopened and not self._same_format(s):
+            return     # a modal stream re-created with other frames: skipped, commands hold
         s.copy_frame(self.y)
         frame = s.cnt1
         atime = s.atime_ns
+        if frame != 0 and frame == self.last_frame:   # one camera frame integrated once
+            self._duplicate(frame, s)
+            return
+        self.last_input_at = t0
         if frame < self.last_frame and self.loop_at is not None:
             log.warning("camera frame numbers restarted (%d after %d: the camera stream was "
                         "re-created?): the loop change scheduled for frame %d is cancelled",
@@ -267,7 +283,8 @@ class ControllerWorker(Worker):
             np.negative(self.cmd, out=self.cmd)
         self.project_us.add((time.perf_counter() - t1) * 1e6)
         self.tweeter.write(self.cmd_view, atime_ns=atime, cnt1=frame)
-        if self.tt_enabled:
+        if self.tt_enabled and self.tt_stream.cnt0 != self.tt_seen:   # a new signal only
+            self.tt_seen = self.tt_stream.cnt0
             self.tt_stream.copy_frame(self.tt_sig)
             if math.isfinite(float(self.tt_sig.sum())):
                 np.dot(self.tt_matrix, self.tt_sig, out=self.tt_s)
@@ -317,7 +334,40 @@ class ControllerWorker(Worker):
                 continue
             setattr(self, attr, new)
             old.close()
+            if attr == "tt_stream":
+                self.tt_seen = -1
             log.info("re-opened %s (re-created by its writer)", self.names[key])
+
+    def _same_format(self, s) -> bool:
+        """Whether the re-created modal stream holds this loop's modes (float32,
+        n_modes); if not its frames are skipped (``bad_inputs``, ``input_problem``,
+        logged) until it does: they used to be broadcast into every mode, or crash."""
+        want = self.y.shape
+        if tuple(s.shape) == want and np.dtype(s.dtype) == np.float32:
+            self._reopened = self.reader.reopened
+            self._format_problem = None
+            log.info("the modal stream %s was re-created; reading it again", s.name)
+            return True
+        self.bad_inputs += 1
+        self._format_problem = (f"the modal stream {s.name} was re-created as {tuple(s.shape)} "
+                                f"{np.dtype(s.dtype)}; this loop needs {want} float32: frames "
+                                "skipped, the commands hold")
+        if s.name not in self.replaced_streams:   # the daemon opens the loop on it
+            self.replaced_streams = self.replaced_streams + [s.name]
+            self._last_error = self._format_problem + f" (rtcctl restart {self.name})"
+        if worth_logging(self.bad_inputs):
+            log.warning("%s (%d so far)", self._format_problem, self.bad_inputs)
+        return False
+
+    def _duplicate(self, frame: int, s) -> None:
+        """A second modal frame for the same camera frame (two programs writing the
+        modal stream?): not integrated twice, which would double the gain."""
+        self.duplicate_frames += 1
+        if worth_logging(self.duplicate_frames):
+            writers = sorted({int(p) for p in s.sem_write_pid if int(p) > 0})
+            log.warning("camera frame %d came twice on %s (last writer PID %s): skipped, "
+                        "%d so far; does more than one program write it?", frame, s.name,
+                        writers, self.duplicate_frames)
 
     def _bad_input(self, frame: int, what: str) -> None:
         """A non-finite input vector: this frame's update is skipped (the commands
@@ -352,7 +402,9 @@ class ControllerWorker(Worker):
                                     "at_frame": self.loop_at[1]}),
                 "leak": self.leak, "tt_gain": self.tt_gain, "tt_leak": self.tt_leak,
                 "modal_gains_mean": float(self.modal_gains.mean()),
-                "missed": self.reader.missed_total, "input_problem": self.reader.problem,
+                "missed": self.reader.missed_total,
+                "input_problem": self._format_problem or self.reader.problem,
+                "duplicate_frames": self.duplicate_frames, "n_modes": int(self.y.shape[0]),
                 "last_frame": self.last_frame, "external_reconstructor": self.external,
                 "seconds_since_input": None if self.last_input_at is None else
                 round(time.perf_counter() - self.last_input_at, 3),

@@ -133,7 +133,9 @@ class ReconstructorWorker(Worker):
                                  f"not usable ({exc}); the loop keeps its model: swap again "
                                  "when the frames are good") from None
             check_output(model, image)     # finite output of the right shape on a real frame
+            t = time.perf_counter()
             model.warmup(20)
+            self._warmup_ms = (time.perf_counter() - t) / 20 * 1e3
         except ModelError as exc:
             raise protocol.CommandError("bad_value", f"refused {path}: {exc}") from None
         except protocol.CommandError:
@@ -146,14 +148,27 @@ class ReconstructorWorker(Worker):
     def command(self, cmd: str, args: dict):
         if cmd == "swap":
             path = args.get("path")
+            t0 = time.monotonic()
             model, pre = self._prepare(path)
+            took, limit = time.monotonic() - t0, args.get("timeout_s")
+            if isinstance(limit, (int, float)) and took > limit - 1.0:
+                # the request has been answered 'timeout' already: applying it now would
+                # change the model after rtcctl said it was refused
+                log.warning("swap to %s abandoned: loading and checking it took %.0f s, past "
+                            "the request's %.0f s", path, took, limit)
+                raise protocol.CommandError(
+                    "timeout", f"{path}: loading and checking it took {took:.0f} s, longer "
+                               f"than the request waits ({limit:.0f} s); the loop keeps its "
+                               "model")
+            warm_ms = self._warmup_ms
 
             def apply():
                 self.model, self.pre = model, pre
                 self.model_path = path
                 self.swaps += 1
-                log.info("reconstructor swapped to %s at frame %d", path, self.reader.last_cnt0)
-                return {"model": path, "kind": model.kind,
+                log.info("reconstructor swapped to %s at frame %d (%.2f ms a frame in its "
+                         "warm-up)", path, self.reader.last_cnt0, warm_ms)
+                return {"model": path, "kind": model.kind, "warmup_ms_per_frame": warm_ms,
                         "applied_after_frame": self.reader.last_cnt0}
             return self.stage(apply)
         if cmd == "reset_stats":

@@ -65,3 +65,26 @@ def test_a_network_built_elsewhere_and_stamped_runs_in_the_loop(rtcd_factory, as
     assert d.call("status")["reconstructor"] == good
     with pytest.raises(protocol.CommandError, match="not a model of the loop's modes"):
         d.call("swap", path=bad)
+
+
+def test_a_swap_that_outlasts_its_request_is_abandoned(rtcd_factory, assets, tmp_path):
+    """A model slow to load and warm: the request timed out ('refused'), and then the
+    swap happened anyway, a minute later."""
+    pytest.importorskip("onnx")
+    from foreign_nets import slow_net
+
+    from models.stamp import stamp_onnx
+    ref = LinearModel.load(assets["model"])
+    slow_net(tmp_path / "slow.onnx", ref.n_modes, crop_size=ref.preprocess_params.crop_size)
+    slow = str(tmp_path / "slow_rtcd.onnx")
+    stamp_onnx(str(tmp_path / "slow.onnx"), slow, assets["model"], m2c=np.load(assets["m2c"]))
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    d.wait_running()
+    with pytest.raises(protocol.CommandError, match="did not answer 'swap' in time") as e:
+        d.call("swap", path=slow, load_timeout_s=1.5)
+    assert e.value.code == "timeout"
+    from rtc_helpers import wait_until
+    assert wait_until(lambda: "swap to " + slow + " abandoned" in d.logs(), 30)
+    assert d.call("status")["reconstructor"] == assets["model"]
+    with pytest.raises(protocol.CommandError, match="load_timeout_s must be 1..3600"):
+        d.call("swap", path=slow, load_timeout_s=0)

@@ -4,6 +4,7 @@ it writes; the loop closes only while it writes."""
 import os
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -15,6 +16,7 @@ from rtc_helpers import wait_until, write_config
 
 EXTERNAL = """
 import sys
+import time
 import numpy as np
 from models.linear import LinearModel
 from rtc.external import ExternalReconstructor
@@ -98,3 +100,77 @@ def test_the_loop_runs_on_another_program_s_modes(rtcd_factory, assets, tmp_path
     with pytest.raises(protocol.CommandError, match="has written no frame to aol1_modevalWFS "
                                                     "for"):
         d.call("loop", state="close")
+
+
+def _write(s, value, cnt1):
+    s.write(np.full(s.shape, value, np.float32), cnt1=cnt1)
+
+
+def test_each_camera_frame_is_integrated_once_and_a_stale_tip_tilt_not_again(
+        rtcd_factory, assets, tmp_path):
+    """Two programs writing the modal stream integrated each camera frame twice (double
+    the gain); a tip-tilt signal written once was integrated on every frame (wind-up);
+    with no frame numbers (cnt1 0) a scheduled close was accepted and never came."""
+    from streams import Stream
+    d = rtcd_factory(_external_config(tmp_path, assets))
+    d.wait_running()
+    modes, tt, woofer = (Stream.open(n) for n in ("aol1_modevalWFS", "aol1_ttWFS",
+                                                  "dm00disp03"))
+    ctl = lambda: d.call("status")["processes"]["controller"]   # noqa: E731
+    try:
+        _write(modes, 0.0, 5)
+        assert _wait(lambda: ctl()["last_frame"] == 5)
+        _write(modes, 0.0, 5)
+        assert _wait(lambda: ctl()["duplicate_frames"] == 1)
+        _write(modes, 0.0, 6)
+        assert _wait(lambda: ctl()["last_frame"] == 6)
+        d.call("loop", state="close")
+        tt.write(np.array([0.05, -0.03], np.float32), cnt1=7)
+        _write(modes, 0.0, 7)
+        assert _wait(lambda: ctl()["last_frame"] == 7)
+        first = np.abs(woofer.data).max()
+        assert first > 0
+        for k in range(8, 30):
+            _write(modes, 0.0, k)
+            time.sleep(0.005)
+        assert _wait(lambda: ctl()["last_frame"] == 29)
+        assert np.abs(woofer.data).max() == first        # not integrated again
+        d.call("loop", state="open")
+        for _ in range(3):
+            _write(modes, 0.0, 0)
+            time.sleep(0.02)
+        assert _wait(lambda: ctl()["last_frame"] == 0)
+        with pytest.raises(protocol.CommandError, match="carry no camera frame numbers"):
+            d.call("loop", state="close", at_frame=100)
+    finally:
+        for s in (modes, tt, woofer):
+            s.close()
+
+
+def test_a_modal_stream_re_created_with_other_frames_is_not_integrated(
+        rtcd_factory, assets, tmp_path, rtc_env):
+    """Re-created as (1,) float32 its one value was broadcast into every mode; as (10,)
+    it crashed the controller."""
+    from streams import Stream
+    d = rtcd_factory(_external_config(tmp_path, assets))
+    d.wait_running()
+    ctl = lambda: d.call("status")["processes"]["controller"]   # noqa: E731
+    modes = Stream.open("aol1_modevalWFS")
+    _write(modes, 0.0, 1)
+    assert _wait(lambda: ctl()["last_frame"] == 1)
+    d.call("loop", state="close")
+    os.unlink(modes.path)
+    modes.close()
+    bad = Stream.create("aol1_modevalWFS", (1,), np.float32)
+    try:
+        for k in range(2, 40):
+            _write(bad, 1.0, k)
+            time.sleep(0.01)
+        assert _wait(lambda: "re-created as (1,) float32" in (ctl().get("input_problem")
+                                                              or ""))
+        st = d.call("status")
+        assert st["processes"]["controller"]["state"] == "running"
+        assert st["processes"]["controller"]["command_rms_nm"] == 0
+        assert _wait(lambda: d.call("status")["loop"] == "open")
+    finally:
+        bad.destroy()

@@ -15,7 +15,7 @@ import pytest
 from rtc import protocol
 from rtc.client import Client, TransportError
 
-from rtc_helpers import write_config
+from rtc_helpers import wait_until, write_config
 
 
 def rtcctl(*args, timeout=60):
@@ -242,3 +242,63 @@ def test_after_a_killed_daemon_the_next_one_removes_only_what_its_processes_made
     second.stop()
     assert os.path.exists(foreign), "the foreign stream was deleted"
     os.unlink(foreign)
+
+
+def _recorders(out):
+    """PIDs of record_job processes writing ``out``."""
+    r = subprocess.run(["pgrep", "-f", f"rtc.record_job.*{os.path.basename(str(out))}"],
+                       capture_output=True, text=True)
+    return [int(p) for p in r.stdout.split()]
+
+
+def _victim_writer(rtc_env):
+    w = subprocess.Popen([sys.executable, "-c", WRITER], stdout=subprocess.PIPE, text=True,
+                         env={**os.environ, "MILK_SHM_DIR": rtc_env["shm"]})
+    assert w.stdout.readline().strip() == "ready"
+    return w
+
+
+def test_rtcd_stopping_cancels_its_recordings_and_answers_them(rtcd_factory, assets,
+                                                               tmp_path, rtc_env):
+    """The recording child went on after rtcctl stop (re-parented to init, writing its
+    file 11 s later) and its client waited for its own timeout."""
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    d.wait_running()
+    writer = _victim_writer(rtc_env)
+    try:
+        out = tmp_path / "stopped.fits"
+        p = subprocess.Popen([sys.executable, "-m", "rtc.cli.rtcctl", "--instance", "test",
+                              "record", "100000", "--out", str(out), "--streams", "victim"],
+                             stderr=subprocess.PIPE, text=True)
+        assert wait_until(lambda: _recorders(out), 10)
+        t0 = time.monotonic()
+        d.stop()
+        _, err = p.communicate(timeout=20)
+        assert time.monotonic() - t0 < 15
+        assert p.returncode == 3 and "cancelled" in err, err
+        assert wait_until(lambda: not _recorders(out), 5)
+        assert not out.exists()
+    finally:
+        writer.kill()
+        writer.wait(10)
+        os.unlink(os.path.join(rtc_env["shm"], "victim.im.shm"))
+
+
+def test_a_recording_child_dies_with_its_parent(tmp_path, rtc_env):
+    writer = _victim_writer(rtc_env)
+    out = tmp_path / "orphan.fits"
+    parent = subprocess.Popen(
+        [sys.executable, "-c", "import sys; from rtc import record_job; "
+         "record_job.run(['victim'], 100000, sys.argv[1], directory=sys.argv[2])",
+         str(out), rtc_env["shm"]], env={**os.environ, "MILK_SHM_DIR": rtc_env["shm"]})
+    try:
+        assert wait_until(lambda: _recorders(out), 10)
+        time.sleep(0.5)
+        parent.kill()                       # SIGKILL: no chance to cancel it
+        parent.wait(10)
+        assert wait_until(lambda: not _recorders(out), 5), "the recording outlived its parent"
+        assert not out.exists()
+    finally:
+        writer.kill()
+        writer.wait(10)
+        os.unlink(os.path.join(rtc_env["shm"], "victim.im.shm"))
