@@ -38,10 +38,11 @@ def test_nan_on_the_modal_stream_is_skipped_not_integrated(rtcd_factory, assets,
         bad = np.zeros(modes.shape, np.float32)
         bad[3] = np.nan
         # another program writes garbage, between the reconstructor's frames (which may
-        # overwrite one before the controller reads it: a few writes, until one is read)
+        # overwrite one before the controller reads it: a few writes, until one is read),
+        # with a frame number of its own (one already seen is skipped as a duplicate)
         deadline = time.monotonic() + 5
         while _proc(d, "controller").get("bad_inputs", 0) < 1 and time.monotonic() < deadline:
-            modes.write(bad)
+            modes.write(bad, cnt1=modes.cnt1 + 1)
             time.sleep(0.05)
     finally:
         modes.close()
