@@ -84,6 +84,34 @@ class Progress:
             self.stream.flush()
 
 
+def lock_test_channel(stream: Stream) -> bool:
+    """Take the exclusive advisory lock (flock) of a test channel's file for as long as
+    this mapping is open (the kernel drops it when the job ends, however it ends);
+    False when another job holds it. The daemon refuses to close the loop meanwhile."""
+    import fcntl
+    try:
+        fcntl.flock(stream._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return True
+    except BlockingIOError:
+        return False
+
+
+def test_channel_busy(path) -> bool:
+    """Whether a calibration or dataset job holds the lock of the test channel file."""
+    import fcntl
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        return False
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)
+
+
 class Poker:
     """Applies shapes on DM test channels and collects the camera's answer."""
 
@@ -94,6 +122,14 @@ class Poker:
         self.w_ch = Stream.wait_open(f"{woofer}disp{channel:02d}", 60.0)
         self.t_src = Stream.wait_open(f"{tweeter}disp_src", 60.0)
         self.w_src = Stream.wait_open(f"{woofer}disp_src", 60.0)
+        for ch in (self.t_ch, self.w_ch):   # one job at a time on a test channel
+            if not lock_test_channel(ch):
+                self.cam.close()
+                for s in (self.t_ch, self.w_ch, self.t_src, self.w_src):
+                    s.close()
+                raise BlockingIOError(f"another calibration or dataset job is poking "
+                                      f"{ch.name}: one at a time (each resets the other's "
+                                      "pokes)")
         self.channel = channel
         self.settle = int(settle)
         self.average = int(average)

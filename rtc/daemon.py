@@ -260,6 +260,13 @@ class Daemon:
         """Refuse to close (now or scheduled) while a process the loop needs is not
         running, or a mirror refuses or has tripped: the integrator would wind up with
         nothing behind it."""
+        from .calibrate import test_channel_busy
+        channel = f"{self.cfg['dms']['tweeter']['name']}disp02"
+        if test_channel_busy(stream_path(channel)):
+            raise protocol.CommandError(
+                "not_ready", f"cannot close the loop: a calibration or dataset job is poking "
+                             f"{channel} (the loop would fight its pokes); wait for it or stop "
+                             "it")
         ctl = self.sup.children.get("controller")
         if self.cfg["reconstructor"]["external"] and ctl is not None and ctl.alive():
             since = ctl.last_status.get("seconds_since_input")

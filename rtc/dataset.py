@@ -73,6 +73,13 @@ def record(out_dir: str, n_frames: int, m2c_all: np.ndarray, frequencies: np.nda
     mine = [i for i in range(n_chunks) if i % workers == worker]
     todo = [i for i in mine if not os.path.exists(_chunk_path(out_dir, i))]
     geometry_json = json.dumps(geometry, sort_keys=True)
+    for i in sorted(set(mine) - set(todo)):    # resuming: what is there must be this set's
+        problem = chunk_mismatch(_chunk_path(out_dir, i), _chunk_seed(seed, i),
+                                 min(chunk, n_frames - i * chunk), n_modes, geometry)
+        if problem:
+            raise ValueError(f"{_chunk_path(out_dir, i)}: {problem}; it is not a chunk of "
+                             "this dataset (other --seed, --chunk, --modes or bench?): "
+                             "record into another --out, or remove it to record it again")
     done = {"written": 0, "skipped": len(mine) - len(todo)}
     if not todo:
         return done
@@ -84,7 +91,7 @@ def record(out_dir: str, n_frames: int, m2c_all: np.ndarray, frequencies: np.nda
         poker.clear()
         for i in todo:
             n = min(chunk, n_frames - i * chunk)
-            chunk_seed = int(np.random.SeedSequence([seed, i]).generate_state(1)[0])
+            chunk_seed = _chunk_seed(seed, i)
             rng = np.random.default_rng(chunk_seed)
             coeffs, index, rms = draw_screens(rng, frequencies, n)
             frames = np.empty((n,) + poker.cam.stream.shape, poker.cam.stream.dtype)
@@ -113,6 +120,48 @@ def record(out_dir: str, n_frames: int, m2c_all: np.ndarray, frequencies: np.nda
 
 def _chunk_path(out_dir: str, i: int) -> str:
     return os.path.join(out_dir, f"chunk_{i:05d}.npz")
+
+
+def _chunk_seed(seed: int, i: int) -> int:
+    return int(np.random.SeedSequence([seed, i]).generate_state(1)[0])
+
+
+def _geometry_core(g: dict) -> dict:
+    """A geometry without its derived basis fingerprint (chunks from before it resume)."""
+    g = dict(g)
+    if isinstance(g.get("modes"), dict):
+        g["modes"] = {k: v for k, v in g["modes"].items() if k != "m2c_fingerprint"}
+    return g
+
+
+def chunk_mismatch(path: str, chunk_seed: int, n: int, n_modes: int,
+                   geometry: dict) -> str | None:
+    """Why the chunk file at ``path`` is not chunk (seed ``chunk_seed``, ``n`` frames,
+    ``n_modes`` modes, ``geometry``) of a dataset being resumed, or None. Reads the
+    small arrays and only the headers of the frames and coefficients."""
+    import zipfile
+    try:
+        with zipfile.ZipFile(path) as z:
+            def header(name):
+                with z.open(name + ".npy") as f:
+                    fmt = np.lib.format
+                    read = (fmt.read_array_header_1_0 if fmt.read_magic(f) == (1, 0) else
+                            fmt.read_array_header_2_0)
+                    return read(f)[0]
+            frames, coeffs = header("frames"), header("coeffs")
+            with np.load(path, allow_pickle=False) as d:
+                got_seed = int(d["seed"])
+                got_geometry = json.loads(str(d["geometry"]))
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+        return f"unreadable ({type(exc).__name__}: {exc})"
+    if got_seed != chunk_seed:
+        return f"its screens' seed is {got_seed}, this set's is {chunk_seed}"
+    if frames[0] != n or coeffs != (n, n_modes):
+        return (f"it holds {frames[0]} frames of {coeffs[1] if len(coeffs) > 1 else '?'} "
+                f"modes, this set's has {n} of {n_modes}")
+    if _geometry_core(got_geometry) != _geometry_core(json.loads(json.dumps(geometry))):
+        return "it was recorded with another geometry (camera, crops, flux or modes)"
+    return None
 
 
 def run_worker(cfg: dict, out_dir: str, n_frames: int, n_modes: int, n_controlled: int,

@@ -236,13 +236,20 @@ class Reader:
 
     def read(self, timeout: float = 1.0, out: np.ndarray | None = None) -> np.ndarray:
         """Wait for the next frame and return an untorn copy of it."""
-        woke = self.wait(timeout)
+        self.wait(timeout)
         arr, c = self.stream.copy_frame(out)
-        if c > woke:  # newer frames arrived while copying: the one we woke for is skipped
-            self.missed += c - woke
-            self.missed_total += c - woke
-            self.last_cnt0 = c
+        self.copied(c)
         return arr
+
+    def copied(self, c: int) -> None:
+        """Note that the frame copied after :meth:`wait` is ``c`` (``copy_frame``'s
+        cnt0): when newer frames arrived in between, the one woken for is skipped and
+        the next wait is for a frame newer than ``c`` (not ``c`` again, which a caller
+        that copies for itself would otherwise process twice)."""
+        if c > self.last_cnt0:
+            self.missed += c - self.last_cnt0
+            self.missed_total += c - self.last_cnt0
+            self.last_cnt0 = c
 
     def latest(self, out: np.ndarray | None = None) -> np.ndarray:
         """An untorn copy of the current frame, without waiting.

@@ -224,6 +224,9 @@ def cmd_dataset(args) -> int:
     """Record training data through the streams; refuses while a running loop is closed."""
     from ..dataset import RESUMES, record_through_streams
     from ..interrupt import Terminated, terminate_raises
+    if args.settle < 0:
+        print(f"rtcctl: dataset: --settle must be >= 0, got {args.settle}", file=sys.stderr)
+        return 2
     if _loop_is_closed(args):
         print("rtcctl: dataset: open the loop first (rtcctl loop open)", file=sys.stderr)
         return 3
@@ -232,9 +235,10 @@ def cmd_dataset(args) -> int:
             res = record_through_streams(args.out, args.frames, args.modes,
                                          args.controlled_modes, args.seed, args.chunk,
                                          args.settle, args.camera, args.tweeter, args.woofer)
-    except Terminated as exc:
-        print(f"rtcctl: dataset: stopped by SIGTERM in {args.out}; {RESUMES}", file=sys.stderr)
-        return int(exc.code)
+    except (Terminated, KeyboardInterrupt) as exc:
+        how = "SIGTERM" if isinstance(exc, Terminated) else "Ctrl-C"
+        print(f"rtcctl: dataset: stopped by {how} in {args.out}; {RESUMES}", file=sys.stderr)
+        return int(exc.code) if isinstance(exc, Terminated) else 130
     except (TimeoutError, OSError, ValueError) as exc:
         print(f"rtcctl: dataset failed: {exc}", file=sys.stderr)
         return 3
@@ -244,16 +248,44 @@ def cmd_dataset(args) -> int:
     return 0
 
 
+def _calibrate_args_problem(args) -> str | None:
+    """Impossible calibrate arguments, refused before any poke (some ran the whole
+    calibration first, or poked NaN)."""
+    import math
+    if args.modes < 1 or args.average < 1 or args.validation < 1:
+        return (f"need --modes >= 1, --average >= 1 and --validation >= 1 (got {args.modes}, "
+                f"{args.average}, {args.validation})")
+    if not (math.isfinite(args.amplitude_nm) and args.amplitude_nm > 0):
+        return f"--amplitude-nm must be a finite number > 0, got {args.amplitude_nm}"
+    if args.settle < 0:
+        return f"--settle must be >= 0, got {args.settle}"
+    if args.woofer == args.tweeter:
+        return f"--woofer and --tweeter are both {args.tweeter!r}"
+    return None
+
+
 def cmd_calibrate(args) -> int:
     """Calibrate through the streams; refuses while a running loop is closed."""
     from ..calibrate import calibrate
     if _loop_is_closed(args):
         print("rtcctl: calibrate: open the loop first (rtcctl loop open)", file=sys.stderr)
         return 3
+    from ..interrupt import Terminated, terminate_raises
+    problem = _calibrate_args_problem(args)
+    if problem:
+        print(f"rtcctl: calibrate: {problem}", file=sys.stderr)
+        return 2
     try:
-        res = calibrate(args.out, n_modes=args.modes, amplitude_nm=args.amplitude_nm,
-                        settle=args.settle, average=args.average, validation=args.validation,
-                        camera=args.camera, tweeter=args.tweeter, woofer=args.woofer)
+        with terminate_raises():   # the test channel is left flat however it ends
+            res = calibrate(args.out, n_modes=args.modes, amplitude_nm=args.amplitude_nm,
+                            settle=args.settle, average=args.average,
+                            validation=args.validation, camera=args.camera,
+                            tweeter=args.tweeter, woofer=args.woofer)
+    except (Terminated, KeyboardInterrupt) as exc:
+        how = "SIGTERM" if isinstance(exc, Terminated) else "Ctrl-C"
+        print(f"rtcctl: calibrate: stopped by {how}; the test channels are flat, "
+              f"{args.out} is incomplete", file=sys.stderr)
+        return int(exc.code) if isinstance(exc, Terminated) else 130
     except (TimeoutError, OSError, ValueError) as exc:
         print(f"rtcctl: calibrate failed: {exc}", file=sys.stderr)
         return 3
@@ -293,6 +325,8 @@ def _record(client, args):
 
 
 def main(argv=None) -> int:
+    import signal
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)   # `rtcctl status | head`: quiet exit
     ap = build_parser()
     args = ap.parse_args(argv)
     if getattr(args, "local", False):

@@ -66,6 +66,18 @@ def test_dataset_records_chunks_and_resumes(rtc_env, tmp_path):
     assert again["chunks_written"] == 0 and again["chunks_skipped"] == 2
     assert os.path.getmtime(out / "chunk_00000.npz") == first
     assert os.listdir(rtc_env["shm"]) == [] and os.listdir(rtc_env["run"]) == []
+    # resuming into a folder of another set's chunks, or a damaged one, is refused
+    # (they used to count as done: 15 frames for --frames 10, a truncated chunk kept)
+    r = subprocess.run(cmd + ["--seed", "7"], capture_output=True, text=True, timeout=300)
+    assert r.returncode != 0 and "chunk_00000.npz: its screens' seed is" in r.stderr, r.stderr
+    r = subprocess.run(cmd[:-2] + ["--modes", "40", "--workers", "1"], capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode != 0 and "holds 30 frames of 50 modes" in r.stderr, r.stderr
+    with open(out / "chunk_00001.npz", "r+b") as f:
+        f.truncate(1000)
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode != 0 and "chunk_00001.npz: unreadable" in r.stderr, r.stderr
+    assert os.listdir(rtc_env["shm"]) == [] and os.listdir(rtc_env["run"]) == []
 
 
 def _start_long_dataset(tmp_path, workers, **popen):

@@ -361,3 +361,41 @@ def test_corrupt_files_at_the_loop_names_are_replaced_with_a_word(rtcd_factory, 
     for name in ("dm01disp05", "aol1_modevalWFS"):
         assert f"replacing {name}, not a valid stream" in logs, logs
         Stream.open(name).close()     # a valid stream now
+
+
+def test_one_job_at_a_time_pokes_a_test_channel_and_the_loop_stays_open(
+        rtcd_factory, assets, tmp_path):
+    """Two calibration/dataset jobs reset each other's pokes, and a loop closed during
+    one fought its screens; both went unnoticed."""
+    from rtc.calibrate import lock_test_channel, test_channel_busy
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    d.wait_running()
+    job = Stream.open("dm01disp02")
+    other = Stream.open("dm01disp02")
+    try:
+        assert not test_channel_busy(job.path)
+        assert lock_test_channel(job)                 # a job holds the channel
+        assert test_channel_busy(job.path)
+        assert not lock_test_channel(other)           # a second job is refused
+        with pytest.raises(protocol.CommandError, match="a calibration or dataset job is "
+                                                        "poking dm01disp02"):
+            d.call("loop", state="close")
+    finally:
+        job.close()                                   # the job ends: the lock goes with it
+        other.close()
+    assert d.call("loop", state="close")["closed"] is True
+
+
+def test_rtcctl_calibrate_refuses_impossible_arguments_before_any_poke():
+    import subprocess
+    import sys
+    for args, words in ((["--amplitude-nm", "nan"], "--amplitude-nm must be a finite"),
+                        (["--amplitude-nm", "-1"], "--amplitude-nm must be a finite"),
+                        (["--validation", "0"], "--validation >= 1"),
+                        (["--average", "0"], "--average >= 1"),
+                        (["--settle", "-1"], "--settle must be >= 0"),
+                        (["--woofer", "dm01"], "are both 'dm01'")):
+        r = subprocess.run([sys.executable, "-m", "rtc.cli.rtcctl", "calibrate", "--out",
+                            "/nonexistent/cal", *args], capture_output=True, text=True,
+                           timeout=60)
+        assert r.returncode == 2 and words in r.stderr, (args, r.stderr)

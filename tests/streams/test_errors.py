@@ -236,3 +236,21 @@ def test_a_read_only_open_inspects_without_touching(shm_dir):
     np.testing.assert_array_equal(s.data, 1)
     t.close()
     s.destroy()
+
+
+def test_a_frame_copied_after_a_wait_is_not_returned_again(shm_dir):
+    """A reconstructor that waits, then copies for itself, processed a frame written
+    during that gap twice (the controller saw each such camera frame twice)."""
+    s = Stream.create("gap", (4,), np.float32)
+    r = Reader("gap")
+    s.write(np.ones(4, np.float32))
+    assert r.wait(1.0) == 1
+    s.write(np.full(4, 2, np.float32))          # arrives between the wait and the copy
+    _, c = r.stream.copy_frame()
+    r.copied(c)
+    assert c == 2 and r.missed == 1
+    from streams import StreamTimeout
+    with pytest.raises(StreamTimeout):
+        r.wait(0.2)                             # frame 2 was had already
+    r.close()
+    s.destroy()
