@@ -67,8 +67,9 @@ def missing_sdk(what: str, config_key: str, cause: BaseException | None = None) 
     return DriverUnavailable(
         f"{what} is not available{reason}. It ships with the hardware and cannot be "
         f"installed from a package registry; install it on the RTC computer, or use "
-        f"the simulated driver: set `{config_key}: sim` in the configuration, or run "
-        f"`rtcd start --simulate`."
+        f"the simulated driver: set `{config_key}: sim` in the configuration, or add "
+        f"`--simulate` to the rtcd command (`rtcd start --simulate`, `rtcd calibrate "
+        f"--simulate`, `rtcd dataset --simulate`)."
     )
 
 

@@ -162,9 +162,14 @@ def _check_job_args(ap, args) -> None:
     if os.path.exists(args.out) and not os.path.isdir(args.out):
         ap.error(f"--out {args.out}: exists and is not a folder")
     if args.command == "calibrate":
-        if args.modes < 1 or args.average < 1 or args.validation < 0:
-            ap.error("need --modes >= 1, --average >= 1 and --validation >= 0")
+        if args.modes < 1 or args.average < 1 or args.validation < 1:
+            ap.error("need --modes >= 1, --average >= 1 and --validation >= 1 (the held-out "
+                     "screens that choose rho)")
         return
+    usable = len(os.sched_getaffinity(0))
+    if args.workers > usable:   # each worker is a whole bench: they only share the CPUs
+        print(f"rtcd: warning: --workers {args.workers} on {usable} usable CPUs: the benches "
+              "will share them and each will run slower", file=sys.stderr)
     for name, value, lo in (("--frames", args.frames, 1), ("--chunk", args.chunk, 1),
                             ("--workers", args.workers, 1), ("--modes", args.modes, 1),
                             ("--settle", args.settle, 0)):

@@ -233,6 +233,7 @@ def test_rtcctl_dataset_records_through_a_running_rtcd(rtcd_factory, rtc_env, tm
     (["--workers", "0"], "--workers 0: expected >= 1"),
     (["--modes", "0"], "--modes 0: expected >= 1"),
     (["--modes", "50", "--controlled-modes", "10"], "is below --modes 50"),
+    (["--workers", "999", "--frames", "0"], "--workers 999 on"),   # the warning, then the error
 ])
 def test_rtcd_dataset_refuses_impossible_arguments_before_any_bench(tmp_path, args, words):
     r = subprocess.run([sys.executable, "-m", "rtc.cli.rtcd", "dataset", "--config",
