@@ -117,17 +117,13 @@ class ExternalReconstructor:
     def _follow_outputs(self) -> None:
         """Once a second: an output stream that rtcd re-created (a restarted controller or
         daemon) is re-opened, so the frames go where the controller reads; one that is
-        gone (rtcd stopped) raises streams.StreamNotFound naming it."""
-        for attr, key, shape in (("modes", "modes", (self.n_modes,)), ("tt", "tip_tilt", (2,)),
-                                 ("timing", "recon_time", (1,))):
+        gone (rtcd stopped) raises streams.StreamNotFound naming it, one re-created with
+        other frames streams.StreamShapeError."""
+        for attr in ("modes", "tt", "timing"):
             old = getattr(self, attr)
             if not old.replaced():
                 continue
-            new = Stream.open(self.names[key])      # StreamNotFound when it is gone
-            if new.shape != shape or new.dtype != np.float32:
-                new.close()
-                raise ValueError(f"stream {self.names[key]} was re-created as {new.shape} "
-                                 f"{new.dtype}; this loop needs {shape} float32")
+            new = old.reopen()     # StreamNotFound when gone, StreamShapeError if other
             self._streams = [new if s is old else s for s in self._streams]
             old.close()
             setattr(self, attr, new)

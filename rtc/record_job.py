@@ -39,11 +39,9 @@ def run(names: list, n_frames: int, out: str, *, directory: str, timeout_s: floa
     args = json.dumps({"names": names, "frames": int(n_frames), "out": out,
                        "directory": directory, "timeout_s": timeout_s,
                        "parent": os.getpid()})
-    env = dict(os.environ, MILK_SHM_DIR=directory, OPENBLAS_NUM_THREADS="1",
-               OMP_NUM_THREADS="1")
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    child = subprocess.Popen([sys.executable, "-m", "rtc.record_job", args], env=env,
+    from .supervisor import child_env
+    child = subprocess.Popen([sys.executable, "-m", "rtc.record_job", args],
+                             env=child_env(1, directory),
                              stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True)
     stopped = None

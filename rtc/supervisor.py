@@ -64,6 +64,21 @@ def child_specs(cfg: dict, ep: dict) -> list:
     return out
 
 
+def child_env(threads: int, stream_dir: str | None) -> dict:
+    """The environment of a Python process rtcd starts (a worker, a recording): this
+    tree first on its path, its stream directory, its BLAS pools sized before numpy
+    loads there."""
+    env = dict(os.environ)
+    n = str(threads)
+    env.update({"OPENBLAS_NUM_THREADS": n, "OMP_NUM_THREADS": n, "MKL_NUM_THREADS": n})
+    if stream_dir:
+        env["MILK_SHM_DIR"] = stream_dir
+    root = str(Path(__file__).resolve().parent.parent)
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH")
+                                else "")
+    return env
+
+
 class Supervisor:
     """Starts the children as ``python -m rtc.worker SPEC``, watches, stops them."""
 
@@ -79,16 +94,7 @@ class Supervisor:
     def spawn(self, child: Child) -> None:
         spec_path = self.runtime_dir / f"{self.instance}.{child.name}.json"
         spec_path.write_text(json.dumps({**child.spec, "daemon_pid": os.getpid()}))
-        env = dict(os.environ)
-        threads = str(child.spec["process"]["threads"])
-        # the child's BLAS pools are sized from the config, before numpy loads there
-        env.update({"OPENBLAS_NUM_THREADS": threads, "OMP_NUM_THREADS": threads,
-                    "MKL_NUM_THREADS": threads})
-        if child.spec.get("stream_dir"):
-            env["MILK_SHM_DIR"] = child.spec["stream_dir"]
-        root = str(Path(__file__).resolve().parent.parent)
-        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH")
-                                    else "")
+        env = child_env(child.spec["process"]["threads"], child.spec.get("stream_dir"))
         child.popen = subprocess.Popen([sys.executable, "-m", "rtc.worker", str(spec_path)],
                                        env=env, stdin=subprocess.DEVNULL)
         child.pids.append(child.popen.pid)

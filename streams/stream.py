@@ -665,6 +665,17 @@ class Stream:
             return "the file was truncated"
         return None
 
+    def reopen(self) -> "Stream":
+        """The stream now at this one's name (after :meth:`replaced`), mapped anew; this
+        mapping stays open. Raises StreamNotFound when it is gone, StreamShapeError
+        when it was re-created with other frames (shape or dtype)."""
+        new = Stream.open(self.name, self.path.parent)
+        if new.shape != self.shape or new.dtype != self.dtype:
+            new.close()
+            raise StreamShapeError(self.name, f"re-created as {new.shape} {new.dtype}, was "
+                                              f"{self.shape} {self.dtype}")
+        return new
+
     def close(self) -> None:
         """Unmap the stream (the file stays)."""
         if self._closed:

@@ -23,7 +23,7 @@ import time
 import numpy as np
 
 from drivers.base import worth_logging
-from streams import Reader, Stream, StreamError, StreamTimeout
+from streams import Reader, Stream, StreamError, StreamShapeError, StreamTimeout
 
 from .. import protocol
 from ..config import loop_streams
@@ -284,8 +284,9 @@ class ControllerWorker(Worker):
             np.negative(self.cmd, out=self.cmd)
         self.project_us.add((time.perf_counter() - t1) * 1e6)
         self.tweeter.write(self.cmd_view, atime_ns=atime, cnt1=frame)
-        if self.tt_enabled and self.tt_stream.cnt0 != self.tt_seen:   # a new signal only
-            self.tt_seen = self.tt_stream.cnt0
+        tt_cnt = self.tt_stream.cnt0 if self.tt_enabled else self.tt_seen
+        if tt_cnt != self.tt_seen:                     # a new tip-tilt signal only
+            self.tt_seen = tt_cnt
             self.tt_stream.copy_frame(self.tt_sig)
             if math.isfinite(float(self.tt_sig.sum())):
                 np.dot(self.tt_matrix, self.tt_sig, out=self.tt_s)
@@ -325,13 +326,11 @@ class ControllerWorker(Worker):
             if not old.replaced():
                 continue
             try:
-                new = Stream.open(self.names[key])
-            except StreamError:
+                new = old.reopen()
+            except StreamShapeError as exc:
+                log.error("%s: not re-opened", exc)
                 continue
-            if new.shape != old.shape or new.dtype != old.dtype:
-                new.close()
-                log.error("stream %s re-created as %s %s (was %s %s): not re-opened",
-                          self.names[key], new.shape, new.dtype, old.shape, old.dtype)
+            except StreamError:          # not there yet: the next watch flags it again
                 continue
             setattr(self, attr, new)
             old.close()

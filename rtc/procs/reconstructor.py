@@ -135,7 +135,7 @@ class ReconstructorWorker(Worker):
             check_output(model, image)     # finite output of the right shape on a real frame
             t = time.perf_counter()
             model.warmup(20)
-            self._warmup_ms = (time.perf_counter() - t) / 20 * 1e3
+            warm_ms = (time.perf_counter() - t) / 20 * 1e3
         except ModelError as exc:
             raise protocol.CommandError("bad_value", f"refused {path}: {exc}") from None
         except protocol.CommandError:
@@ -143,13 +143,13 @@ class ReconstructorWorker(Worker):
         except Exception as exc:  # noqa: BLE001 - any failure refuses the model
             raise protocol.CommandError("bad_value", f"refused {path}: "
                                                      f"{type(exc).__name__}: {exc}") from None
-        return model, pre
+        return model, pre, warm_ms
 
     def command(self, cmd: str, args: dict):
         if cmd == "swap":
             path = args.get("path")
             t0 = time.monotonic()
-            model, pre = self._prepare(path)
+            model, pre, warm_ms = self._prepare(path)
             took, limit = time.monotonic() - t0, args.get("timeout_s")
             if isinstance(limit, (int, float)) and took > limit - 1.0:
                 # the request has been answered 'timeout' already: applying it now would
@@ -160,7 +160,6 @@ class ReconstructorWorker(Worker):
                     "timeout", f"{path}: loading and checking it took {took:.0f} s, longer "
                                f"than the request waits ({limit:.0f} s); the loop keeps its "
                                "model")
-            warm_ms = self._warmup_ms
 
             def apply():
                 self.model, self.pre = model, pre
