@@ -134,6 +134,38 @@ def _seconds(text: str) -> float:
     return v
 
 
+VALUE_COMMANDS = ("gain", "leak", "tt-gain", "tt-leak")
+
+
+def _negative_values_as_positionals(argv: list[str]) -> list[str]:
+    """Let ``rtcctl gain -inf`` / ``-1e-3`` reach the command's value check.
+
+    argparse takes a word starting with '-' for an option unless it looks like
+    ``-1`` or ``-.5``, so ``-inf`` and ``-1e-3`` ended in "the following
+    arguments are required: value". The value after a VALUE_COMMANDS command
+    that reads as a number is moved behind ``--``; the options given after it
+    stay options.
+    """
+    for i, word in enumerate(argv):
+        if word in VALUE_COMMANDS:
+            break
+    else:
+        return argv
+    head, tail = argv[:i + 1], argv[i + 1:]
+    numbers = [w for w in tail if w.startswith("-") and _reads_as_number(w)]
+    if not numbers or "--" in tail:
+        return argv
+    return head + [w for w in tail if w not in numbers] + ["--"] + numbers
+
+
+def _reads_as_number(word: str) -> bool:
+    try:
+        float(word)
+    except ValueError:
+        return False
+    return True
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="rtcctl", description="steer a running rtcd")
     ap.add_argument("--instance", help="rtcd instance (default $RTCD_INSTANCE, or the only "
@@ -150,8 +182,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="do it on camera frame K (its command is the first closed-loop one): "
                         "a change at an exact frame, for reproducible experiments")
     sub.add_parser("zero", help="set the loop commands to zero")
-    for name, text in (("gain", "loop gain"), ("leak", "loop leak"),
-                       ("tt-gain", "tip-tilt loop gain"), ("tt-leak", "tip-tilt leak")):
+    for name, text in zip(VALUE_COMMANDS, ("loop gain", "loop leak", "tip-tilt loop gain",
+                                           "tip-tilt leak")):
         p = sub.add_parser(name, help=f"set the {text}")
         p.add_argument("value", type=float)
     p = sub.add_parser("modal-gains", help="per-mode gains from a .npy file or blocks")
@@ -328,7 +360,8 @@ def main(argv=None) -> int:
     import signal
     signal.signal(signal.SIGPIPE, signal.SIG_DFL)   # `rtcctl status | head`: quiet exit
     ap = build_parser()
-    args = ap.parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = ap.parse_args(_negative_values_as_positionals(argv))
     if getattr(args, "local", False):
         return args.func(args)
     from ..client import Client, TransportError

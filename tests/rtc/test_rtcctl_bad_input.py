@@ -31,6 +31,10 @@ def test_bad_input_is_named_and_changes_nothing(rtcd_factory, assets, tmp_path):
     assert rtcctl("gain", "0.25")[0] == 0
     code, out, _ = rtcctl("status", "--json")            # --json after the command too
     assert code == 0 and json.loads(out)["gain"] == 0.25
+    # negative numbers argparse would take for options reach the controller's range check
+    for value in ("-inf", "-1e-3", "-0.5"):
+        code, _, err = rtcctl("gain", value, "--json")
+        assert code == 3 and "gain must be a number in [0.0, 2.0]" in err, (value, err)
 
     # modal-gains files
     (tmp_path / "empty.npy").write_bytes(b"")
