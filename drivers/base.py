@@ -90,12 +90,17 @@ class CameraFrame:
     skipped : int
         Frames missed since the previous read, from gaps in the camera's frame
         numbers (0 for the first frame read).
+    sequence : int, optional
+        The frame number as a count that never decreases and never wraps
+        (written to the stream's cnt1); default `frame_number`, for cameras
+        whose counter already is one.
     """
 
     image: np.ndarray
     acquisition_time_ns: int
     frame_number: int
     skipped: int
+    sequence: int | None = None
 
 
 class CameraDriver(abc.ABC):

@@ -53,6 +53,14 @@ MODES = {
 EM_GAIN_RANGE = (1, 600)
 """Allowed EM gain, inclusive."""
 
+MAX_FPS = {1: 2100, 2: 3700}
+"""The highest frame rate accepted for each binning, frames per second: a little above
+the camera's documented maximum (about 2060 full frame, about 3620 in 2x2 binning);
+the camera's own refusal of a rate it cannot reach is checked in the reply."""
+
+MAX_SERIAL_REPLY = 4096
+"""The longest serial reply read, in characters; the camera's replies are a line or two."""
+
 
 def frame_number_from_raw(raw: np.ndarray) -> int:
     """The camera's frame number stored in a raw frame.
@@ -119,6 +127,23 @@ def load_descrambling_table(path: str | os.PathLike, n_pixels: int, raw_pixels: 
             f"OCAM2K descrambling table {os.fspath(path)!r}: entry {bad[0]} is {table[bad[0]]}, "
             f"outside the raw frame's {raw_pixels} pixels (0..{raw_pixels - 1}); "
             f"{bad.size} entries out of range"
+        )
+    first = FRAME_NUMBER_BYTE_OFFSET // 2
+    bad = np.flatnonzero((table == first) | (table == first + 1))
+    if bad.size:
+        raise DriverError(
+            f"OCAM2K descrambling table {os.fspath(path)!r}: entry {bad[0]} is {table[bad[0]]}, "
+            f"a raw pixel of the frame number ({first} and {first + 1}), not of the image"
+        )
+    values, first_at, counts = np.unique(table, return_index=True, return_counts=True)
+    if values.size != table.size:
+        repeated = np.flatnonzero(counts > 1)
+        dup = int(values[repeated[0]])
+        where = np.flatnonzero(table == dup)[:2]
+        raise DriverError(
+            f"OCAM2K descrambling table {os.fspath(path)!r}: raw pixel {dup} is given to image "
+            f"pixels {where[0]} and {where[1]}; {table.size - values.size} entries repeat an "
+            f"earlier one (every image pixel needs its own raw pixel: a corrupt file?)"
         )
     return table.astype(np.intp)
 
@@ -199,9 +224,13 @@ class FrameCounter:
     def __init__(self):
         self.reset()
 
+    MAX_GAP = 1 << 24
+    """A forward step longer than this (77 minutes at 3620 frames/s) is not a gap."""
+
     def reset(self) -> None:
         """Forget the history: the next frame is a first frame."""
         self.last: int | None = None
+        self.sequence: int | None = None
         self.frames = 0
         self.skipped_total = 0
         self.repeats = 0
@@ -219,18 +248,30 @@ class FrameCounter:
         -------
         int
             Frames skipped between the previous frame and this one.
+
+        Notes
+        -----
+        `sequence` is the frame number continued as a 64-bit count: equal to
+        the camera's number (as unsigned 32-bit) from the first frame, it
+        goes on past the int32 wrap (2^31 frames: 6.9 days at 3620 frames/s)
+        and never goes back. A step back (the camera restarted its count)
+        or forward by more than `MAX_GAP` (a garbled number) is a resync:
+        no frame counted as skipped, and `sequence` moves on by one.
         """
         self.frames += 1
         previous, self.last = self.last, int(frame_number)
         if previous is None:
+            self.sequence = self.last & 0xFFFFFFFF
             return 0
         step = (self.last - previous) % (1 << 32)
         if step == 0:
             self.repeats += 1
             return 0
-        if step >= (1 << 31):
+        if step > self.MAX_GAP:
             self.resyncs += 1
+            self.sequence += 1
             return 0
+        self.sequence += step
         self.skipped_total += step - 1
         return step - 1
 
@@ -423,6 +464,8 @@ class OCAM2KCamera(CameraDriver):
             raise ValueError(f"num_buffers must be at least 1, got {num_buffers}")
         if em_gain is not None:
             self._check_em_gain(em_gain)
+        if fps is not None:
+            self._check_fps(fps, binning)
         self.shape, self.raw_height = MODES[binning]
         self.raw_pixels = RAW_ROW_PIXELS * self.raw_height
         self.descrambling_file = os.fspath(descrambling_file)
@@ -533,7 +576,13 @@ class OCAM2KCamera(CameraDriver):
             raise CameraTimeout(
                 f"OCAM2K (EDT unit {self.unit} channel {self.channel}): no frame within {timeout_s} s"
             )
-        raw = np.frombuffer(data, dtype="<u2", count=self.raw_pixels)
+        try:
+            raw = np.frombuffer(data, dtype="<u2", count=self.raw_pixels)
+        except ValueError:
+            raise DriverError(
+                f"OCAM2K (EDT unit {self.unit} channel {self.channel}): the frame grabber gave "
+                f"a {len(data)}-byte buffer, a raw frame is {2 * self.raw_pixels} bytes"
+            ) from None
         frame_number = frame_number_from_raw(raw)
         if frame_number == self.counter.last:
             raise CameraTimeout(
@@ -542,14 +591,20 @@ class OCAM2KCamera(CameraDriver):
             )
         image = np.empty(self.shape, dtype=self.dtype)
         self._descrambler.descramble(raw, image)
+        previous, resyncs = self.counter.last, self.counter.resyncs
         skipped = self.counter.update(frame_number)
         if skipped:
             self._log_gap(frame_number, skipped)
+        elif self.counter.resyncs != resyncs:
+            log.warning("OCAM2K frame number jumped from %d to %d: not counted as skipped "
+                        "frames (camera restarted, or a garbled frame header); %d such jumps",
+                        previous, frame_number, self.counter.resyncs)
         return CameraFrame(
             image=image,
             acquisition_time_ns=seconds * 1_000_000_000 + nanoseconds,
             frame_number=frame_number,
             skipped=skipped,
+            sequence=self.counter.sequence,
         )
 
     def _log_gap(self, frame_number: int, skipped: int) -> None:
@@ -606,9 +661,21 @@ class OCAM2KCamera(CameraDriver):
         available = pdv.pdv_serial_wait(max(1, round(self.serial_timeout_s * 1000)), 1)
         if available <= 0:
             raise DriverError(f"OCAM2K: no reply to {command!r} within {self.serial_timeout_s} s")
-        reply = []
+        # a reply ends at a pause; a line that never pauses (noise, a stuck UART) must not
+        # hold the camera's start for ever
+        deadline = time.monotonic() + self.serial_timeout_s + 1.0
+        reply, size = [], 0
         while available > 0:
-            reply.append(pdv.pdv_serial_read(max(available, 1)))
+            part = pdv.pdv_serial_read(max(available, 1))
+            reply.append(part)
+            size += len(part)
+            if size > MAX_SERIAL_REPLY or time.monotonic() > deadline:
+                text = "".join(reply)
+                raise DriverError(
+                    f"OCAM2K: the reply to {command!r} did not end ({size} characters in "
+                    f"{self.serial_timeout_s + 1.0:.1f} s, no pause of {self.serial_gap_s} s): "
+                    f"{text[:120]!r}..."
+                )
             available = pdv.pdv_serial_wait(max(1, round(self.serial_gap_s * 1000)), 1)
         return "".join(reply)
 
@@ -625,12 +692,24 @@ class OCAM2KCamera(CameraDriver):
         str
             The camera's reply (not parsed: its format is not documented here).
         """
-        fps = int(fps)
-        if fps < 1:
-            raise ValueError(f"OCAM2K fps must be a positive integer, got {fps}")
+        fps = self._check_fps(fps, self.binning)
         reply = self.serial_command(f"fps {fps}")
+        if re.search(r"error|invalid|out of range|unknown", reply, re.IGNORECASE):
+            raise DriverError(f"OCAM2K refused fps {fps}: reply {reply!r}")
         self.fps = fps
         return reply
+
+    @staticmethod
+    def _check_fps(fps, binning: int) -> int:
+        high = MAX_FPS[binning]
+        try:
+            valid = int(fps) == fps and 1 <= fps <= high
+        except (TypeError, ValueError, OverflowError):
+            valid = False
+        if not valid:
+            raise ValueError(f"OCAM2K fps must be an integer in 1..{high} with binning "
+                             f"{binning}, got {fps!r}")
+        return int(fps)
 
     @staticmethod
     def _check_em_gain(gain) -> int:
@@ -660,8 +739,8 @@ class OCAM2KCamera(CameraDriver):
         """
         gain = self._check_em_gain(gain)
         reply = self.serial_command(f"gain {gain}")
-        match = re.search(r"Gain set to\s+(-?\d+)", reply)
-        if match is None or int(match.group(1)) != gain:
+        confirmed = re.findall(r"Gain set to\s+(-?\d+)", reply)
+        if not confirmed or int(confirmed[-1]) != gain:
             raise DriverError(f"OCAM2K did not confirm EM gain {gain}: reply {reply!r}")
         self.em_gain = gain
 
@@ -705,6 +784,8 @@ class OCAM2KCamera(CameraDriver):
             "em_gain": self.em_gain,
             "frames": self.counter.frames,
             "skipped_total": self.counter.skipped_total,
+            "frame_number_jumps": self.counter.resyncs,
+            "repeated_frames": self.counter.repeats,
             "timeouts_total": self.timeouts_total,
             "last_frame_number": self.counter.last,
         }

@@ -513,6 +513,11 @@ class Stream:
         atime when none is given), cnt0 + 1, write flag cleared, then every
         semaphore below 10 posted.
         """
+        if cnt1 is not None and not (isinstance(cnt1, (int, np.integer))
+                                     and 0 <= cnt1 <= 0xFFFFFFFFFFFFFFFF):
+            self._write[0] = 0      # nothing published; readers are not left waiting on a torn frame
+            raise ValueError(f"stream {self.name!r}: cnt1 must be an integer in 0..2^64-1 "
+                             f"(uint64), got {cnt1!r}")
         now = time.clock_gettime_ns(time.CLOCK_REALTIME)
         cnt0 = (int(self._cnt0[0]) + 1) & 0xFFFFFFFFFFFFFFFF   # uint64 in the file
         if cnt1 is not None:

@@ -59,8 +59,9 @@ class CameraWorker(Worker):
             self.stalls += 1
             return
         t0 = time.perf_counter()
+        number = frame.frame_number if frame.sequence is None else frame.sequence
         self.out.write(frame.image, atime_ns=frame.acquisition_time_ns,
-                       cnt1=frame.frame_number)
+                       cnt1=number & 0xFFFFFFFFFFFFFFFF)   # uint64 in the stream
         self.write_us.add((time.perf_counter() - t0) * 1e6)
         self.skipped += frame.skipped
         self.frames += 1

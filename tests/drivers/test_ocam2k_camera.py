@@ -268,3 +268,106 @@ def test_pdv_channel_reports_a_failed_open(monkeypatch):
     monkeypatch.setattr(drivers.ocam2k.ctypes, "CDLL", lambda name: lib)
     with pytest.raises(DriverError, match=r"pdv_open_channel\('pdv', unit=3, channel=0\) failed"):
         PdvChannel().pdv_open_channel("pdv", 3, 0)
+
+
+def test_frames_flow_across_the_int32_wrap_of_the_frame_number(rig, tmp_path, monkeypatch):
+    """The camera's int32 counter goes negative after 2^31 frames (6.9 days at 3620/s):
+    the stream's cnt1 goes on counting (the camera process crashed on a negative cnt1,
+    leaving camwfs with its write flag set)."""
+    import rtc.procs.camera as camproc
+    from streams import Stream
+    monkeypatch.setenv("MILK_SHM_DIR", str(tmp_path / "shm"))
+    (tmp_path / "shm").mkdir()
+    camera, channel, frame = rig
+    monkeypatch.setattr(camproc, "make_camera_driver", lambda cfg: camera)
+    cfg = {"camera": {"stream": "camwfs", "shape": [120, 120], "dtype": "uint16", "cbsize": 0},
+           "stream_mode": 0o660}
+    worker = camproc.CameraWorker({"config": cfg, "name": "camera", "daemon_pid": 1})
+    worker.setup()
+    try:
+        image = np.full((120, 120), 100, np.uint16)
+        for number in (2 ** 31 - 2, 2 ** 31 - 1, -2 ** 31, -2 ** 31 + 2):
+            frame(image, number)
+        out = Stream.open("camwfs")
+        cnt1 = []
+        for _ in range(4):
+            worker.step()
+            cnt1.append(out.cnt1)
+        assert cnt1 == [2 ** 31 - 2, 2 ** 31 - 1, 2 ** 31, 2 ** 31 + 2]
+        assert worker.skipped == 1 and not out.writing
+        np.testing.assert_array_equal(out.copy_frame()[0], image)
+        out.close()
+    finally:
+        worker.teardown()
+
+
+def test_a_camera_restart_or_garbled_number_is_a_jump_not_skipped_frames(rig, caplog):
+    camera, channel, frame = rig
+    image = np.zeros((120, 120), np.uint16)
+    for number in (1000, 1001, 5, 6, 6 + 2 ** 30, 7 + 2 ** 30):
+        frame(image, number)
+    camera.open()
+    seq = [camera.read(0.01) for _ in range(6)]
+    assert [f.skipped for f in seq] == [0] * 6
+    assert [f.sequence for f in seq] == [1000, 1001, 1002, 1003, 1004, 1005]   # never back
+    st = camera.status()
+    assert st["skipped_total"] == 0 and st["frame_number_jumps"] == 2
+    assert "jumped from 1001 to 5" in caplog.text and "jumped from 6 to" in caplog.text
+
+
+def test_a_stream_refuses_a_cnt1_it_cannot_hold_and_is_not_left_mid_write(tmp_path,
+                                                                         monkeypatch):
+    from streams import Stream
+    monkeypatch.setenv("MILK_SHM_DIR", str(tmp_path))
+    s = Stream.create("s", (2, 2), np.uint16)
+    try:
+        for bad in (-1, 2 ** 64, 1.5):
+            with pytest.raises(ValueError, match="cnt1 must be an integer"):
+                s.write(np.ones((2, 2), np.uint16), cnt1=bad)
+            assert not s.writing and s.cnt0 == 0
+        s.write(np.ones((2, 2), np.uint16), cnt1=2 ** 64 - 1)
+        assert s.cnt1 == 2 ** 64 - 1 and s.cnt0 == 1
+    finally:
+        s.destroy()
+
+
+def test_a_serial_line_that_never_pauses_fails_open_instead_of_hanging(doubles, tmp_path):
+    table = doubles.make_table((120, 120), 62)
+    (tmp_path / "t.txt").write_text(" ".join(map(str, table)))
+
+    class Chatty(doubles.FakePdvChannel):
+        def pdv_serial_wait(self, msecs, count):
+            return 1
+
+        def pdv_serial_read(self, size):
+            return "x"
+
+    channel = Chatty(image_size=1056 * 62)
+    camera = OCAM2KCamera(descrambling_file=tmp_path / "t.txt", binning=2, em_gain=5,
+                          serial_timeout_s=0.05, sdk=lambda: channel)
+    with pytest.raises(DriverError, match="reply to 'gain 5' did not end"):
+        camera.open()
+    assert not channel.opened           # closed again
+
+
+def test_fps_is_checked_against_the_mode_and_the_camera_reply(doubles, tmp_path, rig):
+    for fps, binning in ((0, 2), (100000, 2), (3000, 1), (2.5, 2), ("fast", 2)):
+        with pytest.raises(ValueError, match="fps must be an integer in 1.."):
+            OCAM2KCamera(descrambling_file=tmp_path / "t", binning=binning, fps=fps)
+    camera, channel, _ = rig
+    camera.open()
+    channel.responder = lambda command: "ERROR: fps out of range\r\n"
+    with pytest.raises(DriverError, match="refused fps 3500"):
+        camera.set_fps(3500)
+    assert camera.fps is None
+    with pytest.raises(ValueError):
+        camera.set_fps(5000)
+    assert channel.commands == ["fps 3500"]
+
+
+def test_a_short_frame_grabber_buffer_is_a_driver_error(rig):
+    camera, channel, _ = rig
+    channel.queue_frame(np.zeros(100, np.uint16), 1, 0)
+    camera.open()
+    with pytest.raises(DriverError, match="200-byte buffer, a raw frame is 65472 bytes"):
+        camera.read(0.01)

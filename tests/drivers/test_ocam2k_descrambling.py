@@ -119,3 +119,30 @@ def test_frame_counter_resyncs_on_backward_jump_and_counts_repeats():
     assert counter.resyncs == 1
     assert counter.update(5) == 1
     assert counter.skipped_total == 1
+
+
+def test_table_file_with_repeated_raw_pixels_is_rejected(tmp_path):
+    table = np.arange(6, 6 + 14400)
+    table[700] = table[30]
+    with pytest.raises(DriverError, match=r"raw pixel 36 is given to image pixels 30 and 700; "
+                                          r"1 entries repeat"):
+        load_descrambling_table(write_table(tmp_path / "dup.txt", table), 14400, RAW_120)
+    with pytest.raises(DriverError, match=r"14399 entries repeat"):
+        load_descrambling_table(write_table(tmp_path / "one.txt", np.full(14400, 9)), 14400,
+                                RAW_120)
+
+
+def test_table_file_reading_the_frame_number_pixels_is_rejected(tmp_path):
+    table = np.arange(6, 6 + 14400)
+    table[12] = 5
+    with pytest.raises(DriverError, match=r"entry 12 is 5, a raw pixel of the frame number"):
+        load_descrambling_table(write_table(tmp_path / "hdr.txt", table), 14400, RAW_120)
+
+
+def test_frame_counter_sequence_goes_on_past_the_wrap_and_never_back():
+    counter = FrameCounter()
+    for number in (2 ** 31 - 1, -(2 ** 31), 3, 4, 4 + 2 ** 25):
+        counter.update(number)
+    # 2^31 - 1, then +1 (wrap), then a restart (+1), +1, a garbled jump (+1)
+    assert counter.sequence == 2 ** 31 - 1 + 4
+    assert counter.resyncs == 2 and counter.skipped_total == 0
