@@ -14,12 +14,14 @@ from __future__ import annotations
 
 import importlib
 import logging
+import math
 import time
 from typing import Callable
 
 import numpy as np
 
-from drivers.base import DMDriver, DriverError, SaturationMonitor, missing_sdk
+from drivers.base import (ABSURD_FULL_SCALES, CommandRefused, DMDriver, DriverError,
+                          SaturationMonitor, check_calibration, missing_sdk)
 
 log = logging.getLogger(__name__)
 
@@ -115,10 +117,11 @@ class AlpaoDM(DMDriver):
         saturation_monitor: SaturationMonitor | None = None,
         clock: Callable[[], float] = time.monotonic,
     ):
-        if not max_stroke_um > 0:
-            raise ValueError(f"max_stroke_um must be positive, got {max_stroke_um}")
-        if not volume_factor > 0:
-            raise ValueError(f"volume_factor must be positive, got {volume_factor}")
+        check_calibration("max_stroke_um", max_stroke_um)
+        check_calibration("volume_factor", volume_factor)
+        if not 0 < volume_factor / max_stroke_um < math.inf:
+            raise ValueError(f"volume_factor / max_stroke_um = {volume_factor} / "
+                             f"{max_stroke_um} is not a finite positive scale")
         super().__init__(
             (ALPAO97_GRID_SIZE, ALPAO97_GRID_SIZE),
             ALPAO97_N_ACTUATORS,
@@ -150,14 +153,26 @@ class AlpaoDM(DMDriver):
             dm = sdk.DM(self.serial)
         except Exception as exc:
             raise DriverError(f"ALPAO DM {self.serial!r}: asdk.DM() failed: {exc}") from exc
-        n_reported = dm.Get("NBOfActuator")
-        if int(round(float(n_reported))) != ALPAO97_N_ACTUATORS:
-            dm.Stop()
-            raise DriverError(
-                f"ALPAO DM {self.serial!r} reports NBOfActuator = {n_reported}; this driver "
-                f"supports the DM97 ({ALPAO97_N_ACTUATORS} actuators). Check the serial "
-                f"number and the SDK's configuration files."
-            )
+        try:
+            try:
+                n_reported = dm.Get("NBOfActuator")
+                n = float(n_reported)
+            except Exception as exc:
+                raise DriverError(f"ALPAO DM {self.serial!r}: Get('NBOfActuator') failed: "
+                                  f"{exc}") from exc
+            if not math.isfinite(n) or int(round(n)) != ALPAO97_N_ACTUATORS:
+                raise DriverError(
+                    f"ALPAO DM {self.serial!r} reports NBOfActuator = {n_reported}; this driver "
+                    f"supports the DM97 ({ALPAO97_N_ACTUATORS} actuators). Check the serial "
+                    f"number and the SDK's configuration files."
+                )
+        except BaseException:
+            try:
+                dm.Stop()               # the SDK's handle is released whatever failed
+            except Exception as exc:
+                log.error("ALPAO DM %s: Stop() after a failed open failed too: %s",
+                          self.serial, exc)
+            raise
         self._dm = dm
         log.info("ALPAO DM %s open", self.serial)
 
@@ -166,9 +181,18 @@ class AlpaoDM(DMDriver):
             raise DriverError(f"ALPAO DM {self.serial!r}: send() before open()")
         command = displacement[self.actuator_mask] * (self.volume_factor / self.max_stroke_um)
         command -= command.mean()
-        n_clipped = int(np.count_nonzero(np.abs(command) > 1.0))
+        magnitude = np.abs(command)
+        if not magnitude.max() <= ABSURD_FULL_SCALES:      # NaN from an overflow too
+            k = int(np.argmax(np.where(np.isnan(magnitude), np.inf, magnitude)))
+            raise CommandRefused(
+                f"an actuator {magnitude[k]:.3g} full strokes from the mean (actuator {k}; "
+                f"clipping it would move every other actuator by its mean)")
+        n_clipped = int(np.count_nonzero(magnitude > 1.0))
         np.clip(command, -1.0, 1.0, out=command)
-        self._dm.Send(command)
+        try:
+            self._dm.Send(command)
+        except Exception as exc:
+            raise DriverError(f"ALPAO DM {self.serial!r}: Send failed: {exc}") from exc
         return n_clipped
 
     def close(self) -> None:

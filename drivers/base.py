@@ -16,6 +16,7 @@ from __future__ import annotations
 import abc
 import logging
 import math
+import numbers
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -34,6 +35,25 @@ def worth_logging(count: int) -> bool:
     10th and 100th, then every 1000th, so a persistent one neither floods the log
     nor goes quiet."""
     return count in (1, 10, 100) or count % 1000 == 0
+
+
+class CommandRefused(DriverError):
+    """A DM command the driver will not send (its reason in the message); the mirror
+    holds its last good shape, as for NaN."""
+
+
+ABSURD_FULL_SCALES = 10.0
+"""A DM command further than this many times its full range from anything the mirror
+can do is refused rather than clipped: no servo asks for it, and clipping one such value
+after the ALPAO's mean removal would drive every other actuator to its stop."""
+
+
+def check_calibration(name: str, value) -> float:
+    """A DM calibration constant (stroke, gain, volume factor): a finite positive number."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) \
+            or not 0 < value < math.inf:
+        raise ValueError(f"{name} must be a finite positive number, got {value!r}")
+    return float(value)
 
 
 class DriverUnavailable(DriverError):
@@ -371,8 +391,9 @@ class DMDriver(abc.ABC):
         Returns
         -------
         bool
-            True if sent; False if refused because of non-finite values, in
-            which case the DM holds its last good shape.
+            True if sent; False if refused (non-finite values, or the driver's
+            own refusal, `CommandRefused`: an absurd value), in which case the
+            DM holds its last good shape.
 
         Raises
         ------
@@ -388,17 +409,13 @@ class DMDriver(abc.ABC):
         # one reduction, no temporary array: the sum is finite exactly when every value is
         # (for displacements far below the float64 overflow)
         if not math.isfinite(float(np.add.reduce(displacement, axis=None))):
-            finite = np.isfinite(displacement)
-            self.refused_total += 1
-            self._refused_in_burst += 1
-            if self._refused_in_burst == 1:
-                log.warning(
-                    "%s: refused a command with %d non-finite values (NaN/Inf); "
-                    "holding the last good shape",
-                    type(self).__name__,
-                    displacement.size - int(np.count_nonzero(finite)),
-                )
-            return False
+            n_bad = displacement.size - int(np.count_nonzero(np.isfinite(displacement)))
+            return self._refuse(f"{n_bad} non-finite values (NaN/Inf)" if n_bad else
+                                "values whose sum overflows (beyond 1e300 um)")
+        try:
+            n_saturated = int(self._send(displacement))
+        except CommandRefused as exc:
+            return self._refuse(str(exc))
         if self._refused_in_burst:
             log.warning(
                 "%s: accepting commands again after refusing %d",
@@ -406,7 +423,6 @@ class DMDriver(abc.ABC):
                 self._refused_in_burst,
             )
             self._refused_in_burst = 0
-        n_saturated = int(self._send(displacement))
         self.sent_total += 1
         self.saturated_last = n_saturated
         if n_saturated:
@@ -423,6 +439,14 @@ class DMDriver(abc.ABC):
                 self.saturation_monitor.interval_s,
             )
         return True
+
+    def _refuse(self, why: str) -> bool:
+        self.refused_total += 1
+        self._refused_in_burst += 1
+        if self._refused_in_burst == 1:
+            log.warning("%s: refused a command with %s; holding the last good shape",
+                        type(self).__name__, why)
+        return False
 
     def status(self) -> dict:
         """JSON-serialisable state: command counts, saturation, trip."""

@@ -17,12 +17,14 @@ from __future__ import annotations
 
 import importlib
 import logging
+import math
 import time
 from typing import Callable
 
 import numpy as np
 
-from drivers.base import DMDriver, DriverError, SaturationMonitor, missing_sdk
+from drivers.base import (ABSURD_FULL_SCALES, CommandRefused, DMDriver, DriverError,
+                          SaturationMonitor, check_calibration, missing_sdk)
 
 log = logging.getLogger(__name__)
 
@@ -93,6 +95,9 @@ def validate_actuator_map(actuator_map: np.ndarray) -> np.ndarray:
     mapped = arr[arr != UNMAPPED]
     if mapped.size == 0:
         raise ValueError("actuator map has no actuator (all pixels are -1)")
+    if mapped.max() > np.iinfo(np.int32).max:
+        raise ValueError(f"actuator map value {int(mapped.max())} is not an actuator index "
+                         f"(at most {np.iinfo(np.int32).max})")
     values, counts = np.unique(mapped, return_counts=True)
     if (counts > 1).any():
         raise ValueError(f"actuator map uses actuator indices more than once: {values[counts > 1][:10].tolist()}")
@@ -149,10 +154,11 @@ class BmcDM(DMDriver):
         saturation_monitor: SaturationMonitor | None = None,
         clock: Callable[[], float] = time.monotonic,
     ):
-        if not act_gain_um > 0:
-            raise ValueError(f"act_gain_um must be positive, got {act_gain_um}")
-        if not volume_factor > 0:
-            raise ValueError(f"volume_factor must be positive, got {volume_factor}")
+        check_calibration("act_gain_um", act_gain_um)
+        check_calibration("volume_factor", volume_factor)
+        if not 0 < volume_factor / act_gain_um < math.inf:
+            raise ValueError(f"volume_factor / act_gain_um = {volume_factor} / {act_gain_um} "
+                             f"is not a finite positive scale")
         amap = validate_actuator_map(default_bmc2k_map() if actuator_map is None else actuator_map)
         self.actuator_map = amap
         self.actuator_mask = amap != UNMAPPED
@@ -192,13 +198,24 @@ class BmcDM(DMDriver):
             raise DriverError(
                 f"BMC DM {self.serial!r}: open_dm failed with code {code}: {dm.error_string(code)}"
             )
-        n_channels = int(dm.num_actuators())
-        if int(self._actuator_index.max()) >= n_channels:
-            dm.close_dm()
-            raise DriverError(
-                f"BMC DM {self.serial!r} has {n_channels} actuators but the actuator map "
-                f"refers to index {int(self._actuator_index.max())}: wrong map for this DM"
-            )
+        try:
+            try:
+                n_channels = int(dm.num_actuators())
+            except Exception as exc:
+                raise DriverError(f"BMC DM {self.serial!r}: num_actuators() failed: "
+                                  f"{exc}") from exc
+            if int(self._actuator_index.max()) >= n_channels:
+                raise DriverError(
+                    f"BMC DM {self.serial!r} has {n_channels} actuators but the actuator map "
+                    f"refers to index {int(self._actuator_index.max())}: wrong map for this DM"
+                )
+        except BaseException:
+            try:
+                dm.close_dm()           # the SDK's handle is released whatever failed
+            except Exception as exc:
+                log.error("BMC DM %s: close_dm() after a failed open failed too: %s",
+                          self.serial, exc)
+            raise
         self._bmc, self._dm = sdk, dm
         self._command = np.zeros(n_channels, dtype=np.float64)
         log.info("BMC DM %s open, %d channels, %d mapped", self.serial, n_channels, self.n_actuators)
@@ -207,10 +224,16 @@ class BmcDM(DMDriver):
         if self._dm is None:
             raise DriverError(f"BMC DM {self.serial!r}: send() before open()")
         squared = displacement[self.actuator_mask] * (self.volume_factor / self.act_gain_um)
+        if not np.abs(squared).max() <= ABSURD_FULL_SCALES:     # NaN from an overflow too
+            raise CommandRefused(f"an actuator beyond {ABSURD_FULL_SCALES:g} full strokes")
         n_clipped = int(np.count_nonzero((squared < 0.0) | (squared > 1.0)))
         np.clip(squared, 0.0, 1.0, out=squared)
         self._command[self._actuator_index] = np.sqrt(squared)
-        self._check(self._dm.send_data(self._command), "send_data")
+        try:
+            code = self._dm.send_data(self._command)
+        except Exception as exc:
+            raise DriverError(f"BMC DM {self.serial!r}: send_data failed: {exc}") from exc
+        self._check(code, "send_data")
         return n_clipped
 
     def _check(self, code, call: str) -> None:
@@ -225,7 +248,11 @@ class BmcDM(DMDriver):
         if dm is None:
             return
         try:
-            dm.send_data(np.zeros_like(self._command))
+            code = dm.send_data(np.zeros_like(self._command))
+            if code is not None and code != self._bmc.NO_ERR:
+                log.error("BMC DM %s: zeroing the actuators before closing failed with code "
+                          "%s: %s; the mirror may hold its last shape", self.serial, code,
+                          dm.error_string(code))
         finally:
             dm.close_dm()
         log.info("BMC DM %s closed", self.serial)

@@ -150,7 +150,7 @@ def test_status_reports_serial_and_saturation(doubles):
     dm, _ = make_dm(doubles)
     dm.open()
     disp = np.zeros((11, 11))
-    disp[0, 3] = 100.0
+    disp[0, 3] = 20.0       # 5 full strokes (2 um / 0.5): clipped; beyond 10 it is refused
     dm.send(disp)
     status = dm.status()
     assert status["serial"] == "BAX150"
@@ -168,3 +168,56 @@ def test_command_exactly_at_the_limit_is_not_counted_as_clipped(doubles):
     values = sdk.instances[0].sent[-1]
     assert (values[0], values[96]) == (1.0, -1.0)
     assert dm.saturated_last == 0
+
+
+def test_one_absurd_value_is_refused_not_clipped_into_every_actuator(doubles, caplog):
+    """After the mean removal one clipped outlier (3e38 fits a float32) drove the other 96
+    actuators to their stop; such a command is refused and the mirror holds its shape."""
+    dm, sdk = make_dm(doubles)
+    dm.open()
+    good = np.zeros((11, 11))
+    good[5, 5] = 1.0
+    assert dm.send(good)
+    for value in (3e38, -1e6, 41.0):          # 41 um: 10.2 full strokes of 2 um / 0.5
+        bad = good.copy()
+        bad[0, 3] = value
+        assert not dm.send(bad)
+    assert len(sdk.instances[0].sent) == 1 and dm.refused_total == 3
+    assert "full strokes from the mean" in caplog.text
+    assert dm.send(good) and len(sdk.instances[0].sent) == 2
+
+
+@pytest.mark.parametrize("kwargs, words", [
+    ({"max_stroke_um": float("inf")}, "max_stroke_um must be a finite positive"),
+    ({"max_stroke_um": "30um"}, "max_stroke_um must be a finite positive"),
+    ({"volume_factor": float("nan")}, "volume_factor must be a finite positive"),
+    ({"max_stroke_um": 1e-300, "volume_factor": 1e300}, "not a finite positive scale"),
+])
+def test_calibration_constants_must_make_a_finite_scale(doubles, kwargs, words):
+    with pytest.raises(ValueError, match=words):
+        make_dm(doubles, **kwargs)
+
+
+@pytest.mark.parametrize("reply", ["n/a", float("nan"), RuntimeError("USB")])
+def test_a_failing_actuator_count_query_releases_the_sdk(doubles, reply):
+    dm, sdk = make_dm(doubles)
+
+    def get(self, name):
+        if isinstance(reply, Exception):
+            raise reply
+        return reply
+    sdk.DM.Get = get
+    with pytest.raises(DriverError, match="ALPAO DM 'BAX150'"):
+        dm.open()
+    assert sdk.calls[-1] == ("Stop",)
+
+
+def test_an_sdk_failure_while_sending_names_the_dm(doubles):
+    dm, sdk = make_dm(doubles)
+    dm.open()
+
+    def send(self, values):
+        raise RuntimeError("USB transfer failed")
+    sdk.DM.Send = send
+    with pytest.raises(DriverError, match="ALPAO DM 'BAX150': Send failed: USB transfer"):
+        dm.send(np.zeros((11, 11)))

@@ -155,3 +155,44 @@ def test_saturation_counts_toward_the_trip(doubles):
         dm.send(everything_high)
     assert dm.saturated_last == 2040
     assert dm.tripped is True
+
+
+def test_a_map_value_beyond_int32_is_refused_not_wrapped():
+    amap = default_bmc2k_map().astype(np.int64)
+    amap[25, 25] = 2 ** 32 + 5          # would wrap onto actuator 5
+    with pytest.raises(ValueError, match="4294967301 is not an actuator index"):
+        validate_actuator_map(amap)
+
+
+def test_a_failing_actuator_count_releases_the_dm(doubles):
+    dm, sdk = make_dm(doubles)
+
+    def broken(self):
+        raise RuntimeError("driver not loaded")
+    sdk.BmcDm.num_actuators = broken
+    with pytest.raises(DriverError, match="BMC DM '27BW007#081': num_actuators"):
+        dm.open()
+    assert sdk.calls[-1] == ("close_dm",)
+
+
+def test_zeroing_at_close_that_fails_is_logged_and_the_dm_still_closed(doubles, caplog):
+    dm, sdk = make_dm(doubles)
+    dm.open()
+    sdk.send_code = 9
+    dm.close()
+    assert sdk.calls[-1] == ("close_dm",)
+    assert "zeroing the actuators before closing failed with code 9" in caplog.text
+
+
+def test_an_absurd_value_is_refused_and_the_mirror_holds(doubles):
+    dm, sdk = make_dm(doubles)
+    dm.open()
+    good = np.full((50, 50), 0.5)
+    assert dm.send(good)
+    bad = good.copy()
+    bad[25, 25] = 3e38
+    assert not dm.send(bad) and dm.refused_total == 1
+    assert len(sdk.instances[0].sent) == 1
+    for kwargs in ({"act_gain_um": float("inf")}, {"act_gain_um": 1e-300, "volume_factor": 1e300}):
+        with pytest.raises(ValueError, match="finite positive"):
+            make_dm(doubles, **kwargs)

@@ -154,3 +154,12 @@ def test_sim_send_before_open_is_an_error():
     dm = SimDMDriver((2, 2))
     with pytest.raises(DriverError, match="before open"):
         dm.send(np.zeros((2, 2)))
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered")
+def test_values_whose_sum_overflows_are_refused_with_their_reason(caplog):
+    from drivers.base import SimDMDriver
+    dm = SimDMDriver((1, 2))
+    dm.open()
+    assert not dm.send(np.array([[1e308, 1e308]]))
+    assert "sum overflows" in caplog.text and dm.refused_total == 1
