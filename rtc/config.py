@@ -56,7 +56,54 @@ def _positive_shape_2d(v):
     return None if len(v) == 2 else "a 2-D shape [rows, cols]"
 
 
-def _dm_section(which: str, name: str, shape: list, vendor: str, vendor_doc: str) -> Section:
+def _positive(v):
+    return None if v > 0 else "a positive number"
+
+
+def _ocam2k_section() -> Section:
+    return Section({
+        "descrambling_file": Field("path", None, "the vendor's descrambling table for this "
+                                   "binning (required by the ocam2k driver)", nullable=True),
+        "unit": Field("int", 0, "EDT frame-grabber unit", minimum=0, maximum=63),
+        "channel": Field("int", 0, "EDT frame-grabber channel", minimum=0, maximum=63),
+        "binning": Field("choice", 1, "1: 240x240 pixels; 2: 2x2 binning, 120x120 (the EDT "
+                         "configuration loaded must match; camera.shape too)", choices=(1, 2)),
+        "num_buffers": Field("int", 64, "frame-grabber ring buffers", minimum=1, maximum=1024),
+        "fps": Field("int", None, "frame rate sent at start, frames/s (at most 2100 with "
+                     "binning 1, 3700 with 2); null: leave the camera's", nullable=True,
+                     minimum=1, maximum=3700),
+        "em_gain": Field("int", None, "EM gain sent at start (1..600); null: leave the "
+                         "camera's", nullable=True, minimum=1, maximum=600),
+        "serial_timeout_s": Field("float", 1.0, "longest wait for a serial reply to begin, s",
+                                  minimum=0.01, maximum=60),
+        "serial_gap_s": Field("float", 0.05, "a serial reply ends at a pause this long, s",
+                              minimum=0.001, maximum=5),
+        "edt_devname": Field("str", "pdv", "EDT device name"),
+    }, doc="OCAM2K driver options", optional=True)
+
+
+VENDOR_SECTIONS = {
+    "alpao": lambda: Section({
+        "serial": Field("str", doc="the DM's serial number (asdk.DM(serial))"),
+        "max_stroke_um": Field("float", doc="displacement of a command of 1, um of surface "
+                               "(the calibration of this serial)", check=_positive),
+        "volume_factor": Field("float", 1.0, "volume factor of this serial's calibration",
+                               check=_positive),
+    }, doc="ALPAO options", optional=True),
+    "bmc": lambda: Section({
+        "serial": Field("str", doc="the DM's serial number (BmcDm.open_dm(serial))"),
+        "act_gain_um": Field("float", doc="displacement at full voltage, um of surface "
+                             "(displacement = act_gain_um * command^2)", check=_positive),
+        "volume_factor": Field("float", 1.0, "volume factor of this serial's calibration",
+                               check=_positive),
+        "map_file": Field("path", None, "mapping image (.npy, the DM's grid, actuator index "
+                          "of each pixel, -1 for none); default the BMC 2K's 2040 of 50x50",
+                          nullable=True),
+    }, doc="BMC options", optional=True),
+}
+
+
+def _dm_section(which: str, name: str, shape: list, vendor: str) -> Section:
     return Section({
         "driver": Field("choice", "sim", f"{which} DM driver; 'external': the channels belong "
                         "to another program's DM app (MagAO-X), rtcd writes its loop channel "
@@ -65,7 +112,7 @@ def _dm_section(which: str, name: str, shape: list, vendor: str, vendor_doc: str
         "shape": Field("shape", shape, "actuator grid", check=_positive_shape_2d),
         "target": Field("str", None, "stream driver: the foreign stream to write",
                         nullable=True),
-        vendor: Section({}, optional=True, open_keys=True, doc=vendor_doc),
+        vendor: VENDOR_SECTIONS[vendor](),
         "process": _process_section(f"{which} combiner/driver process"),
     }, doc=f"the {which} DM")
 
@@ -115,8 +162,7 @@ SCHEMA = Section({
             "file": Field("path", None, "cube of frames (.npy or .fits), (n, rows, cols)",
                           nullable=True),
         }, doc="replay driver", optional=True),
-        "ocam2k": Section({}, doc="OCAM2K driver options (unit, channel, descrambling_file, "
-                          "binning, fps, em_gain)", optional=True, open_keys=True),
+        "ocam2k": _ocam2k_section(),
         "sim": Section({}, doc="simulated bench options", optional=True, open_keys=True),
         "process": _process_section("camera process"),
     }, doc="wavefront sensor camera"),
@@ -181,10 +227,8 @@ SCHEMA = Section({
         "process": _process_section("controller process"),
     }, doc="the leaky-integrator controller"),
     "dms": Section({
-        "woofer": _dm_section("woofer", "dm00", [11, 11], "alpao",
-                              "ALPAO options (serial, max_stroke_um, volume_factor)"),
-        "tweeter": _dm_section("tweeter", "dm01", [50, 50], "bmc",
-                               "BMC options (serial, act_gain_um, volume_factor, map_file)"),
+        "woofer": _dm_section("woofer", "dm00", [11, 11], "alpao"),
+        "tweeter": _dm_section("tweeter", "dm01", [50, 50], "bmc"),
         "channels": Field("int", 12, "channels per DM (CACAO: 12)", minimum=1, maximum=32),
     }, doc="deformable mirrors"),
     "supervision": Section({
@@ -331,6 +375,11 @@ def _resolve_paths(cfg: dict, base: Path) -> None:
     ctl["tip_tilt"]["matrix_file"] = _resolve(base, ctl["tip_tilt"]["matrix_file"])
     for key in ("stream_dir", "runtime_dir"):
         cfg[key] = _resolve(base, cfg[key])
+    if cam["ocam2k"]:
+        cam["ocam2k"]["descrambling_file"] = _resolve(base, cam["ocam2k"]["descrambling_file"])
+    bmc = cfg["dms"]["tweeter"]["bmc"]
+    if bmc:
+        bmc["map_file"] = _resolve(base, bmc["map_file"])
     sim = cam.get("sim") or {}
     for k, v in list(sim.items()):
         if k.endswith("_file") and isinstance(v, str):
@@ -481,6 +530,62 @@ def _cpu_ranges(cpus: list[int]) -> str:
     return ",".join(parts)
 
 
+def _check_ocam2k(cam: dict) -> None:
+    from drivers.ocam2k import MAX_FPS, MODES
+    opts = cam["ocam2k"]
+    if opts is None or opts["descrambling_file"] is None:
+        raise ConfigError("camera.ocam2k.descrambling_file", None,
+                          "the vendor's descrambling table for the ocam2k driver")
+    _need_file("camera.ocam2k.descrambling_file", opts["descrambling_file"])
+    binning = opts["binning"]
+    shape = list(MODES[binning][0])
+    if cam["shape"] != shape:
+        raise ConfigError("camera.shape", cam["shape"], f"{shape} with camera.ocam2k.binning "
+                                                        f"{binning}")
+    if cam["dtype"] != "uint16":
+        raise ConfigError("camera.dtype", cam["dtype"], "uint16 with the ocam2k driver (the "
+                                                        "camera's 16-bit pixels)")
+    if opts["fps"] is not None and opts["fps"] > MAX_FPS[binning]:
+        raise ConfigError("camera.ocam2k.fps", opts["fps"], f"at most {MAX_FPS[binning]} "
+                                                            f"frames/s with binning {binning}")
+
+
+def _check_vendor_dm(which: str, d: dict) -> None:
+    """The ALPAO driver drives the woofer, the BMC one the tweeter, with their options."""
+    vendor = {"woofer": "alpao", "tweeter": "bmc"}[which]
+    if d["driver"] in ("alpao", "bmc") and d["driver"] != vendor:
+        raise ConfigError(f"dms.{which}.driver", d["driver"], f"sim, stream, external or "
+                                                              f"{vendor} for the {which}")
+    if d["driver"] != vendor:
+        return
+    opts = d[vendor]
+    if opts is None:
+        raise ConfigError(f"dms.{which}.{vendor}", None, f"the {vendor} driver's options "
+                                                         f"(serial and calibration)")
+    if vendor == "alpao":
+        if d["shape"] != [11, 11]:
+            raise ConfigError(f"dms.{which}.shape", d["shape"], "[11, 11] for the ALPAO DM97")
+        scale = opts["volume_factor"] / opts["max_stroke_um"]
+    else:
+        scale = opts["volume_factor"] / opts["act_gain_um"]
+        want = [50, 50]
+        if opts["map_file"] is not None:
+            from drivers.bmc import validate_actuator_map
+            key = f"dms.{which}.bmc.map_file"
+            amap = _load_npy(key, opts["map_file"])
+            try:
+                validate_actuator_map(amap)
+            except ValueError as exc:
+                raise ConfigError(key, opts["map_file"], f"an actuator map: {exc}") from None
+            want = list(amap.shape)
+        if d["shape"] != want:
+            raise ConfigError(f"dms.{which}.shape", d["shape"],
+                              f"{want}, the actuator map's shape")
+    if not 0 < scale < math.inf:
+        raise ConfigError(f"dms.{which}.{vendor}.volume_factor", opts["volume_factor"],
+                          "a volume factor whose ratio to the stroke is a finite number")
+
+
 def check_config(cfg: dict) -> None:
     """Checks that involve several keys or the files they name."""
     cam = cfg["camera"]
@@ -518,11 +623,14 @@ def check_config(cfg: dict) -> None:
                 raise ConfigError("camera.replay.file", f,
                                   f"a cube of {cam['shape']} frames (camera.shape), got an "
                                   f"array of shape {cube.shape}")
+    if cam["driver"] == "ocam2k":
+        _check_ocam2k(cam)
     for dm in ("woofer", "tweeter"):
         d = cfg["dms"][dm]
         if d["driver"] == "stream" and not d["target"]:
             raise ConfigError(f"dms.{dm}.target", None, "the name of the foreign stream the "
                                                         "'stream' driver writes")
+        _check_vendor_dm(dm, d)
     for key in ("endpoint", "publish"):
         ep = cfg["command"][key]
         if ep is not None and not ep.startswith(("ipc://", "tcp://")):

@@ -47,8 +47,9 @@ def make_dm_driver(cfg: dict, which: str):
     if kind == "bmc":
         from drivers.bmc import BmcDM
         opts = dict(d.get("bmc") or {})
-        if "map_file" in opts:
-            opts["actuator_map"] = np.load(opts.pop("map_file"))
+        map_file = opts.pop("map_file", None)
+        if map_file is not None:
+            opts["actuator_map"] = np.load(map_file, allow_pickle=False)
         return BmcDM(config_key=key, **opts)
     raise DriverError(f"{key}: unknown DM driver {kind!r}")
 

@@ -257,3 +257,92 @@ def test_what_this_machine_refuses_is_a_warning_naming_the_key(tmp_path, assets)
     assert "rtcd: warning: camera.process.cpus: CPUs [4095]" in r.stderr
     assert "valid, with 1 warning(s) about this machine" in r.stdout
     assert machine_warnings(load_config(_cfg(tmp_path, assets))) == []
+
+
+def _hw_cfg(tmp_path, assets, camera=None, woofer=None, tweeter=None):
+    table = tmp_path / "table.txt"
+    table.write_text("0\n")
+    sections = {}
+    if camera is not None:
+        cam = {"driver": "ocam2k", "shape": [120, 120],
+               "ocam2k": {"descrambling_file": "table.txt", "binning": 2}}
+        for k, v in camera.items():
+            if k == "ocam2k":
+                cam["ocam2k"] = {**cam["ocam2k"], **v}
+            else:
+                cam[k] = v
+        sections["camera"] = cam
+    dms = {}
+    if woofer is not None:
+        dms["woofer"] = {"driver": "alpao", **woofer}
+    if tweeter is not None:
+        dms["tweeter"] = {"driver": "bmc", **tweeter}
+    if dms:
+        sections["dms"] = dms
+    return _cfg(tmp_path, assets, **sections)
+
+
+ALPAO = {"serial": "BAX150", "max_stroke_um": 30.0}
+BMC = {"serial": "25CW012#060", "act_gain_um": 1.0}
+
+
+@pytest.mark.parametrize("hw, key, fragment", [
+    ({"camera": {"ocam2k": {"binning": 1}}}, "camera.shape", "[240, 240] with camera.ocam2k.binning 1"),
+    ({"camera": {"dtype": "float32"}}, "camera.dtype", "uint16 with the ocam2k driver"),
+    ({"camera": {"ocam2k": {"em_gain": 0}}}, "camera.ocam2k.em_gain", ">= 1"),
+    ({"camera": {"ocam2k": {"fps": 0}}}, "camera.ocam2k.fps", ">= 1"),
+    ({"camera": {"ocam2k": {"fps": 3000, "binning": 1}, "shape": [240, 240]}},
+     "camera.ocam2k.fps", "at most 2100 frames/s with binning 1"),
+    ({"camera": {"ocam2k": {"em_gian": 5}}}, "camera.ocam2k.em_gian", "no such key"),
+    ({"camera": {"ocam2k": {"descrambling_file": None}}}, "camera.ocam2k.descrambling_file",
+     "the vendor's descrambling table"),
+    ({"camera": {"ocam2k": {"descrambling_file": "nowhere.txt"}}},
+     "camera.ocam2k.descrambling_file", "an existing file"),
+    ({"woofer": {"alpao": {"serial": "BAX150"}}}, "dms.woofer.alpao.max_stroke_um",
+     "this key is required"),
+    ({"woofer": {"alpao": {**ALPAO, "max_stroke_um": "30um"}}},
+     "dms.woofer.alpao.max_stroke_um", "a number"),
+    ({"woofer": {"alpao": {**ALPAO, "volume_factr": 1.0}}}, "dms.woofer.alpao.volume_factr",
+     "no such key"),
+    ({"woofer": {"alpao": {**ALPAO, "volume_factor": -1.0}}},
+     "dms.woofer.alpao.volume_factor", "a positive number"),
+    ({"woofer": {"alpao": {**ALPAO, "max_stroke_um": 1e-300, "volume_factor": 1e300}}},
+     "dms.woofer.alpao.volume_factor", "a finite number"),
+    ({"woofer": {}}, "dms.woofer.alpao", "the alpao driver's options"),
+    ({"woofer": {"alpao": ALPAO, "shape": [12, 12]}}, "dms.woofer.shape",
+     "[11, 11] for the ALPAO DM97"),
+    ({"tweeter": {"bmc": {**BMC, "act_gain_um": -1.0}}}, "dms.tweeter.bmc.act_gain_um",
+     "a positive number"),
+    ({"tweeter": {"bmc": {**BMC, "map_file": "missing_map.npy"}}}, "dms.tweeter.bmc.map_file",
+     "an existing file"),
+    ({"tweeter": {"bmc": BMC, "shape": [32, 32]}}, "dms.tweeter.shape",
+     "[50, 50], the actuator map's shape"),
+])
+def test_hardware_driver_options_are_checked(tmp_path, assets, hw, key, fragment):
+    """`rtcd check` passed any value under camera.ocam2k, dms.woofer.alpao and
+    dms.tweeter.bmc: each failed only at start, as a traceback."""
+    with pytest.raises(ConfigError) as e:
+        load_config(_hw_cfg(tmp_path, assets, **hw))
+    assert e.value.key == key, str(e.value)
+    assert fragment in str(e.value)
+
+
+def test_hardware_files_are_found_beside_the_config_and_a_map_is_checked(tmp_path, assets):
+    """descrambling_file and map_file were taken relative to the daemon's working
+    directory (/ under systemd), not the config's folder."""
+    from drivers.bmc import default_bmc2k_map
+    amap = default_bmc2k_map()
+    np.save(tmp_path / "map.npy", amap)
+    cfg = load_config(_hw_cfg(tmp_path, assets, camera={}, woofer={"alpao": ALPAO},
+                              tweeter={"bmc": {**BMC, "map_file": "map.npy"}}))
+    assert cfg["camera"]["ocam2k"]["descrambling_file"] == str(tmp_path / "table.txt")
+    assert cfg["dms"]["tweeter"]["bmc"]["map_file"] == str(tmp_path / "map.npy")
+    assert cfg["dms"]["woofer"]["alpao"]["volume_factor"] == 1.0       # the default
+    amap[0, 18] = amap[0, 19]
+    np.save(tmp_path / "map.npy", amap)
+    with pytest.raises(ConfigError, match="actuator indices more than once") as e:
+        load_config(_hw_cfg(tmp_path, assets, tweeter={"bmc": {**BMC, "map_file": "map.npy"}}))
+    assert e.value.key == "dms.tweeter.bmc.map_file"
+    with pytest.raises(ConfigError) as e:
+        load_config(_hw_cfg(tmp_path, assets, woofer={"driver": "bmc", "bmc": BMC}))
+    assert e.value.key in ("dms.woofer.bmc", "dms.woofer.driver")

@@ -54,10 +54,10 @@ def test_alpao_and_bmc_drivers_run_under_the_daemon(rtcd_factory, assets, tmp_pa
 
 def test_saturation_trip_opens_the_loop(rtcd_factory, assets, tmp_path, monkeypatch):
     _fake_sdks(tmp_path, monkeypatch)
-    # a huge volume factor: every actuator with a negative command clips at 0
+    # no flat on the one-sided BMC: every actuator with a negative command clips at 0
     cfg = write_config(tmp_path / "hw.yaml", assets, controller={"m2c": assets["m2c"]}, dms={
         "tweeter": {"driver": "bmc",
-                    "bmc": {"serial": "FAKE", "act_gain_um": 1e-6, "volume_factor": 1e6}}})
+                    "bmc": {"serial": "FAKE", "act_gain_um": 1.0, "volume_factor": 1.0}}})
     d = rtcd_factory(cfg)
     d.wait_running()
     d.call("loop", state="close")
