@@ -40,6 +40,12 @@ class StreamDM(DMDriver):
         if self._stream.shape != self.shape:
             raise DriverError(f"stream DM driver: target '{self.target}' has shape "
                               f"{self._stream.shape}, expected {self.shape}")
+        if self._stream.dtype.kind != "f":
+            dtype = self._stream.dtype
+            self.close()
+            raise DriverError(f"stream DM driver: target '{self.target}' holds {dtype}; a "
+                              f"DM command in micrometres needs a float stream (it would be "
+                              f"wrapped and truncated)")
         self._buf = np.empty(self.shape, self._stream.dtype)
 
     def _send(self, displacement: np.ndarray) -> int:

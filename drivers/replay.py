@@ -41,6 +41,27 @@ def load_cube(path: str) -> np.ndarray:
     return cube
 
 
+def check_cube_values(cube: np.ndarray, dtype, name: str = "replay cube") -> None:
+    """Refuse frames that the camera's datatype cannot hold as they are.
+
+    A cast would wrap them silently (-3 -> 65533 and 70000 -> 4464 in uint16; NaN -> 0).
+    """
+    dtype = np.dtype(dtype)
+    if cube.dtype.kind not in "biuf":
+        raise DriverError(f"{name}: holds {cube.dtype}, not numbers")
+    if cube.dtype.kind == "f" and dtype.kind != "f" and cube.size:
+        bad = ~np.isfinite(cube)
+        if bad.any():
+            raise DriverError(f"{name}: {int(bad.sum())} NaN/Inf pixels (frame "
+                              f"{np.argwhere(bad)[0][0]}) cannot become {dtype} counts")
+    if dtype.kind in "iu" and cube.size:
+        info = np.iinfo(dtype)
+        low, high = cube.min(), cube.max()
+        if low < info.min or high > info.max:
+            raise DriverError(f"{name}: values from {low} to {high} do not fit the camera's "
+                              f"{dtype} ({info.min}..{info.max}); they would wrap")
+
+
 class ReplayCamera(CameraDriver):
     """Plays ``cube`` at ``rate_hz``, looping, as a camera.
 
@@ -56,10 +77,14 @@ class ReplayCamera(CameraDriver):
     rate_hz : float
         Frame rate, Hz.
     dtype : numpy dtype
-        Output datatype (the camera stream's).
+        Output datatype (the camera stream's); frames it cannot hold are refused.
+    name : str
+        What the cube is called in errors (its file).
     """
 
-    def __init__(self, cube: np.ndarray, rate_hz: float, dtype=np.uint16):
+    def __init__(self, cube: np.ndarray, rate_hz: float, dtype=np.uint16,
+                 name: str = "replay cube"):
+        check_cube_values(cube, dtype, name)
         self.cube = np.ascontiguousarray(cube, dtype=dtype)
         self.shape = self.cube.shape[1:]
         self.dtype = np.dtype(dtype)

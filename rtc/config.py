@@ -618,6 +618,9 @@ def check_config(cfg: dict) -> None:
         _need_file("camera.replay.file", f)
         if f.endswith(".npy"):     # the header only: a cube may be large
             cube = _load_npy("camera.replay.file", f, mmap=True)
+            if cube.dtype.kind not in "biuf":
+                raise ConfigError("camera.replay.file", f, f"a cube of numbers, got "
+                                                           f"{cube.dtype}")
             frame = list(cube.shape[-2:]) if cube.ndim in (2, 3) else None
             if frame != cam["shape"]:
                 raise ConfigError("camera.replay.file", f,

@@ -43,6 +43,8 @@ from .supervisor import Supervisor, child_specs
 
 log = logging.getLogger("rtcd")
 
+REFUSING = ("refuses non-finite or absurd commands (a channel holds NaN, Inf or a value "
+            "beyond 10 full strokes: the DM's log names it)")
 CONTROLLER_CMDS = {"loop", "zero", "gain", "leak", "tt_gain", "tt_leak", "modal_gains"}
 FORWARD_TIMEOUT_S = {"swap": 60.0}
 
@@ -291,8 +293,9 @@ class Daemon:
                                  f"restart {name})")
             if c.role == "dm" and (c.last_status.get("tripped") or
                                    c.last_status.get("refusing")):
-                why = "has tripped" if c.last_status.get("tripped") else \
-                    "refuses non-finite commands (a channel holds NaN or Inf)"
+                why = (f"has tripped on persistent saturation (rtcctl restart {name} "
+                       f"clears it; the mirror is reset on the way)"
+                       if c.last_status.get("tripped") else REFUSING)
                 raise protocol.CommandError("not_ready", f"cannot close the loop: the {name} "
                                                          f"{why}")
 
@@ -346,8 +349,7 @@ class Daemon:
             if msg.get("tripped") and c.role == "dm":
                 self._open_loop(f"saturation trip on the {name}")
             elif msg.get("refusing") and c.role == "dm":
-                self._open_loop(f"the {name} refuses non-finite commands (a channel holds "
-                                "NaN or Inf); it holds its last good shape")
+                self._open_loop(f"the {name} {REFUSING}; it holds its last good shape")
             if msg.get("replaced_streams"):
                 self._open_loop(f"stream(s) {', '.join(msg['replaced_streams'])} of the {name} "
                                 f"were deleted, re-created or overwritten by another program "

@@ -26,7 +26,8 @@ def make_camera_driver(cfg: dict):
         if list(cube.shape[1:]) != cam["shape"]:
             raise DriverError(f"camera.replay.file {cam['replay']['file']}: frames of shape "
                               f"{cube.shape[1:]}, camera.shape is {cam['shape']}")
-        return ReplayCamera(cube, cam["rate_hz"], dtype)
+        return ReplayCamera(cube, cam["rate_hz"], dtype,
+                            name=f"camera.replay.file {cam['replay']['file']}")
     if kind == "ocam2k":
         from drivers.ocam2k import OCAM2KCamera
         opts = dict(cam.get("ocam2k") or {})

@@ -74,3 +74,11 @@ def test_saturation_trip_opens_the_loop(rtcd_factory, assets, tmp_path, monkeypa
         [e for e in st["events"] if e["event"] != "process_ready"], st["processes"]["tweeter"])
     assert any(e["event"] == "loop_opened" and "saturation" in e["reason"]
                for e in st["events"])
+    # closing again is refused, and the refusal says how to clear the trip
+    from rtc import protocol
+    try:
+        d.call("loop", state="close")
+    except protocol.CommandError as exc:
+        assert "rtcctl restart tweeter clears it" in str(exc)
+    else:
+        raise AssertionError("the loop closed on a tripped tweeter")
