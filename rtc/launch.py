@@ -31,19 +31,26 @@ def start(args: list, env: dict, instance: str, runtime_dir: str, log_path: str,
                             cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
     client = Client(instance=instance, runtime_dir=runtime_dir, timeout_s=10)
     deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            st = client.call("status", timeout_s=2)
-            if all(p["state"] == "running" for p in st["processes"].values()):
-                return proc, client, log
-        except TransportError:
-            pass
-        if time.monotonic() > deadline or proc.poll() is not None:
+    try:
+        while True:
+            try:
+                st = client.call("status", timeout_s=2)
+                if all(p["state"] == "running" for p in st["processes"].values()):
+                    return proc, client, log
+            except TransportError:
+                pass
+            if time.monotonic() > deadline or proc.poll() is not None:
+                stop(proc, client, log)
+                with open(log_path) as f:
+                    tail = "".join(f.readlines()[-5:]).strip()
+                raise RuntimeError(f"rtcd did not start (see {log_path}): {tail}")
+            time.sleep(0.2)
+    except BaseException:
+        # interrupted while it starts (Ctrl-C, SIGTERM): the caller never gets the process,
+        # so it is stopped here, not left running with its workers
+        if proc.poll() is None:
             stop(proc, client, log)
-            with open(log_path) as f:
-                tail = "".join(f.readlines()[-5:]).strip()
-            raise RuntimeError(f"rtcd did not start (see {log_path}): {tail}")
-        time.sleep(0.2)
+        raise
 
 
 def stop(proc, client, log) -> None:

@@ -1,6 +1,7 @@
 """A broken neighbour does not corrupt the loop: NaN on the modal stream or on a DM
 channel, a dead process, a camera stream re-created with other frames."""
 
+import os
 import threading
 import time
 
@@ -399,3 +400,33 @@ def test_rtcctl_calibrate_refuses_impossible_arguments_before_any_poke():
                             "/nonexistent/cal", *args], capture_output=True, text=True,
                            timeout=60)
         assert r.returncode == 2 and words in r.stderr, (args, r.stderr)
+
+
+def test_an_interrupt_while_rtcd_starts_stops_it(rtc_env, assets, tmp_path, monkeypatch):
+    """`rtcd experiment` interrupted while its daemon started left that daemon and its
+    workers running: launch.start raised out of its wait without stopping the process."""
+    import signal
+    import subprocess
+    import threading
+
+    from rtc import launch
+    started = []
+    popen = subprocess.Popen
+
+    def recording_popen(*a, **k):
+        started.append(popen(*a, **k))
+        return started[-1]
+    monkeypatch.setattr(launch.subprocess, "Popen", recording_popen)
+    cfg = write_config(tmp_path / "rtcd.yaml", assets)
+    timer = threading.Timer(1.0, lambda: os.kill(os.getpid(), signal.SIGINT))
+    timer.start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            launch.start(["--config", str(cfg)], dict(os.environ), "rtcd", rtc_env["run"],
+                         str(tmp_path / "rtcd.log"), timeout_s=60)
+    finally:
+        timer.cancel()
+    assert started and started[0].poll() is not None, "rtcd left running"
+    assert wait_until(lambda: os.listdir(rtc_env["shm"]) == [] and
+                      os.listdir(rtc_env["run"]) == [], 10), (os.listdir(rtc_env["shm"]),
+                                                              os.listdir(rtc_env["run"]))
