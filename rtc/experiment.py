@@ -468,16 +468,49 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+GRID_KEYS = ("camera.sim.seeing_arcsec", "camera.sim.wind_mps", "camera.sim.nd",
+             "camera.sim.seed", "camera.sim.lockstep", "camera.sim.turbulence_mode",
+             "reconstructor.model", "instance")
+"""Keys each run sets itself (its condition, seed and model): a --set of one would be
+applied to every run while the records named the grid's values."""
+
+
 def parse_reconstructors(items) -> list:
     out = []
     for item in items:
         name, sep, path = item.partition("=")
         if not sep or not name or not path:
             raise ValueError(f"--reconstructor {item!r}: expected NAME=FILE")
+        if "/" in name or name in (".", ".."):
+            raise ValueError(f"--reconstructor {item!r}: NAME names output files: no '/'")
         if not os.path.isfile(path):
             raise ValueError(f"--reconstructor {item!r}: {path} is not a file")
+        if name in (n for n, _ in out):
+            raise ValueError(f"--reconstructor {item!r}: the name {name!r} is given twice "
+                             f"(its runs, curves and records would be mixed)")
         out.append((name, os.path.abspath(path)))
     return out
+
+
+def check_arguments(args, settings: dict) -> str | None:
+    """What is wrong with the arguments, before any configuration is read."""
+    if args.repeats < 1 or args.iterations < 2 or args.open_iterations < 0:
+        return ("--repeats >= 1, --iterations >= 2 and --open-iterations >= 0 "
+                "are needed")
+    if args.close_at_frame and args.close_at_frame <= args.open_iterations:
+        return (f"--close-at-frame {args.close_at_frame} must be 0 or more than "
+                f"--open-iterations ({args.open_iterations})")
+    if not 0 <= args.seed <= 2 ** 63 - args.repeats:
+        return f"--seed {args.seed}: a turbulence seed is an integer >= 0"
+    if not args.name or "/" in args.name or args.name in (".", ".."):
+        return f"--name {args.name!r}: a file name stem, without '/'"
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        return f"--out {args.out}: exists and is not a folder"
+    owned = sorted(k for k in settings if k in GRID_KEYS)
+    if owned:
+        return (f"--set {owned[0]}: each run sets it (--seeing, --wind, --nd, --seed, "
+                f"--reconstructor); it cannot be set for all of them")
+    return None
 
 
 def _check_runs(cfg: dict, args, recons) -> str | None:
@@ -501,17 +534,22 @@ def _check_runs(cfg: dict, args, recons) -> str | None:
                 check_sim_camera(trial)
             except DriverError as exc:
                 return f"--seeing {seeing:g} --wind {wind:g} --nd {args.nd:g}: {exc}"
-    n_modes = int(np.load(cfg["controller"]["m2c"], mmap_mode="r").shape[0])
+    m2c = np.load(cfg["controller"]["m2c"], mmap_mode="r")
     for name, path in recons:
         try:
-            check_model_fits(cfg, path, n_modes, key=f"--reconstructor {name}")
+            check_model_fits(cfg, path, int(m2c.shape[0]), key=f"--reconstructor {name}",
+                             m2c=m2c)
         except ConfigError as exc:
             return str(exc)
     return None
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, unwinding like Ctrl-C."""
+
+
 def _raise_interrupt(signum, frame):
-    raise KeyboardInterrupt(f"signal {signum}")
+    raise Terminated(f"signal {signum}")
 
 
 def main(argv=None) -> int:
@@ -519,6 +557,16 @@ def main(argv=None) -> int:
     import signal
     # SIGTERM unwinds like Ctrl-C: the running daemon is stopped and its folders removed
     signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        return _main(args, argv)
+    except KeyboardInterrupt as exc:
+        how = "SIGTERM" if isinstance(exc, Terminated) else "Ctrl-C"
+        print(f"rtcd experiment: stopped by {how}; the runs done so far are kept in "
+              f"{os.path.join(args.out, 'runs')} (--resume continues)", file=sys.stderr)
+        return 143 if isinstance(exc, Terminated) else 130
+
+
+def _main(args, argv) -> int:
     from .cli.rtcd import parse_overrides, parse_set_items
     from .config import ConfigError, load_config
     try:
@@ -528,13 +576,9 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f"rtcd experiment: {exc}", file=sys.stderr)
         return 2
-    if args.repeats < 1 or args.iterations < 2 or args.open_iterations < 0:
-        print("rtcd experiment: --repeats >= 1, --iterations >= 2 and --open-iterations >= 0 "
-              "are needed", file=sys.stderr)
-        return 2
-    if args.close_at_frame and args.close_at_frame <= args.open_iterations:
-        print(f"rtcd experiment: --close-at-frame {args.close_at_frame} must be 0 or more than "
-              f"--open-iterations ({args.open_iterations})", file=sys.stderr)
+    problem = check_arguments(args, settings)
+    if problem:
+        print(f"rtcd experiment: {problem}", file=sys.stderr)
         return 2
     try:
         cfg = load_config(args.config, simulate_hardware=True, overrides=overrides)
@@ -691,15 +735,22 @@ def _save_run(path: str, r: dict, signature: str) -> None:
 
 
 def _load_run(path: str, signature: str) -> dict | None:
+    """A run saved by an earlier invocation, or None (none there, another signature, or
+    a file that cannot be read: then it is run again, with a warning)."""
     if not os.path.exists(path):
         return None
-    with np.load(path, allow_pickle=False) as z:
-        if str(z["signature"]) != signature:
-            return None
-        r = json.loads(str(z["info"]))
-        r["strehl_measured"] = z["strehl_measured"]
-        r["strehl_exact"] = z["strehl_exact"]
-        r["psf_sum"] = z["psf_sum"] if z["psf_sum"].size else None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if str(z["signature"]) != signature:
+                return None
+            r = json.loads(str(z["info"]))
+            r["strehl_measured"] = z["strehl_measured"]
+            r["strehl_exact"] = z["strehl_exact"]
+            r["psf_sum"] = z["psf_sum"] if z["psf_sum"].size else None
+    except Exception as exc:  # noqa: BLE001 - any unreadable cache file is run again
+        print(f"rtcd experiment: {path}: not a readable run ({type(exc).__name__}: {exc}); "
+              f"running it again", file=sys.stderr)
+        return None
     return r
 
 

@@ -11,6 +11,8 @@ import pytest
 from rtc.cli.rtcd import parse_overrides
 from rtc_helpers import write_bench_config
 
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
 pytest.importorskip("hcipy")
 pytest.importorskip("matplotlib")
 
@@ -237,3 +239,37 @@ def test_fitting_error_uses_the_bench_pupil_sampling(pixels):
     residual[fit.inside] -= fit._basis @ fit.coefficients(opd)
     assert fit.science.strehl_exact(fit.field(residual)) > 0.999
     assert fit.science.strehl_exact(fit.field(opd)) < 0.99   # the fitted OPD was not flat
+
+
+@pytest.mark.parametrize("extra, words", [
+    (["--reconstructor", "a=models/shipped/linear.npz"], "the name 'a' is given twice"),
+    (["--set", "camera.sim.nd=5"], "--set camera.sim.nd: each run sets it"),
+    (["--set", "reconstructor.model=models/shipped/cnn.onnx"], "--set reconstructor.model"),
+    (["--seed", "-1"], "--seed -1: a turbulence seed is an integer >= 0"),
+    (["--name", "sub/x"], "--name 'sub/x': a file name stem, without '/'"),
+    (["--out", "README.md"], "--out README.md: exists and is not a folder"),
+])
+def test_experiment_arguments_that_would_fail_late_or_mix_results_are_refused(
+        tmp_path, capsys, extra, words):
+    """Each of these failed minutes into the grid, with a traceback, or silently
+    mixed or mislabelled the results (a repeated NAME, a --set of a grid key)."""
+    from rtc.experiment import main
+    argv = ["--config", "configs/magaox.yaml", "--out", str(tmp_path / "x"),
+            "--reconstructor", "a=models/shipped/linear.npz", *extra]
+    cwd = os.getcwd()
+    os.chdir(ROOT)
+    try:
+        assert main(argv) == 2
+    finally:
+        os.chdir(cwd)
+    err = capsys.readouterr().err
+    assert words in err and "Traceback" not in err, err
+    assert not (tmp_path / "x").exists()
+
+
+def test_an_unreadable_cached_run_is_run_again_not_a_traceback(tmp_path, capsys):
+    from rtc.experiment import _load_run
+    bad = tmp_path / "run.npz"
+    np.savez(bad, signature=np.array([object()], dtype=object))
+    assert _load_run(str(bad), "sig") is None
+    assert "not a readable run" in capsys.readouterr().err
