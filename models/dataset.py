@@ -86,7 +86,8 @@ class ChunkedDataset:
 
     def __init__(self, directory, cache_chunks: int = 4):
         directory = os.fspath(directory)
-        files = sorted(glob.glob(os.path.join(directory, "*.npz")))
+        files = sorted(f for f in glob.glob(os.path.join(directory, "*.npz"))
+                       if not f.endswith(".tmp.npz"))     # a writer's unfinished chunk
         if not files:
             raise FileNotFoundError(f"no *.npz chunk in {directory}")
         self.directory = directory
@@ -147,6 +148,14 @@ class ChunkedDataset:
             raise ValueError(f"{path}: coeffs shape {coeffs.shape} does not match {n} frames")
         if flux.shape not in ((), (n,)):
             raise ValueError(f"{path}: flux must be a scalar or ({n},), got {flux.shape}")
+        if not np.isfinite(coeffs).all():
+            row = int(np.argwhere(~np.isfinite(coeffs))[0][0])
+            raise ValueError(f"{path}: frame {row}'s mode coefficients hold NaN or Inf")
+        bad = ~(np.isfinite(flux) & (flux > 0))
+        if bad.any():
+            row = int(np.argwhere(np.atleast_1d(bad))[0][0])
+            raise ValueError(f"{path}: frame {row}'s flux is {float(np.atleast_1d(flux)[row])}, "
+                             f"not a positive number of photons")
         self._coeffs.append(coeffs)
         frames_map = _member_memmap(path, info) if stored else None
         return n, tuple(shape[1:]), coeffs.shape[1], flux, geometry, frames_map
@@ -167,8 +176,13 @@ class ChunkedDataset:
         if k in self._cache:
             self._cache.move_to_end(k)
             return self._cache[k]
-        with np.load(self.files[k], allow_pickle=False) as z:
-            frames = z["frames"]
+        try:
+            with np.load(self.files[k], allow_pickle=False) as z:
+                frames = z["frames"]
+        except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
+            raise ValueError(f"{self.files[k]}: the frames cannot be read ({exc}): a "
+                             f"corrupt chunk; write it again (rtcd dataset --resume after "
+                             f"deleting it)") from None
         self._cache[k] = frames
         while len(self._cache) > self._cache_size:
             self._cache.popitem(last=False)

@@ -140,6 +140,9 @@ def refit_last_layer(model, data: ChunkedDataset, params, train_idx, val_idx,
                   eps_nm=float(eps_nm), ridge=[float(r) for r in ridge], val_loss={})
     best_key, best_B = "trained", B0
     result["val_loss"]["trained"] = best = val_loss(B0)
+    if not (bool(torch.isfinite(gram).all()) and bool(torch.isfinite(cross).all())):
+        raise ValueError("the normal equations hold NaN or Inf (the U-net's features of some "
+                         "training frame are not finite): no fit is possible")
     level = float(torch.trace(gram)) / n
     for r in ridge:
         rho = r * level
@@ -209,6 +212,14 @@ def main(argv=None) -> int:
     if args.n_train:
         train_idx = train_idx[:args.n_train]
     val_idx = val_idx[:args.n_val]
+    if len(train_idx) == 0 or len(val_idx) == 0:
+        raise SystemExit(f"--data {args.data}: {len(train_idx)} training and {len(val_idx)} "
+                         f"validation frames; each needs at least one")
+    for name in ("model.pt", "model.onnx"):     # --out the --init's folder replaced it
+        target = os.path.join(args.out, name)
+        if os.path.exists(target) and os.path.samefile(target, args.init):
+            raise SystemExit(f"--out {args.out}: its {name} is the --init model, which the "
+                             f"refit would replace; choose another --out")
     os.makedirs(args.out, exist_ok=True)
 
     def progress(done, total):

@@ -161,6 +161,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "RMS is at least NM nm and the rest from the others (an epoch keeps "
                         "its number of batches); e.g. 150 0.5 for the large-amplitude end")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start again in an OUT that holds a run (its checkpoint and model "
+                        "are replaced); without it such an OUT is refused")
     p.set_defaults(fresh_params=None)     # set by --init (names of the added weights)
     p.add_argument("--checkpoint-every", type=int, default=500, metavar="K",
                    help="also checkpoint every K batches (default 500)")
@@ -387,6 +390,9 @@ def _build(args, data: ChunkedDataset, train_idx, checkpoint):
     geometry = data.geometry
     basis = args.basis or geometry.get("basis", "unknown")
     m2c = np.load(args.m2c) if args.m2c else None
+    if m2c is not None and (m2c.ndim != 2 or m2c.shape[0] != data.n_modes):
+        raise SystemExit(f"--m2c {args.m2c}: shape {m2c.shape}; the data's modes need "
+                         f"({data.n_modes}, n_actuators), one row per mode")
     modes = mode_description(basis, data.n_modes, m2c=m2c,
                              m2c_sha256=geometry.get("m2c_sha256"),
                              m2c_fingerprint=geometry.get("m2c_fingerprint"))
@@ -429,6 +435,18 @@ def _build(args, data: ChunkedDataset, train_idx, checkpoint):
     model = UNetReconstructor(data.n_modes, args.crop_size, args.channels, valid_mask=mask,
                               output_scale=std)
     return params, model, modes
+
+
+def dataset_identity(data: ChunkedDataset) -> dict:
+    """What a resumed run must find again: the chunks (names and sizes), the screens (a
+    hash of every frame's mode coefficients and flux), the frames' shape and the geometry."""
+    import hashlib
+    h = hashlib.sha256(np.ascontiguousarray(data.coeffs).data)
+    h.update(np.ascontiguousarray(data.flux).data)
+    return {"chunks": [[os.path.basename(f), os.path.getsize(f)] for f in data.files],
+            "screens_sha256": h.hexdigest(),
+            "n_modes": int(data.n_modes), "frame_shape": list(data.frame_shape),
+            "geometry": json.loads(json.dumps(data.geometry, sort_keys=True, default=str))}
 
 
 def _check_args(parser, args) -> None:
@@ -479,13 +497,25 @@ def train(argv=None) -> int:
 
 
 def _train(args, d: _Dist) -> int:
-    os.makedirs(args.out, exist_ok=True)
     ckpt_path = os.path.join(args.out, "checkpoint.pt")
+    if not args.resume and not args.overwrite:
+        held = [f for f in ("checkpoint.pt", "model.pt") if
+                os.path.exists(os.path.join(args.out, f))]
+        if held:
+            raise SystemExit(f"--out {args.out} holds a training run ({', '.join(held)}): "
+                             f"--resume continues it, --overwrite starts again there, or "
+                             f"choose another --out")
+    os.makedirs(args.out, exist_ok=True)
     checkpoint = None
     if args.resume:
         if os.path.exists(ckpt_path):
-            checkpoint = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-            if checkpoint.get("format") != CHECKPOINT_FORMAT:
+            try:
+                checkpoint = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+            except Exception as exc:  # noqa: BLE001 - truncated, garbage, another format
+                raise SystemExit(f"{ckpt_path}: cannot read the checkpoint ({type(exc).__name__}"
+                                 f": {str(exc)[:200]}); restore it, delete it to start "
+                                 f"again, or train without --resume") from None
+            if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
                 raise SystemExit(f"{ckpt_path}: not an rtcd training checkpoint")
             for key in _RUN_ARGS:
                 saved = checkpoint["args"].get(key, getattr(args, key))
@@ -495,11 +525,29 @@ def _train(args, d: _Dist) -> int:
                 setattr(args, key, saved)
         else:
             _log(d, f"resume: no checkpoint in {args.out}, starting from scratch")
-    data = ChunkedDataset(args.data)
+    try:
+        data = ChunkedDataset(args.data)
+    except (OSError, ValueError) as exc:
+        raise SystemExit(f"--data {args.data}: {exc}") from None
     train_idx, val_idx, test_idx = split_indices(len(data), seed=args.split_seed)
-    if checkpoint is not None and checkpoint["data"]["n_frames"] != len(data):
-        raise SystemExit(f"resume: checkpoint was made on {checkpoint['data']['n_frames']} "
-                         f"frames, {args.data} has {len(data)}")
+    if min(len(train_idx), len(val_idx), len(test_idx)) == 0:
+        raise SystemExit(f"--data {args.data}: {len(data)} frames split into {len(train_idx)} "
+                         f"training, {len(val_idx)} validation and {len(test_idx)} test "
+                         f"frames; each needs at least one (give at least 4 frames)")
+    identity = dataset_identity(data)
+    if checkpoint is not None:
+        saved = checkpoint["data"]
+        if saved["n_frames"] != len(data):
+            raise SystemExit(f"resume: checkpoint was made on {saved['n_frames']} "
+                             f"frames, {args.data} has {len(data)}")
+        if "identity" in saved and saved["identity"] != identity:
+            raise SystemExit(f"resume: the checkpoint was made on another dataset "
+                             f"({saved.get('path')}) than --data {args.data}: its chunks, "
+                             f"seeds, modes or geometry differ")
+        if checkpoint["batch"] and len(checkpoint["ranks"]) != d.world:
+            raise SystemExit(f"resume: the checkpoint stopped inside an epoch with "
+                             f"{len(checkpoint['ranks'])} process(es); resume it with as many "
+                             f"(the rest of that epoch is shared out by process)")
     params, model, modes = _setup(args, data, train_idx, checkpoint)
     magnitudes = tuple(args.magnitude_range) if args.magnitude_range else None
     train_set = FrameDataset(data, train_idx, params, magnitudes, seed=args.seed)
@@ -567,7 +615,9 @@ def _train(args, d: _Dist) -> int:
                 "args": {k: getattr(args, k) for k in _RUN_ARGS},
                 "preprocess": params.to_dict(),
                 "dark": None if params.dark is None else torch.from_numpy(params.dark),
-                "modes": modes, "data": {"n_frames": len(data)}, "saved": utc_now(),
+                "modes": modes, "saved": utc_now(),
+                "data": {"n_frames": len(data), "identity": identity,
+                         "path": os.path.abspath(args.data)},
             }, ckpt_path)
         d.barrier()
 
@@ -638,6 +688,10 @@ def _train(args, d: _Dist) -> int:
             history["lr"].append(scheduler.get_last_lr()[0])
             _log(d, f"epoch {epoch + 1}/{args.epochs} done: train loss {train_loss:.4f} "
                     f"val loss {val_loss:.4f} val RMS {val_rms:.2f} nm")
+            if not (math.isfinite(train_loss) and math.isfinite(val_loss)):
+                raise SystemExit(f"epoch {epoch + 1}: the {'training' if not math.isfinite(train_loss) else 'validation'} "
+                                 f"loss is not finite: the weights diverged (a smaller --lr?) "
+                                 f"or a frame holds NaN/Inf; nothing of this epoch is kept")
             if val_loss < best and d.main:
                 save_model(os.path.join(args.out, "model.pt"), model, params, modes,
                            dict(training_info, epoch=epoch + 1, val_loss=val_loss,
@@ -652,6 +706,12 @@ def _train(args, d: _Dist) -> int:
             if (args.stop_after_batches is not None and batches_run >= args.stop_after_batches
                     and epoch < args.epochs):
                 _log(d, f"stopped after epoch {epoch} (--stop-after-batches); "
+                        "continue with --resume")
+                return 0
+            # a signal during the epoch's last batch or its validation: honoured here, not
+            # after one more batch (with one batch an epoch, never)
+            if d.sum([1.0 if stop["signal"] else 0.0])[0] > 0 and epoch < args.epochs:
+                _log(d, f"stopped after epoch {epoch} (signal); checkpoint {ckpt_path}; "
                         "continue with --resume")
                 return 0
     finally:

@@ -165,3 +165,26 @@ def test_faint_refit_draws_photon_noise_and_records_the_magnitudes(dataset, tmp_
     assert rec.metadata["training_magnitude_range"] == [6.0, 8.0]
     with pytest.raises(SystemExit, match="--magnitude-range must be"):
         main(common + ["--out", str(tmp_path / "bad"), "--magnitude-range", "8", "6"])
+
+
+def test_the_init_models_folder_as_out_is_refused(dataset, tmp_path):
+    """--out the --init's own folder replaced the trained model with the refit one."""
+    data = ChunkedDataset(dataset)
+    (tmp_path / "run").mkdir()
+    init = _saved_model(tmp_path, data).rename(tmp_path / "run" / "model.pt")
+    before = init.read_bytes()
+    with pytest.raises(SystemExit, match="its model.pt is the --init model"):
+        main(["--data", dataset, "--init", str(init), "--out", str(init.parent),
+              "--threads", "1", "--n-val", "40", "--ridge", "1e-3", "--batch", "64"])
+    assert init.read_bytes() == before
+
+
+def test_normal_equations_with_nan_are_an_error_not_a_kept_layer(dataset):
+    data = ChunkedDataset(dataset)
+    model, params = _model(), _params(data)
+    coeffs = data.coeffs.copy()
+    coeffs[3] = np.nan
+    train, val, _ = split_indices(len(data))
+    train = np.concatenate([[3], train[train != 3]])
+    with pytest.raises(ValueError, match="normal equations hold NaN or Inf"):
+        refit_last_layer(model, _Relabelled(data, coeffs), params, train, val, ridge=[1e-3])
