@@ -41,6 +41,7 @@ import time
 import numpy as np
 
 from .dataset import ChunkedDataset, magnitude_to_flux_scale, photon_noise, split_indices
+from .metadata import model_data_mismatch
 from .onnx_backend import load_reconstructor
 from .preprocess import Preprocessor
 
@@ -77,11 +78,16 @@ def images_of(data: ChunkedDataset, indices, pre: Preprocessor, magnitude=None,
     return out
 
 
+MIN_BIN_COUNT = 5
+"""Samples an input-RMS bin needs to be a point of a curve."""
+
+
 def _bins(inp: np.ndarray, bins):
-    """(geometric centre, selection) of each input-RMS bin holding at least 5 samples."""
+    """(geometric centre, selection) of each input-RMS bin holding at least MIN_BIN_COUNT
+    samples."""
     for a, b in zip(bins[:-1], bins[1:]):
         sel = (inp >= a) & (inp < b)
-        if sel.sum() >= 5:
+        if sel.sum() >= MIN_BIN_COUNT:
             yield math.sqrt(a * b), sel
 
 
@@ -182,10 +188,18 @@ def evaluate(data_dir: str, models: dict, out_dir: str, n_test: int | None = Non
     loaded = {k: load_reconstructor(p) for k, p in models.items()}
     faint = {k: load_reconstructor(p) for k, p in (faint_models or {}).items()}
     for k, m in {**loaded, **faint}.items():
+        path = (models.get(k) or (faint_models or {}).get(k))
         if m.n_modes != data.n_modes:
-            path = (models.get(k) or (faint_models or {}).get(k))
             raise ValueError(f"{path}: {m.n_modes} modes, but {data_dir} is labelled with "
                              f"{data.n_modes}")
+        problem = model_data_mismatch(m.modes, m.metadata.get("frame_shape"),
+                                      data.frame_shape, data.geometry)
+        if problem:
+            raise ValueError(f"{path}: not a model of {data_dir}: {problem}")
+    if next(_bins(inp, BINS_NM), None) is None:
+        raise ValueError(f"{len(test)} test frames: no input-RMS bin holds the "
+                         f"{MIN_BIN_COUNT} a point of the curves needs; give more --n-test "
+                         f"or a larger dataset")
     report = {"data": data_dir, "n_test": int(len(test)), "n_sweep": int(len(sweep)),
               "n_modes": int(data.n_modes), "training_flux_photons": float(np.mean(data.flux)),
               "models": {**models, **{f"{k} (faint)": v for k, v in (faint_models or {}).items()}},

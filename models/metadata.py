@@ -185,3 +185,38 @@ def decode_array(d: dict) -> np.ndarray:
         raise ValueError(f"encoded array holds {a.size} values, shape {shape} needs "
                          f"{int(np.prod(shape))}")
     return a.reshape(shape).astype(np.float32)
+
+
+def frame_shape_problem(frame_shape, shape) -> str | None:
+    """Why a model trained on ``frame_shape`` frames (its metadata; None when unknown)
+    should not read frames of ``shape``, or None."""
+    if frame_shape is None:
+        return None
+    if [int(n) for n in frame_shape] != [int(n) for n in shape]:
+        return (f"it was trained on {[int(n) for n in frame_shape]} frames, these are "
+                f"{[int(n) for n in shape]} (its crops would fall on other pixels)")
+    return None
+
+
+def model_data_mismatch(modes: dict | None, frame_shape, data_shape,
+                        geometry: dict | None) -> str | None:
+    """Why a model (its mode description and training frame shape) and a dataset (its
+    frame shape and geometry) do not go together, or None; what either side does not
+    record is not compared."""
+    problem = frame_shape_problem(frame_shape, data_shape)
+    if problem:
+        return problem
+    modes, geometry = modes or {}, geometry or {}
+
+    def known(b):
+        return b not in (None, "", "unknown")
+    if known(modes.get("basis")) and known(geometry.get("basis")) \
+            and modes["basis"] != geometry["basis"]:
+        return (f"its modes are {modes['basis']!r}, the data's {geometry['basis']!r}")
+    ours, theirs = modes.get("m2c_fingerprint"), geometry.get("m2c_fingerprint")
+    if ours is not None and theirs is not None:
+        a, b = np.asarray(ours, np.float64), np.asarray(theirs, np.float64)
+        scale = max(float(np.abs(b).max(initial=0.0)), 1e-30)
+        if a.shape != b.shape or float(np.abs(a - b).max(initial=0.0)) / scale > FINGERPRINT_RTOL:
+            return "its modes are not the data's (their m2c fingerprints differ)"
+    return None

@@ -46,6 +46,7 @@ import numpy as np
 
 from .dataset import ChunkedDataset, magnitude_to_flux_scale, photon_noise, split_indices
 from .errors import ModelError
+from .metadata import model_data_mismatch
 from .preprocess import Preprocessor
 
 __all__ = ["refit_last_layer", "main"]
@@ -208,6 +209,10 @@ def main(argv=None) -> int:
     if model.n_modes != data.n_modes:
         raise SystemExit(f"--init {args.init}: model has {model.n_modes} modes, the data "
                          f"{data.n_modes}")
+    problem = model_data_mismatch(info.get("modes"), info.get("frame_shape"),
+                                  data.frame_shape, data.geometry)
+    if problem:
+        raise SystemExit(f"--init {args.init}: not a model of {args.data}: {problem}")
     train_idx, val_idx, _ = split_indices(len(data), seed=args.split_seed)
     if args.n_train:
         train_idx = train_idx[:args.n_train]

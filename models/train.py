@@ -65,7 +65,7 @@ from torch.utils.data.distributed import DistributedSampler
 from .cnn import UNetReconstructor, load_model, load_onnx_model, relative_loss, save_model
 from .dataset import ChunkedDataset, magnitude_to_flux_scale, photon_noise, split_indices
 from .errors import ModelError
-from .metadata import mode_description, utc_now
+from .metadata import mode_description, model_data_mismatch, utc_now
 from .preprocess import (PreprocessParams, Preprocessor, pupil_mask_from_images,
                          suggest_norm_constant)
 
@@ -406,6 +406,10 @@ def _build(args, data: ChunkedDataset, train_idx, checkpoint):
         if model.n_modes != data.n_modes:
             raise SystemExit(f"--init {args.init}: model has {model.n_modes} modes, the data "
                              f"{data.n_modes}")
+        problem = model_data_mismatch(info.get("modes"), info.get("frame_shape"),
+                                      data.frame_shape, data.geometry)
+        if problem:
+            raise SystemExit(f"--init {args.init}: not a model of {args.data}: {problem}")
         have = model.config["channels"]
         if args.channels and list(args.channels) != have:
             if len(args.channels) <= len(have) or list(args.channels[:len(have)]) != have:

@@ -722,6 +722,7 @@ def check_model_fits(cfg: dict, model_path: str, n_modes: int | None,
     Returns the loaded model. Raises ConfigError naming ``key``.
     """
     from models.errors import ModelError
+    from models.metadata import frame_shape_problem
     from models.onnx_backend import load_reconstructor
     from models.preprocess import Preprocessor
 
@@ -731,6 +732,10 @@ def check_model_fits(cfg: dict, model_path: str, n_modes: int | None,
     except ModelError as exc:
         raise ConfigError(key, model_path, f"a valid reconstructor file ({exc})") from None
     shape = tuple(cfg["camera"]["shape"])
+    problem = frame_shape_problem(model.metadata.get("frame_shape"), shape)
+    if problem:
+        raise ConfigError(key, model_path, f"a model of the camera's {list(shape)} frames: "
+                                           f"{problem}")
     try:
         Preprocessor(model.preprocess_params, shape)
     except ValueError as exc:

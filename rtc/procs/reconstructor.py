@@ -22,6 +22,7 @@ import numpy as np
 
 from drivers.base import worth_logging
 from models.errors import ModelError
+from models.metadata import frame_shape_problem
 from models.onnx_backend import check_output, load_reconstructor
 from models.preprocess import Preprocessor, pupil_fluxes
 from streams import Reader, Stream, StreamTimeout
@@ -89,6 +90,9 @@ class ReconstructorWorker(Worker):
                                   intra_op_threads=self.spec["process"]["threads"])
 
     def _preprocessor(self, model, path) -> Preprocessor:
+        problem = frame_shape_problem(model.metadata.get("frame_shape"), self.frame_shape)
+        if problem:
+            raise ModelError(f"{path}: not a model of this camera: {problem}")
         params = model.preprocess_params
         dark_file = self.cfg["reconstructor"]["dark"]
         if dark_file:

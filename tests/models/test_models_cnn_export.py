@@ -312,3 +312,35 @@ def test_dynamo_exporter_gives_the_same_output(tmp_path):
         expected = model(torch.from_numpy(_image()[None]))[0].numpy()
     np.testing.assert_allclose(rec.apply(_image()), expected, rtol=1e-4,
                                atol=1e-4 * np.abs(expected).max())
+
+
+def test_a_model_of_other_frames_is_refused_by_the_loop_check(tmp_path):
+    """The frame_shape a model was trained on was stored and never read: a model of
+    120 x 120 frames ran on a 128 x 128 camera, its crops 4 px off the pupils."""
+    from rtc.config import ConfigError, check_model_fits
+    path = tmp_path / "m.onnx"
+    export_onnx(_model().eval(), path, _params(), {"basis": "fourier",
+                                                   "frame_shape": (120, 120)})
+    cfg = {"camera": {"shape": [128, 128]},
+           "reconstructor": {"providers": ["cpu"], "precision": "float32"}}
+    with pytest.raises(ConfigError, match=r"trained on \[120, 120\] frames, these are "
+                                          r"\[128, 128\]"):
+        check_model_fits(cfg, str(path), N_MODES)
+    cfg["camera"]["shape"] = [120, 120]
+    assert check_model_fits(cfg, str(path), N_MODES).n_modes == N_MODES
+
+
+def test_model_and_data_mismatches_are_named():
+    from models.metadata import basis_fingerprint, model_data_mismatch
+    fp = basis_fingerprint(np.eye(6, 40))
+    other = basis_fingerprint(np.eye(6, 40)[::-1])
+    assert model_data_mismatch({"basis": "fourier"}, [120, 120], (128, 128), {}) \
+        .startswith("it was trained on [120, 120] frames")
+    assert "its modes are 'synthetic', the data's 'fourier'" in model_data_mismatch(
+        {"basis": "synthetic"}, None, (120, 120), {"basis": "fourier"})
+    assert "m2c fingerprints differ" in model_data_mismatch(
+        {"basis": "fourier", "m2c_fingerprint": fp}, None, (120, 120),
+        {"basis": "fourier", "m2c_fingerprint": other})
+    assert model_data_mismatch({"basis": "fourier", "m2c_fingerprint": fp}, [120, 120],
+                               (120, 120), {"basis": "fourier", "m2c_fingerprint": fp}) is None
+    assert model_data_mismatch({"basis": "unknown"}, None, (1, 1), {"basis": "fourier"}) is None

@@ -136,3 +136,21 @@ def test_large_inputs_splits_the_residual_by_psd_index_and_mode_group(tmp_path, 
     with pytest.raises(SystemExit):
         large.main([model, "--data", str(data)])      # 1000 modes asked of a 6-mode set
     assert "--mode-edges go to 1000, the data has 6 modes" in capsys.readouterr().err
+
+
+def test_evaluate_refuses_data_of_other_modes_and_too_few_test_frames(tmp_path):
+    data = tmp_path / "data"
+    write_dataset(str(data), 200, n_modes=6, chunk=200, seed=3)
+    model = str(tmp_path / "linear.npz")
+    assert fit_linear(["--data", str(data), "--out", model, "--max-rms-nm", "20"]) == 0
+    with pytest.raises(ValueError, match="no input-RMS bin holds the 5"):
+        ev.evaluate(str(data), {"linear": model}, str(tmp_path / "r1"), n_test=4)
+    relabelled = tmp_path / "fourier"
+    relabelled.mkdir()
+    with np.load(data / "chunk_0000.npz") as z:
+        parts = dict(z)
+    geometry = json.loads(str(parts["geometry"]))
+    parts["geometry"] = np.array(json.dumps({**geometry, "basis": "fourier"}))
+    np.savez(relabelled / "chunk_0000.npz", **parts)
+    with pytest.raises(ValueError, match="its modes are 'synthetic', the data's 'fourier'"):
+        ev.evaluate(str(relabelled), {"linear": model}, str(tmp_path / "r2"))
