@@ -212,18 +212,18 @@ def main(argv=None) -> int:
     problem = model_data_mismatch(info.get("modes"), info.get("frame_shape"),
                                   data.frame_shape, data.geometry)
     if problem:
-        raise SystemExit(f"--init {args.init}: not a model of {args.data}: {problem}")
+        raise ValueError(f"--init {args.init}: not a model of {args.data}: {problem}")
     train_idx, val_idx, _ = split_indices(len(data), seed=args.split_seed)
     if args.n_train:
         train_idx = train_idx[:args.n_train]
     val_idx = val_idx[:args.n_val]
     if len(train_idx) == 0 or len(val_idx) == 0:
-        raise SystemExit(f"--data {args.data}: {len(train_idx)} training and {len(val_idx)} "
+        raise ValueError(f"--data {args.data}: {len(train_idx)} training and {len(val_idx)} "
                          f"validation frames; each needs at least one")
     for name in ("model.pt", "model.onnx"):     # --out the --init's folder replaced it
         target = os.path.join(args.out, name)
         if os.path.exists(target) and os.path.samefile(target, args.init):
-            raise SystemExit(f"--out {args.out}: its {name} is the --init model, which the "
+            raise ValueError(f"--out {args.out}: its {name} is the --init model, which the "
                              f"refit would replace; choose another --out")
     os.makedirs(args.out, exist_ok=True)
 

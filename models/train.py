@@ -391,7 +391,7 @@ def _build(args, data: ChunkedDataset, train_idx, checkpoint):
     basis = args.basis or geometry.get("basis", "unknown")
     m2c = np.load(args.m2c) if args.m2c else None
     if m2c is not None and (m2c.ndim != 2 or m2c.shape[0] != data.n_modes):
-        raise SystemExit(f"--m2c {args.m2c}: shape {m2c.shape}; the data's modes need "
+        raise ValueError(f"--m2c {args.m2c}: shape {m2c.shape}; the data's modes need "
                          f"({data.n_modes}, n_actuators), one row per mode")
     modes = mode_description(basis, data.n_modes, m2c=m2c,
                              m2c_sha256=geometry.get("m2c_sha256"),
@@ -409,7 +409,7 @@ def _build(args, data: ChunkedDataset, train_idx, checkpoint):
         problem = model_data_mismatch(info.get("modes"), info.get("frame_shape"),
                                       data.frame_shape, data.geometry)
         if problem:
-            raise SystemExit(f"--init {args.init}: not a model of {args.data}: {problem}")
+            raise ValueError(f"--init {args.init}: not a model of {args.data}: {problem}")
         have = model.config["channels"]
         if args.channels and list(args.channels) != have:
             if len(args.channels) <= len(have) or list(args.channels[:len(have)]) != have:
@@ -506,7 +506,7 @@ def _train(args, d: _Dist) -> int:
         held = [f for f in ("checkpoint.pt", "model.pt") if
                 os.path.exists(os.path.join(args.out, f))]
         if held:
-            raise SystemExit(f"--out {args.out} holds a training run ({', '.join(held)}): "
+            raise ValueError(f"--out {args.out} holds a training run ({', '.join(held)}): "
                              f"--resume continues it, --overwrite starts again there, or "
                              f"choose another --out")
     os.makedirs(args.out, exist_ok=True)
@@ -516,7 +516,7 @@ def _train(args, d: _Dist) -> int:
             try:
                 checkpoint = torch.load(ckpt_path, map_location="cpu", weights_only=False)
             except Exception as exc:  # noqa: BLE001 - truncated, garbage, another format
-                raise SystemExit(f"{ckpt_path}: cannot read the checkpoint ({type(exc).__name__}"
+                raise ValueError(f"{ckpt_path}: cannot read the checkpoint ({type(exc).__name__}"
                                  f": {str(exc)[:200]}); restore it, delete it to start "
                                  f"again, or train without --resume") from None
             if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
@@ -529,13 +529,10 @@ def _train(args, d: _Dist) -> int:
                 setattr(args, key, saved)
         else:
             _log(d, f"resume: no checkpoint in {args.out}, starting from scratch")
-    try:
-        data = ChunkedDataset(args.data)
-    except (OSError, ValueError) as exc:
-        raise SystemExit(f"--data {args.data}: {exc}") from None
+    data = ChunkedDataset(args.data)
     train_idx, val_idx, test_idx = split_indices(len(data), seed=args.split_seed)
     if min(len(train_idx), len(val_idx), len(test_idx)) == 0:
-        raise SystemExit(f"--data {args.data}: {len(data)} frames split into {len(train_idx)} "
+        raise ValueError(f"--data {args.data}: {len(data)} frames split into {len(train_idx)} "
                          f"training, {len(val_idx)} validation and {len(test_idx)} test "
                          f"frames; each needs at least one (give at least 4 frames)")
     identity = dataset_identity(data)
@@ -545,11 +542,11 @@ def _train(args, d: _Dist) -> int:
             raise SystemExit(f"resume: checkpoint was made on {saved['n_frames']} "
                              f"frames, {args.data} has {len(data)}")
         if "identity" in saved and saved["identity"] != identity:
-            raise SystemExit(f"resume: the checkpoint was made on another dataset "
+            raise ValueError(f"resume: the checkpoint was made on another dataset "
                              f"({saved.get('path')}) than --data {args.data}: its chunks, "
                              f"seeds, modes or geometry differ")
         if checkpoint["batch"] and len(checkpoint["ranks"]) != d.world:
-            raise SystemExit(f"resume: the checkpoint stopped inside an epoch with "
+            raise ValueError(f"resume: the checkpoint stopped inside an epoch with "
                              f"{len(checkpoint['ranks'])} process(es); resume it with as many "
                              f"(the rest of that epoch is shared out by process)")
     params, model, modes = _setup(args, data, train_idx, checkpoint)

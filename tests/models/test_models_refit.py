@@ -173,7 +173,7 @@ def test_the_init_models_folder_as_out_is_refused(dataset, tmp_path):
     (tmp_path / "run").mkdir()
     init = _saved_model(tmp_path, data).rename(tmp_path / "run" / "model.pt")
     before = init.read_bytes()
-    with pytest.raises(SystemExit, match="its model.pt is the --init model"):
+    with pytest.raises(ValueError, match="its model.pt is the --init model"):
         main(["--data", dataset, "--init", str(init), "--out", str(init.parent),
               "--threads", "1", "--n-val", "40", "--ridge", "1e-3", "--batch", "64"])
     assert init.read_bytes() == before

@@ -39,7 +39,7 @@ def test_a_run_folder_is_not_overwritten_without_resume_or_overwrite(two_sets, t
     out = tmp_path / "run"
     assert _run(a, out, "--epochs", "1", "--no-export") == 0
     before = (out / "model.pt").read_bytes()
-    with pytest.raises(SystemExit, match="holds a training run .*--resume continues it, "
+    with pytest.raises(ValueError, match="holds a training run .*--resume continues it, "
                                          "--overwrite starts again"):
         _run(a, out, "--epochs", "1", "--stop-after-batches", "1")
     assert (out / "model.pt").read_bytes() == before
@@ -50,23 +50,23 @@ def test_resuming_on_another_dataset_or_a_corrupt_checkpoint_is_refused(two_sets
     a, b = two_sets
     out = tmp_path / "run"
     assert _run(a, out, "--epochs", "2", "--stop-after-batches", "2") == 0
-    with pytest.raises(SystemExit, match="made on another dataset"):
+    with pytest.raises(ValueError, match="made on another dataset"):
         _run(b, out, "--epochs", "2", "--resume")
     ckpt = out / "checkpoint.pt"
     ckpt.write_bytes(ckpt.read_bytes()[: ckpt.stat().st_size // 2])
-    with pytest.raises(SystemExit, match="cannot read the checkpoint .*restore it, delete it"):
+    with pytest.raises(ValueError, match="cannot read the checkpoint .*restore it, delete it"):
         _run(a, out, "--epochs", "2", "--resume")
 
 
 def test_a_split_with_an_empty_part_and_a_wrong_m2c_are_refused(tmp_path):
     small = tmp_path / "small"
     write_dataset(small, 3, n_modes=6, chunk=3)
-    with pytest.raises(SystemExit, match="3 frames split into 2 training, 0 validation"):
+    with pytest.raises(ValueError, match="3 frames split into 2 training, 0 validation"):
         _run(str(small), tmp_path / "r1", "--epochs", "1")
     data = tmp_path / "d"
     write_dataset(data, 20, n_modes=6, chunk=20)
     np.save(tmp_path / "m2c.npy", np.ones((10, 2500), np.float32))
-    with pytest.raises(SystemExit, match=r"--m2c .*shape \(10, 2500\); the data's modes need "
+    with pytest.raises(ValueError, match=r"--m2c .*shape \(10, 2500\); the data's modes need "
                                          r"\(6, n_actuators\)"):
         _run(str(data), tmp_path / "r2", "--epochs", "1", "--m2c", str(tmp_path / "m2c.npy"))
 
