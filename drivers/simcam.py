@@ -80,6 +80,10 @@ def ramp_factor(time_s: float, ramp_s: float) -> float:
     return 1.0 if time_s >= ramp_s else max(0.0, time_s / ramp_s)
 
 
+FOLLOW_EVERY_S = 0.1
+"""How often the bench checks that its mirror streams were not re-created, s."""
+
+
 class _Wait:
     """Poll a condition on shared memory until true or a deadline (busy-ish wait)."""
 
@@ -178,6 +182,7 @@ class SimCamera(CameraDriver):
         self.strehl = np.zeros(2, np.float32)
         self.period_s = 1.0 / self.bench_config.frame_rate_hz
         self._next = time.perf_counter()
+        self._next_follow = self._next + FOLLOW_EVERY_S
 
     def _open(self, name: str, timeout_s: float = 30.0) -> Stream:
         try:
@@ -208,6 +213,24 @@ class SimCamera(CameraDriver):
             return None
         return self.ack
 
+    MIRRORS = ("woofer", "tweeter", "woofer_src", "tweeter_src", "turb")
+
+    def _follow_mirrors(self) -> None:
+        """Re-open the mirror streams a restarted DM process re-created (``rtcctl restart
+        tweeter`` makes a new ``dm01disp``): the optics read the old, deleted file for
+        ever otherwise, and lockstep waited out its timeout on every frame."""
+        for attr in self.MIRRORS:
+            old = getattr(self, attr)
+            if old.is_stale():
+                new = self._open(old.name)
+                if new.shape != old.shape or new.dtype != old.dtype:
+                    new.close()
+                    raise DriverError(f"simulated bench: {old.name} was re-created as "
+                                      f"{new.shape} {new.dtype}, not {old.shape} {old.dtype}")
+                old.close()
+                setattr(self, attr, new)
+                log.info("simulated bench: following the re-created %s", old.name)
+
     def _wait_for_loop(self, k: int, turb_cnt0: int | None) -> None:
         """Wait until the mirrors hold the answer to frame k - delay and frame k's turbulence."""
         ch_t, ch_w = self.loop_channels
@@ -216,7 +239,9 @@ class SimCamera(CameraDriver):
         ack = self._loop_ack() if target >= 1 else None
         if ack is not None:
             a = ack.data
-            if not _Wait.until(lambda: int(a[0]) >= target, self.timeout_s):
+            # an answer is to a frame this camera made: one at k or beyond is the previous
+            # camera's (after rtcctl restart camera), not an answer to frame target
+            if not _Wait.until(lambda: target <= int(a[0]) < k, self.timeout_s):
                 self._timed_out(f"the loop's answer to frame {target}")
                 return
             need_t, need_w = int(a[1]), int(a[2])
@@ -238,6 +263,10 @@ class SimCamera(CameraDriver):
     # ------------------------------------------------------------------ frames
     def read(self, timeout_s: float) -> CameraFrame:
         k = self.frame_number + 1
+        now = time.perf_counter()
+        if now >= self._next_follow:
+            self._next_follow = now + FOLLOW_EVERY_S
+            self._follow_mirrors()
         turb = (self.turbulence.command_at(self.bench.time_s) if self.turbulence is not None
                 else None)
         if turb is not None and self.bench.time_s < self.turbulence_ramp_s:   # ramping in

@@ -1,0 +1,75 @@
+"""The simulated camera across restarts of its neighbours: a re-created mirror stream is
+followed, a previous camera's loop answer is not taken for this one's."""
+
+import numpy as np
+import pytest
+
+from drivers.simcam import SimCamera, bench_config_from
+from streams import Stream
+
+NAMES = {"woofer": "dm00disp", "tweeter": "dm01disp", "woofer_sources": "dm00disp_src",
+         "tweeter_sources": "dm01disp_src", "ack": "aol1_loopack", "science": "camsci",
+         "strehl": "strehl"}
+
+
+@pytest.fixture
+def mirrors(tmp_path, monkeypatch):
+    monkeypatch.setenv("MILK_SHM_DIR", str(tmp_path))
+    made = {"dm00disp": Stream.create("dm00disp", (11, 11)),
+            "dm01disp": Stream.create("dm01disp", (50, 50)),
+            "dm00disp_src": Stream.create("dm00disp_src", (12,), np.uint64),
+            "dm01disp_src": Stream.create("dm01disp_src", (12,), np.uint64),
+            "dm01disp10": Stream.create("dm01disp10", (50, 50))}
+    yield made
+    for s in made.values():
+        s.destroy()
+
+
+def _camera(**kw):
+    config = bench_config_from({"turbulence_mode": "none", "seed": 1, "pupil_pixels": 60},
+                               2000)
+    cam = SimCamera(config, NAMES, "dm01", **kw)
+    cam.open()
+    return cam
+
+
+def test_a_re_created_tweeter_stream_is_followed(mirrors):
+    """rtcctl restart tweeter re-creates dm01disp; the bench read the deleted file for
+    ever (a frozen mirror) until the camera was restarted too."""
+    import time
+    cam = _camera(lockstep=False)
+    try:
+        cam.read(1.0)
+        assert cam.strehl[0] > 0.99        # the exact (noise-free) Strehl of a flat mirror
+        poke = np.zeros((50, 50), np.float32)
+        poke[::2, :] = 0.2              # rows: a high-order pattern (no piston)
+        mirrors["dm01disp"].destroy()
+        mirrors["dm01disp"] = Stream.create("dm01disp", (50, 50))   # a restarted DM
+        mirrors["dm01disp"].write(poke)
+        time.sleep(0.15)                                              # > FOLLOW_EVERY_S
+        cam.read(1.0)
+        assert cam.strehl[0] < 0.9         # the optics see the new stream's poke
+    finally:
+        cam.close()
+        for s in (cam.psf_stream, cam.strehl_stream):
+            s.destroy()
+
+
+def test_a_previous_cameras_answer_is_not_taken_for_this_ones(mirrors):
+    """After rtcctl restart camera the loop ack still held the old camera's frame number
+    (~670): lockstep let the new camera's frames through unanswered."""
+    ack = Stream.create("aol1_loopack", (3,), np.int64)
+    ack.write(np.array([670, 0, 0], np.int64))
+    cam = _camera(lockstep=True, lockstep_timeout_s=0.05)
+    try:
+        cam.read(1.0)                       # frame 1: nothing to wait for
+        cam.read(1.0)                       # frame 2 waits for an answer to frame 1
+        assert cam.lockstep_timeouts == 1
+        ack.write(np.array([2, 0, 0], np.int64))
+        cam.read(1.0)                       # frame 3: the answer to 2 is there
+        assert cam.lockstep_timeouts == 1
+    finally:
+        cam.close()
+        ack.destroy()
+        for s in (cam.psf_stream, cam.strehl_stream):
+            s.destroy()
