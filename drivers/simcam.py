@@ -50,8 +50,13 @@ class SimConfigError(DriverError):
         super().__init__(f"{key} = {value!r}: expected {expected}")
 
 
-def bench_config_from(sim: dict, rate_hz: float):
-    """BenchConfig from the ``camera.sim`` section (unknown keys are an error)."""
+TEST_CHANNEL = 2
+"""The tweeter channel calibration and dataset pokes go through (dm01disp02)."""
+
+
+def bench_config_from(sim: dict, rate_hz: float, camera_dtype: str = "uint16"):
+    """BenchConfig from the ``camera.sim`` section (unknown keys are an error); the WFS
+    frames' dtype defaults to the camera stream's."""
     from .bench.bench import BenchConfig, BenchConfigError
     fields = {f.name: f for f in dataclasses.fields(BenchConfig)}
     opts = {k: v for k, v in (sim or {}).items() if k not in SIM_KEYS}
@@ -66,7 +71,8 @@ def bench_config_from(sim: dict, rate_hz: float):
         if fields[k].type == "bool" and not isinstance(v, bool):
             raise SimConfigError(f"camera.sim.{k}", v, "true or false")
     opts.setdefault("frame_rate_hz", rate_hz)
-    opts.setdefault("wfs_dtype", "uint16")
+    opts.setdefault("wfs_dtype", camera_dtype if camera_dtype in ("uint16", "float32")
+                    else "uint16")
     try:
         return BenchConfig(**opts)
     except BenchConfigError as exc:
@@ -346,7 +352,7 @@ def check_sim_camera(cfg: dict):
             list(cfg["dms"]["woofer"]["shape"]) != [11, 11]:
         raise DriverError("the simulated bench has an 11x11 woofer and a 50x50 tweeter "
                           "(dms.woofer.shape, dms.tweeter.shape)")
-    bc = bench_config_from(sim, cam["rate_hz"])
+    bc = bench_config_from(sim, cam["rate_hz"], cam["dtype"])
     if "lockstep" in sim and not isinstance(sim["lockstep"], bool):
         raise SimConfigError("camera.sim.lockstep", sim["lockstep"], "true or false")
     for key, integer, lo in (("loop_delay", True, 1), ("lockstep_timeout_s", False, 1e-9),
@@ -357,10 +363,15 @@ def check_sim_camera(cfg: dict):
     n = cfg["dms"]["channels"]
     ch = sim.get("turbulence_channel", 10)
     loop_ch = cfg["controller"]["tweeter_channel"]
-    if not (_finite_number(ch, True) and 0 <= ch < n and ch != loop_ch):
+    if not (_finite_number(ch, True) and 0 <= ch < n and ch not in (loop_ch, TEST_CHANNEL)):
         raise SimConfigError("camera.sim.turbulence_channel", ch,
                              f"a DM channel in 0..{n - 1} (dms.channels) other than the "
-                             f"loop's (controller.tweeter_channel {loop_ch})")
+                             f"loop's (controller.tweeter_channel {loop_ch}) and the test "
+                             f"channel {TEST_CHANNEL} (rtcctl calibrate and dataset poke it)")
+    if bc.wfs_dtype != cam["dtype"]:
+        raise SimConfigError("camera.sim.wfs_dtype", bc.wfs_dtype,
+                             f"camera.dtype ({cam['dtype']}): the bench's frames go to that "
+                             f"stream (uint16 or float32)")
     return bc
 
 

@@ -158,7 +158,11 @@ class BenchConfig:
         require(int(self.threads) == self.threads and self.threads >= 1, "threads", "an integer >= 1")
         require(self.wfs_dtype in ("float32", "uint16"), "wfs_dtype", "'float32' or 'uint16'")
         require(self.field_stop in ("square", "circular"), "field_stop", "'square' or 'circular'")
-        require(2 <= self.lab_modes <= 2210, "lab_modes", "an integer in [2, 2210]")
+        # modes 0 and 1 are tip and tilt, which the lab screen leaves out: 2 gave none at all
+        require(3 <= self.lab_modes <= 2210, "lab_modes", "an integer in [3, 2210]")
+        require(int(self.seed) == self.seed and self.seed >= 0, "seed", "an integer >= 0")
+        require(-10 <= self.magnitude <= 30, "magnitude",
+                "a magnitude in [-10, 30] (its photons per frame must be countable)")
         require(self.pupil_pixels in (60, 120, 240, 480), "pupil_pixels",
                 "60, 120, 240 or 480 (samples across the 60/56 x D pupil grid)")
         require(np.isfinite(self.pyramid_edge_rounding) and self.pyramid_edge_rounding >= 0,

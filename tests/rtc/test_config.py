@@ -99,6 +99,12 @@ def test_a_config_that_is_not_utf8_or_not_a_mapping_with_overrides(tmp_path, ass
     ({"loop_delay": -3}, "camera.sim.loop_delay", ">= 1"),
     ({"lockstep": "maybe"}, "camera.sim.lockstep", "true or false"),
     ({"turbulence_channel": 3}, "camera.sim.turbulence_channel", "other than the loop's"),
+    # each of these passed rtcd check and then crashed the camera, or did something else
+    ({"turbulence_channel": 2}, "camera.sim.turbulence_channel", "the test channel 2"),
+    ({"wfs_dtype": "float32"}, "camera.sim.wfs_dtype", "camera.dtype (uint16)"),
+    ({"seed": -1}, "camera.sim.seed", "an integer >= 0"),
+    ({"magnitude": -60}, "camera.sim.magnitude", "a magnitude in [-10, 30]"),
+    ({"lab_modes": 2}, "camera.sim.lab_modes", "an integer in [3, 2210]"),
     ({"nosuch": 1}, "camera.sim", "unknown: ['nosuch']"),
 ])
 def test_the_simulated_camera_is_checked_at_load(tmp_path, assets, sim, key, fragment):
