@@ -131,8 +131,9 @@ class ExternalReconstructor:
     def next_frame(self, timeout_s: float = 1.0) -> Frame:
         """Wait for the next camera frame (streams.StreamTimeout after ``timeout_s``)."""
         self.camera.wait(timeout_s)
-        _, c = self.camera.stream.copy_frame(self._frame)
-        self._last = Frame(self._frame.copy(), c, self.camera.stream.atime_ns)
+        _, c, _, atime = self.camera.stream.copy_frame_labelled(self._frame)
+        self.camera.copied(c)      # a frame that came during the copy is not done twice
+        self._last = Frame(self._frame.copy(), c, atime)
         self._t0 = time.perf_counter()
         return self._last
 

@@ -597,6 +597,31 @@ class Stream:
                 raise StreamError(self.name, f"could not copy an untorn frame in {limit_s:g} s: "
                                              "the writer never paused")
 
+    def copy_frame_labelled(self, out: np.ndarray | None = None, limit_s: float = 0.05):
+        """As :meth:`copy_frame`, with the frame's own cnt1 and acquisition time:
+        ``(array, cnt0, cnt1, atime_ns)``.
+
+        Read inside the untorn copy (a writer sets cnt1 and atime before it
+        moves cnt0): read after it, a frame written in between lent its labels
+        to the one copied, which then came twice and the next one not at all.
+        """
+        if out is None:
+            out = np.empty(self.layout.shape, self.layout.dtype)
+        cnt, wflag, cnt1, atime = self._cnt0, self._write, self._cnt1, self._atime
+        end = None
+        while True:
+            c = cnt[0]
+            if not wflag[0]:
+                np.copyto(out, self.data)
+                label, s, ns = cnt1[0], atime[0], atime[1]
+                if not wflag[0] and cnt[0] == c:
+                    return out, int(c), int(label), int(s) * 1_000_000_000 + int(ns)
+            if end is None:
+                end = time.perf_counter() + limit_s
+            elif time.perf_counter() > end:
+                raise StreamError(self.name, f"could not copy an untorn frame in {limit_s:g} s: "
+                                             "the writer never paused")
+
     def cb_slot(self, cnt0: int) -> int | None:
         """Circular-buffer slot holding frame ``cnt0``, or None when overwritten or unwritten."""
         if self.cb_records is None:

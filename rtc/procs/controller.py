@@ -247,10 +247,8 @@ class ControllerWorker(Worker):
         s = self.reader.stream
         if self.reader.reopened != self._reopened and not self._same_format(s):
             return     # a modal stream re-created with other frames: skipped, commands hold
-        _, c = s.copy_frame(self.y)
+        _, c, frame, atime = s.copy_frame_labelled(self.y)
         self.reader.copied(c)      # a modal frame that came during the copy: not read twice
-        frame = s.cnt1
-        atime = s.atime_ns
         if frame != 0 and frame == self.last_frame:   # one camera frame integrated once
             self._duplicate(frame, s)
             return

@@ -209,9 +209,8 @@ class ReconstructorWorker(Worker):
             self._reopened = self.reader.reopened
             if self.reader.problem:
                 log.warning("camera stream %s: %s", self.names["input"], self.reader.problem)
-        _, c = s.copy_frame(self.frame)
+        _, c, _, atime = s.copy_frame_labelled(self.frame)
         self.reader.copied(c)      # a frame that came during the copy is not done twice
-        atime = s.atime_ns
         if self.saturation is not None and self.frame.max() >= self.saturation \
                 and self._saturated(c):
             return

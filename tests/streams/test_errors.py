@@ -254,3 +254,33 @@ def test_a_frame_copied_after_a_wait_is_not_returned_again(shm_dir):
         r.wait(0.2)                             # frame 2 was had already
     r.close()
     s.destroy()
+
+
+def test_a_labelled_copy_carries_the_copied_frames_own_cnt1_and_time(tmp_path):
+    """cnt1 and atime read after copy_frame could belong to a frame written in between:
+    the controller then took frame N's modes for N+1 and dropped the real N+1 as a
+    duplicate (10 in 19,226 frames of a free-running bench)."""
+    import threading
+    s = Stream.create("labels", (64,), np.int64, directory=tmp_path)
+    r = Stream.open("labels", directory=tmp_path)
+    stop = threading.Event()
+
+    def writer():
+        k = 0
+        while not stop.is_set():
+            k += 1
+            s.write(np.full(64, k, np.int64), atime_ns=k * 1000, cnt1=k)
+
+    t = threading.Thread(target=writer)
+    t.start()
+    try:
+        bad = 0
+        for _ in range(20000):
+            frame, _, cnt1, atime = r.copy_frame_labelled()
+            bad += not (frame[0] == cnt1 and atime == cnt1 * 1000 and (frame == cnt1).all())
+        assert bad == 0
+    finally:
+        stop.set()
+        t.join()
+        r.close()
+        s.destroy()
