@@ -299,6 +299,15 @@ class Daemon:
                 raise protocol.CommandError("not_ready", f"cannot close the loop: the {name} "
                                                          f"{why}")
 
+    def _recent_rate(self) -> float | None:
+        """Camera frames per second over the last few seconds (the reconstructor's without
+        a camera process): a stall shows at once, not diluted by the whole uptime."""
+        for name in ("camera", "reconstructor"):
+            c = self.sup.children.get(name)
+            if c is not None and c.state == "running":
+                return c.recent_rate()
+        return None
+
     def _send_worker(self, name: str, msg: dict) -> None:
         self.wk.send_multipart([name.encode(), protocol.encode(msg)])
 
@@ -346,6 +355,7 @@ class Daemon:
             return
         if kind in ("status", "exit"):
             c.last_status = msg
+            c.note_frames(msg.get("frames"), c.last_seen)
             if msg.get("tripped") and c.role == "dm":
                 self._open_loop(f"saturation trip on the {name}")
             elif msg.get("refusing") and c.role == "dm":
@@ -537,10 +547,7 @@ class Daemon:
                 "leak": ctl.get("leak"), "tt_gain": ctl.get("tt_gain"),
                 "reconstructor": (f"external ({self.streams['modes']})"
                                   if self.cfg["reconstructor"]["external"] else rec.get("model")),
-                "frame_rate_hz": (cam.get("frames", 0) / cam["uptime_s"]
-                                  if cam.get("uptime_s") else
-                                  rec.get("frames", 0) / rec["uptime_s"]   # no camera process
-                                  if rec.get("uptime_s") else None),
+                "frame_rate_hz": self._recent_rate(),
                 "seconds_since_frame": rec.get("seconds_since_frame",
                                                ctl.get("seconds_since_input")),
                 "dropped": {"reconstructor": rec.get("missed"),

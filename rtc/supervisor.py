@@ -15,6 +15,10 @@ from pathlib import Path
 log = logging.getLogger("rtcd.supervisor")
 
 
+RATE_WINDOW_S = 3.0
+"""The frame rate in status is measured over about this many seconds."""
+
+
 @dataclass
 class Child:
     """One supervised process."""
@@ -30,6 +34,24 @@ class Child:
     last_seen: float = 0.0
     started_at: float = 0.0
     pids: list = field(default_factory=list)
+    rate_samples: list = field(default_factory=list)   # (monotonic s, frames) of recent statuses
+
+    def note_frames(self, frames, now: float) -> None:
+        """Keep the frame counts of the last few seconds' statuses (for a recent rate)."""
+        if not isinstance(frames, (int, float)):
+            return
+        if self.rate_samples and frames < self.rate_samples[-1][1]:
+            self.rate_samples.clear()          # a restarted process counts from 0
+        self.rate_samples.append((now, frames))
+        while len(self.rate_samples) > 2 and now - self.rate_samples[0][0] > RATE_WINDOW_S:
+            self.rate_samples.pop(0)
+
+    def recent_rate(self) -> float | None:
+        """Frames per second over the last RATE_WINDOW_S (None before two statuses)."""
+        if len(self.rate_samples) < 2:
+            return None
+        (t0, f0), (t1, f1) = self.rate_samples[0], self.rate_samples[-1]
+        return (f1 - f0) / (t1 - t0) if t1 > t0 else None
 
     @property
     def pid(self):

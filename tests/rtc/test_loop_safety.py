@@ -430,3 +430,19 @@ def test_an_interrupt_while_rtcd_starts_stops_it(rtc_env, assets, tmp_path, monk
     assert wait_until(lambda: os.listdir(rtc_env["shm"]) == [] and
                       os.listdir(rtc_env["run"]) == [], 10), (os.listdir(rtc_env["shm"]),
                                                               os.listdir(rtc_env["run"]))
+
+
+def test_the_frame_rate_in_status_is_recent_not_a_lifetime_average():
+    """A bench stalled at 1 frame/s showed 101 Hz: frames over the whole uptime."""
+    from rtc.supervisor import Child
+    c = Child("camera", "camera", {})
+    assert c.recent_rate() is None
+    for t in range(0, 11):                      # 100 frames/s for 10 s
+        c.note_frames(100 * t, float(t))
+    assert c.recent_rate() == pytest.approx(100.0)
+    for t in range(11, 15):                     # then stalled
+        c.note_frames(1000 + (t - 10), float(t))
+    assert c.recent_rate() < 2.0
+    c.note_frames(5, 15.0)                      # restarted: counts from 0 again
+    c.note_frames(205, 16.0)
+    assert c.recent_rate() == pytest.approx(200.0)
