@@ -197,7 +197,7 @@ class SimCamera(CameraDriver):
             raise DriverError(f"simulated bench: {exc}") from None
 
     def close(self) -> None:
-        for attr in ("woofer", "tweeter", "woofer_src", "tweeter_src", "turb", "ack"):
+        for attr in ("woofer", "tweeter", "woofer_src", "tweeter_src", "turb", "ack", "skips"):
             s = getattr(self, attr, None)
             if s is not None:
                 s.close()
@@ -237,6 +237,23 @@ class SimCamera(CameraDriver):
                 setattr(self, attr, new)
                 log.info("simulated bench: following the re-created %s", old.name)
 
+    def _skip_marks(self):
+        """The reconstructor's timing stream, where a skipped frame's number comes with NaN
+        (None while there is none)."""
+        name = self.names.get("recon_time")
+        if name is None:
+            return None
+        s = getattr(self, "skips", None)
+        if s is not None and s.is_stale():
+            s.close()
+            s = self.skips = None
+        if s is None:
+            try:
+                s = self.skips = Stream.open(name)
+            except StreamError:
+                return None
+        return s
+
     def _wait_for_loop(self, k: int, turb_cnt0: int | None) -> None:
         """Wait until the mirrors hold the answer to frame k - delay and frame k's turbulence."""
         ch_t, ch_w = self.loop_channels
@@ -245,12 +262,22 @@ class SimCamera(CameraDriver):
         ack = self._loop_ack() if target >= 1 else None
         if ack is not None:
             a = ack.data
-            # an answer is to a frame this camera made: one at k or beyond is the previous
-            # camera's (after rtcctl restart camera), not an answer to frame target
-            if not _Wait.until(lambda: target <= int(a[0]) < k, self.timeout_s):
+            skips = self._skip_marks()
+
+            def answered():
+                # an answer is to a frame this camera made: one at k or beyond is the
+                # previous camera's (after rtcctl restart camera), not one to frame target
+                if target <= int(a[0]) < k:
+                    return True
+                # the reconstructor skipped frame target (no flux, saturated): no answer
+                # is coming, the mirrors hold
+                return skips is not None and target <= int(skips._cnt1[0]) < k \
+                    and np.isnan(skips.data[0])
+            if not _Wait.until(answered, self.timeout_s):
                 self._timed_out(f"the loop's answer to frame {target}")
                 return
-            need_t, need_w = int(a[1]), int(a[2])
+            if target <= int(a[0]) < k:
+                need_t, need_w = int(a[1]), int(a[2])
         ts, ws = self.tweeter_src.data, self.woofer_src.data
         turb_ch = self.turbulence_channel
 

@@ -296,11 +296,13 @@ class ControllerWorker(Worker):
                 self._bad_input(frame, "tip-tilt")
         self._acknowledge(frame, atime)
         now = time.clock_gettime_ns(time.CLOCK_REALTIME)
-        self.time_stream.copy_frame(self.recon_us)
+        _, _, timed, _ = self.time_stream.copy_frame_labelled(self.recon_us)
         latency = (now - atime) / 1e3
         self.compute_us.add((time.perf_counter() - t0) * 1e6)
         self.latency_us.add(latency)
-        self.overhead_us.add(latency - float(self.recon_us[0]) - self.project_us.last)
+        recon_us = float(self.recon_us[0])
+        if timed == frame and math.isfinite(recon_us):   # not a later frame's, nor a skip mark
+            self.overhead_us.add(latency - recon_us - self.project_us.last)
 
     def _check_streams(self) -> None:
         """Besides the watched outputs: the reconstructor's tip-tilt and timing streams,

@@ -213,6 +213,7 @@ class ReconstructorWorker(Worker):
         self.reader.copied(c)      # a frame that came during the copy is not done twice
         if self.saturation is not None and self.frame.max() >= self.saturation \
                 and self._saturated(c):
+            self._mark_skipped(c, atime)
             return
         try:
             self.pre(self.frame, out=self.image)
@@ -220,6 +221,7 @@ class ReconstructorWorker(Worker):
             self.bad_frames += 1
             if worth_logging(self.bad_frames):
                 log.warning("frame %d skipped (%d so far): %s", c, self.bad_frames, exc)
+            self._mark_skipped(c, atime)
             return
         t1 = time.perf_counter()
         self.model.apply(self.image, out=self.modes)
@@ -239,6 +241,13 @@ class ReconstructorWorker(Worker):
         self.compute_us.add(self.time_us[0])
         self.total_us.add((time.perf_counter() - t0) * 1e6)
         self.frames += 1
+
+    def _mark_skipped(self, c: int, atime: int) -> None:
+        """A skipped frame writes no modes (the loop holds), but its number goes out on
+        the timing stream with NaN for the time: who waits for an answer to every frame
+        (the simulated bench's lockstep) knows none is coming."""
+        self.time_us[0] = np.nan
+        self.out_time.write(self.time_us, atime_ns=atime, cnt1=c)
 
     def _saturated(self, c: int) -> bool:
         """Whether more than SATURATED_FRACTION of the frame's pixels are saturated (the

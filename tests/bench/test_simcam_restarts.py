@@ -73,3 +73,27 @@ def test_a_previous_cameras_answer_is_not_taken_for_this_ones(mirrors):
         ack.destroy()
         for s in (cam.psf_stream, cam.strehl_stream):
             s.destroy()
+
+
+def test_a_frame_the_reconstructor_skipped_does_not_stall_the_lockstep(mirrors):
+    """A frame without flux or saturated gets no answer (the loop holds): the bench waited
+    out its timeout on each (1 frame/s at magnitude 19 or ND0)."""
+    names = dict(NAMES, recon_time="aol1_recontime")
+    ack = Stream.create("aol1_loopack", (3,), np.int64)
+    timing = Stream.create("aol1_recontime", (1,), np.float32)
+    config = bench_config_from({"turbulence_mode": "none", "seed": 1, "pupil_pixels": 60},
+                               2000)
+    cam = SimCamera(config, names, "dm01", lockstep=True, lockstep_timeout_s=0.05)
+    cam.open()
+    try:
+        cam.read(1.0)                                        # frame 1
+        timing.write(np.array([np.nan], np.float32), cnt1=1)   # the reconstructor skipped it
+        cam.read(1.0)                                        # frame 2: no wait for 1
+        assert cam.lockstep_timeouts == 0
+        timing.write(np.array([250.0], np.float32), cnt1=2)  # frame 2 was reconstructed...
+        cam.read(1.0)                                        # ...but not answered yet
+        assert cam.lockstep_timeouts == 1
+    finally:
+        cam.close()
+        for s in (ack, timing, cam.psf_stream, cam.strehl_stream):
+            s.destroy()

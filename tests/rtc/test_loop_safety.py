@@ -193,6 +193,13 @@ def test_saturated_frames_are_skipped(foreign_camera_loop):
     assert then["frames"] == first["frames"]
     assert then["command_rms_nm"] == first["command_rms_nm"]
     assert "pixels saturated" in d.logs()
+    # each skipped frame's number goes out on the timing stream with NaN (the bench's
+    # lockstep waits for no answer to it)
+    timing = Stream.open("aol1_recontime")
+    try:
+        assert np.isnan(timing.data[0]) and timing.cnt1 > 0
+    finally:
+        timing.close()
 
 
 def test_a_restarted_frame_count_cancels_a_scheduled_loop_change(foreign_camera_loop):
