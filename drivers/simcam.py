@@ -31,7 +31,7 @@ import numpy as np
 
 from streams import Stream, StreamError
 
-from .base import CameraDriver, CameraFrame, DriverError, worth_logging
+from .base import CameraDriver, CameraFrame, CameraTimeout, DriverError, worth_logging
 
 log = logging.getLogger("rtcd.simcam")
 
@@ -67,7 +67,7 @@ def bench_config_from(sim: dict, rate_hz: float, camera_dtype: str = "uint16"):
     for k, v in opts.items():       # numbers must be numbers, and finite
         if fields[k].type in ("float", "int") and not _finite_number(v, fields[k].type == "int"):
             raise SimConfigError(f"camera.sim.{k}", v, "a finite " + (
-                "integer" if fields[k].type == "int" else "number"))
+                "integer" if fields[k].type == "int" else "number") + _yaml_hint(v))
         if fields[k].type == "bool" and not isinstance(v, bool):
             raise SimConfigError(f"camera.sim.{k}", v, "true or false")
     opts.setdefault("frame_rate_hz", rate_hz)
@@ -297,6 +297,11 @@ class SimCamera(CameraDriver):
     def read(self, timeout_s: float) -> CameraFrame:
         k = self.frame_number + 1
         now = time.perf_counter()
+        if not self.lockstep and self._next - now > timeout_s:
+            # a slow free-running bench: the caller gets control back (to see a stop
+            # request) instead of sleeping through a whole long frame period
+            time.sleep(timeout_s)
+            raise CameraTimeout(f"simulated bench: next frame in {self._next - now:.3f} s")
         if now >= self._next_follow:
             self._next_follow = now + FOLLOW_EVERY_S
             self._follow_mirrors()
@@ -358,6 +363,16 @@ class SimCamera(CameraDriver):
         return float(np.median(ring[1:n + 1] if n < len(ring) else ring)) if n else None
 
 
+def _yaml_hint(v) -> str:
+    """For a number YAML read as text (1e6, 1.0e5): how to write it."""
+    try:
+        float(v) if isinstance(v, str) else None
+    except ValueError:
+        return ""
+    return (f" (YAML reads {v} as text: write it with a dot and a signed exponent, e.g. "
+            f"1.0e+5 or 1.0e-3)") if isinstance(v, str) else ""
+
+
 def _finite_number(v, integer: bool) -> bool:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         return False
@@ -382,11 +397,13 @@ def check_sim_camera(cfg: dict):
     bc = bench_config_from(sim, cam["rate_hz"], cam["dtype"])
     if "lockstep" in sim and not isinstance(sim["lockstep"], bool):
         raise SimConfigError("camera.sim.lockstep", sim["lockstep"], "true or false")
-    for key, integer, lo in (("loop_delay", True, 1), ("lockstep_timeout_s", False, 1e-9),
-                             ("turbulence_ramp_s", False, 0.0)):
-        if key in sim and not (_finite_number(sim[key], integer) and sim[key] >= lo):
+    for key, integer, lo, hi in (("loop_delay", True, 1, 1000),
+                                 ("lockstep_timeout_s", False, 1e-9, 10.0),
+                                 ("turbulence_ramp_s", False, 0.0, math.inf)):
+        if key in sim and not (_finite_number(sim[key], integer) and lo <= sim[key] <= hi):
             raise SimConfigError(f"camera.sim.{key}", sim[key], "a finite " + (
-                "integer" if integer else "number") + f" >= {lo:g}")
+                "integer" if integer else "number") + f" >= {lo:g}" +
+                (f" and <= {hi:g}" if hi < math.inf else ""))
     n = cfg["dms"]["channels"]
     ch = sim.get("turbulence_channel", 10)
     loop_ch = cfg["controller"]["tweeter_channel"]

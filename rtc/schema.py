@@ -87,9 +87,10 @@ def _expect_number(key, value, f: Field, integer: bool):
             float(value)
         except ValueError:
             pass
-        else:   # YAML 1.1 reads 1e5 (no dot) as text
+        else:   # YAML 1.1 reads 1e5, 1.0e5 and 1e-3 as text: it wants a dot and a sign
             raise ConfigError(key, value, f"{what} (YAML reads {value} as text: write it "
-                                          "with a dot before the exponent, e.g. 1.0e5)")
+                                          "with a dot and a signed exponent, e.g. 1.0e+5 "
+                                          "or 1.0e-3)")
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(key, value, what)
     if integer and int(value) != value:

@@ -97,3 +97,24 @@ def test_a_frame_the_reconstructor_skipped_does_not_stall_the_lockstep(mirrors):
         cam.close()
         for s in (ack, timing, cam.psf_stream, cam.strehl_stream):
             s.destroy()
+
+
+def test_a_slow_free_running_bench_returns_within_the_read_timeout(mirrors):
+    """At frame_rate_hz 0.01 the camera slept through the whole 100 s period and rtcctl
+    stop had to kill it."""
+    import time
+    from drivers.base import CameraTimeout
+    config = bench_config_from({"turbulence_mode": "none", "seed": 1, "pupil_pixels": 60,
+                                "frame_rate_hz": 0.01}, 2000)
+    cam = SimCamera(config, NAMES, "dm01", lockstep=False)
+    cam.open()
+    try:
+        cam.read(0.1)                                  # the first frame at once
+        t0 = time.monotonic()
+        with pytest.raises(CameraTimeout, match="next frame in"):
+            cam.read(0.1)
+        assert time.monotonic() - t0 < 1.0
+    finally:
+        cam.close()
+        for s in (cam.psf_stream, cam.strehl_stream):
+            s.destroy()

@@ -105,6 +105,8 @@ def test_a_config_that_is_not_utf8_or_not_a_mapping_with_overrides(tmp_path, ass
     ({"seed": -1}, "camera.sim.seed", "an integer >= 0"),
     ({"magnitude": -60}, "camera.sim.magnitude", "a magnitude in [-10, 30]"),
     ({"lab_modes": 2}, "camera.sim.lab_modes", "an integer in [3, 2210]"),
+    ({"lockstep_timeout_s": 1000.0}, "camera.sim.lockstep_timeout_s", "<= 10"),
+    ({"seeing_arcsec": "1e6"}, "camera.sim.seeing_arcsec", "write it with a dot and a signed"),
     ({"nosuch": 1}, "camera.sim", "unknown: ['nosuch']"),
 ])
 def test_the_simulated_camera_is_checked_at_load(tmp_path, assets, sim, key, fragment):
