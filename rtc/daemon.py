@@ -282,9 +282,11 @@ class Daemon:
             if c is None:
                 continue
             if c.state != "running" or not c.alive():
+                hint = ("wait until it runs (rtcctl status)" if c.state in ("new", "starting")
+                        and c.alive() else f"rtcctl restart {name}")
                 raise protocol.CommandError(
                     "not_ready", f"cannot close the loop: the {name} process is {c.state} "
-                                 f"(rtcctl restart {name})")
+                                 f"({hint})")
             if c.last_status.get("replaced_streams"):
                 raise protocol.CommandError(
                     "not_ready", f"cannot close the loop: the {name}'s stream(s) "
