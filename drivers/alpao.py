@@ -21,7 +21,8 @@ from typing import Callable
 import numpy as np
 
 from drivers.base import (ABSURD_FULL_SCALES, CommandRefused, DMDriver, DriverError,
-                          SaturationMonitor, check_calibration, missing_sdk)
+                          SaturationMonitor, check_calibration, missing_sdk,
+                          released_on_failure)
 
 log = logging.getLogger(__name__)
 
@@ -153,7 +154,7 @@ class AlpaoDM(DMDriver):
             dm = sdk.DM(self.serial)
         except Exception as exc:
             raise DriverError(f"ALPAO DM {self.serial!r}: asdk.DM() failed: {exc}") from exc
-        try:
+        with released_on_failure(dm.Stop, f"ALPAO DM {self.serial}: Stop()"):
             try:
                 n_reported = dm.Get("NBOfActuator")
                 n = float(n_reported)
@@ -166,13 +167,6 @@ class AlpaoDM(DMDriver):
                     f"supports the DM97 ({ALPAO97_N_ACTUATORS} actuators). Check the serial "
                     f"number and the SDK's configuration files."
                 )
-        except BaseException:
-            try:
-                dm.Stop()               # the SDK's handle is released whatever failed
-            except Exception as exc:
-                log.error("ALPAO DM %s: Stop() after a failed open failed too: %s",
-                          self.serial, exc)
-            raise
         self._dm = dm
         log.info("ALPAO DM %s open", self.serial)
 

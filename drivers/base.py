@@ -14,6 +14,7 @@ missing the driver raises `DriverUnavailable` with a message built by
 from __future__ import annotations
 
 import abc
+import contextlib
 import logging
 import math
 import numbers
@@ -46,6 +47,20 @@ ABSURD_FULL_SCALES = 10.0
 """A DM command further than this many times its full range from anything the mirror
 can do is refused rather than clipped: no servo asks for it, and clipping one such value
 after the ALPAO's mean removal would drive every other actuator to its stop."""
+
+
+@contextlib.contextmanager
+def released_on_failure(release: Callable[[], object], what: str):
+    """Run the block; if it fails, call ``release()`` (the SDK's close of a handle just
+    opened), log a failure of that too, and re-raise the first."""
+    try:
+        yield
+    except BaseException:
+        try:
+            release()
+        except Exception as exc:  # noqa: BLE001 - the first failure is the one raised
+            log.error("%s after a failed open failed too: %s", what, exc)
+        raise
 
 
 def check_calibration(name: str, value) -> float:

@@ -24,7 +24,8 @@ from typing import Callable
 import numpy as np
 
 from drivers.base import (ABSURD_FULL_SCALES, CommandRefused, DMDriver, DriverError,
-                          SaturationMonitor, check_calibration, missing_sdk)
+                          SaturationMonitor, check_calibration, missing_sdk,
+                          released_on_failure)
 
 log = logging.getLogger(__name__)
 
@@ -198,7 +199,7 @@ class BmcDM(DMDriver):
             raise DriverError(
                 f"BMC DM {self.serial!r}: open_dm failed with code {code}: {dm.error_string(code)}"
             )
-        try:
+        with released_on_failure(dm.close_dm, f"BMC DM {self.serial}: close_dm()"):
             try:
                 n_channels = int(dm.num_actuators())
             except Exception as exc:
@@ -209,13 +210,6 @@ class BmcDM(DMDriver):
                     f"BMC DM {self.serial!r} has {n_channels} actuators but the actuator map "
                     f"refers to index {int(self._actuator_index.max())}: wrong map for this DM"
                 )
-        except BaseException:
-            try:
-                dm.close_dm()           # the SDK's handle is released whatever failed
-            except Exception as exc:
-                log.error("BMC DM %s: close_dm() after a failed open failed too: %s",
-                          self.serial, exc)
-            raise
         self._bmc, self._dm = sdk, dm
         self._command = np.zeros(n_channels, dtype=np.float64)
         log.info("BMC DM %s open, %d channels, %d mapped", self.serial, n_channels, self.n_actuators)

@@ -581,21 +581,8 @@ class Stream:
         change across the copy, retrying for up to ``limit_s`` seconds when a
         writer interfered.
         """
-        if out is None:
-            out = np.empty(self.layout.shape, self.layout.dtype)
-        cnt, wflag = self._cnt0, self._write
-        end = None
-        while True:
-            c = cnt[0]
-            if not wflag[0]:
-                np.copyto(out, self.data)
-                if not wflag[0] and cnt[0] == c:
-                    return out, int(c)
-            if end is None:
-                end = time.perf_counter() + limit_s
-            elif time.perf_counter() > end:
-                raise StreamError(self.name, f"could not copy an untorn frame in {limit_s:g} s: "
-                                             "the writer never paused")
+        out, c, _, _ = self.copy_frame_labelled(out, limit_s)
+        return out, c
 
     def copy_frame_labelled(self, out: np.ndarray | None = None, limit_s: float = 0.05):
         """As :meth:`copy_frame`, with the frame's own cnt1 and acquisition time:
