@@ -78,6 +78,10 @@ _RUN_ARGS = ("batch_size", "lr", "lr_decay", "l2_last", "eps_nm", "seed", "split
              "fresh_params", "freeze_last", "emphasis")
 
 
+_SETUP_ARGS = ("crop_size", "crop_centres", "norm_constant", "basis", "m2c")
+"""Options that shape the preprocessing and the mode description of a new run only."""
+
+
 # --------------------------------------------------------------------- data
 class FrameDataset(Dataset):
     """(image4, coeffs) pairs of a subset of a :class:`ChunkedDataset`.
@@ -527,6 +531,11 @@ def _train(args, d: _Dist) -> int:
                     _log(d, f"resume: using the checkpoint's {key}={saved!r} "
                             f"(command line {getattr(args, key)!r})")
                 setattr(args, key, saved)
+            defaults = build_parser()
+            for key in _SETUP_ARGS:       # made the checkpoint's preprocessing and modes
+                if getattr(args, key) != defaults.get_default(key):
+                    _log(d, f"resume: --{key.replace('_', '-')} {getattr(args, key)!r} is "
+                            f"not used: the checkpoint's preprocessing and modes are kept")
         else:
             _log(d, f"resume: no checkpoint in {args.out}, starting from scratch")
     data = ChunkedDataset(args.data)

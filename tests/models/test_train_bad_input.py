@@ -128,3 +128,13 @@ def test_a_signal_during_one_batch_epochs_stops_at_the_epoch_end(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_setup_options_given_with_resume_are_named_as_unused(two_sets, tmp_path, capsys):
+    a, _ = two_sets
+    out = tmp_path / "run"
+    assert _run(a, out, "--epochs", "2", "--stop-after-batches", "1") == 0
+    assert _run(a, out, "--epochs", "2", "--resume", "--crop-size", "48",
+                "--stop-after-batches", "1") == 0
+    text = capsys.readouterr()
+    assert "resume: --crop-size 48 is not used" in text.out + text.err
