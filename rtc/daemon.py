@@ -301,12 +301,23 @@ class Daemon:
                 raise protocol.CommandError("not_ready", f"cannot close the loop: the {name} "
                                                          f"{why}")
 
+    def _seconds_since_frame(self) -> float | None:
+        """From the reconstructor (the controller without one), and only while it runs:
+        a dead process's last report would show the loop fed (None then; its state says
+        why)."""
+        for name, key in (("reconstructor", "seconds_since_frame"),
+                          ("controller", "seconds_since_input")):
+            c = self.sup.children.get(name)
+            if c is not None:
+                return c.last_status.get(key) if c.state == "running" and c.alive() else None
+        return None
+
     def _recent_rate(self) -> float | None:
         """Camera frames per second over the last few seconds (the reconstructor's without
         a camera process): a stall shows at once, not diluted by the whole uptime."""
-        for name in ("camera", "reconstructor"):
-            c = self.sup.children.get(name)
-            if c is not None and c.state == "running":
+        for name in ("camera", "reconstructor", "controller"):   # a stream camera and an
+            c = self.sup.children.get(name)                         # external reconstructor:
+            if c is not None and c.state == "running":              # the controller's
                 return c.recent_rate()
         return None
 
@@ -550,8 +561,7 @@ class Daemon:
                 "reconstructor": (f"external ({self.streams['modes']})"
                                   if self.cfg["reconstructor"]["external"] else rec.get("model")),
                 "frame_rate_hz": self._recent_rate(),
-                "seconds_since_frame": rec.get("seconds_since_frame",
-                                               ctl.get("seconds_since_input")),
+                "seconds_since_frame": self._seconds_since_frame(),
                 "dropped": {"reconstructor": rec.get("missed"),
                             "controller": ctl.get("missed"),
                             "camera_skipped": cam.get("skipped")},

@@ -88,9 +88,9 @@ def _print_status(st: dict) -> None:
     print(f"rtcd {st['instance']}  config {st['config']}"
           + ("  (simulated)" if st.get("simulated") else ""))
     rate = st.get("frame_rate_hz")
-    print(f"loop {st['loop']}  gain {st['gain']}  leak {st['leak']}  tt-gain {st['tt_gain']}"
-          f"  frame rate {rate:.1f} Hz" if rate else
-          f"loop {st['loop']}  gain {st['gain']}  leak {st['leak']}  tt-gain {st['tt_gain']}")
+    loop = (f"loop {st['loop']}  gain {st['gain']}  leak {st['leak']}  tt-gain {st['tt_gain']}"
+            if "controller" in st.get("processes", {}) else "no controller (no loop)")
+    print(f"{loop}  frame rate {rate:.1f} Hz" if rate else loop)
     print(f"reconstructor {st['reconstructor']}")
     age = st.get("seconds_since_frame")
     external = str(st.get("reconstructor", "")).startswith("external")

@@ -33,6 +33,10 @@ from . import attach_or_create
 
 log = logging.getLogger("rtcd.controller")
 
+CNT1_UNUSED_AFTER = 20
+"""Modal frames in a row with the same cnt1 after which their writer is taken to set no
+camera frame number (the format does not require one) rather than to repeat a frame."""
+
 
 class ControllerWorker(Worker):
     role = "controller"
@@ -122,6 +126,9 @@ class ControllerWorker(Worker):
         self.last_input_at = None   # perf_counter of the last modal frame
         self.bad_inputs = 0
         self.duplicate_frames = 0
+        self.duplicate_run = 0      # duplicates in a row
+        self.cnt1_unused = False    # the modal frames carry no camera frame number
+        self.input_problem = None
         self._reopened = self.reader.reopened
         self._format_problem = None
         self.tt_seen = self.tt_stream.cnt0   # a tip-tilt signal is integrated once
@@ -200,10 +207,11 @@ class ControllerWorker(Worker):
 
     def _schedule_loop(self, closed: bool, at_frame: int):
         """Close or open the loop on camera frame ``at_frame`` (its command is the first)."""
-        if self.frames > 0 and self.last_frame == 0:
+        if self.frames > 0 and (self.last_frame == 0 or self.cnt1_unused):
             raise protocol.CommandError(
                 "not_ready", f"the modal frames on {self.names['modes']} carry no camera frame "
-                             "numbers (cnt1 is 0): a change scheduled for a frame would never "
+                             "numbers (cnt1 stays the same): a change scheduled for a frame "
+                             "would never "
                              "come; close or open now")
         if at_frame <= self.last_frame:
             raise protocol.CommandError(
@@ -247,11 +255,27 @@ class ControllerWorker(Worker):
         s = self.reader.stream
         if self.reader.reopened != self._reopened and not self._same_format(s):
             return     # a modal stream re-created with other frames: skipped, commands hold
-        _, c, frame, atime = s.copy_frame_labelled(self.y)
-        self.reader.copied(c)      # a modal frame that came during the copy: not read twice
-        if frame != 0 and frame == self.last_frame:   # one camera frame integrated once
-            self._duplicate(frame, s)
+        try:
+            _, c, frame, atime = s.copy_frame_labelled(self.y)
+        except StreamError as exc:   # another program's write flag stays set: skip, hold
+            self._unreadable(s, exc)
             return
+        self.input_problem = None
+        self.reader.copied(c)      # a modal frame that came during the copy: not read twice
+        if frame != 0 and frame == self.last_frame and not self.cnt1_unused:
+            self._duplicate(frame, s)   # one camera frame integrated once
+            if self.duplicate_run < CNT1_UNUSED_AFTER:
+                return
+            self.cnt1_unused = True     # a writer that never sets cnt1: every frame is new
+            log.warning("the frames on %s keep cnt1 = %d (%d in a row): taken as frames "
+                        "without a camera frame number; each new one is integrated, and a "
+                        "loop change cannot be scheduled for a frame", s.name, frame,
+                        self.duplicate_run)
+        elif frame != self.last_frame:
+            self.duplicate_run = 0
+            if self.cnt1_unused:
+                self.cnt1_unused = False
+                log.info("the frames on %s carry camera frame numbers again", s.name)
         self.last_input_at = t0
         if frame < self.last_frame and self.loop_at is not None:
             log.warning("camera frame numbers restarted (%d after %d: the camera stream was "
@@ -285,7 +309,10 @@ class ControllerWorker(Worker):
         tt_cnt = self.tt_stream.cnt0 if self.tt_enabled else self.tt_seen
         if tt_cnt != self.tt_seen:                     # a new tip-tilt signal only
             self.tt_seen = tt_cnt
-            self.tt_stream.copy_frame(self.tt_sig)
+            try:
+                self.tt_stream.copy_frame(self.tt_sig)
+            except StreamError:             # its writer's flag stays set: not integrated
+                self.tt_sig[:] = np.nan
             if math.isfinite(float(self.tt_sig.sum())):
                 np.dot(self.tt_matrix, self.tt_sig, out=self.tt_s)
                 integrate(self.tt_c, self.tt_s, self.tt_gy, self.tt_keep, self.tt_limit,
@@ -296,7 +323,10 @@ class ControllerWorker(Worker):
                 self._bad_input(frame, "tip-tilt")
         self._acknowledge(frame, atime)
         now = time.clock_gettime_ns(time.CLOCK_REALTIME)
-        _, _, timed, _ = self.time_stream.copy_frame_labelled(self.recon_us)
+        try:
+            _, _, timed, _ = self.time_stream.copy_frame_labelled(self.recon_us, limit_s=0.001)
+        except StreamError:
+            timed = None                    # not this frame's time: no overhead figure
         latency = (now - atime) / 1e3
         self.compute_us.add((time.perf_counter() - t0) * 1e6)
         self.latency_us.add(latency)
@@ -359,10 +389,21 @@ class ControllerWorker(Worker):
             log.warning("%s (%d so far)", self._format_problem, self.bad_inputs)
         return False
 
+    def _unreadable(self, s, exc) -> None:
+        """A modal frame that cannot be copied untorn (its writer's flag stays set): the
+        update is skipped, the commands hold; counted in bad_inputs and logged now and
+        then, instead of the process stopping on another program's flag."""
+        self.bad_inputs += 1
+        self.input_problem = exc.problem
+        if worth_logging(self.bad_inputs):
+            log.warning("%s: %s; update skipped, the commands hold (%d so far)", s.name,
+                        exc.problem, self.bad_inputs)
+
     def _duplicate(self, frame: int, s) -> None:
         """A second modal frame for the same camera frame (two programs writing the
         modal stream?): not integrated twice, which would double the gain."""
         self.duplicate_frames += 1
+        self.duplicate_run += 1
         if worth_logging(self.duplicate_frames):
             writers = sorted({int(p) for p in s.sem_write_pid if int(p) > 0})
             log.warning("camera frame %d came twice on %s (last writer PID %s): skipped, "
@@ -403,7 +444,8 @@ class ControllerWorker(Worker):
                 "leak": self.leak, "tt_gain": self.tt_gain, "tt_leak": self.tt_leak,
                 "modal_gains_mean": float(self.modal_gains.mean()),
                 "missed": self.reader.missed_total,
-                "input_problem": self._format_problem or self.reader.problem,
+                "input_problem": (self._format_problem or self.input_problem
+                                  or self.reader.problem),
                 "duplicate_frames": self.duplicate_frames, "n_modes": int(self.y.shape[0]),
                 "last_frame": self.last_frame, "external_reconstructor": self.external,
                 "seconds_since_input": None if self.last_input_at is None else

@@ -25,7 +25,7 @@ from models.errors import ModelError
 from models.metadata import frame_shape_problem
 from models.onnx_backend import check_output, load_reconstructor
 from models.preprocess import Preprocessor, pupil_fluxes
-from streams import Reader, Stream, StreamTimeout
+from streams import Reader, StreamError, StreamTimeout
 
 from .. import protocol
 from ..config import basis_problem, loop_streams
@@ -61,10 +61,10 @@ class ReconstructorWorker(Worker):
         self.fluxes = np.empty(4, np.float32)
         mode, cb = self.cfg["stream_mode"], self.cfg["stream_cb_frames"]
         self.out = attach_or_create(self.names["modes"], (model.n_modes,), np.float32, mode, cb)
-        self.out_tt = Stream.create(self.names["tip_tilt"], (2,), np.float32, mode=mode,
-                                    cbsize=cb)
-        self.out_time = Stream.create(self.names["recon_time"], (1,), np.float32, mode=mode,
-                                      cbsize=cb)
+        # another program's (CACAO's) streams of these names are written in place, as the
+        # modal one is, not replaced
+        self.out_tt = attach_or_create(self.names["tip_tilt"], (2,), np.float32, mode, cb)
+        self.out_time = attach_or_create(self.names["recon_time"], (1,), np.float32, mode, cb)
         self.time_us = np.zeros(1, np.float32)
         self.watched_streams = [self.out, self.out_tt, self.out_time]
         self.model_path = rec["model"]
@@ -72,6 +72,7 @@ class ReconstructorWorker(Worker):
         self.total_us = TimingRing()
         self.swaps = 0
         self.bad_frames = 0
+        self.input_problem = None
         self._reopened = self.reader.reopened
         sat = self.cfg["camera"].get("saturation_counts")
         if sat is None and np.issubdtype(self.frame.dtype, np.integer):
@@ -209,7 +210,16 @@ class ReconstructorWorker(Worker):
             self._reopened = self.reader.reopened
             if self.reader.problem:
                 log.warning("camera stream %s: %s", self.names["input"], self.reader.problem)
-        _, c, _, atime = s.copy_frame_labelled(self.frame)
+        try:
+            _, c, _, atime = s.copy_frame_labelled(self.frame)
+        except StreamError as exc:   # another program's write flag stays set: skip it
+            self.bad_frames += 1
+            self.input_problem = exc.problem
+            if worth_logging(self.bad_frames):
+                log.warning("%s: %s; frame skipped (%d so far)", s.name, exc.problem,
+                            self.bad_frames)
+            return
+        self.input_problem = None
         self.reader.copied(c)      # a frame that came during the copy is not done twice
         if self.saturation is not None and self.frame.max() >= self.saturation \
                 and self._saturated(c):
@@ -292,7 +302,8 @@ class ReconstructorWorker(Worker):
         if not hasattr(self, "reader"):
             return {}
         return {"model": self.model_path, "kind": self.model.kind, "n_modes": self.model.n_modes,
-                "missed": self.reader.missed_total, "input_problem": self.reader.problem,
+                "missed": self.reader.missed_total,
+                "input_problem": getattr(self, "input_problem", None) or self.reader.problem,
                 "swaps": self.swaps,
                 "bad_frames": self.bad_frames, "saturated_frames": self.saturated_frames,
                 "seconds_since_frame": round(time.perf_counter() - self.last_frame_at, 3),

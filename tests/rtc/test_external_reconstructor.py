@@ -174,3 +174,40 @@ def test_a_modal_stream_re_created_with_other_frames_is_not_integrated(
         assert _wait(lambda: d.call("status")["loop"] == "open")
     finally:
         bad.destroy()
+
+
+def test_a_writer_that_sets_no_frame_number_or_leaves_its_write_flag_set(
+        rtcd_factory, assets, tmp_path):
+    """A writer keeping cnt1 (the format does not require one) had every frame taken for
+    a duplicate ('no frame for 2.4 s' while it wrote at 300 Hz); a write flag left set
+    stopped the controller ('the writer never paused')."""
+    from streams import Stream
+    d = rtcd_factory(_external_config(tmp_path, assets))
+    d.wait_running()
+    modes = Stream.open("aol1_modevalWFS")
+    ctl = lambda: d.call("status")["processes"]["controller"]   # noqa: E731
+    try:
+        for _ in range(40):                      # the same cnt1, new frames
+            _write(modes, 0.0, 42)
+            time.sleep(0.005)
+        assert _wait(lambda: ctl()["frames"] >= 20)
+        assert "taken as frames without a camera frame number" in d.logs()
+        time.sleep(1.0)                          # the status has caught up
+        n = ctl()["frames"]
+        _write(modes, 0.0, 42)
+        assert _wait(lambda: ctl()["frames"] > n)   # integrated, not a duplicate
+        with pytest.raises(protocol.CommandError, match="carry no camera frame numbers"):
+            d.call("loop", state="close", at_frame=10 ** 6)
+        # a write flag left set: frames skipped, the controller runs on
+        modes._write[0] = 1                      # a new frame posted with the flag kept set
+        modes._cnt1[0] = 43
+        modes._cnt0[0] += 1
+        modes.sems.post_below(10)
+        assert _wait(lambda: ctl()["bad_inputs"] >= 1)
+        st = ctl()
+        assert st["state"] == "running" and "never paused" in (st["input_problem"] or "")
+        modes._write[0] = 0
+        _write(modes, 0.0, 44)
+        assert _wait(lambda: ctl()["last_frame"] == 44 and not ctl()["input_problem"])
+    finally:
+        modes.close()

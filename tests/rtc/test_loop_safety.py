@@ -270,9 +270,18 @@ def test_the_controller_reopens_the_tip_tilt_stream_of_a_restarted_reconstructor
         rtcd_factory, assets, tmp_path):
     d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
     d.wait_running()
-    d.call("restart", name="reconstructor")   # it re-creates aol1_ttWFS and the timing stream
+    tt = Stream.open("aol1_ttWFS")
+    inode = tt.inode
+    tt.close()
+    # a restarted reconstructor writes the tip-tilt and timing streams it finds in place
+    # (it used to re-create them, which the controller then re-opened)
+    d.call("restart", name="reconstructor")
     d.wait_running()
-    assert _wait(lambda: "re-opened aol1_ttWFS" in d.logs())
+    tt = Stream.open("aol1_ttWFS")
+    assert tt.inode == inode
+    c = tt.cnt0
+    tt.close()
+    assert _wait(lambda: Stream.open("aol1_ttWFS").cnt0 > c + 5)
     assert not _proc(d, "controller")["replaced_streams"]
     assert d.call("loop", state="close")["closed"] is True
 
@@ -453,3 +462,29 @@ def test_the_frame_rate_in_status_is_recent_not_a_lifetime_average():
     c.note_frames(5, 15.0)                      # restarted: counts from 0 again
     c.note_frames(205, 16.0)
     assert c.recent_rate() == pytest.approx(200.0)
+
+
+def test_a_camera_writer_that_leaves_its_write_flag_set_does_not_stop_the_reconstructor(
+        foreign_camera_loop):
+    """The reconstructor crashed on another program's write flag ('could not copy an
+    untorn frame: the writer never paused')."""
+    d, cam = foreign_camera_loop
+    rec = lambda: _proc(d, "reconstructor")   # noqa: E731
+    assert _wait(lambda: rec()["frames"] > 5)
+    cam.paused = True
+    time.sleep(0.1)
+    s = Stream.open("camwfs")
+    try:
+        s._write[0] = 1                 # a frame posted with the flag kept set
+        s._cnt0[0] += 1
+        s.sems.post_below(10)
+        assert _wait(lambda: rec()["bad_frames"] >= 1)
+        st = rec()
+        assert st["state"] == "running" and st["restarts"] == 0
+        assert "never paused" in (st["input_problem"] or "")
+        s._write[0] = 0
+    finally:
+        s.close()
+    cam.paused = False
+    n = rec()["frames"]
+    assert _wait(lambda: rec()["frames"] > n + 5 and not rec()["input_problem"])
