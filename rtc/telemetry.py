@@ -46,7 +46,7 @@ _COLUMN_COMMENTS = (
 )
 _MAX_STREAMS = 100  # primary keys STREAM0 .. STREAM99
 _POLL_S = 0.1  # wait slice, so a failing stream stops the others promptly
-_OWN_KEYS = {"STREAM", "DTYPE", "MISSED", "CBRECOV", "METARACE", "NFRAMES"}
+_OWN_KEYS = {"STREAM", "DTYPE", "MISSED", "CBRECOV", "METARACE", "NFRAMES", "RECREATE"}
 
 
 class TelemetryError(RuntimeError):
@@ -139,6 +139,7 @@ class _Collector:
         self.got = 0
         self.missed = 0
         self.recovered = 0
+        self.recreated = 0
         self.meta_races = 0
         self.error: TelemetryError | None = None
 
@@ -198,8 +199,12 @@ class _Collector:
             self._run_cb(stop)
         else:
             self._run_header(stop)
-        d = np.diff(self.meta[:self.got, 0])
-        self.missed = int(np.sum(d[d > 1] - 1))   # cnt0 gaps (a re-created stream restarts)
+        cnt0 = self.meta[:self.got, 0].astype(np.int64)
+        d = np.diff(cnt0)
+        restarts = np.flatnonzero(d <= 0)         # a re-created stream counts from 1 again
+        self.recreated = int(restarts.size)
+        # forward gaps, and the new stream's frames before the first one taken
+        self.missed = int(np.sum(d[d > 1] - 1) + np.sum(cnt0[restarts + 1] - 1))
 
     def _run_header(self, stop: threading.Event) -> None:
         r = self.reader
@@ -227,8 +232,8 @@ class _Collector:
             s = r.stream
             self._check_shape(s)
             newest = r.last_cnt0
-            if newest <= prev:           # the stream was re-created: its count restarted
-                prev = newest - 1
+            if newest <= prev:           # the stream was re-created: its count restarted,
+                prev = 0                 # and its first frames may still be in its buffer
             # frames older than the buffer are gone: counted as cnt0 gaps
             for k in range(max(prev + 1, newest - s.layout.cbsize + 1), newest + 1):
                 if i == self.n:
@@ -300,6 +305,7 @@ def _stream_header(col: _Collector) -> dict:
         "MISSED": (int(col.missed), "frames skipped between the first and last recorded"),
         "CBRECOV": (int(col.recovered), "frames taken back from the circular buffer"),
         "METARACE": (int(col.meta_races), "frames whose _T values may be of a newer frame"),
+        "RECREATE": (int(col.recreated), "times the stream was re-created while recorded"),
     }
     for key, value in col.keywords.items():  # the stream's own keywords, where FITS allows
         k = str(key).upper()
@@ -471,6 +477,7 @@ def record(stream_names: list, n_frames: int, out_path, directory=None,
         "path": str(out_path),
         "frames": n_frames,
         "streams": {c.name: {"shape": c.shape, "dtype": str(c.dtype), "missed": int(c.missed),
-                             "recovered": int(c.recovered), "meta_races": int(c.meta_races)}
+                             "recovered": int(c.recovered), "meta_races": int(c.meta_races),
+                             "recreated": int(c.recreated)}
                     for c in collectors},
     }

@@ -286,3 +286,45 @@ def test_frames_the_recorder_fell_behind_on_come_back_from_the_circular_buffer(s
     assert hdus["WITHOUT_CB"][1]["CBRECOV"] == 0
     for s in streams:
         s.destroy()
+
+
+@pytest.mark.parametrize("cbsize", [0, 64])
+def test_a_stream_re_created_while_recorded_is_counted_and_its_lost_frames_too(
+        shm_dir, tmp_path, cbsize):
+    """The recording joined the two streams' frames (cnt0 204, 205, then 19) with
+    MISSED 0 and nothing in the header saying so."""
+    s = Stream.create("re", (4,), np.float32, cbsize=cbsize)
+    stop = threading.Event()
+
+    def writer():
+        nonlocal s
+        _wait_for_readers([s], 5)
+        f = np.zeros(4, np.float32)
+        for k in range(30):
+            s.write(f)
+            time.sleep(0.005)
+        s.destroy()                                   # the writer restarts...
+        s = Stream.create("re", (4,), np.float32, cbsize=cbsize)
+        for k in range(5):                            # ...and writes 5 frames at once
+            s.write(f)
+        while not stop.is_set():
+            s.write(f)
+            time.sleep(0.005)
+
+    t = threading.Thread(target=writer, daemon=True)
+    t.start()
+    try:
+        summary = record(["re"], 60, tmp_path / "r.fits", timeout_s=5)
+    finally:
+        stop.set()
+        t.join(5)
+        s.destroy()
+    got = summary["streams"]["re"]
+    assert got["recreated"] == 1
+    hdus = {name: (data, h) for name, data, h in read_fits(tmp_path / "r.fits")}
+    cnt0 = hdus["RE_T"][0][:, 0].astype(np.int64)
+    k = int(np.flatnonzero(np.diff(cnt0) <= 0)[0]) + 1       # first frame of the new stream
+    assert got["missed"] >= cnt0[k] - 1                       # the new one's earlier frames
+    if cbsize:                                                # taken from its buffer
+        assert cnt0[k] == 1
+    assert hdus["RE"][1]["RECREATE"] == 1 and hdus["RE"][1]["MISSED"] == got["missed"]
