@@ -24,6 +24,7 @@ Commands (``cmd`` on the wire; ``args``):
 
 from __future__ import annotations
 
+import copy
 import logging
 import os
 import queue
@@ -247,9 +248,20 @@ class Daemon:
             if c is None:
                 raise protocol.CommandError("bad_value", f"no process {name!r}; processes: "
                                             + ", ".join(self.sup.children))
+            # as when it dies: the loop opens (a restarted controller starts open), and
+            # what waits for an answer from it is told now, not at its timeout
+            if name == "controller":
+                if c.last_status.get("loop") == "closed" or c.last_status.get("loop_scheduled"):
+                    c.last_status["loop"] = "open"
+                    c.last_status["loop_scheduled"] = None
+                    self.event("loop_opened", reason="rtcctl restart controller; the mirrors "
+                                                     "hold their last commands")
+            else:
+                self._open_loop(f"rtcctl restart {name}")
+            self._fail_pending(name, f"the {name} process was restarted")
             if c.alive():
                 self.sup.terminate(c)
-            c.restarts += 1
+            c.manual_restarts += 1      # not charged to supervision.max_restarts
             self.sup.spawn(c)
             self.event("process_restarted", name=name, pid=c.pid)
             return {"restarted": name, "pid": c.pid}
@@ -359,6 +371,9 @@ class Daemon:
         c = self.sup.children.get(name)
         if c is None:
             return
+        pid = msg.get("pid")
+        if isinstance(pid, int) and c.pid is not None and pid != c.pid:
+            return      # the last words of a process replaced by rtcctl restart
         c.last_seen = time.monotonic()
         kind = msg.get("type")
         if kind == "ready":
@@ -415,6 +430,18 @@ class Daemon:
             proc.last_status["model"] = result["model"]
             if "kind" in result:
                 proc.last_status["kind"] = result["kind"]
+        else:
+            return
+        # a restarted process comes back with the settings in use, not the configuration's
+        # (a restarted reconstructor ran the configured model again, with the loop closed)
+        cfg = copy.deepcopy(proc.spec["config"])
+        if cmd == "swap":
+            cfg["reconstructor"]["model"] = result["model"]
+        elif cmd in ("gain", "leak"):
+            cfg["controller"][cmd] = result[cmd]
+        else:
+            cfg["controller"]["tip_tilt"][cmd[3:]] = result[cmd]
+        proc.spec = {**proc.spec, "config": cfg}
 
     def _open_loop(self, reason: str) -> None:
         ctl = self.sup.children.get("controller")
@@ -428,17 +455,20 @@ class Daemon:
             ctl.last_status["loop_scheduled"] = None
             self.event("loop_opened", reason=reason)
 
+    def _fail_pending(self, name: str, why: str) -> None:
+        """Answer the requests waiting for process ``name`` with ``why``."""
+        for wid, p in list(self._pending.items()):
+            if p[3] == name:
+                del self._pending[wid]
+                self._reply(p[0], protocol.reply_error(p[1], "failed", why))
+
     def _check_children(self) -> None:
         for c, code in self.sup.poll():
             how = describe_exit(code)
             if code != 0 and not c.last_status.get("error"):
                 c.last_status["error"] = how     # what status shows for the dead process
             self.event("process_exited", name=c.name, code=code, state=c.state, how=how)
-            for wid, p in list(self._pending.items()):
-                if p[3] == c.name:
-                    del self._pending[wid]
-                    self._reply(p[0], protocol.reply_error(p[1], "failed",
-                                                           f"the {c.name} process exited"))
+            self._fail_pending(c.name, f"the {c.name} process exited")
             if c.name != "controller":
                 self._open_loop(f"the {c.name} process {how}")
             elif c.last_status.get("loop") == "closed" or c.last_status.get("loop_scheduled"):
@@ -549,7 +579,8 @@ class Daemon:
         for c in self.sup.children.values():
             st = {k: v for k, v in c.last_status.items() if k not in ("v", "type", "name")}
             procs[c.name] = {"state": c.state, "pid": c.pid, "exit_code": c.exit_code,
-                             "restarts": c.restarts, **st}
+                             "restarts": c.restarts + c.manual_restarts,
+                             "crash_restarts": c.restarts, **st}
         ctl = procs.get("controller", {})
         rec = procs.get("reconstructor", {})
         cam = procs.get("camera", {})

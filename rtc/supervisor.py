@@ -28,7 +28,8 @@ class Child:
     spec: dict
     popen: subprocess.Popen | None = None
     state: str = "new"           # new, starting, running, exited, crashed, stopped
-    restarts: int = 0
+    restarts: int = 0            # after a crash (on-failure): what max_restarts limits
+    manual_restarts: int = 0     # rtcctl restart
     exit_code: int | None = None
     last_status: dict = field(default_factory=dict)
     last_seen: float = 0.0

@@ -488,3 +488,71 @@ def test_a_camera_writer_that_leaves_its_write_flag_set_does_not_stop_the_recons
     cam.paused = False
     n = rec()["frames"]
     assert _wait(lambda: rec()["frames"] > n + 5 and not rec()["input_problem"])
+
+
+def test_rtcctl_restart_opens_the_loop_and_keeps_the_settings_in_use(rtcd_factory, assets,
+                                                                     tmp_path):
+    """A restart left the loop closed (a crash opens it), brought the configured model
+    and gains back silently, and was charged to supervision.max_restarts."""
+    import os
+    import shutil
+    import signal
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets,
+                                  supervision={"heartbeat_s": 0.2, "restart": "on-failure",
+                                               "max_restarts": 1}))
+    d.wait_running()
+    other = tmp_path / "other.npz"
+    shutil.copy(assets["model"], other)
+    d.call("swap", path=str(other))
+    d.call("gain", value=0.25)
+    for name in ("tweeter", "reconstructor", "controller"):
+        d.call("loop", state="close")
+        assert _wait(lambda: d.call("status")["loop"] == "closed")
+        d.call("restart", name=name)
+        st = d.call("status")
+        assert st["loop"] == "open", name
+        assert any(e["event"] == "loop_opened" and f"restart {name}" in e["reason"]
+                   for e in st["events"]), name
+        d.wait_running()
+    st = d.call("status")
+    assert st["reconstructor"] == str(other)           # the swapped model, not the config's
+    assert st["gain"] == 0.25
+    rec = st["processes"]["reconstructor"]
+    assert rec["restarts"] == 1 and rec["crash_restarts"] == 0
+    os.kill(rec["pid"], signal.SIGKILL)                # the one crash max_restarts allows
+    assert _wait(lambda: _proc(d, "reconstructor")["crash_restarts"] == 1, 10)
+    d.wait_running()
+
+
+def test_a_request_waiting_on_a_restarted_process_is_answered_at_once(rtcd_factory, assets,
+                                                                      tmp_path):
+    import os
+    import signal
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    st = d.wait_running()
+    pid = st["processes"]["controller"]["pid"]
+    os.kill(pid, signal.SIGSTOP)
+    result = {}
+
+    def ask():
+        t0 = time.monotonic()
+        try:
+            d.call("gain", value=0.3)
+        except protocol.CommandError as exc:
+            result["error"] = str(exc)
+        result["s"] = time.monotonic() - t0
+
+    t = threading.Thread(target=ask)
+    t.start()
+    time.sleep(0.5)
+    try:
+        d.call("restart", name="controller")
+    finally:
+        try:
+            os.kill(pid, signal.SIGCONT)
+        except ProcessLookupError:
+            pass
+    t.join(15)
+    assert "was restarted" in result.get("error", ""), result
+    assert result["s"] < 6
+    d.wait_running()
