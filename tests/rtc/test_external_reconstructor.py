@@ -211,3 +211,46 @@ def test_a_writer_that_sets_no_frame_number_or_leaves_its_write_flag_set(
         assert _wait(lambda: ctl()["last_frame"] == 44 and not ctl()["input_problem"])
     finally:
         modes.close()
+
+
+def test_status_with_a_stream_camera_and_an_external_reconstructor(rtcd_factory, assets,
+                                                                   tmp_path):
+    """No camera and no reconstructor process: the frame rate is the controller's (it
+    showed none), and a dead controller shows no time since its last input."""
+    import os
+    import signal
+    import threading
+
+    from streams import Stream
+    cfg = write_config(tmp_path / "ext.yaml", assets, camera={"driver": "stream"},
+                       reconstructor={"model": None, "external": True})
+    cam = Stream.create("camwfs", (120, 120), np.uint16)
+    d = rtcd_factory(cfg)
+    try:
+        st = d.wait_running()
+        modes = Stream.open("aol1_modevalWFS")
+        stop = threading.Event()
+
+        def writer():
+            k = 0
+            while not stop.is_set():
+                k += 1
+                _write(modes, 0.0, k)
+                time.sleep(0.01)
+        t = threading.Thread(target=writer)
+        t.start()
+        try:
+            assert _wait(lambda: (d.call("status")["frame_rate_hz"] or 0) > 20)
+            assert d.call("status")["seconds_since_frame"] is not None
+            os.kill(st["processes"]["controller"]["pid"], signal.SIGKILL)
+            assert _wait(lambda: d.call("status")["processes"]["controller"]["state"]
+                         == "crashed")
+            assert d.call("status")["seconds_since_frame"] is None
+            assert d.call("status")["frame_rate_hz"] is None
+        finally:
+            stop.set()
+            t.join(5)
+            modes.close()
+    finally:
+        d.stop()
+        cam.destroy()
