@@ -218,7 +218,8 @@ class BmcDM(DMDriver):
         if self._dm is None:
             raise DriverError(f"BMC DM {self.serial!r}: send() before open()")
         squared = displacement[self.actuator_mask] * (self.volume_factor / self.act_gain_um)
-        if not np.abs(squared).max() <= ABSURD_FULL_SCALES:     # NaN from an overflow too
+        # two reductions, no temporary array; NaN (from an overflow) fails them too
+        if not -ABSURD_FULL_SCALES <= squared.min() <= squared.max() <= ABSURD_FULL_SCALES:
             raise CommandRefused(f"an actuator beyond {ABSURD_FULL_SCALES:g} full strokes")
         n_clipped = int(np.count_nonzero((squared < 0.0) | (squared > 1.0)))
         np.clip(squared, 0.0, 1.0, out=squared)

@@ -57,6 +57,8 @@ TEST_CHANNEL = 2
 def bench_config_from(sim: dict, rate_hz: float, camera_dtype: str = "uint16"):
     """BenchConfig from the ``camera.sim`` section (unknown keys are an error); the WFS
     frames' dtype defaults to the camera stream's."""
+    from rtc.schema import yaml_number_hint
+
     from .bench.bench import BenchConfig, BenchConfigError
     fields = {f.name: f for f in dataclasses.fields(BenchConfig)}
     opts = {k: v for k, v in (sim or {}).items() if k not in SIM_KEYS}
@@ -67,7 +69,7 @@ def bench_config_from(sim: dict, rate_hz: float, camera_dtype: str = "uint16"):
     for k, v in opts.items():       # numbers must be numbers, and finite
         if fields[k].type in ("float", "int") and not _finite_number(v, fields[k].type == "int"):
             raise SimConfigError(f"camera.sim.{k}", v, "a finite " + (
-                "integer" if fields[k].type == "int" else "number") + _yaml_hint(v))
+                "integer" if fields[k].type == "int" else "number") + yaml_number_hint(v))
         if fields[k].type == "bool" and not isinstance(v, bool):
             raise SimConfigError(f"camera.sim.{k}", v, "true or false")
     opts.setdefault("frame_rate_hz", rate_hz)
@@ -177,6 +179,8 @@ class SimCamera(CameraDriver):
         self.tweeter_src = self._open(self.names["tweeter_sources"])
         self.turb = self._open(f"{self.tweeter_name}disp{self.turbulence_channel:02d}")
         self.ack = None
+        self.skips = None
+        self._follow_skip_marks()
         self.w_buf = np.zeros(self.woofer.shape, np.float32)
         self.t_buf = np.zeros(self.tweeter.shape, np.float32)
         self.turb_buf = np.zeros(self.tweeter.shape, np.float32)
@@ -237,22 +241,18 @@ class SimCamera(CameraDriver):
                 setattr(self, attr, new)
                 log.info("simulated bench: following the re-created %s", old.name)
 
-    def _skip_marks(self):
-        """The reconstructor's timing stream, where a skipped frame's number comes with NaN
-        (None while there is none)."""
+    def _follow_skip_marks(self) -> None:
+        """(Re-)open the reconstructor's timing stream, where a skipped frame's number
+        comes with NaN: ``skips`` is None while there is none."""
         name = self.names.get("recon_time")
-        if name is None:
-            return None
-        s = getattr(self, "skips", None)
-        if s is not None and s.is_stale():
-            s.close()
-            s = self.skips = None
-        if s is None:
+        if self.skips is not None and self.skips.is_stale():
+            self.skips.close()
+            self.skips = None
+        if self.skips is None and name is not None:
             try:
-                s = self.skips = Stream.open(name)
+                self.skips = Stream.open(name)
             except StreamError:
-                return None
-        return s
+                pass
 
     def _wait_for_loop(self, k: int, turb_cnt0: int | None) -> None:
         """Wait until the mirrors hold the answer to frame k - delay and frame k's turbulence."""
@@ -262,7 +262,7 @@ class SimCamera(CameraDriver):
         ack = self._loop_ack() if target >= 1 else None
         if ack is not None:
             a = ack.data
-            skips = self._skip_marks()
+            skips = self.skips
 
             def answered():
                 # an answer is to a frame this camera made: one at k or beyond is the
@@ -302,9 +302,10 @@ class SimCamera(CameraDriver):
             # request) instead of sleeping through a whole long frame period
             time.sleep(timeout_s)
             raise CameraTimeout(f"simulated bench: next frame in {self._next - now:.3f} s")
-        if now >= self._next_follow:
+        if now >= self._next_follow:     # a stat of each stream every 0.1 s, not every frame
             self._next_follow = now + FOLLOW_EVERY_S
             self._follow_mirrors()
+            self._follow_skip_marks()
         turb = (self.turbulence.command_at(self.bench.time_s) if self.turbulence is not None
                 else None)
         if turb is not None and self.bench.time_s < self.turbulence_ramp_s:   # ramping in
@@ -361,16 +362,6 @@ class SimCamera(CameraDriver):
     def _median(self, ring: np.ndarray) -> float | None:
         n = min(self.frame_number, len(ring))
         return float(np.median(ring[1:n + 1] if n < len(ring) else ring)) if n else None
-
-
-def _yaml_hint(v) -> str:
-    """For a number YAML read as text (1e6, 1.0e5): how to write it."""
-    try:
-        float(v) if isinstance(v, str) else None
-    except ValueError:
-        return ""
-    return (f" (YAML reads {v} as text: write it with a dot and a signed exponent, e.g. "
-            f"1.0e+5 or 1.0e-3)") if isinstance(v, str) else ""
 
 
 def _finite_number(v, integer: bool) -> bool:

@@ -82,24 +82,29 @@ def _ocam2k_section() -> Section:
     }, doc="OCAM2K driver options", optional=True)
 
 
+def _vendor_section(brand: str, open_call: str, stroke_key: str, stroke_doc: str,
+                    **more) -> Section:
+    """A DM vendor driver's options: the serial, its calibration, and ``more``."""
+    return Section({
+        "serial": Field("str", doc=f"the DM's serial number ({open_call}(serial))"),
+        stroke_key: Field("float", doc=stroke_doc, check=_positive),
+        "volume_factor": Field("float", 1.0, "volume factor of this serial's calibration",
+                               check=_positive),
+        **more,
+    }, doc=f"{brand} options", optional=True)
+
+
 VENDOR_SECTIONS = {
-    "alpao": lambda: Section({
-        "serial": Field("str", doc="the DM's serial number (asdk.DM(serial))"),
-        "max_stroke_um": Field("float", doc="displacement of a command of 1, um of surface "
-                               "(the calibration of this serial)", check=_positive),
-        "volume_factor": Field("float", 1.0, "volume factor of this serial's calibration",
-                               check=_positive),
-    }, doc="ALPAO options", optional=True),
-    "bmc": lambda: Section({
-        "serial": Field("str", doc="the DM's serial number (BmcDm.open_dm(serial))"),
-        "act_gain_um": Field("float", doc="displacement at full voltage, um of surface "
-                             "(displacement = act_gain_um * command^2)", check=_positive),
-        "volume_factor": Field("float", 1.0, "volume factor of this serial's calibration",
-                               check=_positive),
-        "map_file": Field("path", None, "mapping image (.npy, the DM's grid, actuator index "
-                          "of each pixel, -1 for none); default the BMC 2K's 2040 of 50x50",
-                          nullable=True),
-    }, doc="BMC options", optional=True),
+    "alpao": lambda: _vendor_section(
+        "ALPAO", "asdk.DM", "max_stroke_um",
+        "displacement of a command of 1, um of surface (the calibration of this serial)"),
+    "bmc": lambda: _vendor_section(
+        "BMC", "BmcDm.open_dm", "act_gain_um",
+        "displacement at full voltage, um of surface (displacement = act_gain_um * "
+        "command^2)",
+        map_file=Field("path", None, "mapping image (.npy, the DM's grid, actuator index of "
+                       "each pixel, -1 for none); default the BMC 2K's 2040 of 50x50",
+                       nullable=True)),
 }
 
 

@@ -80,17 +80,24 @@ class Section:
     extra: dict = field(default_factory=dict)
 
 
+def yaml_number_hint(value) -> str:
+    """For a number YAML read as text, how to write it (else ""): YAML 1.1 reads 1e5,
+    1.0e5 and 1e-3 as text, it wants a dot and a signed exponent."""
+    if not isinstance(value, str):
+        return ""
+    try:
+        float(value)
+    except ValueError:
+        return ""
+    return (f" (YAML reads {value} as text: write it with a dot and a signed exponent, "
+            f"e.g. 1.0e+5 or 1.0e-3)")
+
+
 def _expect_number(key, value, f: Field, integer: bool):
     what = "an integer" if integer else "a number"
-    if isinstance(value, str):
-        try:
-            float(value)
-        except ValueError:
-            pass
-        else:   # YAML 1.1 reads 1e5, 1.0e5 and 1e-3 as text: it wants a dot and a sign
-            raise ConfigError(key, value, f"{what} (YAML reads {value} as text: write it "
-                                          "with a dot and a signed exponent, e.g. 1.0e+5 "
-                                          "or 1.0e-3)")
+    hint = yaml_number_hint(value)
+    if hint:
+        raise ConfigError(key, value, what + hint)
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(key, value, what)
     if integer and int(value) != value:

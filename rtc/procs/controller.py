@@ -211,8 +211,7 @@ class ControllerWorker(Worker):
             raise protocol.CommandError(
                 "not_ready", f"the modal frames on {self.names['modes']} carry no camera frame "
                              "numbers (cnt1 stays the same): a change scheduled for a frame "
-                             "would never "
-                             "come; close or open now")
+                             "would never come; close or open now")
         if at_frame <= self.last_frame:
             raise protocol.CommandError(
                 "too_late", f"loop {'close' if closed else 'open'} at frame {at_frame}: the "
