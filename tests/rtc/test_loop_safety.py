@@ -328,8 +328,10 @@ def test_a_header_overwritten_under_the_loop_opens_it_and_is_named(rtcd_factory,
         return [n for n in ("controller", "tweeter")
                 if "dm01disp03" in (_proc(d, n).get("replaced_streams") or [])]
     assert _wait(lambda: spoilt())
+    # the daemon opens the loop on that report; a controller heartbeat sent before it
+    # applied the open can still say "closed" for a moment
+    assert _wait(lambda: d.call("status")["loop"] == "open")
     st = d.call("status")
-    assert st["loop"] == "open"
     who = spoilt()[0]
     assert "overwritten by another program" in _proc(d, who)["error"]
     assert "version string now" in _proc(d, who)["error"]
