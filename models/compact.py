@@ -84,11 +84,16 @@ def compact_linear(src: str, dst: str) -> dict:
 
 
 def quantize_onnx(src: str, dst: str) -> dict:
-    """Write ``dst``: ``src`` with its MatMul/Gemm weights in int8 (dynamic quantisation)."""
+    """Write ``dst``: ``src`` with its MatMul/Gemm weights in 8 bits (dynamic quantisation).
+
+    The weights are uint8 with a zero point (onnxruntime's uint8 x uint8
+    kernel): its uint8 x int8 kernel saturates on AVX2 CPUs (see
+    :mod:`models.quantized`).
+    """
     from onnxruntime.quantization import QuantType, quantize_dynamic
     tmp = dst + ".tmp.onnx"
     quantize_dynamic(src, tmp, op_types_to_quantize=["MatMul", "Gemm"],
-                     weight_type=QuantType.QInt8)
+                     weight_type=QuantType.QUInt8)
     _install_if_same_model(src, tmp, dst)
     return {"bytes_before": os.path.getsize(src), "bytes_after": os.path.getsize(dst)}
 

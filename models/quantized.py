@@ -9,6 +9,14 @@ matrix is 9 MB and the product about 3x faster. The relative error of the
 output is about 1% for a Gaussian input (``benchmarks/inference.py`` and the
 tests measure it): far below the loop's noise, and the loop integrates it
 away with the residual.
+
+The int8 levels are stored offset by 128, as uint8 with a zero point of 128,
+so that onnxruntime multiplies uint8 by uint8. Its uint8 x int8 kernel on
+x86 CPUs without VNNI (AVX2) adds pairs of products in 16 bits, which
+saturate: with onnxruntime 1.32 that raised the error of a 2000 x 100
+product of Gaussian numbers from 1.1% to 2.5% (9056 x 1000: 1.2% -> 1.4%).
+The uint8 x uint8 kernel widens before it multiplies and is exact, for
+about 15% more time (235 against 200 us for 9056 x 1000 on this machine).
 """
 
 from __future__ import annotations
@@ -51,9 +59,10 @@ class Int8MatVec:
             raise ModelError(f"int8 reconstruction needs onnx and onnxruntime ({exc})") from None
         n_in, n_out = R.shape
         Rq, scale = quantize_columns(R)
+        Ru = (Rq.astype(np.int16) + 128).astype(np.uint8)   # see the module docstring
         nodes = [
             helper.make_node("DynamicQuantizeLinear", ["x"], ["xq", "xs", "xz"]),
-            helper.make_node("MatMulInteger", ["xq", "Rq", "xz"], ["acc"]),
+            helper.make_node("MatMulInteger", ["xq", "Rq", "xz", "Rz"], ["acc"]),
             helper.make_node("Cast", ["acc"], ["accf"], to=TensorProto.FLOAT),
             helper.make_node("Mul", ["xs", "ws"], ["s"]),
             helper.make_node("Mul", ["accf", "s"], ["y"]),
@@ -62,7 +71,8 @@ class Int8MatVec:
             nodes, "rtcd_int8_mvm",
             [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, n_in])],
             [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, n_out])],
-            [numpy_helper.from_array(Rq, "Rq"), numpy_helper.from_array(scale, "ws")])
+            [numpy_helper.from_array(Ru, "Rq"), numpy_helper.from_array(scale, "ws"),
+             numpy_helper.from_array(np.full(n_out, 128, np.uint8), "Rz")])
         model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
         so = ort.SessionOptions()
         so.intra_op_num_threads = int(threads)

@@ -14,10 +14,15 @@ def test_the_same_basis_built_two_ways_matches_where_the_hash_does_not():
     first = make_fourier_modes(1600).m2c[:1000]     # a dataset's loop modes
     loop = make_fourier_modes(1000).m2c              # the calibration's m2c
     assert np.abs(first - loop).max() < 1e-8
-    assert matrix_sha256(first.astype(np.float32)) != matrix_sha256(loop.astype(np.float32))
     fp = basis_fingerprint(first)
     assert fingerprint_mismatch(fp, loop) is None
     assert fingerprint_mismatch(fp, loop.astype(np.float32)) is None
+    # whether the two builds round alike depends on the numpy and BLAS in use: a change
+    # in the last bit of every value (as another build makes) changes the hash, not the match
+    nudged = loop.astype(np.float32)
+    nudged = np.nextafter(nudged, np.float32(np.inf), dtype=np.float32)
+    assert matrix_sha256(nudged) != matrix_sha256(loop.astype(np.float32))
+    assert fingerprint_mismatch(fp, nudged) is None
 
 
 def test_other_modes_are_told_apart():
