@@ -13,6 +13,7 @@ Started as ``python -m rtc.worker SPEC.json`` by the daemon.
 from __future__ import annotations
 
 import ctypes
+import gc
 import json
 import logging
 import os
@@ -30,6 +31,37 @@ from . import protocol
 log = logging.getLogger("rtcd.worker")
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
+
+CONTROL_NICE = 10
+"""How much lower than the hot loop the control thread runs (see :func:`below_the_hot_loop`)."""
+
+
+def below_the_hot_loop() -> dict:
+    """Put the calling thread (the control thread) below the process's hot loop.
+
+    The control thread loads models, answers status and writes telemetry
+    replies. Made by the hot loop's thread after :func:`apply_realtime`, it
+    would inherit its SCHED_FIFO priority, and on the loop's own CPU a
+    same-priority FIFO thread is never preempted: the hot loop would wait out
+    a whole model load (hundreds of ms). Here it takes SCHED_OTHER (a FIFO
+    hot loop preempts it at once) and a nice value ``CONTROL_NICE`` higher
+    (so on a machine without real-time settings the loop's processes get the
+    CPU first while a swap loads its model).
+    """
+    tid = threading.get_native_id()
+    got = {}
+    try:
+        if os.sched_getscheduler(tid) != os.SCHED_OTHER:
+            os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        got["scheduler"] = "SCHED_OTHER"
+        if CONTROL_NICE:
+            os.setpriority(os.PRIO_PROCESS, tid,
+                           min(19, os.getpriority(os.PRIO_PROCESS, tid) + CONTROL_NICE))
+        got["nice"] = os.getpriority(os.PRIO_PROCESS, tid)
+    except OSError as exc:
+        log.warning("the control thread could not be put below the hot loop: %s", exc)
+        got["error"] = str(exc)
+    return got
 
 
 def apply_realtime(proc: dict) -> dict:
@@ -156,6 +188,9 @@ class Worker:
         """
         raise protocol.CommandError("bad_request", f"{self.name}: unknown command {cmd!r}")
 
+    def control_idle(self) -> None:
+        """Housekeeping in the control thread, every 10 ms or so (off the hot path)."""
+
     # -------------------------------------------------------------- staging
     def stage(self, fn) -> object:
         """Queue ``fn()`` to run between two frames; its return value is the reply.
@@ -183,6 +218,7 @@ class Worker:
 
     # -------------------------------------------------------------- control thread
     def _control(self, endpoint: str, heartbeat_s: float) -> None:
+        self.realtime["control_thread"] = below_the_hot_loop()
         ctx = zmq.Context.instance()
         sock = ctx.socket(zmq.DEALER)
         sock.setsockopt(zmq.IDENTITY, self.name.encode())
@@ -213,6 +249,10 @@ class Worker:
                         sock.send(protocol.encode(self._replies.get_nowait()))
                     except queue.Empty:
                         break
+                try:
+                    self.control_idle()
+                except Exception:  # noqa: BLE001 - the control thread must live on
+                    log.exception("%s: control-thread housekeeping failed", self.name)
                 if not sock.poll(10):
                     continue
                 try:
@@ -291,6 +331,7 @@ class Worker:
 
     # -------------------------------------------------------------- main
     def run(self) -> int:
+        self.hot_tid = threading.get_native_id()
         signal.signal(signal.SIGTERM, lambda *a: self._stop.set())
         signal.signal(signal.SIGINT, lambda *a: self._stop.set())
         sys.setswitchinterval(0.0005)
@@ -301,6 +342,7 @@ class Worker:
         code = 0
         try:
             self.setup()
+            self.realtime["frozen_objects"] = settle_heap()
             self._replies.put(self._status_message("ready"))
             while not self._stop.is_set():
                 self.step()
@@ -320,6 +362,52 @@ class Worker:
 
 
 STAGED = object()
+
+
+def thread_ids() -> set:
+    """The native ids of this process's threads."""
+    try:
+        return {int(t) for t in os.listdir("/proc/self/task")}
+    except OSError:
+        return set()
+
+
+def like_the_hot_loop(tids, hot_tid: int) -> int:
+    """Give threads the hot loop's scheduling (policy, priority, nice); the number given.
+
+    For the threads a model makes when the control thread loads it (an
+    onnxruntime session with several intra-op threads): they inherit the
+    control thread's lower priority, and the hot loop runs them. Raising a
+    nice value back needs the privilege real-time settings need; without it
+    they keep the control thread's.
+    """
+    done = 0
+    for tid in tids:
+        try:
+            policy = os.sched_getscheduler(hot_tid)
+            os.sched_setscheduler(tid, policy, os.sched_getparam(hot_tid))
+            os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, hot_tid))
+            done += 1
+        except OSError:
+            continue
+    return done
+
+
+def settle_heap() -> int:
+    """Collect the garbage and freeze what is left out of the cyclic collector's reach.
+
+    Called when a process has built what its hot loop uses (after setup, after a
+    swap's model is loaded). The objects of numpy, zmq, onnx and the model (tens of
+    thousands) are then never scanned again: a full collection over them held the
+    interpreter lock for 15-20 ms here, long enough to drop frames at 500 Hz, and
+    the loading of a model (many small protobuf objects) is what set one off.
+    Objects freed by their reference count (all the hot loop makes) are unaffected.
+    The collection itself scans only what was made since the last call (0.1 ms
+    after a model load here). Returns the number of frozen objects.
+    """
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
 
 
 def make_worker(spec: dict) -> Worker:

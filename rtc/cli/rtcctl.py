@@ -13,9 +13,10 @@ import json
 import os
 import sys
 
-import numpy as np
-
 from . import streams_cmd
+
+NICE = 10
+"""rtcctl runs this much nicer than the loop's processes (see :func:`main`)."""
 
 
 def _instance_default(runtime_dir: str | None) -> str:
@@ -32,7 +33,7 @@ MAX_FRAME = 2 ** 63 - 1
 """The largest camera frame number (cnt0 is a uint64 that rtcd keeps below 2^63)."""
 
 
-def load_gains(path: str) -> np.ndarray:
+def load_gains(path: str):
     """Per-mode gains from a .npy file: a 1-D array of real numbers.
 
     Raises ValueError naming what is wrong with the file (the values' range
@@ -48,6 +49,7 @@ def load_gains(path: str) -> np.ndarray:
         what = "empty" if not magic else "not a .npy file (no numpy header)"
         raise ValueError(f"{what}: expected a .npy file of one gain per mode "
                          "(numpy.save), or use --blocks")
+    import numpy as np
     try:
         g = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError) as exc:
@@ -60,11 +62,12 @@ def load_gains(path: str) -> np.ndarray:
     return g.astype(np.float64)
 
 
-def parse_blocks(spec: str, n_modes: int) -> np.ndarray:
+def parse_blocks(spec: str, n_modes: int):
     """Per-block modal gains: ``"0:100=1.0,100:500=0.8,500:=0.5"`` -> (n_modes,) gains.
 
     Modes not covered keep gain 1. Raises ValueError naming the bad block.
     """
+    import numpy as np
     g = np.ones(n_modes)
     for part in spec.split(","):
         part = part.strip()
@@ -359,6 +362,14 @@ def _record(client, args):
 def main(argv=None) -> int:
     import signal
     signal.signal(signal.SIGPIPE, signal.SIG_DFL)   # `rtcctl status | head`: quiet exit
+    # A command costs this process a few hundred ms of CPU (Python's start, imports):
+    # on a machine without a core per loop process, the loop's processes go first
+    # (at 500 Hz on 2 cores an `rtcctl gain` otherwise cost 10-30 frames; the
+    # README's "Live commands").
+    try:
+        os.nice(NICE)
+    except OSError:
+        pass
     ap = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
     args = ap.parse_args(_negative_values_as_positionals(argv))
@@ -410,7 +421,7 @@ def main(argv=None) -> int:
                 except (TypeError, ValueError) as exc:
                     print(f"rtcctl: --blocks: {exc}", file=sys.stderr)
                     return 2
-            res = client.call("modal_gains", gains=[float(v) for v in np.ravel(gains)])
+            res = client.call("modal_gains", gains=[float(v) for v in gains.ravel()])
         elif cmd == "swap-reconstructor":
             if not args.file.strip():
                 ap.error("swap-reconstructor needs a model file (.npz or .onnx)")

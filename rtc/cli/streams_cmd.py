@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import sys
 
-from streams import Stream, StreamError, list_streams, shm_dir
 
 
 def _fmt_rate(r):
@@ -13,6 +12,7 @@ def _fmt_rate(r):
 
 
 def cmd_streams(args) -> int:
+    from streams import list_streams, shm_dir   # here: the other commands need no numpy
     directory = args.dir or shm_dir()
     rows = list_streams(directory, rate_window_s=args.window)
     if args.json:
@@ -31,6 +31,7 @@ def cmd_streams(args) -> int:
 
 
 def cmd_stream(args) -> int:
+    from streams import Stream, StreamError
     try:
         s = Stream.open(args.name, args.dir, readonly=True)
     except ValueError as exc:           # not a stream name at all

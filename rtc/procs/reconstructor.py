@@ -29,7 +29,7 @@ from streams import Reader, StreamError, StreamTimeout
 
 from .. import protocol
 from ..config import basis_problem, loop_streams
-from ..worker import TimingRing, Worker
+from ..worker import TimingRing, Worker, like_the_hot_loop, settle_heap, thread_ids
 from . import attach_or_create
 
 log = logging.getLogger("rtcd.reconstructor")
@@ -71,6 +71,7 @@ class ReconstructorWorker(Worker):
         self.compute_us = TimingRing()
         self.total_us = TimingRing()
         self.swaps = 0
+        self._retired = []
         self.bad_frames = 0
         self.input_problem = None
         self._reopened = self.reader.reopened
@@ -120,7 +121,10 @@ class ReconstructorWorker(Worker):
         if not os.path.isfile(path):
             raise protocol.CommandError("bad_value", f"reconstructor file {path!r} not found")
         try:
+            threads_before = thread_ids()
             model = self._load(path)
+            # an onnxruntime session of several threads: its threads serve the hot loop
+            like_the_hot_loop(thread_ids() - threads_before, self.hot_tid)
             pre = self._preprocessor(model, path)
             if model.n_modes != self.model.n_modes:
                 raise ModelError(f"{path}: {model.n_modes} modes, the loop controls "
@@ -141,6 +145,8 @@ class ReconstructorWorker(Worker):
             t = time.perf_counter()
             model.warmup(20)
             warm_ms = (time.perf_counter() - t) / 20 * 1e3
+            # the load's objects, out of a collection in the hot loop
+            self.realtime["frozen_objects"] = settle_heap()
         except ModelError as exc:
             raise protocol.CommandError("bad_value", f"refused {path}: {exc}") from None
         except protocol.CommandError:
@@ -167,6 +173,8 @@ class ReconstructorWorker(Worker):
                                "model")
 
             def apply():
+                # the old model is freed by the control thread, not between two frames
+                self._retired.append((self.model, self.pre))
                 self.model, self.pre = model, pre
                 self.model_path = path
                 self.swaps += 1
@@ -178,6 +186,10 @@ class ReconstructorWorker(Worker):
         if cmd == "reset_stats":
             return self.stage(self._reset_stats)
         return super().command(cmd, args)
+
+    def control_idle(self) -> None:
+        while self._retired:      # models swapped out: their memory goes back here
+            self._retired.pop()
 
     def _reset_stats(self):
         self.compute_us.reset()

@@ -1,0 +1,126 @@
+"""What keeps live commands (a swap, an rtcctl call) off the loop's back: the control
+thread below the hot loop, the heap frozen after a load, rtcctl light and nice.
+(The frames they cost are measured by benchmarks/swap_drops.py, not here.)"""
+
+import gc
+import os
+import subprocess
+import sys
+import threading
+
+import numpy as np
+
+from models.linear import LinearModel
+from rtc.worker import CONTROL_NICE, like_the_hot_loop, settle_heap, thread_ids
+
+from rtc_helpers import write_config
+
+
+def _task_stat(pid, tid):
+    """(nice, scheduling policy) of one thread, from /proc/PID/task/TID/stat."""
+    with open(f"/proc/{pid}/task/{tid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    # fields after the name start at field 3 (state): nice is field 19, policy field 41
+    return int(fields[19 - 3]), int(fields[41 - 3])
+
+
+def _threads(pid):
+    return {int(t): _task_stat(pid, t) for t in os.listdir(f"/proc/{pid}/task")}
+
+
+def test_control_threads_run_below_the_hot_loop_and_a_swap_keeps_them_there(
+        rtcd_factory, assets, tmp_path):
+    m = LinearModel.load(assets["model"])
+    other = str(tmp_path / "other.npz")
+    LinearModel(m.R * np.float32(0.5), m.reference, m.valid_mask, m.preprocess_params,
+                m.modes).save(other)
+    cfg = write_config(tmp_path / "rtcd.yaml", assets,
+                       reconstructor={"model": assets["model"],
+                                      "process": {"rt_priority": 1, "threads": 1}})
+    d = rtcd_factory(cfg)
+    st = d.wait_running()
+    rec = st["processes"]["reconstructor"]
+    pid, rt = rec["pid"], rec["realtime"]
+    main_nice, main_policy = _task_stat(pid, pid)
+    ctl = rt["control_thread"]
+    assert ctl["scheduler"] == "SCHED_OTHER", ctl
+    assert ctl["nice"] == min(19, main_nice + CONTROL_NICE), (ctl, main_nice)
+    # the hot loop (the process's main thread) kept what it was given
+    if rt["scheduler"].startswith("SCHED_FIFO"):      # granted here (root or RLIMIT_RTPRIO)
+        assert main_policy == os.SCHED_FIFO
+    assert any(nice == ctl["nice"] and policy == os.SCHED_OTHER
+               for tid, (nice, policy) in _threads(pid).items() if tid != pid)
+    assert rt["frozen_objects"] > 1000        # numpy, zmq and the model, out of the collector
+    frozen = rt["frozen_objects"]
+    d.call("swap", path=other)
+    st = d.call("status")
+    rec = st["processes"]["reconstructor"]
+    assert st["reconstructor"] == other
+    assert _task_stat(pid, pid) == (main_nice, main_policy)
+    assert rec["realtime"]["frozen_objects"] >= frozen
+    # every other process's control thread is below its hot loop too
+    for name, p in st["processes"].items():
+        if p.get("realtime"):
+            assert p["realtime"]["control_thread"]["nice"] >= CONTROL_NICE, name
+
+
+def test_settle_heap_takes_what_exists_out_of_the_collector():
+    class Node:
+        pass
+    a = Node()
+    a.me = a                     # a cycle: tracked by the collector
+    try:
+        n = settle_heap()
+        assert n >= 1 and gc.get_freeze_count() == n
+        assert not any(o is a for o in gc.get_objects())
+        b = Node()
+        b.me = b
+        assert any(o is b for o in gc.get_objects())     # what comes after is collected
+    finally:
+        gc.unfreeze()
+
+
+def test_threads_a_load_makes_are_given_the_hot_loop_s_priority():
+    if os.geteuid() != 0:
+        import pytest
+        pytest.skip("raising a thread's priority back needs root or CAP_SYS_NICE")
+    hot = threading.get_native_id()
+    started, done = threading.Event(), threading.Event()
+    box = {}
+
+    def worker():
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, hot) + 7)
+        box["tid"] = tid
+        started.set()
+        done.wait(5)
+
+    before = thread_ids()
+    t = threading.Thread(target=worker)
+    t.start()
+    started.wait(5)
+    new = thread_ids() - before
+    assert box["tid"] in new
+    assert like_the_hot_loop(new, hot) == len(new)
+    assert os.getpriority(os.PRIO_PROCESS, box["tid"]) == os.getpriority(os.PRIO_PROCESS, hot)
+    done.set()
+    t.join()
+
+
+def test_rtcctl_imports_no_numpy_for_a_command():
+    code = ("import sys, rtc.cli.rtcctl, rtc.client, rtc.protocol; "
+            "print('numpy' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.strip()
+    assert out == "False"
+
+
+def test_rtcctl_lowers_its_own_priority(monkeypatch, tmp_path, capsys):
+    from rtc.cli import rtcctl
+    calls = []
+    monkeypatch.setattr(os, "nice", lambda inc: calls.append(inc) or 0)
+    code = rtcctl.main(["--endpoint", f"ipc://{tmp_path}/nobody.ctl", "--timeout", "0.2",
+                        "gain", "0.1"])
+    assert code == 1                       # no daemon there: a transport error
+    assert calls == [rtcctl.NICE]
+    assert "rtcctl" in capsys.readouterr().err
