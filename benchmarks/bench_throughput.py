@@ -6,7 +6,8 @@ the loop, and counts camera frames over ``--seconds`` of wall time. In
 lockstep every frame is a full round trip: bench step, reconstructor,
 controller, both DM combiners. Component times are the medians the processes
 report (bench step and the camera's wait for the loop, reconstruction MVM,
-controller work, DM combination); ``bench_components_ms`` is the bench's own
+controller work, DM combination), and ``cpu_fraction`` the share of a core each
+process used over the run; ``bench_components_ms`` is the bench's own
 split (``drivers.bench.bench.time_components``) measured in this process
 before the run.
 
@@ -39,6 +40,16 @@ sys.path.insert(0, ROOT)
 import _daemon  # noqa: E402
 
 CONFIG = os.path.join(ROOT, "configs", "magaox.yaml")
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time of a process so far, from /proc (None when gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
 
 
 def main(argv=None):
@@ -80,11 +91,15 @@ def main(argv=None):
             client.call("loop", state="close")
             time.sleep(2.0)
             client.call("reset_stats")
-            f0 = client.call("status")["processes"]["camera"]["frames"]
+            st0 = client.call("status")
+            f0 = st0["processes"]["camera"]["frames"]
+            pids = {n: q["pid"] for n, q in st0["processes"].items() if q.get("pid")}
+            cpu0 = {n: cpu_seconds(pid) for n, pid in pids.items()}
             t0 = time.monotonic()
             time.sleep(args.seconds)
             st = client.call("status")
             dt = time.monotonic() - t0
+            cpu1 = {n: cpu_seconds(pid) for n, pid in pids.items()}
         finally:
             _daemon.stop(proc, client, log)
     finally:
@@ -112,6 +127,9 @@ def main(argv=None):
         },
         "bench_components_ms": {k: round(v, 3) for k, v in bench_parts.items()
                                 if k != "frames_per_s"},
+        # share of one core each process used over the run
+        "cpu_fraction": {n: round((cpu1[n] - cpu0[n]) / dt, 3) for n in pids
+                         if cpu0[n] is not None and cpu1[n] is not None},
         "pupil_pixels": pixels,
         "loop": st["loop"], "lockstep_timeouts": cam["lockstep_timeouts"],
         "n_modes": p["reconstructor"].get("n_modes"),

@@ -29,7 +29,7 @@ import time
 
 import numpy as np
 
-from streams import Stream, StreamError
+from streams import Reader, Stream, StreamError
 
 from .base import CameraDriver, CameraFrame, CameraTimeout, DriverError, worth_logging
 
@@ -92,19 +92,71 @@ FOLLOW_EVERY_S = 0.1
 """How often the bench checks that its mirror streams were not re-created, s."""
 
 
+BELL_SLICE_S = 1e-3
+"""Longest sleep on a stream's semaphore before the lockstep condition is looked at again
+(what another stream says, e.g. a skip mark, is seen within this)."""
+
+
+class _Bell:
+    """One semaphore of a stream, to sleep on until its writer's next post.
+
+    The lockstep wait sleeps on it instead of polling: polling (20 us sleeps)
+    cost the camera process half a core at 53 frames/s, time the loop's own
+    processes need on a 2-core machine. Without a free semaphore (every one
+    claimed) it falls back to the short sleeps.
+    """
+
+    def __init__(self, stream: Stream):
+        self.stream = stream
+        try:
+            self.reader = Reader(stream)
+        except (StreamError, ValueError):
+            self.reader = None
+
+    def for_(self, stream: Stream) -> "_Bell":
+        """This bell, or a new one when ``stream`` is another (re-opened) stream."""
+        if stream is self.stream:
+            return self
+        self.close()
+        return _Bell(stream)
+
+    def drain(self) -> None:
+        if self.reader is not None and self.reader.index >= 0:
+            self.stream.sems.drain(self.reader.index)
+
+    def sleep(self, timeout_s: float) -> None:
+        if self.reader is not None and self.reader.index >= 0:
+            self.stream.sems.timedwait(self.reader.index, timeout_s)
+        else:
+            time.sleep(20e-6)
+
+    def close(self) -> None:
+        if self.reader is not None:
+            self.reader.close()       # releases the semaphore; the stream stays open
+            self.reader = None
+
+
 class _Wait:
-    """Poll a condition on shared memory until true or a deadline (busy-ish wait)."""
+    """Wait for a condition on shared memory until true or a deadline."""
 
     @staticmethod
-    def until(cond, timeout_s: float) -> bool:
+    def until(cond, timeout_s: float, bell: "_Bell | None" = None) -> bool:
+        """Poll ``cond`` briefly, then sleep on ``bell`` (a post of the stream whose
+        write makes it true) between looks; without one, sleep 20 us between looks."""
         end = time.perf_counter() + timeout_s
+        if bell is not None:
+            bell.drain()     # posts from before: a write after this post again
         spins = 0
         while not cond():
-            if time.perf_counter() > end:
+            now = time.perf_counter()
+            if now > end:
                 return False
             spins += 1
             if spins > 200:
-                time.sleep(20e-6)
+                if bell is not None:
+                    bell.sleep(min(BELL_SLICE_S, max(end - now, 0.0)))
+                else:
+                    time.sleep(20e-6)
         return True
 
 
@@ -180,6 +232,7 @@ class SimCamera(CameraDriver):
         self.turb = self._open(f"{self.tweeter_name}disp{self.turbulence_channel:02d}")
         self.ack = None
         self.skips = None
+        self._ack_bell = self._src_bell = None
         self._follow_skip_marks()
         self.w_buf = np.zeros(self.woofer.shape, np.float32)
         self.t_buf = np.zeros(self.tweeter.shape, np.float32)
@@ -201,6 +254,10 @@ class SimCamera(CameraDriver):
             raise DriverError(f"simulated bench: {exc}") from None
 
     def close(self) -> None:
+        for attr in ("_ack_bell", "_src_bell"):       # before their streams close
+            b = getattr(self, attr, None)
+            if b is not None:
+                b.close()
         for attr in ("woofer", "tweeter", "woofer_src", "tweeter_src", "turb", "ack", "skips"):
             s = getattr(self, attr, None)
             if s is not None:
@@ -261,6 +318,7 @@ class SimCamera(CameraDriver):
         target = k - self.loop_delay
         ack = self._loop_ack() if target >= 1 else None
         if ack is not None:
+            self._ack_bell = _Bell(ack) if self._ack_bell is None else self._ack_bell.for_(ack)
             a = ack.data
             skips = self.skips
 
@@ -273,7 +331,7 @@ class SimCamera(CameraDriver):
                 # is coming, the mirrors hold
                 return skips is not None and target <= int(skips._cnt1[0]) < k \
                     and np.isnan(skips.data[0])
-            if not _Wait.until(answered, self.timeout_s):
+            if not _Wait.until(answered, self.timeout_s, self._ack_bell):
                 self._timed_out(f"the loop's answer to frame {target}")
                 return
             if target <= int(a[0]) < k:
@@ -284,7 +342,10 @@ class SimCamera(CameraDriver):
         def mirrors_ready():
             return (int(ts[ch_t]) >= need_t and int(ws[ch_w]) >= need_w
                     and (turb_cnt0 is None or int(ts[turb_ch]) >= turb_cnt0))
-        if not _Wait.until(mirrors_ready, self.timeout_s):
+        # the tweeter's combiner writes its source counters after each command it applies
+        self._src_bell = (_Bell(self.tweeter_src) if self._src_bell is None
+                          else self._src_bell.for_(self.tweeter_src))
+        if not _Wait.until(mirrors_ready, self.timeout_s, self._src_bell):
             self._timed_out("the DM combiners")
 
     def _timed_out(self, what: str) -> None:

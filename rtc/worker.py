@@ -32,21 +32,19 @@ log = logging.getLogger("rtcd.worker")
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
 
-CONTROL_NICE = 10
-"""How much lower than the hot loop the control thread runs (see :func:`below_the_hot_loop`)."""
-
 
 def below_the_hot_loop() -> dict:
     """Put the calling thread (the control thread) below the process's hot loop.
 
-    The control thread loads models, answers status and writes telemetry
-    replies. Made by the hot loop's thread after :func:`apply_realtime`, it
-    would inherit its SCHED_FIFO priority, and on the loop's own CPU a
-    same-priority FIFO thread is never preempted: the hot loop would wait out
-    a whole model load (hundreds of ms). Here it takes SCHED_OTHER (a FIFO
-    hot loop preempts it at once) and a nice value ``CONTROL_NICE`` higher
-    (so on a machine without real-time settings the loop's processes get the
-    CPU first while a swap loads its model).
+    The control thread loads models, answers status and sends replies. Made by
+    the hot loop's thread after :func:`apply_realtime`, it would inherit its
+    SCHED_FIFO priority, and on the loop's own CPU a same-priority FIFO thread
+    is never preempted: the hot loop would wait out a whole model load
+    (hundreds of ms). Here it takes SCHED_OTHER, which a FIFO hot loop
+    preempts at once. Its nice value is left as it is: a nicer control thread
+    was preempted by the other processes while it held the interpreter lock,
+    and the hot loop then waited for it (a linear swap at 500 Hz on 2 cores
+    cost more frames, not fewer).
     """
     tid = threading.get_native_id()
     got = {}
@@ -54,9 +52,6 @@ def below_the_hot_loop() -> dict:
         if os.sched_getscheduler(tid) != os.SCHED_OTHER:
             os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
         got["scheduler"] = "SCHED_OTHER"
-        if CONTROL_NICE:
-            os.setpriority(os.PRIO_PROCESS, tid,
-                           min(19, os.getpriority(os.PRIO_PROCESS, tid) + CONTROL_NICE))
         got["nice"] = os.getpriority(os.PRIO_PROCESS, tid)
     except OSError as exc:
         log.warning("the control thread could not be put below the hot loop: %s", exc)
@@ -377,9 +372,7 @@ def like_the_hot_loop(tids, hot_tid: int) -> int:
 
     For the threads a model makes when the control thread loads it (an
     onnxruntime session with several intra-op threads): they inherit the
-    control thread's lower priority, and the hot loop runs them. Raising a
-    nice value back needs the privilege real-time settings need; without it
-    they keep the control thread's.
+    control thread's SCHED_OTHER, and the hot loop runs them.
     """
     done = 0
     for tid in tids:

@@ -11,7 +11,7 @@ import threading
 import numpy as np
 
 from models.linear import LinearModel
-from rtc.worker import CONTROL_NICE, like_the_hot_loop, settle_heap, thread_ids
+from rtc.worker import like_the_hot_loop, settle_heap, thread_ids
 
 from rtc_helpers import write_config
 
@@ -44,12 +44,13 @@ def test_control_threads_run_below_the_hot_loop_and_a_swap_keeps_them_there(
     main_nice, main_policy = _task_stat(pid, pid)
     ctl = rt["control_thread"]
     assert ctl["scheduler"] == "SCHED_OTHER", ctl
-    assert ctl["nice"] == min(19, main_nice + CONTROL_NICE), (ctl, main_nice)
+    assert ctl["nice"] == main_nice, (ctl, main_nice)
     # the hot loop (the process's main thread) kept what it was given
     if rt["scheduler"].startswith("SCHED_FIFO"):      # granted here (root or RLIMIT_RTPRIO)
         assert main_policy == os.SCHED_FIFO
-    assert any(nice == ctl["nice"] and policy == os.SCHED_OTHER
-               for tid, (nice, policy) in _threads(pid).items() if tid != pid)
+    if main_policy == os.SCHED_FIFO:       # the control thread did not inherit it
+        assert any(policy == os.SCHED_OTHER for tid, (nice, policy) in _threads(pid).items()
+                   if tid != pid)
     assert rt["frozen_objects"] > 1000        # numpy, zmq and the model, out of the collector
     frozen = rt["frozen_objects"]
     d.call("swap", path=other)
@@ -61,7 +62,7 @@ def test_control_threads_run_below_the_hot_loop_and_a_swap_keeps_them_there(
     # every other process's control thread is below its hot loop too
     for name, p in st["processes"].items():
         if p.get("realtime"):
-            assert p["realtime"]["control_thread"]["nice"] >= CONTROL_NICE, name
+            assert p["realtime"]["control_thread"]["scheduler"] == "SCHED_OTHER", name
 
 
 def test_settle_heap_takes_what_exists_out_of_the_collector():
@@ -80,7 +81,7 @@ def test_settle_heap_takes_what_exists_out_of_the_collector():
         gc.unfreeze()
 
 
-def test_threads_a_load_makes_are_given_the_hot_loop_s_priority():
+def test_threads_a_load_makes_are_given_the_hot_loop_s_scheduling():
     if os.geteuid() != 0:
         import pytest
         pytest.skip("raising a thread's priority back needs root or CAP_SYS_NICE")
