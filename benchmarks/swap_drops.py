@@ -21,6 +21,7 @@ dropped frames (each window's, median, mean, max), the swaps' reply times
 and warm-up figures, and the camera rate.
 
     python benchmarks/swap_drops.py [--pairs linear cnn] [--windows 8] [--window-s 2]
+    python benchmarks/swap_drops.py --pin --rt-priority 50   # as pinned on an instrument
 """
 
 from __future__ import annotations
@@ -81,6 +82,11 @@ def run_pair(workdir: str, assets: dict, kind_of_model: str, rate: float, args) 
         "controller": {"m2c": assets["m2c"], "gain": 0.01, "precision": args.precision},
         "supervision": {"heartbeat_s": 0.5},
     }
+    if args.pin:   # as on an instrument: the reconstructor alone on CPU 1, the rest on CPU 0
+        cfg["reconstructor"]["process"].update(cpus=[1], rt_priority=args.rt_priority)
+        for sec in (cfg["controller"], cfg["camera"]):
+            sec.setdefault("process", {})["cpus"] = [0]
+        cfg["dms"] = {w: {"process": {"cpus": [0]}} for w in ("woofer", "tweeter")}
     path = os.path.join(workdir, f"{instance}.yaml")
     with open(path, "w") as f:
         yaml.safe_dump(cfg, f)
@@ -94,7 +100,9 @@ def run_pair(workdir: str, assets: dict, kind_of_model: str, rate: float, args) 
                   "--runtime-dir", run]
         drops = {k: [] for k in KINDS}
         swaps, rtcctl_s = [], []
-        cam0 = client.call("status")["processes"]["camera"]["frames"]
+        st0 = client.call("status")
+        cam0 = st0["processes"]["camera"]["frames"]
+        scheduler = st0["processes"]["reconstructor"]["realtime"].get("scheduler")
         t_start = time.monotonic()
         for _ in range(args.windows):
             for kind in KINDS:
@@ -122,6 +130,7 @@ def run_pair(workdir: str, assets: dict, kind_of_model: str, rate: float, args) 
         return {"windows": v, "median": float(np.median(v)), "mean": round(float(np.mean(v)), 2),
                 "max": int(np.max(v))}
     return {"models": kind_of_model, "rate_hz": rate, "measured_rate_hz": round(measured, 1),
+            "pinned": args.pin, "reconstructor_scheduler": scheduler,
             "window_s": args.window_s, "precision": args.precision,
             "dropped": {k: summary(v) for k, v in drops.items()},
             "swap_reply_s": [w["reply_s"] for w in swaps],
@@ -139,6 +148,11 @@ def main(argv=None) -> int:
     ap.add_argument("--precision", default="int8", choices=("float32", "int8"),
                     help="the linear models' and controller's MVM precision")
     ap.add_argument("--modes", type=int, default=1000)
+    ap.add_argument("--pin", action="store_true",
+                    help="the reconstructor alone on CPU 1, the other processes on CPU 0")
+    ap.add_argument("--rt-priority", type=int, default=0,
+                    help="with --pin: the reconstructor's SCHED_FIFO priority (needs root or "
+                         "RLIMIT_RTPRIO; 0: none)")
     args = ap.parse_args(argv)
     workdir = tempfile.mkdtemp(prefix="rtcd-swapbench-",
                                dir="/dev/shm" if os.path.isdir("/dev/shm") else None)

@@ -21,8 +21,38 @@ def runtime_dir(configured: str | None = None) -> Path:
         d = Path(os.environ["XDG_RUNTIME_DIR"]) / "rtcd"
     else:
         d = Path(f"/tmp/rtcd-{os.getuid()}")
-    d.mkdir(mode=0o700, parents=True, exist_ok=True)
+    try:
+        d.mkdir(mode=0o700, parents=True, exist_ok=True)
+    except FileExistsError:
+        raise RuntimeDirError(f"runtime directory {d} exists and is not a directory; set "
+                              "runtime_dir (or RTCD_RUNTIME_DIR) to another") from None
+    except OSError as exc:
+        raise RuntimeDirError(f"runtime directory {d} cannot be made: "
+                              f"{exc.strerror or exc}") from None
+    problem = runtime_dir_problem(d)
+    if problem:
+        raise RuntimeDirError(f"runtime directory {d} {problem}: another user could replace "
+                              "or impersonate rtcd's sockets there; set runtime_dir (or "
+                              "RTCD_RUNTIME_DIR) to a directory of your own, or fix its "
+                              "owner and mode")
     return d
+
+
+class RuntimeDirError(RuntimeError):
+    """The runtime directory cannot hold rtcd's sockets safely (named in the message)."""
+
+
+def runtime_dir_problem(d: Path) -> str | None:
+    """Why ``d`` is unsafe for the sockets, or None: owned by another user (the default
+    /tmp/rtcd-<uid> can be made by anyone first), or writable by every user. A group
+    may share it (an instrument's operators)."""
+    st = d.stat()
+    uid = os.geteuid()
+    if uid != 0 and st.st_uid != uid:
+        return f"belongs to uid {st.st_uid}, not to this user (uid {uid})"
+    if st.st_mode & 0o002:
+        return f"is writable by every user (mode {st.st_mode & 0o7777:04o})"
+    return None
 
 
 def endpoints(instance: str, configured_dir: str | None = None,

@@ -327,8 +327,14 @@ class Worker:
     # -------------------------------------------------------------- main
     def run(self) -> int:
         self.hot_tid = threading.get_native_id()
-        signal.signal(signal.SIGTERM, lambda *a: self._stop.set())
-        signal.signal(signal.SIGINT, lambda *a: self._stop.set())
+        self._in_setup = True
+
+        def on_signal(*_):
+            self._stop.set()
+            if self._in_setup:      # waiting for a stream or a device: stop now, not at its end
+                raise StoppedWhileStarting()
+        signal.signal(signal.SIGTERM, on_signal)
+        signal.signal(signal.SIGINT, on_signal)
         sys.setswitchinterval(0.0005)
         self.realtime = apply_realtime(self.spec.get("process") or {})
         ctl = threading.Thread(target=self._control, name="control", daemon=True,
@@ -337,11 +343,15 @@ class Worker:
         code = 0
         try:
             self.setup()
+            self._in_setup = False
             self.realtime["frozen_objects"] = settle_heap()
             self._replies.put(self._status_message("ready"))
             while not self._stop.is_set():
                 self.step()
                 self.apply_staged()
+        except StoppedWhileStarting:
+            self._in_setup = False
+            log.warning("%s: stopped while starting (before its first frame)", self.name)
         except Exception as exc:  # noqa: BLE001 - reported, then the process exits non-zero
             log.exception("%s failed", self.name)
             self._last_error = f"{type(exc).__name__}: {exc}"
@@ -357,6 +367,13 @@ class Worker:
 
 
 STAGED = object()
+
+
+class StoppedWhileStarting(BaseException):
+    """Raised by SIGTERM/SIGINT while a process is still in its setup (a BaseException,
+    so no ``except Exception`` on the way swallows it): a process waiting for its input
+    stream or its device stops at once, through its teardown, instead of being killed
+    after the daemon's grace period (3 s), which skipped a DM's safe close."""
 
 
 def thread_ids() -> set:

@@ -376,10 +376,15 @@ def main(argv=None) -> int:
     if getattr(args, "local", False):
         return args.func(args)
     from ..client import Client, TransportError
+    from ..paths import RuntimeDirError
     from ..protocol import CommandError
-    instance = args.instance or _instance_default(args.runtime_dir)
-    client = Client(args.endpoint, instance=instance, runtime_dir=args.runtime_dir,
-                    timeout_s=args.timeout)
+    try:
+        instance = args.instance or _instance_default(args.runtime_dir)
+        client = Client(args.endpoint, instance=instance, runtime_dir=args.runtime_dir,
+                        timeout_s=args.timeout)
+    except RuntimeDirError as exc:
+        print(f"rtcctl: {exc}", file=sys.stderr)
+        return 1
     cmd = args.command
     try:
         if cmd == "status":

@@ -37,6 +37,10 @@ log = logging.getLogger("rtcd.reconstructor")
 SATURATED_FRACTION = 0.01
 """A frame with more than this fraction of its pixels saturated is skipped."""
 
+NONFINITE_FRACTION = 0.01
+"""A float frame with more than this fraction of its pixels NaN or infinite is skipped;
+with fewer, those pixels count as 0 (dead or flagged pixels of a processed image)."""
+
 STALL_WARN_S = 1.0
 """A camera that sends no frame for this long is logged (and shown by ``rtcctl status``)."""
 
@@ -81,6 +85,10 @@ class ReconstructorWorker(Worker):
         # only on the camera's own frames (not, e.g., CACAO's preprocessed image)
         self.saturation = sat if self.names["input"] == self.names["camera"] else None
         self.saturated_frames = 0
+        # float frames (another program's processed image) may flag pixels with NaN
+        self._finite = (np.empty(self.frame.shape, bool)
+                        if np.issubdtype(self.frame.dtype, np.floating) else None)
+        self.nonfinite_frames = 0
         self.last_frame_at = time.perf_counter()
         self.stall_warned = False
 
@@ -237,6 +245,9 @@ class ReconstructorWorker(Worker):
                 and self._saturated(c):
             self._mark_skipped(c, atime)
             return
+        if self._finite is not None and not self._finite_or_zeroed(c):
+            self._mark_skipped(c, atime)
+            return
         try:
             self.pre(self.frame, out=self.image)
         except ValueError as exc:        # e.g. no flux (shutter closed): write nothing
@@ -270,6 +281,30 @@ class ReconstructorWorker(Worker):
         (the simulated bench's lockstep) knows none is coming."""
         self.time_us[0] = np.nan
         self.out_time.write(self.time_us, atime_ns=atime, cnt1=c)
+
+    def _finite_or_zeroed(self, c: int) -> bool:
+        """Set a float frame's few non-finite pixels to 0 and return True; False (the
+        frame is skipped, counted in ``bad_frames``) when more than NONFINITE_FRACTION of
+        them are. One NaN pixel used to make the whole frame's flux NaN: every frame was
+        skipped and the loop held for good."""
+        ok = self._finite
+        np.isfinite(self.frame, out=ok)
+        if ok.all():
+            return True
+        n = ok.size - int(np.count_nonzero(ok))
+        self.nonfinite_frames += 1
+        if n > NONFINITE_FRACTION * ok.size:
+            self.bad_frames += 1
+            if worth_logging(self.bad_frames):
+                log.warning("frame %d skipped: %d of its %d pixels are NaN or infinite (%d "
+                            "frames skipped so far)", c, n, ok.size, self.bad_frames)
+            return False
+        if worth_logging(self.nonfinite_frames):
+            log.warning("frame %d: %d NaN or infinite pixel(s) taken as 0 (%d such frames so "
+                        "far)", c, n, self.nonfinite_frames)
+        np.logical_not(ok, out=ok)
+        np.copyto(self.frame, 0, where=ok)
+        return True
 
     def _saturated(self, c: int) -> bool:
         """Whether more than SATURATED_FRACTION of the frame's pixels are saturated (the
@@ -317,6 +352,7 @@ class ReconstructorWorker(Worker):
                 "missed": self.reader.missed_total,
                 "input_problem": getattr(self, "input_problem", None) or self.reader.problem,
                 "swaps": self.swaps,
+                "nonfinite_frames": self.nonfinite_frames,
                 "bad_frames": self.bad_frames, "saturated_frames": self.saturated_frames,
                 "seconds_since_frame": round(time.perf_counter() - self.last_frame_at, 3),
                 "compute_us": self.compute_us.summary(), "process_us": self.total_us.summary(),

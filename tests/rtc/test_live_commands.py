@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 import threading
+import time
 
 import numpy as np
 
@@ -125,3 +126,30 @@ def test_rtcctl_lowers_its_own_priority(monkeypatch, tmp_path, capsys):
     assert code == 1                       # no daemon there: a transport error
     assert calls == [rtcctl.NICE]
     assert "rtcctl" in capsys.readouterr().err
+
+
+def test_a_process_waiting_for_its_input_stops_at_once_when_restarted(rtcd_factory, assets,
+                                                                      tmp_path):
+    # a foreign camera stream nobody writes: the reconstructor waits for it in its setup
+    cfg = write_config(tmp_path / "rtcd.yaml", assets, camera={"driver": "stream"},
+                       supervision={"heartbeat_s": 0.1, "start_timeout_s": 30})
+    d = rtcd_factory(cfg)
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        try:
+            rec = d.call("status")["processes"]["reconstructor"]
+            # its control thread reports (so its setup runs), and it has no frame yet
+            if rec.get("pid") and rec["state"] == "starting" and rec.get("uptime_s"):
+                break
+        except Exception:  # noqa: BLE001 - the daemon is still starting
+            pass
+        time.sleep(0.1)
+    else:
+        raise AssertionError(d.logs())
+    time.sleep(0.3)                               # inside its wait for camwfs
+    d.pids.add(rec["pid"])
+    r = d.call("restart", name="reconstructor")
+    d.pids.add(r["pid"])
+    logs = d.logs()
+    assert "reconstructor: stopped while starting" in logs, logs
+    assert "did not stop in" not in logs          # not killed after the grace period

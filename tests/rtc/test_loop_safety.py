@@ -558,3 +558,27 @@ def test_a_request_waiting_on_a_restarted_process_is_answered_at_once(rtcd_facto
     assert "was restarted" in result.get("error", ""), result
     assert result["s"] < 6
     d.wait_running()
+
+
+def test_a_float_camera_s_few_nan_pixels_count_as_zero_and_a_nan_frame_is_skipped(
+        rtcd_factory, assets, tmp_path):
+    cube = np.load(assets["cube"]).astype(np.float32)
+    cube[:, 7, 9] = np.nan              # a flagged pixel in every frame of the processed image
+    cam = ForeignCamera(cube)
+    try:
+        d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets,
+                                      camera={"driver": "stream", "dtype": "float32"}))
+        d.wait_running()
+        rec = lambda: _proc(d, "reconstructor")   # noqa: E731
+        assert _wait(lambda: rec()["frames"] > 5), d.logs()
+        r = rec()
+        assert r["nonfinite_frames"] >= 3 and r["bad_frames"] == 0, r
+        assert "NaN or infinite pixel(s) taken as 0" in d.logs()
+        cam.cube = np.full_like(cube, np.nan)    # nothing but NaN: skipped, the loop holds
+        assert _wait(lambda: rec()["bad_frames"] >= 3), d.logs()
+        n = rec()["frames"]
+        time.sleep(0.3)
+        assert rec()["frames"] == n and rec()["state"] == "running"
+        assert "pixels are NaN or infinite" in d.logs()
+    finally:
+        cam.close()
