@@ -9,3 +9,15 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 from rtc.launch import start, stop  # noqa: E402,F401
+
+
+def pin_reconstructor(cfg: dict, rt_priority: int = 0) -> None:
+    """The instrument's layout on two CPUs: the reconstructor alone on CPU 1 (with
+    SCHED_FIFO ``rt_priority`` when > 0), every other process on CPU 0."""
+    rec = cfg["reconstructor"].setdefault("process", {})
+    rec["cpus"] = [1]
+    if rt_priority:
+        rec["rt_priority"] = rt_priority
+    for sec in (cfg["controller"], cfg["camera"]):
+        sec.setdefault("process", {})["cpus"] = [0]
+    cfg["dms"] = {w: {"process": {"cpus": [0]}} for w in ("woofer", "tweeter")}

@@ -63,11 +63,8 @@ def run_rate(workdir: str, assets: dict, rate: float, seconds: float, threads: i
                        "process": {"spin_us": spin_us}},
         "supervision": {"heartbeat_s": 0.5},
     }
-    if pin:   # the reconstructor alone on CPU 1, everything else on CPU 0
-        cfg["reconstructor"]["process"]["cpus"] = [1]
-        for sec in (cfg["controller"], cfg["camera"]):
-            sec.setdefault("process", {})["cpus"] = [0]
-        cfg["dms"] = {w: {"process": {"cpus": [0]}} for w in ("woofer", "tweeter")}
+    if pin:
+        _daemon.pin_reconstructor(cfg)
     path = os.path.join(workdir, f"bench{tag}.yaml")
     with open(path, "w") as f:
         yaml.safe_dump(cfg, f)

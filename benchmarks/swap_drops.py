@@ -82,11 +82,8 @@ def run_pair(workdir: str, assets: dict, kind_of_model: str, rate: float, args) 
         "controller": {"m2c": assets["m2c"], "gain": 0.01, "precision": args.precision},
         "supervision": {"heartbeat_s": 0.5},
     }
-    if args.pin:   # as on an instrument: the reconstructor alone on CPU 1, the rest on CPU 0
-        cfg["reconstructor"]["process"].update(cpus=[1], rt_priority=args.rt_priority)
-        for sec in (cfg["controller"], cfg["camera"]):
-            sec.setdefault("process", {})["cpus"] = [0]
-        cfg["dms"] = {w: {"process": {"cpus": [0]}} for w in ("woofer", "tweeter")}
+    if args.pin:
+        _daemon.pin_reconstructor(cfg, args.rt_priority)
     path = os.path.join(workdir, f"{instance}.yaml")
     with open(path, "w") as f:
         yaml.safe_dump(cfg, f)
