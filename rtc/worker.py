@@ -327,7 +327,7 @@ class Worker:
     # -------------------------------------------------------------- main
     def run(self) -> int:
         self.hot_tid = threading.get_native_id()
-        self._in_setup = True
+        self._in_setup = False
 
         def on_signal(*_):
             self._stop.set()
@@ -342,6 +342,9 @@ class Worker:
         ctl.start()
         code = 0
         try:
+            self._in_setup = True
+            if self._stop.is_set():      # a signal came before this point
+                raise StoppedWhileStarting()
             self.setup()
             self._in_setup = False
             self.realtime["frozen_objects"] = settle_heap()

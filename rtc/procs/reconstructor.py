@@ -142,6 +142,8 @@ class ReconstructorWorker(Worker):
                 raise ModelError(f"{path}: not a model of the loop's modes "
                                  f"(controller.m2c): {problem}")
             frame, _ = self.reader.stream.copy_frame()
+            if self._finite is not None:    # a float camera's flagged pixels, as in the loop
+                frame = np.where(np.isfinite(frame), frame, 0).astype(frame.dtype)
             try:
                 image = pre(frame)
             except ValueError as exc:      # the frame, not the model, is at fault

@@ -574,6 +574,7 @@ def test_a_float_camera_s_few_nan_pixels_count_as_zero_and_a_nan_frame_is_skippe
         r = rec()
         assert r["nonfinite_frames"] >= 3 and r["bad_frames"] == 0, r
         assert "NaN or infinite pixel(s) taken as 0" in d.logs()
+        d.call("swap", path=assets["model"])        # tried on such a frame too: accepted
         cam.cube = np.full_like(cube, np.nan)    # nothing but NaN: skipped, the loop holds
         assert _wait(lambda: rec()["bad_frames"] >= 3), d.logs()
         n = rec()["frames"]
