@@ -49,6 +49,10 @@ REFUSING = ("refuses non-finite or absurd commands (a channel holds NaN, Inf or 
 CONTROLLER_CMDS = {"loop", "zero", "gain", "leak", "tt_gain", "tt_leak", "modal_gains"}
 FORWARD_TIMEOUT_S = {"swap": 60.0}
 
+DAEMON_OPEN_WAIT_S = 5.0
+"""How long the daemon takes the loop as open after sending the controller an open,
+whatever its heartbeats say, if the controller does not answer the open."""
+
 
 class Daemon:
     """A running controller for one configuration."""
@@ -65,6 +69,9 @@ class Daemon:
         self.streams = loop_streams(cfg)
         self._stop = threading.Event()
         self._pending = {}   # forwarded request id -> (client identity, client request id, deadline)
+        # loop opens the daemon itself sent (a crash, a trip, a restart), id -> deadline: until
+        # the controller answers one, a heartbeat it sent before applying it says "closed"
+        self._daemon_opens = {}
         self._jobs: queue.Queue = queue.Queue()
         self._recordings = {}   # token -> (cancel event, deadline, bytes held)
         self._record_threads = []
@@ -251,6 +258,7 @@ class Daemon:
             # as when it dies: the loop opens (a restarted controller starts open), and
             # what waits for an answer from it is told now, not at its timeout
             if name == "controller":
+                self._daemon_opens.clear()    # the new controller starts open
                 if c.last_status.get("loop") == "closed" or c.last_status.get("loop_scheduled"):
                     c.last_status["loop"] = "open"
                     c.last_status["loop_scheduled"] = None
@@ -382,6 +390,9 @@ class Daemon:
             self.event("process_ready", name=name, pid=c.pid)
             return
         if kind in ("status", "exit"):
+            if c.name == "controller" and self._opening_loop():
+                # sent before the controller applied the daemon's open: the loop is open
+                msg["loop"], msg["loop_scheduled"] = "open", None
             c.last_status = msg
             c.note_frames(msg.get("frames"), c.last_seen)
             if msg.get("tripped") and c.role == "dm":
@@ -396,6 +407,8 @@ class Daemon:
         if "staged" in msg:
             return
         wid = msg.get("id")
+        if self._daemon_opens.pop(wid, None) is not None:
+            return      # the controller applied (or refused) an open the daemon sent
         pending = self._pending.pop(wid, None)
         if pending is None:
             return
@@ -449,11 +462,23 @@ class Daemon:
         scheduled = st.get("loop_scheduled")
         if ctl is not None and ctl.alive() and (st.get("loop") == "closed" or scheduled):
             # an immediate open also cancels a close scheduled for a later frame
-            self._send_worker("controller", {"v": 1, "id": uuid.uuid4().hex, "cmd": "loop",
+            wid = uuid.uuid4().hex
+            self._send_worker("controller", {"v": 1, "id": wid, "cmd": "loop",
                                              "args": {"state": "open"}})
+            self._daemon_opens[wid] = time.monotonic() + DAEMON_OPEN_WAIT_S
             ctl.last_status["loop"] = "open"
             ctl.last_status["loop_scheduled"] = None
             self.event("loop_opened", reason=reason)
+
+    def _opening_loop(self) -> bool:
+        """Whether an open the daemon sent the controller is still unanswered."""
+        if not self._daemon_opens:
+            return False
+        now = time.monotonic()
+        for wid, deadline in list(self._daemon_opens.items()):
+            if now > deadline:
+                del self._daemon_opens[wid]
+        return bool(self._daemon_opens)
 
     def _fail_pending(self, name: str, why: str) -> None:
         """Answer the requests waiting for process ``name`` with ``why``."""
@@ -469,6 +494,8 @@ class Daemon:
                 c.last_status["error"] = how     # what status shows for the dead process
             self.event("process_exited", name=c.name, code=code, state=c.state, how=how)
             self._fail_pending(c.name, f"the {c.name} process exited")
+            if c.name == "controller":
+                self._daemon_opens.clear()    # a new controller starts open anyway
             if c.name != "controller":
                 self._open_loop(f"the {c.name} process {how}")
             elif c.last_status.get("loop") == "closed" or c.last_status.get("loop_scheduled"):

@@ -13,6 +13,7 @@ from models.preprocess import Preprocessor
 from rtc.control import integrate, project
 from rtc.fits import read_fits
 from rtc.protocol import CommandError
+from streams import Stream
 
 from rtc_helpers import write_config
 
@@ -39,8 +40,17 @@ def test_loop_gain_swap_match_numpy_reference_frame_by_frame(rtcd_factory, rtc_e
     rec = threading.Thread(target=lambda: result.update(d.client.call(
         "record", timeout_s=60, frames=n_rec, out=out,
         streams=["aol1_modevalWFS", "dm01disp03"])))
+    recorded = [Stream.open(n, readonly=True) for n in ("aol1_modevalWFS", "dm01disp03")]
+    readers = [len(st_.reader_pids()) for st_ in recorded]
     rec.start()
-    time.sleep(0.3)
+    # the recording takes the frames from its start on: close the loop once it reads
+    # both streams (a fixed 0.3 s was too short on a loaded machine: 3 commands missed)
+    deadline = time.monotonic() + 20
+    while any(len(st_.reader_pids()) <= n for st_, n in zip(recorded, readers)):
+        assert time.monotonic() < deadline, "the recording did not start"
+        time.sleep(0.02)
+    for st_ in recorded:
+        st_.close()
     closed = d.call("loop", state="close")
     time.sleep(0.3)
     gain = d.call("gain", value=0.25)

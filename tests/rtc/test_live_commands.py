@@ -153,3 +153,39 @@ def test_a_process_waiting_for_its_input_stops_at_once_when_restarted(rtcd_facto
     logs = d.logs()
     assert "reconstructor: stopped while starting" in logs, logs
     assert "did not stop in" not in logs          # not killed after the grace period
+
+
+def test_a_heartbeat_sent_before_the_daemon_s_open_does_not_show_the_loop_closed(
+        assets, tmp_path, monkeypatch, rtc_env):
+    """The daemon opens the loop itself (a crash, a trip, rtcctl restart): a controller
+    heartbeat already on its way says "closed"; status showed that for a heartbeat."""
+    from rtc import protocol
+    from rtc.config import load_config
+    from rtc.daemon import Daemon
+    d = Daemon(load_config(write_config(tmp_path / "rtcd.yaml", assets)))
+    sent = []
+    monkeypatch.setattr(d, "_send_worker", lambda name, msg: sent.append((name, msg)))
+    monkeypatch.setattr(d, "event", lambda kind, **fields: None)     # no sockets here
+    ctl = d.sup.children["controller"]
+
+    class Running:
+        pid = 4242
+
+        def poll(self):
+            return None
+    ctl.popen, ctl.state = Running(), "running"
+
+    def heartbeat(loop):
+        d._on_worker(b"controller", protocol.encode(
+            {"v": 1, "type": "status", "name": "controller", "pid": 4242, "frames": 10,
+             "loop": loop, "loop_scheduled": None}))
+    heartbeat("closed")
+    assert ctl.last_status["loop"] == "closed"
+    d._open_loop("the camera process exited")
+    assert sent and sent[-1][1]["args"] == {"state": "open"}
+    heartbeat("closed")                       # sent before the controller applied it
+    assert ctl.last_status["loop"] == "open"
+    d._on_worker(b"controller", protocol.encode(     # the controller's answer to the open
+        {"v": 1, "id": sent[-1][1]["id"], "ok": True, "result": {"closed": False}}))
+    heartbeat("closed")                       # closed again after that (rtcctl loop close)
+    assert ctl.last_status["loop"] == "closed"
