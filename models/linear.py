@@ -105,7 +105,9 @@ class LinearModel:
         self.metadata = dict(metadata or {})
         self._indices = np.flatnonzero(self.valid_mask)
         self._reference_valid = self.reference.reshape(-1)[self._indices]
-        self._R_t = np.ascontiguousarray(self.R.T)  # (n_modes, n_valid): rows contiguous
+        # (n_modes, n_valid), rows contiguous, for the float32 product; made when first
+        # needed: at int8 it is never made (a 36 MB transposing copy, 70 ms of a swap's load)
+        self._R_t = None
         self._reduced = np.empty(n_valid, dtype=np.float32)
         self._int8 = None
         self.precision = "float32"
@@ -149,6 +151,8 @@ class LinearModel:
         np.subtract(self._reduced, self._reference_valid, out=self._reduced)
         if self._int8 is not None:
             return self._int8.run(out)      # self._reduced is its bound input
+        if self._R_t is None:               # once (set_precision makes it beforehand)
+            self._R_t = np.ascontiguousarray(self.R.T)
         np.dot(self._R_t, self._reduced, out=out)
         return out
 
@@ -163,10 +167,13 @@ class LinearModel:
         if precision == "float32":
             self._int8 = None
             self._reduced = np.empty(self.n_valid_pixels, dtype=np.float32)
+            if self._R_t is None:           # here, not in the first frame's apply
+                self._R_t = np.ascontiguousarray(self.R.T)
         elif precision == "int8":
             from .quantized import Int8MatVec
             self._int8 = Int8MatVec(self.R, threads)
             self._reduced = self._int8.input
+            self._R_t = None
         else:
             raise ValueError(f"precision must be 'float32' or 'int8', got {precision!r}")
         self.precision = precision
