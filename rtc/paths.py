@@ -21,6 +21,8 @@ def runtime_dir(configured: str | None = None) -> Path:
         d = Path(os.environ["XDG_RUNTIME_DIR"]) / "rtcd"
     else:
         d = Path(f"/tmp/rtcd-{os.getuid()}")
+    default = not configured and not os.environ.get("RTCD_RUNTIME_DIR") \
+        and not os.environ.get("XDG_RUNTIME_DIR")
     try:
         d.mkdir(mode=0o700, parents=True, exist_ok=True)
     except FileExistsError:
@@ -29,7 +31,7 @@ def runtime_dir(configured: str | None = None) -> Path:
     except OSError as exc:
         raise RuntimeDirError(f"runtime directory {d} cannot be made: "
                               f"{exc.strerror or exc}") from None
-    problem = runtime_dir_problem(d)
+    problem = runtime_dir_problem(d, shared_tmp=default)
     if problem:
         raise RuntimeDirError(f"runtime directory {d} {problem}: another user could replace "
                               "or impersonate rtcd's sockets there; set runtime_dir (or "
@@ -42,13 +44,14 @@ class RuntimeDirError(RuntimeError):
     """The runtime directory cannot hold rtcd's sockets safely (named in the message)."""
 
 
-def runtime_dir_problem(d: Path) -> str | None:
-    """Why ``d`` is unsafe for the sockets, or None: owned by another user (the default
-    /tmp/rtcd-<uid> can be made by anyone first), or writable by every user. A group
-    may share it (an instrument's operators)."""
+def runtime_dir_problem(d: Path, shared_tmp: bool = False) -> str | None:
+    """Why ``d`` is unsafe for the sockets, or None: writable by every user, or, for the
+    default ``/tmp/rtcd-<uid>`` (``shared_tmp``: anyone can make it first), owned by
+    another user. A directory given explicitly may belong to another account (the
+    service's, shared with its operators' group)."""
     st = d.stat()
     uid = os.geteuid()
-    if uid != 0 and st.st_uid != uid:
+    if shared_tmp and uid != 0 and st.st_uid != uid:
         return f"belongs to uid {st.st_uid}, not to this user (uid {uid})"
     if st.st_mode & 0o002:
         return f"is writable by every user (mode {st.st_mode & 0o7777:04o})"

@@ -7,7 +7,7 @@ import sys
 import pytest
 import yaml
 
-from rtc.paths import RuntimeDirError, runtime_dir
+from rtc.paths import RuntimeDirError, runtime_dir, runtime_dir_problem
 
 
 def test_a_world_writable_directory_is_refused(tmp_path):
@@ -31,13 +31,17 @@ def test_a_group_may_share_it_and_a_new_one_is_private(tmp_path):
     assert new.stat().st_mode & 0o777 == 0o700
 
 
-def test_another_user_s_directory_is_refused(tmp_path, monkeypatch):
+def test_another_user_s_default_directory_is_refused_a_given_one_is_not(tmp_path,
+                                                                       monkeypatch):
     d = tmp_path / "theirs"
-    d.mkdir(mode=0o700)
+    d.mkdir(mode=0o750)
     owner = d.stat().st_uid
     monkeypatch.setattr(os, "geteuid", lambda: owner + 4242)     # as if we were another user
-    with pytest.raises(RuntimeDirError, match=f"belongs to uid {owner}, not to this user"):
-        runtime_dir(str(d))
+    # as /tmp/rtcd-<uid>, made by someone else first: refused
+    assert f"belongs to uid {owner}, not to this user" in runtime_dir_problem(d, True)
+    # given explicitly (the service's directory, shared with its group): used
+    assert runtime_dir_problem(d) is None
+    assert runtime_dir(str(d)) == d
 
 
 def test_a_file_in_its_place_is_named(tmp_path):
