@@ -113,11 +113,14 @@ class _Bell:
         except (StreamError, ValueError):
             self.reader = None
 
-    def for_(self, stream: Stream) -> "_Bell":
-        """This bell, or a new one when ``stream`` is another (re-opened) stream."""
-        if stream is self.stream:
-            return self
-        self.close()
+    @staticmethod
+    def of(bell: "_Bell | None", stream: Stream) -> "_Bell":
+        """``bell`` when it rings for ``stream``, else a new bell for it (the old one, of a
+        stream since re-opened, is closed)."""
+        if bell is not None:
+            if bell.stream is stream:
+                return bell
+            bell.close()
         return _Bell(stream)
 
     def drain(self) -> None:
@@ -318,7 +321,7 @@ class SimCamera(CameraDriver):
         target = k - self.loop_delay
         ack = self._loop_ack() if target >= 1 else None
         if ack is not None:
-            self._ack_bell = _Bell(ack) if self._ack_bell is None else self._ack_bell.for_(ack)
+            self._ack_bell = _Bell.of(self._ack_bell, ack)
             a = ack.data
             skips = self.skips
 
@@ -343,8 +346,7 @@ class SimCamera(CameraDriver):
             return (int(ts[ch_t]) >= need_t and int(ws[ch_w]) >= need_w
                     and (turb_cnt0 is None or int(ts[turb_ch]) >= turb_cnt0))
         # the tweeter's combiner writes its source counters after each command it applies
-        self._src_bell = (_Bell(self.tweeter_src) if self._src_bell is None
-                          else self._src_bell.for_(self.tweeter_src))
+        self._src_bell = _Bell.of(self._src_bell, self.tweeter_src)
         if not _Wait.until(mirrors_ready, self.timeout_s, self._src_bell):
             self._timed_out("the DM combiners")
 

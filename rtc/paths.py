@@ -13,6 +13,7 @@ def runtime_dir(configured: str | None = None) -> Path:
     else ``$XDG_RUNTIME_DIR/rtcd``, else ``/tmp/rtcd-<uid>``. Created with mode
     0700 when missing: the ipc sockets inside are guarded by its permissions.
     """
+    shared_tmp = False     # the default in /tmp, which anyone can make first
     if configured:
         d = Path(configured)
     elif os.environ.get("RTCD_RUNTIME_DIR"):
@@ -21,8 +22,7 @@ def runtime_dir(configured: str | None = None) -> Path:
         d = Path(os.environ["XDG_RUNTIME_DIR"]) / "rtcd"
     else:
         d = Path(f"/tmp/rtcd-{os.getuid()}")
-    default = not configured and not os.environ.get("RTCD_RUNTIME_DIR") \
-        and not os.environ.get("XDG_RUNTIME_DIR")
+        shared_tmp = True
     try:
         d.mkdir(mode=0o700, parents=True, exist_ok=True)
     except FileExistsError:
@@ -31,7 +31,7 @@ def runtime_dir(configured: str | None = None) -> Path:
     except OSError as exc:
         raise RuntimeDirError(f"runtime directory {d} cannot be made: "
                               f"{exc.strerror or exc}") from None
-    problem = runtime_dir_problem(d, shared_tmp=default)
+    problem = runtime_dir_problem(d, shared_tmp=shared_tmp)
     if problem:
         raise RuntimeDirError(f"runtime directory {d} {problem}: another user could replace "
                               "or impersonate rtcd's sockets there; set runtime_dir (or "

@@ -394,12 +394,19 @@ def like_the_hot_loop(tids, hot_tid: int) -> int:
     onnxruntime session with several intra-op threads): they inherit the
     control thread's SCHED_OTHER, and the hot loop runs them.
     """
+    tids = list(tids)
+    if not tids:
+        return 0
+    try:
+        policy, param = os.sched_getscheduler(hot_tid), os.sched_getparam(hot_tid)
+        nice = os.getpriority(os.PRIO_PROCESS, hot_tid)
+    except OSError:
+        return 0
     done = 0
     for tid in tids:
         try:
-            policy = os.sched_getscheduler(hot_tid)
-            os.sched_setscheduler(tid, policy, os.sched_getparam(hot_tid))
-            os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, hot_tid))
+            os.sched_setscheduler(tid, policy, param)
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
             done += 1
         except OSError:
             continue

@@ -6,7 +6,6 @@ import json
 import sys
 
 
-
 def _fmt_rate(r):
     return "-" if r is None else f"{r:9.1f}"
 

@@ -45,6 +45,17 @@ STALL_WARN_S = 1.0
 """A camera that sends no frame for this long is logged (and shown by ``rtcctl status``)."""
 
 
+def zero_nonfinite(frame: np.ndarray, scratch: np.ndarray) -> int:
+    """Set the NaN and infinite pixels of a float frame to 0, in place; return how many
+    there were. ``scratch`` is a bool array of the frame's shape (no allocation)."""
+    np.isfinite(frame, out=scratch)
+    if scratch.all():
+        return 0
+    np.logical_not(scratch, out=scratch)
+    np.copyto(frame, 0, where=scratch)
+    return int(np.count_nonzero(scratch))
+
+
 class ReconstructorWorker(Worker):
     role = "reconstructor"
 
@@ -143,7 +154,7 @@ class ReconstructorWorker(Worker):
                                  f"(controller.m2c): {problem}")
             frame, _ = self.reader.stream.copy_frame()
             if self._finite is not None:    # a float camera's flagged pixels, as in the loop
-                frame = np.where(np.isfinite(frame), frame, 0).astype(frame.dtype)
+                zero_nonfinite(frame, np.empty(frame.shape, bool))
             try:
                 image = pre(frame)
             except ValueError as exc:      # the frame, not the model, is at fault
@@ -198,8 +209,7 @@ class ReconstructorWorker(Worker):
         return super().command(cmd, args)
 
     def control_idle(self) -> None:
-        while self._retired:      # models swapped out: their memory goes back here
-            self._retired.pop()
+        self._retired.clear()     # models swapped out: their memory goes back here
 
     def _reset_stats(self):
         self.compute_us.reset()
@@ -289,23 +299,20 @@ class ReconstructorWorker(Worker):
         frame is skipped, counted in ``bad_frames``) when more than NONFINITE_FRACTION of
         them are. One NaN pixel used to make the whole frame's flux NaN: every frame was
         skipped and the loop held for good."""
-        ok = self._finite
-        np.isfinite(self.frame, out=ok)
-        if ok.all():
+        n = zero_nonfinite(self.frame, self._finite)
+        if n == 0:
             return True
-        n = ok.size - int(np.count_nonzero(ok))
+        size = self.frame.size
         self.nonfinite_frames += 1
-        if n > NONFINITE_FRACTION * ok.size:
+        if n > NONFINITE_FRACTION * size:
             self.bad_frames += 1
             if worth_logging(self.bad_frames):
                 log.warning("frame %d skipped: %d of its %d pixels are NaN or infinite (%d "
-                            "frames skipped so far)", c, n, ok.size, self.bad_frames)
+                            "frames skipped so far)", c, n, size, self.bad_frames)
             return False
         if worth_logging(self.nonfinite_frames):
             log.warning("frame %d: %d NaN or infinite pixel(s) taken as 0 (%d such frames so "
                         "far)", c, n, self.nonfinite_frames)
-        np.logical_not(ok, out=ok)
-        np.copyto(self.frame, 0, where=ok)
         return True
 
     def _saturated(self, c: int) -> bool:
