@@ -83,8 +83,8 @@ def validate_actuator_map(actuator_map: np.ndarray) -> np.ndarray:
     Raises
     ------
     ValueError
-        Not 2-D, not integer, values below -1, no actuator, or an actuator
-        index used by two pixels.
+        Not 2-D, not integer, values below -1, no actuator, an actuator
+        index used by two pixels, or 1-based indices (1..N, no 0).
     """
     arr = np.asarray(actuator_map)
     if arr.ndim != 2:
@@ -101,7 +101,16 @@ def validate_actuator_map(actuator_map: np.ndarray) -> np.ndarray:
                          f"(at most {np.iinfo(np.int32).max})")
     values, counts = np.unique(mapped, return_counts=True)
     if (counts > 1).any():
-        raise ValueError(f"actuator map uses actuator indices more than once: {values[counts > 1][:10].tolist()}")
+        hint = ("; if 0 marks pixels without an actuator in this map, write -1 there (here 0 "
+                "is the first actuator)" if values[0] == 0 and counts[0] > 1 else "")
+        raise ValueError(f"actuator map uses actuator indices more than once: "
+                         f"{values[counts > 1][:10].tolist()}{hint}")
+    if values[0] == 1 and values[-1] == values.size:
+        # every index 1..N once and no 0: a 1-based map, which would drive each pixel's
+        # neighbour in the SDK's vector (the command shifted by one actuator)
+        raise ValueError(f"actuator map holds the indices 1..{values.size} and no 0: a 1-based "
+                         "map? This driver takes 0-based indices (the position in the vector "
+                         "given to send_data); subtract 1 from the mapped pixels")
     return arr.astype(np.int32)
 
 

@@ -36,6 +36,7 @@ import uuid
 import zmq
 
 from streams import Stream, StreamError, pid_alive, stream_path
+from streams.stream import leftover_temporaries
 
 from . import protocol
 from .config import loop_streams
@@ -76,6 +77,7 @@ class Daemon:
         self._recordings = {}   # token -> (cancel event, deadline, bytes held)
         self._record_threads = []
         self._stale_streams = {}   # name -> creator PID, left by a previous rtcd that died
+        self._stale_pids = set()   # that rtcd's processes, dead (their half-built files go)
         self.events = []
         self.started = time.time()
         self.install_signals = True
@@ -680,6 +682,7 @@ class Daemon:
             # foreign program's (a milk stream outlives the process that made it)
             if pid in previous and not pid_alive(pid):
                 self._stale_streams[name] = pid
+        self._stale_pids = {p for p in previous if not pid_alive(p)}
         if self._stale_streams:
             log.warning("a previous rtcd %s did not stop cleanly; reusing its streams %s "
                         "(removed at stop)", self.cfg["instance"],
@@ -708,6 +711,14 @@ class Daemon:
         this instance left behind (never foreign ones)."""
         ours = self.sup.all_pids()
         for name in sorted(self._stream_names()):
+            # a process stopped (or killed) between building a stream file and renaming
+            # it into place leaves the half-built file under a name with its PID
+            for pid, path in leftover_temporaries(name).items():
+                if pid in ours or pid in self._stale_pids:
+                    try:
+                        os.unlink(path)
+                    except OSError:
+                        pass
             try:
                 s = Stream.open(name)
             except StreamError:

@@ -73,13 +73,8 @@ def record(out_dir: str, n_frames: int, m2c_all: np.ndarray, frequencies: np.nda
     mine = [i for i in range(n_chunks) if i % workers == worker]
     todo = [i for i in mine if not os.path.exists(_chunk_path(out_dir, i))]
     geometry_json = json.dumps(geometry, sort_keys=True)
-    for i in sorted(set(mine) - set(todo)):    # resuming: what is there must be this set's
-        problem = chunk_mismatch(_chunk_path(out_dir, i), _chunk_seed(seed, i),
-                                 min(chunk, n_frames - i * chunk), n_modes, geometry)
-        if problem:
-            raise ValueError(f"{_chunk_path(out_dir, i)}: {problem}; it is not a chunk of "
-                             "this dataset (other --seed, --chunk, --modes or bench?): "
-                             "record into another --out, or remove it to record it again")
+    check_existing_chunks(out_dir, n_frames, n_modes, seed, chunk, geometry,
+                          sorted(set(mine) - set(todo)))
     done = {"written": 0, "skipped": len(mine) - len(todo)}
     if not todo:
         return done
@@ -134,11 +129,31 @@ def _geometry_core(g: dict) -> dict:
     return g
 
 
+def check_existing_chunks(out_dir: str, n_frames: int, n_modes: int, seed: int, chunk: int,
+                          geometry: dict | None, indices=None) -> None:
+    """ValueError naming the first chunk file in ``out_dir`` (of ``indices``, or all of
+    the set's) that is not this set's: resuming must not count another set's as done.
+
+    ``generate`` calls it with ``geometry=None`` before any bench starts (the seed,
+    sizes and readability need no basis), and each worker again with its geometry.
+    """
+    n_chunks = -(-n_frames // chunk)
+    if indices is None:
+        indices = [i for i in range(n_chunks) if os.path.exists(_chunk_path(out_dir, i))]
+    for i in indices:
+        problem = chunk_mismatch(_chunk_path(out_dir, i), _chunk_seed(seed, i),
+                                 min(chunk, n_frames - i * chunk), n_modes, geometry)
+        if problem:
+            raise ValueError(f"{_chunk_path(out_dir, i)}: {problem}; it is not a chunk of "
+                             "this dataset (other --seed, --chunk, --modes or bench?): "
+                             "record into another --out, or remove it to record it again")
+
+
 def chunk_mismatch(path: str, chunk_seed: int, n: int, n_modes: int,
-                   geometry: dict) -> str | None:
+                   geometry: dict | None) -> str | None:
     """Why the chunk file at ``path`` is not chunk (seed ``chunk_seed``, ``n`` frames,
-    ``n_modes`` modes, ``geometry``) of a dataset being resumed, or None. Reads the
-    small arrays and only the headers of the frames and coefficients."""
+    ``n_modes`` modes, ``geometry``; None: any) of a dataset being resumed, or None.
+    Reads the small arrays and only the headers of the frames and coefficients."""
     import zipfile
     try:
         with zipfile.ZipFile(path) as z:
@@ -159,7 +174,8 @@ def chunk_mismatch(path: str, chunk_seed: int, n: int, n_modes: int,
     if frames[0] != n or coeffs != (n, n_modes):
         return (f"it holds {frames[0]} frames of {coeffs[1] if len(coeffs) > 1 else '?'} "
                 f"modes, this set's has {n} of {n_modes}")
-    if _geometry_core(got_geometry) != _geometry_core(json.loads(json.dumps(geometry))):
+    if geometry is not None and \
+            _geometry_core(got_geometry) != _geometry_core(json.loads(json.dumps(geometry))):
         return "it was recorded with another geometry (camera, crops, flux or modes)"
     return None
 
@@ -298,6 +314,8 @@ def record_through_streams(out_dir: str, n_frames: int, n_modes: int = 1000,
     if n_frames < 1 or chunk < 1:
         raise ValueError(f"need frames >= 1 and chunk >= 1, got {n_frames} and {chunk}")
     t0 = time.monotonic()
+    if os.path.isdir(out_dir):      # another set's chunks: refused before the basis is made
+        check_existing_chunks(out_dir, n_frames, n_modes, seed, chunk, None)
     basis = make_fourier_modes(n_controlled)
     poker = Poker(camera, tweeter, woofer, settle=settle, average=4)
     try:
@@ -337,6 +355,8 @@ def generate(cfg: dict, out_dir: str, n_frames: int, n_modes: int = 1000,
     import multiprocessing as mp
     import tempfile
     t0 = time.monotonic()
+    if os.path.isdir(out_dir):      # refuse another set's chunks before a bench starts
+        check_existing_chunks(out_dir, n_frames, n_modes, seed, chunk, None)
     root = tempfile.mkdtemp(prefix="rtcd-dataset-",
                             dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
     ctx = mp.get_context("spawn")

@@ -44,6 +44,29 @@ def stream_path(name: str, directory=None) -> Path:
     return Path(directory or shm_dir()) / f"{name}{SUFFIX}"
 
 
+def temporary_path(path: Path, pid: int) -> Path:
+    """Where process ``pid`` builds the stream file ``path`` before renaming it into
+    place (:meth:`Stream.create`); a process killed in between leaves it."""
+    return path.with_name(f".{path.name}.{pid}.tmp")
+
+
+def leftover_temporaries(name: str, directory=None) -> dict:
+    """``{pid: path}`` of the half-built files of stream ``name`` (see
+    :func:`temporary_path`) in ``directory``: a creator killed before its rename."""
+    path = stream_path(name, directory)
+    found = {}
+    prefix, suffix = f".{path.name}.", ".tmp"
+    try:
+        entries = os.listdir(path.parent)
+    except OSError:
+        return found
+    for entry in entries:
+        middle = entry[len(prefix):-len(suffix)]
+        if entry.startswith(prefix) and entry.endswith(suffix) and middle.isdigit():
+            found[int(middle)] = path.parent / entry
+    return found
+
+
 def _check_name(name: str) -> None:
     if not name or "/" in name or len(name.encode()) >= 80:
         raise ValueError(f"invalid stream name {name!r}: 1..79 bytes, no '/'")
@@ -171,12 +194,15 @@ class Stream:
             lay = L.compute_layout(shape, dtype, nbkw=nbkw, nsem=nsem, cbsize=cbsize)
         except (TypeError, ValueError) as exc:
             raise StreamShapeError(name, str(exc)) from None
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp = temporary_path(path, os.getpid())
+        fd = None
         try:
-            fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_TRUNC, mode)
-        except OSError as exc:
-            raise StreamError(name, f"cannot create {tmp}: {exc.strerror}") from None
-        try:
+            # the open inside the clean-up: an exception raised by a signal handler just
+            # after it (a process stopped while starting) must not leave the file behind
+            try:
+                fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_TRUNC, mode)
+            except OSError as exc:
+                raise StreamError(name, f"cannot create {tmp}: {exc.strerror}") from None
             os.fchmod(fd, mode)
             os.ftruncate(fd, lay.file_size)
             mm = mmap.mmap(fd, lay.file_size, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE)
@@ -190,10 +216,11 @@ class Stream:
             except OSError as exc:   # a directory (or a mount point) in the way
                 raise StreamError(name, f"cannot create {path}: {exc.strerror}") from None
         except BaseException:
-            os.close(fd)
+            if fd is not None:
+                os.close(fd)
             try:
                 os.unlink(tmp)
-            except FileNotFoundError:
+            except OSError:
                 pass
             raise
         return cls(path, fd, mm, lay, name)

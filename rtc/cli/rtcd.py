@@ -143,7 +143,7 @@ def main(argv=None) -> int:
         except Terminated as exc:
             print(f"rtcd: dataset: stopped by SIGTERM in {args.out}; {RESUMES}", file=sys.stderr)
             return int(exc.code)
-        except RuntimeError as exc:
+        except (RuntimeError, ValueError) as exc:
             print(f"rtcd: dataset: {exc}", file=sys.stderr)
             return 1
         print(json.dumps(summary))

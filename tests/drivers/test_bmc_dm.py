@@ -108,11 +108,20 @@ def test_map_larger_than_the_dm_is_rejected_at_open(doubles):
         (np.array([[0, -2], [1, 2]]), ">= -1"),
         (np.array([[0, 0], [1, 2]]), "more than once"),
         (np.full((2, 2), -1), "no actuator"),
+        (np.array([[0, 0], [0, 1]]), "if 0 marks pixels without an actuator"),
+        (np.array([[-1, 1], [2, 3]]), "holds the indices 1..3 and no 0: a 1-based map"),
+        (default_bmc2k_map() + (default_bmc2k_map() >= 0), "1..2040 and no 0"),
     ],
 )
 def test_bad_actuator_maps_are_rejected(amap, message):
     with pytest.raises(ValueError, match=message):
         validate_actuator_map(amap)
+
+
+def test_maps_that_skip_an_index_or_start_at_0_are_accepted():
+    assert validate_actuator_map(np.array([[-1, 0], [1, 2]])).dtype == np.int32
+    validate_actuator_map(np.array([[-1, 2], [3, 5]]))      # unused channels: not 1-based
+    validate_actuator_map(default_bmc2k_map())
 
 
 def test_close_zeroes_then_close_dm(doubles):

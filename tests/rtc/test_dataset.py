@@ -68,16 +68,49 @@ def test_dataset_records_chunks_and_resumes(rtc_env, tmp_path):
     assert os.listdir(rtc_env["shm"]) == [] and os.listdir(rtc_env["run"]) == []
     # resuming into a folder of another set's chunks, or a damaged one, is refused
     # (they used to count as done: 15 frames for --frames 10, a truncated chunk kept)
+    # (refused by the command itself before any bench starts: no worker is named)
     r = subprocess.run(cmd + ["--seed", "7"], capture_output=True, text=True, timeout=300)
     assert r.returncode != 0 and "chunk_00000.npz: its screens' seed is" in r.stderr, r.stderr
+    assert "worker" not in r.stderr, r.stderr
     r = subprocess.run(cmd[:-2] + ["--modes", "40", "--workers", "1"], capture_output=True,
                        text=True, timeout=300)
     assert r.returncode != 0 and "holds 30 frames of 50 modes" in r.stderr, r.stderr
+    assert "worker" not in r.stderr, r.stderr
     with open(out / "chunk_00001.npz", "r+b") as f:
         f.truncate(1000)
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert r.returncode != 0 and "chunk_00001.npz: unreadable" in r.stderr, r.stderr
+    assert "worker" not in r.stderr, r.stderr
     assert os.listdir(rtc_env["shm"]) == [] and os.listdir(rtc_env["run"]) == []
+
+
+def _fake_chunk(path, seed, n=4, n_modes=3, geometry=None):
+    np.savez(path, frames=np.zeros((n, 2, 2), np.uint16), coeffs=np.zeros((n, n_modes), np.float32),
+             flux=np.float64(1.0), seed=np.int64(seed),
+             geometry=np.array(json.dumps(geometry or {"basis": "fourier", "n_modes": n_modes})))
+
+
+def test_existing_chunks_are_checked_without_a_bench(tmp_path):
+    from rtc.dataset import _chunk_path, _chunk_seed, check_existing_chunks
+    geometry = {"basis": "fourier", "n_modes": 3}
+    _fake_chunk(_chunk_path(str(tmp_path), 0), _chunk_seed(5, 0), geometry=geometry)
+    _fake_chunk(_chunk_path(str(tmp_path), 1), _chunk_seed(5, 1), geometry=geometry)
+    check_existing_chunks(str(tmp_path), 8, 3, 5, 4, geometry)      # this set's: accepted
+    with pytest.raises(ValueError, match="chunk_00000.npz: its screens' seed is"):
+        check_existing_chunks(str(tmp_path), 8, 3, 6, 4, None)
+    with pytest.raises(ValueError, match="holds 4 frames of 3 modes, this set's has 4 of 2"):
+        check_existing_chunks(str(tmp_path), 8, 2, 5, 4, None)
+    other = dict(geometry, frame_shape=[120, 120])
+    with pytest.raises(ValueError, match="chunk_00000.npz: it was recorded with another geometry"):
+        check_existing_chunks(str(tmp_path), 8, 3, 5, 4, other)
+    check_existing_chunks(str(tmp_path), 8, 3, 5, 4, None)          # the geometry: the worker's
+    with pytest.raises(ValueError, match="chunk_00001.npz: it holds 4 frames"):
+        check_existing_chunks(str(tmp_path), 6, 3, 5, 4, None)      # the last chunk holds 2
+    with open(_chunk_path(str(tmp_path), 1), "r+b") as f:
+        f.truncate(100)
+    with pytest.raises(ValueError, match="chunk_00001.npz: unreadable"):
+        check_existing_chunks(str(tmp_path), 8, 3, 5, 4, None)
+    check_existing_chunks(str(tmp_path), 8, 3, 5, 4, None, indices=[0])  # only those named
 
 
 def _start_long_dataset(tmp_path, workers, **popen):

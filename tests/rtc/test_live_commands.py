@@ -10,6 +10,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 
 from models.linear import LinearModel
 from rtc.worker import like_the_hot_loop, settle_heap, thread_ids
@@ -189,3 +190,76 @@ def test_a_heartbeat_sent_before_the_daemon_s_open_does_not_show_the_loop_closed
         {"v": 1, "id": sent[-1][1]["id"], "ok": True, "result": {"closed": False}}))
     heartbeat("closed")                       # closed again after that (rtcctl loop close)
     assert ctl.last_status["loop"] == "closed"
+
+
+def test_closing_names_a_starting_process_and_a_dead_one_with_what_to_do(
+        assets, tmp_path, monkeypatch, rtc_env):
+    """A process still starting: wait (it will run); a process that is not alive: restart."""
+    from rtc import protocol
+    from rtc.config import load_config
+    from rtc.daemon import Daemon
+    d = Daemon(load_config(write_config(tmp_path / "rtcd.yaml", assets)))
+
+    class Alive:
+        pid = 4242
+
+        def poll(self):
+            return None
+
+    class Dead(Alive):
+        def poll(self):
+            return 1
+    for c in d.sup.children.values():
+        c.popen, c.state = Alive(), "running"
+    rec = d.sup.children["reconstructor"]
+    rec.state = "starting"
+    with pytest.raises(protocol.CommandError, match=r"the reconstructor process is starting "
+                       r"\(wait until it runs \(rtcctl status\)\)"):
+        d._check_loop_can_close()
+    rec.popen = Dead()                      # starting, but gone: waiting would not help
+    with pytest.raises(protocol.CommandError, match=r"is starting \(rtcctl restart "
+                       r"reconstructor\)"):
+        d._check_loop_can_close()
+    rec.popen, rec.state = Alive(), "running"
+    d.sup.children["woofer"].state = "failed"
+    with pytest.raises(protocol.CommandError, match=r"the woofer process is failed "
+                       r"\(rtcctl restart woofer\)"):
+        d._check_loop_can_close()
+
+
+def test_status_without_a_controller_says_there_is_no_loop(capsys):
+    from rtc.cli.rtcctl import _print_status
+    st = {"instance": "cam-only", "config": "c.yaml", "frame_rate_hz": 100.0,
+          "reconstructor": "none", "seconds_since_frame": 0.01, "dropped": 0,
+          "processes": {"camera": {"state": "running", "pid": 11, "frames": 5,
+                                   "restarts": 0}}}
+    _print_status(st)
+    out = capsys.readouterr().out
+    assert "no controller (no loop)  frame rate 100.0 Hz" in out, out
+    assert "gain" not in out.split("\n")[1]
+    st["processes"]["controller"] = {"state": "running", "pid": 12, "frames": 5, "restarts": 0}
+    st.update(loop="open", gain=0.4, leak=0.01, tt_gain=0.2)
+    _print_status(st)
+    assert "loop open  gain 0.4  leak 0.01  tt-gain 0.2  frame rate 100.0 Hz" in \
+        capsys.readouterr().out
+
+
+def test_the_daemon_removes_the_half_built_stream_files_of_its_processes_only(
+        assets, tmp_path, monkeypatch, rtc_env):
+    """A process killed between building a stream file and renaming it left
+    .dm00disp10.im.shm.<pid>.tmp in the stream folder after rtcd stopped."""
+    from rtc.config import load_config
+    from rtc.daemon import Daemon
+    from streams.stream import stream_path, temporary_path
+    d = Daemon(load_config(write_config(tmp_path / "rtcd.yaml", assets)))
+    monkeypatch.setattr(d.sup, "all_pids", lambda: {4242})
+    d._stale_pids = {4343}                 # a previous rtcd's process, dead
+    mine = temporary_path(stream_path("dm00disp10"), 4242)
+    stale = temporary_path(stream_path("camwfs"), 4343)
+    foreign = temporary_path(stream_path("dm00disp10"), 1)
+    unrelated = temporary_path(stream_path("someone_elses"), 4242)
+    for p in (mine, stale, foreign, unrelated):
+        open(p, "w").close()
+    d._remove_streams()
+    assert not mine.exists() and not stale.exists()
+    assert foreign.exists() and unrelated.exists()

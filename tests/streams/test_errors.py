@@ -222,6 +222,40 @@ def test_a_directory_in_the_way_of_a_new_stream_is_a_stream_error(shm_dir):
     os.rmdir(os.path.join(shm_dir, "dirty.im.shm"))
 
 
+def test_an_interrupt_just_after_the_file_is_made_leaves_no_file(shm_dir, monkeypatch):
+    """A process stopped while starting (SIGTERM raises in its handler) can be hit right
+    after the temporary file is opened: the file stayed, under a name with its PID."""
+    real_open = os.open
+
+    class Stopped(BaseException):      # as rtc.worker.StoppedWhileStarting
+        pass
+
+    def open_then_interrupted(path, *a, **k):
+        fd = real_open(path, *a, **k)
+        if str(path).endswith(".tmp"):
+            os.close(fd)
+            raise Stopped
+        return fd
+    monkeypatch.setattr(os, "open", open_then_interrupted)
+    with pytest.raises(Stopped):
+        Stream.create("halfway", (4,), np.float32)
+    monkeypatch.undo()
+    assert os.listdir(shm_dir) == []
+
+
+def test_leftover_temporaries_are_found_by_pid(shm_dir):
+    from streams.stream import leftover_temporaries, stream_path, temporary_path
+    path = stream_path("dm00disp10")
+    for pid in (4242, 77):
+        open(temporary_path(path, pid), "w").close()
+    open(os.path.join(shm_dir, ".dm00disp10.im.shm.x1.tmp"), "w").close()    # not a PID
+    open(os.path.join(shm_dir, ".dm00disp1.im.shm.5.tmp"), "w").close()      # another stream
+    found = leftover_temporaries("dm00disp10")
+    assert sorted(found) == [77, 4242]
+    assert found[4242] == temporary_path(path, 4242)
+    assert leftover_temporaries("absent") == {}
+
+
 def test_a_read_only_open_inspects_without_touching(shm_dir):
     s = Stream.create("ro", (4,), np.float32)
     s.set_keyword("GAIN", 2)
