@@ -17,8 +17,9 @@ equal windows, in turn:
 
 A window's dropped frames are the reconstructor's and controller's missed
 counts over it. Prints one JSON object per pair: per kind the windows'
-dropped frames (each window's, median, mean, max), the swaps' reply times
-and warm-up figures, and the camera rate.
+dropped frames (each window's, median, mean, max) and each process's total
+over them (``dropped_by_process``), the swaps' reply times and warm-up
+figures, and the camera rate.
 
     python benchmarks/swap_drops.py [--pairs linear cnn] [--windows 8] [--window-s 2]
     python benchmarks/swap_drops.py --pin --rt-priority 50   # as pinned on an instrument
@@ -62,9 +63,13 @@ def make_models(workdir: str, n_modes: int) -> dict:
     return assets
 
 
-def dropped(status: dict) -> int:
+LOOP = ("reconstructor", "controller")
+
+
+def missed(status: dict) -> np.ndarray:
+    """The reconstructor's and the controller's missed frames so far."""
     procs = status["processes"]
-    return int(procs["reconstructor"]["missed"] or 0) + int(procs["controller"]["missed"] or 0)
+    return np.array([int(procs[p]["missed"] or 0) for p in LOOP])
 
 
 def run_pair(workdir: str, assets: dict, kind_of_model: str, rate: float, args) -> dict:
@@ -96,6 +101,7 @@ def run_pair(workdir: str, assets: dict, kind_of_model: str, rate: float, args) 
         rtcctl = [sys.executable, "-m", "rtc.cli.rtcctl", "--instance", instance,
                   "--runtime-dir", run]
         drops = {k: [] for k in KINDS}
+        by_process = {k: np.zeros(len(LOOP), int) for k in KINDS}
         swaps, rtcctl_s = [], []
         st0 = client.call("status")
         cam0 = st0["processes"]["camera"]["frames"]
@@ -103,7 +109,7 @@ def run_pair(workdir: str, assets: dict, kind_of_model: str, rate: float, args) 
         t_start = time.monotonic()
         for _ in range(args.windows):
             for kind in KINDS:
-                before = dropped(client.call("status"))
+                before = missed(client.call("status"))
                 time.sleep(args.window_s / 2)
                 if kind == "swap":
                     target = (second, first)[len(swaps) % 2]
@@ -117,7 +123,9 @@ def run_pair(workdir: str, assets: dict, kind_of_model: str, rate: float, args) 
                                    stdout=subprocess.DEVNULL)
                     rtcctl_s.append(round(time.monotonic() - t, 3))
                 time.sleep(args.window_s / 2)
-                drops[kind].append(dropped(client.call("status")) - before)
+                window = missed(client.call("status")) - before
+                drops[kind].append(int(window.sum()))
+                by_process[kind] += window
         st = client.call("status")
         measured = (st["processes"]["camera"]["frames"] - cam0) / (time.monotonic() - t_start)
     finally:
@@ -130,6 +138,7 @@ def run_pair(workdir: str, assets: dict, kind_of_model: str, rate: float, args) 
             "pinned": args.pin, "reconstructor_scheduler": scheduler,
             "window_s": args.window_s, "precision": args.precision,
             "dropped": {k: summary(v) for k, v in drops.items()},
+            "dropped_by_process": {k: dict(zip(LOOP, map(int, v))) for k, v in by_process.items()},
             "swap_reply_s": [w["reply_s"] for w in swaps],
             "swap_warmup_ms_per_frame": [w["warmup_ms_per_frame"] for w in swaps],
             "rtcctl_s": rtcctl_s}

@@ -26,13 +26,27 @@ import numpy as np
 from .errors import ModelError
 
 
-def quantize_columns(R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """int8 matrix and per-column (per-mode) float32 scales with ``R ~ Rq * scale``."""
+def quantize_columns(R: np.ndarray, zero_point: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """int8 matrix and per-column (per-mode) float32 scales with ``R ~ Rq * scale``.
+
+    With ``zero_point=128`` the levels come back offset by 128 as uint8 (see the
+    module docstring). One float32 scratch matrix is worked in place: each
+    temporary of the size of ``R`` (36 MB for the shipped model) is given back to
+    the system with the interpreter lock held, about a millisecond, which the hot
+    loop of a process loading a model in its control thread waits out.
+    """
     R = np.asarray(R, dtype=np.float32)
-    scale = np.abs(R).max(axis=0) / 127.0
+    if zero_point not in (0, 128):
+        raise ValueError(f"zero_point must be 0 (int8) or 128 (uint8), got {zero_point}")
+    work = np.abs(R)
+    scale = work.max(axis=0) / np.float32(127.0)
     scale[scale == 0] = 1.0
-    Rq = np.clip(np.round(R / scale), -127, 127).astype(np.int8)
-    return Rq, scale.astype(np.float32)
+    np.divide(R, scale, out=work)
+    np.rint(work, out=work)
+    np.clip(work, -127, 127, out=work)
+    if zero_point:
+        work += zero_point
+    return work.astype(np.uint8 if zero_point else np.int8), scale
 
 
 class Int8MatVec:
@@ -58,8 +72,13 @@ class Int8MatVec:
         except ImportError as exc:  # pragma: no cover - both are dependencies
             raise ModelError(f"int8 reconstruction needs onnx and onnxruntime ({exc})") from None
         n_in, n_out = R.shape
-        Rq, scale = quantize_columns(R)
-        Ru = (Rq.astype(np.int16) + 128).astype(np.uint8)   # see the module docstring
+        Ru, scale = quantize_columns(R, zero_point=128)     # see the module docstring
+        # the 9 MB of levels go to onnxruntime as an OrtValue, not inside the model's
+        # protobuf: building and serialising that copied them twice with the GIL held
+        # (4 ms each for the shipped model), stalling the hot loop during a swap
+        levels = TensorProto(name="Rq", data_type=TensorProto.UINT8, dims=list(Ru.shape),
+                             data_location=TensorProto.EXTERNAL)
+        levels.external_data.add(key="location", value="rtcd-int8-levels")
         nodes = [
             helper.make_node("DynamicQuantizeLinear", ["x"], ["xq", "xs", "xz"]),
             helper.make_node("MatMulInteger", ["xq", "Rq", "xz", "Rz"], ["acc"]),
@@ -71,15 +90,20 @@ class Int8MatVec:
             nodes, "rtcd_int8_mvm",
             [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, n_in])],
             [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, n_out])],
-            [numpy_helper.from_array(Ru, "Rq"), numpy_helper.from_array(scale, "ws"),
+            [levels, numpy_helper.from_array(scale, "ws"),
              numpy_helper.from_array(np.full(n_out, 128, np.uint8), "Rz")])
         model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
         so = ort.SessionOptions()
         so.intra_op_num_threads = int(threads)
         so.inter_op_num_threads = 1
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        self._session = ort.InferenceSession(model.SerializeToString(), so,
-                                             providers=["CPUExecutionProvider"])
+        # backed by Ru's memory, which stays alive here until the session has copied it
+        levels_value = ort.OrtValue.ortvalue_from_numpy(Ru)
+        so.add_external_initializers(["Rq"], [levels_value])
+        blob = model.SerializeToString()
+        self.model_bytes = len(blob)        # the graph alone: the levels are not in it
+        self._session = ort.InferenceSession(blob, so, providers=["CPUExecutionProvider"])
+        del levels_value, Ru, blob
         self._x = np.zeros((1, n_in), np.float32)
         self._y = np.zeros((1, n_out), np.float32)
         self.input = self._x[0]

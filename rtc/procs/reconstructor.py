@@ -87,6 +87,7 @@ class ReconstructorWorker(Worker):
         self.total_us = TimingRing()
         self.swaps = 0
         self._retired = []
+        self._swap_logs = []      # (path, frame, warm-up ms) of swaps applied, logged later
         self.bad_frames = 0
         self.input_problem = None
         self._reopened = self.reader.reopened
@@ -199,8 +200,7 @@ class ReconstructorWorker(Worker):
                 self.model, self.pre = model, pre
                 self.model_path = path
                 self.swaps += 1
-                log.info("reconstructor swapped to %s at frame %d (%.2f ms a frame in its "
-                         "warm-up)", path, self.reader.last_cnt0, warm_ms)
+                self._swap_logs.append((path, self.reader.last_cnt0, warm_ms))
                 return {"model": path, "kind": model.kind, "warmup_ms_per_frame": warm_ms,
                         "applied_after_frame": self.reader.last_cnt0}
             return self.stage(apply)
@@ -210,6 +210,10 @@ class ReconstructorWorker(Worker):
 
     def control_idle(self) -> None:
         self._retired.clear()     # models swapped out: their memory goes back here
+        while self._swap_logs:    # written here, not between two frames
+            path, after, warm_ms = self._swap_logs.pop(0)
+            log.info("reconstructor swapped to %s at frame %d (%.2f ms a frame in its "
+                     "warm-up)", path, after, warm_ms)
 
     def _reset_stats(self):
         self.compute_us.reset()

@@ -15,7 +15,7 @@ import pytest
 from models.linear import LinearModel
 from rtc.worker import like_the_hot_loop, settle_heap, thread_ids
 
-from rtc_helpers import write_config
+from rtc_helpers import wait_until, write_config
 
 
 def _task_stat(pid, tid):
@@ -55,10 +55,13 @@ def test_control_threads_run_below_the_hot_loop_and_a_swap_keeps_them_there(
                    if tid != pid)
     assert rt["frozen_objects"] > 1000        # numpy, zmq and the model, out of the collector
     frozen = rt["frozen_objects"]
-    d.call("swap", path=other)
+    r = d.call("swap", path=other)
     st = d.call("status")
     rec = st["processes"]["reconstructor"]
     assert st["reconstructor"] == other
+    # logged by the control thread after the swap, not by the hot loop between two frames
+    line = f"reconstructor swapped to {other} at frame {r['applied_after_frame']}"
+    assert wait_until(lambda: line in d.logs(), 5), d.logs()[-2000:]
     assert _task_stat(pid, pid) == (main_nice, main_policy)
     assert rec["realtime"]["frozen_objects"] >= frozen
     # every other process's control thread is below its hot loop too
