@@ -83,8 +83,8 @@ def validate_actuator_map(actuator_map: np.ndarray) -> np.ndarray:
     Raises
     ------
     ValueError
-        Not 2-D, not integer, values below -1, no actuator, an actuator
-        index used by two pixels, or 1-based indices (1..N, no 0).
+        Not 2-D, not integer, values below -1, no actuator, or an actuator
+        index used by two pixels (see also `actuator_map_warning`).
     """
     arr = np.asarray(actuator_map)
     if arr.ndim != 2:
@@ -105,13 +105,25 @@ def validate_actuator_map(actuator_map: np.ndarray) -> np.ndarray:
                 "is the first actuator)" if values[0] == 0 and counts[0] > 1 else "")
         raise ValueError(f"actuator map uses actuator indices more than once: "
                          f"{values[counts > 1][:10].tolist()}{hint}")
-    if values[0] == 1 and values[-1] == values.size:
-        # every index 1..N once and no 0: a 1-based map, which would drive each pixel's
-        # neighbour in the SDK's vector (the command shifted by one actuator)
-        raise ValueError(f"actuator map holds the indices 1..{values.size} and no 0: a 1-based "
-                         "map? This driver takes 0-based indices (the position in the vector "
-                         "given to send_data); subtract 1 from the mapped pixels")
     return arr.astype(np.int32)
+
+
+def actuator_map_warning(actuator_map: np.ndarray) -> str | None:
+    """A sentence when a (valid) map looks 1-based, else None.
+
+    Every index 1..N once and no 0: with this driver's 0-based indices that
+    drives each pixel's neighbour in the SDK's vector (the whole command
+    shifted by one actuator). A map that leaves the vector's first entry
+    unused on purpose is possible, so this warns rather than refuses.
+    """
+    mapped = np.asarray(actuator_map)
+    mapped = mapped[mapped != UNMAPPED]
+    if mapped.size and mapped.min() == 1 and mapped.max() == mapped.size:
+        return (f"the actuator map holds the indices 1..{mapped.size} and no 0: a 1-based map? "
+                "This driver takes 0-based indices (the position in the vector given to "
+                "send_data): unless the vector's first entry is unused on purpose, subtract 1 "
+                "from the mapped pixels")
+    return None
 
 
 def import_bmc(config_key: str = "dms.tweeter.driver"):
@@ -170,6 +182,9 @@ class BmcDM(DMDriver):
             raise ValueError(f"volume_factor / act_gain_um = {volume_factor} / {act_gain_um} "
                              f"is not a finite positive scale")
         amap = validate_actuator_map(default_bmc2k_map() if actuator_map is None else actuator_map)
+        warning = actuator_map_warning(amap)
+        if warning:
+            log.warning("BMC DM %s: %s", serial, warning)
         self.actuator_map = amap
         self.actuator_mask = amap != UNMAPPED
         self._actuator_index = amap[self.actuator_mask]  # vector index, pixel (row-major) order

@@ -102,7 +102,7 @@ VENDOR_SECTIONS = {
         "BMC", "BmcDm.open_dm", "act_gain_um",
         "displacement at full voltage, um of surface (displacement = act_gain_um * "
         "command^2)",
-        map_file=Field("path", None, "mapping image (.npy, the DM's grid, actuator index of "
+        map_file=Field("path", None, "mapping image (.npy, the DM's grid, 0-based actuator index of "
                        "each pixel, -1 for none); default the BMC 2K's 2040 of 50x50",
                        nullable=True)),
 }
@@ -488,6 +488,22 @@ def _check_names(cfg: dict) -> None:
 
 
 PROCESS_KEYS = ("camera", "reconstructor", "controller", "dms.woofer", "dms.tweeter")
+
+
+def config_warnings(cfg: dict) -> list[str]:
+    """What in a valid configuration looks like a mistake without being one for sure
+    (a 1-based BMC actuator map): one line each, naming the key; ``rtcd check`` and
+    ``rtcd start`` print them with :func:`machine_warnings`."""
+    out = []
+    for which in ("woofer", "tweeter"):
+        d = cfg["dms"][which]
+        opts = d.get("bmc") if d["driver"] == "bmc" else None
+        if opts and opts.get("map_file"):
+            from drivers.bmc import actuator_map_warning
+            warning = actuator_map_warning(np.load(opts["map_file"], allow_pickle=False))
+            if warning:
+                out.append(f"dms.{which}.bmc.map_file: {warning}")
+    return out
 
 
 def machine_warnings(cfg: dict) -> list[str]:

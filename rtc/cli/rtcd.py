@@ -118,13 +118,13 @@ def main(argv=None) -> int:
     except ConfigError as exc:
         print(f"rtcd: bad configuration: {exc}", file=sys.stderr)
         return 2
-    from ..config import machine_warnings
-    warnings = machine_warnings(cfg)
+    from ..config import config_warnings, machine_warnings
+    warnings = config_warnings(cfg) + machine_warnings(cfg)
     for w in warnings:
         print(f"rtcd: warning: {w}", file=sys.stderr)
     if args.command == "check":
         print(f"rtcd: {args.config} is valid" + (" (simulated)" if args.simulate else "")
-              + (f", with {len(warnings)} warning(s) about this machine" if warnings else ""))
+              + (f", with {len(warnings)} warning(s) (above)" if warnings else ""))
         return 0
     from ..daemon import Daemon
     if args.command == "calibrate":

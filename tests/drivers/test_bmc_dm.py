@@ -109,8 +109,6 @@ def test_map_larger_than_the_dm_is_rejected_at_open(doubles):
         (np.array([[0, 0], [1, 2]]), "more than once"),
         (np.full((2, 2), -1), "no actuator"),
         (np.array([[0, 0], [0, 1]]), "if 0 marks pixels without an actuator"),
-        (np.array([[-1, 1], [2, 3]]), "holds the indices 1..3 and no 0: a 1-based map"),
-        (default_bmc2k_map() + (default_bmc2k_map() >= 0), "1..2040 and no 0"),
     ],
 )
 def test_bad_actuator_maps_are_rejected(amap, message):
@@ -118,10 +116,20 @@ def test_bad_actuator_maps_are_rejected(amap, message):
         validate_actuator_map(amap)
 
 
-def test_maps_that_skip_an_index_or_start_at_0_are_accepted():
-    assert validate_actuator_map(np.array([[-1, 0], [1, 2]])).dtype == np.int32
-    validate_actuator_map(np.array([[-1, 2], [3, 5]]))      # unused channels: not 1-based
-    validate_actuator_map(default_bmc2k_map())
+def test_a_1_based_map_is_accepted_with_a_warning(doubles, caplog):
+    """Every index 1..N and no 0 shifts each actuator by one if the map was meant
+    1-based; a map that leaves the first channel unused on purpose is possible."""
+    from drivers.bmc import actuator_map_warning
+    one_based = np.where(default_bmc2k_map() >= 0, default_bmc2k_map() + 1, -1)
+    assert validate_actuator_map(one_based).dtype == np.int32
+    assert "holds the indices 1..2040 and no 0: a 1-based map?" in actuator_map_warning(one_based)
+    assert actuator_map_warning(default_bmc2k_map()) is None
+    assert actuator_map_warning(np.array([[-1, 2], [3, 5]])) is None   # unused channels
+    assert actuator_map_warning(np.array([[-1, 0], [1, 2]])) is None
+    with caplog.at_level("WARNING"):
+        BmcDM("27BW007#081", act_gain_um=1.0, volume_factor=1.0, actuator_map=one_based,
+              sdk=doubles.make_fake_bmc())
+    assert "BMC DM 27BW007#081: the actuator map holds the indices 1..2040" in caplog.text
 
 
 def test_close_zeroes_then_close_dm(doubles):

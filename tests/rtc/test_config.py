@@ -263,7 +263,7 @@ def test_what_this_machine_refuses_is_a_warning_naming_the_key(tmp_path, assets)
     r = _rtcd("check", "--config", _cfg(tmp_path, assets, camera={"process": {"cpus": [4095]}}))
     assert r.returncode == 0, r.stderr
     assert "rtcd: warning: camera.process.cpus: CPUs [4095]" in r.stderr
-    assert "valid, with 1 warning(s) about this machine" in r.stdout
+    assert "valid, with 1 warning(s) (above)" in r.stdout
     assert machine_warnings(load_config(_cfg(tmp_path, assets))) == []
 
 
@@ -346,6 +346,13 @@ def test_hardware_files_are_found_beside_the_config_and_a_map_is_checked(tmp_pat
     assert cfg["camera"]["ocam2k"]["descrambling_file"] == str(tmp_path / "table.txt")
     assert cfg["dms"]["tweeter"]["bmc"]["map_file"] == str(tmp_path / "map.npy")
     assert cfg["dms"]["woofer"]["alpao"]["volume_factor"] == 1.0       # the default
+    from rtc.config import config_warnings
+    assert config_warnings(cfg) == []
+    np.save(tmp_path / "map.npy", np.where(amap >= 0, amap + 1, amap))    # 1-based: warned
+    cfg = load_config(_hw_cfg(tmp_path, assets, tweeter={"bmc": {**BMC, "map_file": "map.npy"}}))
+    (w,) = config_warnings(cfg)
+    assert w.startswith("dms.tweeter.bmc.map_file: the actuator map holds the indices "
+                        "1..2040 and no 0: a 1-based map?"), w
     amap[0, 18] = amap[0, 19]
     np.save(tmp_path / "map.npy", amap)
     with pytest.raises(ConfigError, match="actuator indices more than once") as e:
