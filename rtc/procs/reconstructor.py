@@ -59,6 +59,13 @@ def zero_nonfinite(frame: np.ndarray, scratch: np.ndarray) -> int:
 class ReconstructorWorker(Worker):
     role = "reconstructor"
 
+    def __init__(self, spec: dict):
+        super().__init__(spec)
+        # here, not in setup: the control thread's housekeeping (control_idle) runs
+        # from the start, while setup still loads the model and waits for the camera
+        self._retired = []        # models swapped out, freed by the control thread
+        self._swap_logs = []      # (path, frame, warm-up ms) of swaps applied, logged later
+
     def setup(self) -> None:
         rec = self.cfg["reconstructor"]
         self.names = loop_streams(self.cfg)
@@ -86,8 +93,6 @@ class ReconstructorWorker(Worker):
         self.compute_us = TimingRing()
         self.total_us = TimingRing()
         self.swaps = 0
-        self._retired = []
-        self._swap_logs = []      # (path, frame, warm-up ms) of swaps applied, logged later
         self.bad_frames = 0
         self.input_problem = None
         self._reopened = self.reader.reopened

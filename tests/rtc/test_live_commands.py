@@ -151,6 +151,9 @@ def test_a_process_waiting_for_its_input_stops_at_once_when_restarted(rtcd_facto
     else:
         raise AssertionError(d.logs())
     time.sleep(0.3)                               # inside its wait for camwfs
+    # its housekeeping ran during setup, before setup had made what it tidies: an
+    # AttributeError traceback every 10 ms while the model loaded or the camera waited
+    assert "housekeeping failed" not in d.logs(), d.logs()[-3000:]
     d.pids.add(rec["pid"])
     r = d.call("restart", name="reconstructor")
     d.pids.add(r["pid"])
