@@ -9,7 +9,9 @@ the first sample after ``--warmup-s``, at the end, and the least-squares
 slope in KB per minute over the samples after the warm-up, with the frames,
 drops and restarts over the run, the slope of each half of the samples
 after the warm-up (a leak keeps its slope; a process settling in loses it),
-and its open file descriptors and memory mappings at both ends. A steady process has a slope within the
+the slopes of its anonymous, file and shared-memory parts (RssAnon, RssFile,
+RssShmem: only the first is a heap), and its open file descriptors and
+memory mappings at both ends. A steady process has a slope within the
 noise of the page accounting (a few KB/min either way); a leak of one small
 object per frame at 500 Hz would show as hundreds.
 
@@ -41,6 +43,21 @@ def rss_kb(pid: int) -> float | None:
             return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1024
     except (OSError, ValueError, IndexError):
         return None
+
+
+def rss_parts_kb(pid: int) -> dict:
+    """RssAnon (the heaps: a leak grows it), RssFile and RssShmem (pages of mapped files
+    and of the tmpfs streams, which grow as they are first touched) of ``pid``."""
+    out = {}
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith(("RssAnon:", "RssFile:", "RssShmem:")):
+                    key, value = line.split(":", 1)
+                    out[key] = int(value.split()[0])
+    except (OSError, ValueError):
+        pass
+    return out
 
 
 def fds_and_maps(pid: int) -> tuple[int, int] | None:
@@ -104,9 +121,11 @@ def main(argv=None) -> int:
             while True:
                 now = time.monotonic() - t0
                 for name, pid in pids.items():
-                    kb, counts = rss_kb(pid), fds_and_maps(pid)
-                    if kb is not None and counts is not None:
-                        samples.setdefault(name, []).append((now, kb, *counts))
+                    kb, counts, parts = rss_kb(pid), fds_and_maps(pid), rss_parts_kb(pid)
+                    if kb is not None and counts is not None and len(parts) == 3:
+                        samples.setdefault(name, []).append(
+                            (now, kb, *counts, parts["RssAnon"], parts["RssFile"],
+                             parts["RssShmem"]))
                 if now >= args.minutes * 60:
                     break
                 time.sleep(min(args.every_s, max(0.0, args.minutes * 60 - now)))
@@ -119,12 +138,14 @@ def main(argv=None) -> int:
             used = [r for r in rows if r[0] >= args.warmup_s] or rows
             half = len(used) // 2
 
-            def slope(part):
+            def slope(part, column=1):
                 return None if len(part) < 3 else round(slope_kb_per_min(
-                    [r[0] for r in part], [r[1] for r in part]), 1)
+                    [r[0] for r in part], [r[column] for r in part]), 1)
             entry = {"rss_kb_start": round(used[0][1]), "rss_kb_end": round(used[-1][1]),
                      "slope_kb_per_min": slope(used),
                      "slope_kb_per_min_halves": [slope(used[:half]), slope(used[half:])],
+                     "slope_kb_per_min_anon_file_shmem": [slope(used, c) for c in (4, 5, 6)],
+                     "rss_anon_kb": [used[0][4], used[-1][4]],
                      "fds": [used[0][2], used[-1][2]], "maps": [used[0][3], used[-1][3]]}
             p = st["processes"].get(name)
             if p is not None:
