@@ -15,7 +15,7 @@ memory mappings at both ends. A steady process has a slope within the
 noise of the page accounting (a few KB/min either way); a leak of one small
 object per frame at 500 Hz would show as hundreds.
 
-    python benchmarks/soak.py [--minutes 10] [--rate 500] [--every-s 10]
+    python benchmarks/soak.py [--minutes 10] [--rate 500] [--every-s 10] [--malloc-arenas N]
 """
 
 from __future__ import annotations
@@ -85,6 +85,9 @@ def main(argv=None) -> int:
                     help="samples before this are not used for the slope")
     ap.add_argument("--precision", default="int8", choices=("float32", "int8"))
     ap.add_argument("--modes", type=int, default=1000)
+    ap.add_argument("--malloc-arenas", type=int, default=None,
+                    help="MALLOC_ARENA_MAX for rtcd and its processes (default: glibc's, "
+                         "8 per core)")
     args = ap.parse_args(argv)
     from rtc.demo import make_assets
     work = tempfile.mkdtemp(prefix="rtcd-soak-",
@@ -107,6 +110,9 @@ def main(argv=None) -> int:
         with open(path, "w") as f:
             yaml.safe_dump(cfg, f)
         env = dict(os.environ, MILK_SHM_DIR=shm)
+        env.pop("MALLOC_ARENA_MAX", None)
+        if args.malloc_arenas is not None:
+            env["MALLOC_ARENA_MAX"] = str(args.malloc_arenas)
         proc, client, log = _daemon.start(["--config", path], env, "soak", run,
                                           os.path.join(work, "soak.log"), timeout_s=60)
         samples = {}
@@ -133,6 +139,7 @@ def main(argv=None) -> int:
         finally:
             _daemon.stop(proc, client, log)
         out = {"minutes": args.minutes, "rate_hz": args.rate, "precision": args.precision,
+               "malloc_arenas": args.malloc_arenas,
                "samples": max(len(v) for v in samples.values()), "processes": {}}
         for name, rows in samples.items():
             used = [r for r in rows if r[0] >= args.warmup_s] or rows

@@ -90,16 +90,10 @@ def child_specs(cfg: dict, ep: dict) -> list:
 def child_env(threads: int, stream_dir: str | None) -> dict:
     """The environment of a Python process rtcd starts (a worker, a recording): this
     tree first on its path, its stream directory, its BLAS pools sized before numpy
-    loads there, and one glibc malloc arena (``MALLOC_ARENA_MAX``, unless set).
-
-    With the default arena per thread, a worker's resident memory grew by 100-200
-    KB a minute with nothing leaking (``benchmarks/soak.py``; none in one thread, or
-    with one arena): what the control thread's heartbeats free is not given back.
-    The hot loop allocates almost nothing, so one arena costs it no lock waits."""
+    loads there."""
     env = dict(os.environ)
     n = str(threads)
     env.update({"OPENBLAS_NUM_THREADS": n, "OMP_NUM_THREADS": n, "MKL_NUM_THREADS": n})
-    env.setdefault("MALLOC_ARENA_MAX", "1")
     if stream_dir:
         env["MILK_SHM_DIR"] = stream_dir
     root = str(Path(__file__).resolve().parent.parent)

@@ -43,8 +43,6 @@ def test_control_threads_run_below_the_hot_loop_and_a_swap_keeps_them_there(
     st = d.wait_running()
     rec = st["processes"]["reconstructor"]
     pid, rt = rec["pid"], rec["realtime"]
-    with open(f"/proc/{pid}/environ", "rb") as f:      # one malloc arena (child_env)
-        assert b"MALLOC_ARENA_MAX=" in f.read()
     main_nice, main_policy = _task_stat(pid, pid)
     ctl = rt["control_thread"]
     assert ctl["scheduler"] == "SCHED_OTHER", ctl
