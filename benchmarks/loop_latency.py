@@ -30,7 +30,6 @@ import json
 import os
 import shutil
 import sys
-import tempfile
 import time
 
 import yaml
@@ -149,8 +148,7 @@ def main(argv=None):
     ap.add_argument("--spin-us", type=float, default=0.0,
                     help="processes poll their input this long before blocking")
     args = ap.parse_args(argv)
-    workdir = tempfile.mkdtemp(prefix="rtcd-loopbench-",
-                               dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
+    workdir = _daemon.scratch_dir("rtcd-loopbench-")
     try:
         from rtc.demo import make_assets
         assets = make_assets(os.path.join(workdir, "assets"), n_modes=args.modes, n_frames=100,

@@ -25,7 +25,6 @@ import json
 import os
 import shutil
 import sys
-import tempfile
 import time
 
 import numpy as np
@@ -35,14 +34,6 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 import _daemon  # noqa: E402
-
-
-def rss_kb(pid: int) -> float | None:
-    try:
-        with open(f"/proc/{pid}/statm") as f:
-            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1024
-    except (OSError, ValueError, IndexError):
-        return None
 
 
 def rss_parts_kb(pid: int) -> dict:
@@ -90,8 +81,7 @@ def main(argv=None) -> int:
                          "8 per core)")
     args = ap.parse_args(argv)
     from rtc.demo import make_assets
-    work = tempfile.mkdtemp(prefix="rtcd-soak-",
-                            dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
+    work = _daemon.scratch_dir("rtcd-soak-")
     try:
         assets = make_assets(os.path.join(work, "assets"), n_modes=args.modes, n_frames=100,
                              seed=0, fit_model=False)
@@ -127,11 +117,11 @@ def main(argv=None) -> int:
             while True:
                 now = time.monotonic() - t0
                 for name, pid in pids.items():
-                    kb, counts, parts = rss_kb(pid), fds_and_maps(pid), rss_parts_kb(pid)
-                    if kb is not None and counts is not None and len(parts) == 3:
+                    counts, parts = fds_and_maps(pid), rss_parts_kb(pid)
+                    if counts is not None and len(parts) == 3:   # RSS = the three parts
                         samples.setdefault(name, []).append(
-                            (now, kb, *counts, parts["RssAnon"], parts["RssFile"],
-                             parts["RssShmem"]))
+                            (now, sum(parts.values()), *counts, parts["RssAnon"],
+                             parts["RssFile"], parts["RssShmem"]))
                 if now >= args.minutes * 60:
                     break
                 time.sleep(min(args.every_s, max(0.0, args.minutes * 60 - now)))

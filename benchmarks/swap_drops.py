@@ -33,7 +33,6 @@ import os
 import shutil
 import subprocess
 import sys
-import tempfile
 import time
 
 import numpy as np
@@ -160,8 +159,7 @@ def main(argv=None) -> int:
                     help="with --pin: the reconstructor's SCHED_FIFO priority (needs root or "
                          "RLIMIT_RTPRIO; 0: none)")
     args = ap.parse_args(argv)
-    workdir = tempfile.mkdtemp(prefix="rtcd-swapbench-",
-                               dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
+    workdir = _daemon.scratch_dir("rtcd-swapbench-")
     try:
         assets = make_models(workdir, args.modes)
         for pair in args.pairs:
