@@ -59,7 +59,7 @@ def bench_config_from(sim: dict, rate_hz: float, camera_dtype: str = "uint16"):
     frames' dtype defaults to the camera stream's."""
     from rtc.schema import yaml_number_hint
 
-    from .bench.bench import BenchConfig, BenchConfigError
+    from .bench.config import BenchConfig, BenchConfigError
     fields = {f.name: f for f in dataclasses.fields(BenchConfig)}
     opts = {k: v for k, v in (sim or {}).items() if k not in SIM_KEYS}
     unknown = sorted(set(opts) - set(fields))

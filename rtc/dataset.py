@@ -333,9 +333,7 @@ def record_through_streams(out_dir: str, n_frames: int, n_modes: int = 1000,
                "chunk": chunk, "seed": seed, "settle": settle, "flux": flux,
                "chunks_written": done["written"], "chunks_skipped": done["skipped"],
                "seconds": round(time.monotonic() - t0, 1)}
-    with open(os.path.join(out_dir, "dataset.json"), "w") as f:
-        json.dump(summary, f, indent=1)
-    return summary
+    return _write_summary(out_dir, summary)
 
 
 def _fingerprint(m: np.ndarray) -> list:
@@ -357,6 +355,18 @@ def generate(cfg: dict, out_dir: str, n_frames: int, n_modes: int = 1000,
     t0 = time.monotonic()
     if os.path.isdir(out_dir):      # refuse another set's chunks before a bench starts
         check_existing_chunks(out_dir, n_frames, n_modes, seed, chunk, None)
+        n_chunks = -(-n_frames // chunk)
+        if all(os.path.exists(_chunk_path(out_dir, i)) for i in range(n_chunks)):
+            # a finished set: its geometry checked here, and no bench started for nothing
+            from drivers.bench.modes import make_fourier_modes
+            geometry = dataset_geometry(cfg["camera"]["shape"], n_modes, n_controlled,
+                                        make_fourier_modes(n_controlled).m2c)
+            check_existing_chunks(out_dir, n_frames, n_modes, seed, chunk, geometry)
+            return _write_summary(out_dir, {
+                "frames": n_frames, "n_modes": n_modes, "n_controlled_modes": n_controlled,
+                "workers": workers, "chunk": chunk, "seed": seed, "settle": settle,
+                "chunks_written": 0, "chunks_skipped": n_chunks,
+                "seconds": round(time.monotonic() - t0, 1)})
     root = tempfile.mkdtemp(prefix="rtcd-dataset-",
                             dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
     ctx = mp.get_context("spawn")
@@ -388,6 +398,10 @@ def generate(cfg: dict, out_dir: str, n_frames: int, n_modes: int = 1000,
                "chunks_written": sum(r["written"] for r in results),
                "chunks_skipped": sum(r["skipped"] for r in results),
                "seconds": round(time.monotonic() - t0, 1)}
+    return _write_summary(out_dir, summary)
+
+
+def _write_summary(out_dir: str, summary: dict) -> dict:
     with open(os.path.join(out_dir, "dataset.json"), "w") as f:
         json.dump(summary, f, indent=1)
     return summary

@@ -9,7 +9,8 @@ twice the surface (reflection), so the phase added to the beam is
 ``+2 * surface * 2 pi / wavelength``.
 
 Influence functions are HCIPy's Gaussians
-(``make_gaussian_influence_functions``), rescaled so that a uniform command
+(``make_gaussian_influence_functions``, evaluated here actuator by actuator on
+its own pixels: the same values, 30 times faster), rescaled so that a uniform command
 of 1 um on a full grid makes a 1 um surface (a Gaussian with nearest
 neighbour coupling c on a square lattice sums to pi / -ln(c)), which is what
 "micrometres of surface" means for a calibrated MagAO-X DM. The surface of
@@ -101,6 +102,67 @@ def actuator_positions_m(num_across: int, pitch_m: float) -> np.ndarray:
     return np.array([positions.x, positions.y])
 
 
+def gaussian_influence_functions(pupil_grid: hcipy.Grid, num_across: int, pitch_m: float,
+                                 crosstalk: float, cutoff: float) -> scipy.sparse.csr_matrix:
+    """Return HCIPy's truncated Gaussian influence functions as one sparse matrix.
+
+    The same functions as ``hcipy.make_gaussian_influence_functions(pupil_grid,
+    num_across, pitch_m, crosstalk=crosstalk, cutoff=cutoff)`` (no tilt, no
+    oversampling), evaluated pixel by pixel with the same arithmetic: a Gaussian of
+    value ``crosstalk`` one pitch away, minus its value at ``cutoff`` pitches, zero
+    beyond. HCIPy evaluates each actuator on the whole grid (3.4 s for the two
+    mirrors on the 60-pixel pupil); here each actuator sees only the pixels of its
+    square of side 2 * cutoff pitches, on the grid's separated axes (0.1 s).
+
+    Parameters
+    ----------
+    pupil_grid : hcipy.Grid
+        A separated Cartesian grid (``hcipy.make_pupil_grid``), x varying fastest.
+    num_across : int
+        Actuators along each axis.
+    pitch_m : float
+        Actuator pitch on the pupil, metres.
+    crosstalk : float
+        Influence at the nearest neighbour, as a fraction of the peak.
+    cutoff : float
+        Truncation radius in pitches.
+
+    Returns
+    -------
+    scipy.sparse.csr_matrix
+        float64 (pupil pixels, num_across**2), column k for actuator k (x fastest).
+    """
+    if not (pupil_grid.is_('cartesian') and pupil_grid.is_separated):
+        raise ValueError("the influence functions need a separated Cartesian pupil grid")
+    x_axis, y_axis = (np.asarray(c, dtype=np.float64) for c in pupil_grid.separated_coords)
+    positions = hcipy.make_actuator_positions(num_across, pitch_m)
+    sigma = pitch_m / np.sqrt(-2 * np.log(crosstalk))
+    cutoff_sigmas = pitch_m / sigma * cutoff
+    limit = (cutoff_sigmas * sigma) ** 2
+    floor = np.exp(-0.5 * cutoff_sigmas ** 2)
+    rows, cols, vals = [], [], []
+    nx = x_axis.size
+    for k, (mx, my) in enumerate(zip(positions.x, positions.y)):
+        dx2 = (x_axis - mx) ** 2
+        dy2 = (y_axis - my) ** 2
+        ix = np.flatnonzero(dx2 <= limit)
+        iy = np.flatnonzero(dy2 <= limit)
+        if ix.size == 0 or iy.size == 0:
+            continue
+        r2 = dy2[iy][:, None] + dx2[ix][None, :]
+        value = np.exp(-0.5 * r2 / sigma ** 2) - floor
+        keep = (r2 <= limit) & (value != 0)
+        jy, jx = np.nonzero(keep)
+        rows.append(iy[jy] * nx + ix[jx])
+        cols.append(np.full(jy.size, k))
+        vals.append(value[keep])
+    shape = (pupil_grid.size, positions.size)
+    if not rows:
+        return scipy.sparse.csr_matrix(shape, dtype=np.float64)
+    return scipy.sparse.csr_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=shape)
+
+
 def make_influence_matrix(pupil_grid: hcipy.Grid, num_across: int, pitch_m: float,
                           crosstalk: float, active: np.ndarray) -> scipy.sparse.csr_matrix:
     """Return the sparse influence matrix of one DM on the pupil grid.
@@ -125,9 +187,8 @@ def make_influence_matrix(pupil_grid: hcipy.Grid, num_across: int, pitch_m: floa
         command; a uniform command on the full grid gives a uniform surface
         of the same height.
     """
-    basis = hcipy.make_gaussian_influence_functions(
-        pupil_grid, num_across, pitch_m, crosstalk=crosstalk, cutoff=INFLUENCE_CUTOFF)
-    matrix = scipy.sparse.csr_matrix(basis.transformation_matrix, dtype=np.float64)
+    matrix = gaussian_influence_functions(pupil_grid, num_across, pitch_m, crosstalk,
+                                          INFLUENCE_CUTOFF)
     lattice_sum = np.pi / -np.log(crosstalk)
     keep = scipy.sparse.diags(active.ravel().astype(np.float64) / lattice_sum)
     matrix = (matrix @ keep).tocsr()

@@ -276,7 +276,7 @@ def make_fourier_modes(n_modes: int = 1000, mirrors: DeformableMirrors | None = 
         paper's loop uses 1000; at most about 1650).
     mirrors : DeformableMirrors, optional
         Reuse the influence functions of an existing bench (building them
-        costs about 1.5 s).
+        costs about 0.2 s).
     aperture : numpy.ndarray, optional
         (60, 60) aperture transmission; the Magellan pupil by default.
 

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from drivers.bench.dms import TWEETER_PITCH_M, tweeter_active_mask, woofer_active_mask
+from drivers.bench.dms import (TWEETER_PITCH_M, WOOFER_PITCH_M, gaussian_influence_functions,
+                               tweeter_active_mask, woofer_active_mask)
 from drivers.bench.science import ScienceCamera
 
 
@@ -15,6 +16,28 @@ def test_actuator_maps_have_2040_and_97_actuators():
     # The tweeter's inactive actuators are the corners of the 50 x 50 grid.
     tweeter = tweeter_active_mask()
     assert not tweeter[0, 0] and not tweeter[-1, -1] and tweeter[25, 0] and tweeter[0, 25]
+
+
+@pytest.mark.parametrize("num_across, pitch_m, crosstalk", [
+    (11, WOOFER_PITCH_M, 0.30),               # the woofer as it is
+    (12, TWEETER_PITCH_M, 0.15),              # the tweeter's functions, fewer of them
+    (9, 0.9, 0.15),                           # actuators past the grid's edge
+])
+def test_influence_functions_are_hcipys_to_the_bit(pupil_grid, num_across, pitch_m, crosstalk):
+    import hcipy
+    import scipy.sparse
+    ours = gaussian_influence_functions(pupil_grid, num_across, pitch_m, crosstalk, 3)
+    theirs = scipy.sparse.csr_matrix(hcipy.make_gaussian_influence_functions(
+        pupil_grid, num_across, pitch_m, crosstalk=crosstalk, cutoff=3).transformation_matrix)
+    assert ours.shape == theirs.shape == (pupil_grid.size, num_across ** 2)
+    assert ours.nnz == theirs.nnz and (ours != theirs).nnz == 0
+
+
+def test_influence_functions_refuse_an_unseparated_grid(pupil_grid):
+    import hcipy
+    grid = hcipy.CartesianGrid(hcipy.UnstructuredCoords([pupil_grid.x, pupil_grid.y]))
+    with pytest.raises(ValueError, match="separated Cartesian"):
+        gaussian_influence_functions(grid, 11, WOOFER_PITCH_M, 0.3, 3)
 
 
 def test_positive_tweeter_push_gives_a_positive_surface_at_the_actuator(mirrors, pupil_grid):

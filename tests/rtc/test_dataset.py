@@ -113,6 +113,26 @@ def test_existing_chunks_are_checked_without_a_bench(tmp_path):
     check_existing_chunks(str(tmp_path), 8, 3, 5, 4, None, indices=[0])  # only those named
 
 
+def test_a_finished_set_is_checked_and_skipped_without_starting_a_bench(tmp_path, monkeypatch):
+    import multiprocessing
+    from drivers.bench.modes import make_fourier_modes
+    from rtc.dataset import _chunk_path, _chunk_seed, dataset_geometry, generate
+    geometry = dataset_geometry([120, 120], 3, 20, make_fourier_modes(20).m2c)
+    for i in range(2):
+        _fake_chunk(_chunk_path(str(tmp_path), i), _chunk_seed(5, i), geometry=geometry)
+
+    def no_bench(*args, **kwargs):
+        raise AssertionError("a bench was started for a finished set")
+    monkeypatch.setattr(multiprocessing, "get_context", no_bench)
+    cfg = {"camera": {"shape": [120, 120]}}
+    done = generate(cfg, str(tmp_path), 8, n_modes=3, n_controlled=20, seed=5, chunk=4)
+    assert (done["chunks_written"], done["chunks_skipped"]) == (0, 2)
+    assert json.loads((tmp_path / "dataset.json").read_text()) == done
+    # the same chunks under another basis (more controlled modes): refused, still no bench
+    with pytest.raises(ValueError, match="chunk_00000.npz: it was recorded with another geometry"):
+        generate(cfg, str(tmp_path), 8, n_modes=3, n_controlled=30, seed=5, chunk=4)
+
+
 def _start_long_dataset(tmp_path, workers, **popen):
     """A small-geometry ``rtcd dataset`` far too long to finish during the test."""
     cfg = {"instance": "test", "camera": {"driver": "sim", "rate_hz": 2000.0},
