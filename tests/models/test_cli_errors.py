@@ -26,12 +26,18 @@ def run(*args):
     (["--channels", "0", "8", "8", "8", "8"], "--channels must all be >= 1"),
     (["--norm-constant", "0"], "--norm-constant must be"),
 ])
-def test_train_refuses_impossible_numbers(tmp_path, extra, words):
+def test_train_refuses_impossible_numbers(tmp_path, capsys, extra, words):
+    """In the test's process (``python -m models.train`` itself: the next test)."""
     pytest.importorskip("torch")
+    from models.errors import run_cli
+    from models.train import train
     (tmp_path / "data").mkdir()
-    code, err = run("models.train", "--data", str(tmp_path / "data"), "--out",
-                    str(tmp_path / "out"), *extra)
-    assert code == 2 and words in err, err
+    with pytest.raises(SystemExit) as exc:
+        run_cli(train, "models.train", ["--data", str(tmp_path / "data"), "--out",
+                                        str(tmp_path / "out"), *extra])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and words in err, err
+    assert "Traceback" not in err
     assert not (tmp_path / "out").exists()
 
 
