@@ -31,6 +31,8 @@ from collections import OrderedDict
 
 import numpy as np
 
+from .metadata import basis_identity_mismatch
+
 __all__ = ["ChunkedDataset", "split_indices", "photon_noise", "magnitude_to_flux_scale"]
 
 _LOCAL_HEADER = struct.Struct("<4s5H3L2H")  # zip local file header, 30 bytes
@@ -106,10 +108,13 @@ class ChunkedDataset:
             elif shape != frame_shape or modes != n_modes:
                 raise ValueError(f"{path}: frames {shape} x {modes} modes differ from "
                                  f"{files[0]}: {frame_shape} x {n_modes} modes")
-            elif _without_fingerprint(geom) != _without_fingerprint(geometry):
-                raise ValueError(f"{path}: geometry {_without_fingerprint(geom)} differs from "
-                                 f"{files[0]}: {_without_fingerprint(geometry)}")
-            elif geom.get("m2c_fingerprint") != geometry.get("m2c_fingerprint"):
+            elif _without_basis(geom) != _without_basis(geometry):
+                raise ValueError(f"{path}: geometry {_without_basis(geom)} differs from "
+                                 f"{files[0]}: {_without_basis(geometry)}")
+            elif basis_identity_mismatch(geom, geometry):
+                raise ValueError(f"{path}: its modes are not those of {files[0]}: "
+                                 f"{basis_identity_mismatch(geom, geometry)}")
+            elif "m2c_fingerprint" not in geom:
                 geometry = _without_fingerprint(geometry)   # chunks of an older version too
             counts.append(n)
             self._frames.append(frames_map)
@@ -270,6 +275,12 @@ def photon_noise(frame: np.ndarray, flux_photons: float, flux_scale: float,
     if dark is not None:
         noisy = noisy + dark
     return noisy.astype(np.float32)
+
+
+def _without_basis(geometry: dict) -> dict:
+    """The geometry less its basis identity (hash and fingerprint, compared apart: two
+    builds of one basis may round differently and hash differently)."""
+    return {k: v for k, v in geometry.items() if k not in ("m2c_sha256", "m2c_fingerprint")}
 
 
 def _without_fingerprint(geometry: dict) -> dict:

@@ -27,6 +27,7 @@ import json
 import numpy as np
 
 __all__ = ["MODE_UNITS", "matrix_sha256", "basis_fingerprint", "fingerprint_mismatch",
+           "fingerprints_mismatch", "basis_identity_mismatch",
            "mode_description", "check_mode_description",
            "encode_array", "decode_array",
            "to_json", "utc_now"]
@@ -72,22 +73,53 @@ def basis_fingerprint(m2c: np.ndarray) -> list:
 def fingerprint_mismatch(fingerprint, m2c: np.ndarray) -> str | None:
     """None when ``fingerprint`` (from :func:`basis_fingerprint`) describes the same
     modes as ``m2c``; else a sentence saying how they differ."""
+    m = np.asarray(m2c, dtype=np.float64)
+    return _fingerprints_differ(fingerprint, m @ _probes(m.shape[1]), "the model's",
+                                "the loop's m2c has", "the loop's")
+
+
+def fingerprints_mismatch(fingerprint, other) -> str | None:
+    """None when two fingerprints (from :func:`basis_fingerprint`) describe the same
+    modes, to :data:`FINGERPRINT_RTOL` of the largest projection (two builds of one
+    basis, rounded differently by another numpy or BLAS, hash differently but match
+    here); else a sentence saying how they differ."""
+    try:
+        ours = np.asarray(other, dtype=np.float64)
+    except (TypeError, ValueError):
+        return "the other m2c_fingerprint is not a table of numbers"
+    if ours.ndim != 2 or ours.shape[1] != FINGERPRINT_PROBES:
+        return "the other m2c_fingerprint is not a table of numbers"
+    return _fingerprints_differ(fingerprint, ours, "one", "the other covers", "the other's")
+
+
+def _fingerprints_differ(fingerprint, ours: np.ndarray, whose: str, other_has: str,
+                         others: str) -> str | None:
     try:
         fp = np.asarray(fingerprint, dtype=np.float64)
     except (TypeError, ValueError):
-        return "the model's m2c_fingerprint is not a table of numbers"
-    m = np.asarray(m2c, dtype=np.float64)
-    if fp.ndim != 2 or fp.shape != (m.shape[0], FINGERPRINT_PROBES):
-        return (f"the model's fingerprint covers {fp.shape[0] if fp.ndim else 0} modes, the "
-                f"loop's m2c has {m.shape[0]}")
-    ours = m @ _probes(m.shape[1])
-    scale = max(float(np.abs(ours).max()), 1e-30)
+        return f"{whose} m2c_fingerprint is not a table of numbers"
+    if fp.ndim != 2 or fp.shape != ours.shape:
+        return (f"{whose} fingerprint covers {fp.shape[0] if fp.ndim else 0} modes, "
+                f"{other_has} {ours.shape[0]}")
+    scale = max(float(np.abs(ours).max()) if ours.size else 0.0, 1e-30)
     err = np.abs(fp - ours).max(axis=1) / scale
     bad = np.flatnonzero(err > FINGERPRINT_RTOL)
     if bad.size == 0:
         return None
-    return (f"{bad.size} of its {m.shape[0]} modes are not the loop's (the first is mode "
+    return (f"{bad.size} of its {ours.shape[0]} modes are not {others} (the first is mode "
             f"{bad[0]}, off by {err[bad[0]]:.2g} of the largest projection)")
+
+
+def basis_identity_mismatch(a: dict, b: dict) -> str | None:
+    """Whether two descriptions (a dataset chunk's geometry, a model's modes) name the
+    same modes: by their ``m2c_fingerprint`` where both have one (tolerant to
+    rounding), else by their ``m2c_sha256``. None when they match, else why not."""
+    fa, fb = a.get("m2c_fingerprint"), b.get("m2c_fingerprint")
+    if fa is not None and fb is not None:
+        return fingerprints_mismatch(fa, fb)
+    if a.get("m2c_sha256") != b.get("m2c_sha256"):
+        return "their m2c hashes differ (and one has no fingerprint to compare)"
+    return None
 
 
 def mode_description(basis: str, n_modes: int, m2c: np.ndarray | None = None,

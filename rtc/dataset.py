@@ -122,11 +122,9 @@ def _chunk_seed(seed: int, i: int) -> int:
 
 
 def _geometry_core(g: dict) -> dict:
-    """A geometry without its derived basis fingerprint (chunks from before it resume)."""
-    g = dict(g)
-    if isinstance(g.get("modes"), dict):
-        g["modes"] = {k: v for k, v in g["modes"].items() if k != "m2c_fingerprint"}
-    return g
+    """A geometry without its basis identity (hash and fingerprint), which
+    :func:`models.metadata.basis_identity_mismatch` compares apart."""
+    return {k: v for k, v in g.items() if k not in ("m2c_sha256", "m2c_fingerprint")}
 
 
 def check_existing_chunks(out_dir: str, n_frames: int, n_modes: int, seed: int, chunk: int,
@@ -174,9 +172,14 @@ def chunk_mismatch(path: str, chunk_seed: int, n: int, n_modes: int,
     if frames[0] != n or coeffs != (n, n_modes):
         return (f"it holds {frames[0]} frames of {coeffs[1] if len(coeffs) > 1 else '?'} "
                 f"modes, this set's has {n} of {n_modes}")
-    if geometry is not None and \
-            _geometry_core(got_geometry) != _geometry_core(json.loads(json.dumps(geometry))):
-        return "it was recorded with another geometry (camera, crops, flux or modes)"
+    if geometry is not None:
+        from models.metadata import basis_identity_mismatch
+        want = json.loads(json.dumps(geometry))
+        if _geometry_core(got_geometry) != _geometry_core(want):
+            return "it was recorded with another geometry (camera, crops, flux or modes)"
+        why = basis_identity_mismatch(got_geometry, want)
+        if why:
+            return f"it was recorded in other modes ({why})"
     return None
 
 

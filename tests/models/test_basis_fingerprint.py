@@ -4,8 +4,8 @@
 import numpy as np
 import pytest
 
-from models.metadata import basis_fingerprint, fingerprint_mismatch, matrix_sha256, \
-    mode_description
+from models.metadata import basis_fingerprint, basis_identity_mismatch, fingerprint_mismatch, \
+    fingerprints_mismatch, matrix_sha256, mode_description
 
 
 def test_the_same_basis_built_two_ways_matches_where_the_hash_does_not():
@@ -38,3 +38,26 @@ def test_other_modes_are_told_apart():
     assert fingerprint_mismatch("junk", m2c) is not None
     d = mode_description("x", 30, m2c=m2c)
     assert d["m2c_fingerprint"] == fp and d["m2c_sha256"] == matrix_sha256(m2c)
+
+
+def test_two_fingerprints_of_one_basis_rounded_differently_match():
+    """Chunks of one dataset recorded on two machines: their m2c hash differs when the
+    two builds round differently, their fingerprints match within the tolerance."""
+    rng = np.random.default_rng(1)
+    m2c = rng.standard_normal((30, 400))
+    fp = basis_fingerprint(m2c)
+    other = basis_fingerprint(m2c * (1 + 1e-9 * rng.standard_normal(m2c.shape)))
+    assert fingerprints_mismatch(fp, other) is None
+    swapped = m2c.copy()
+    swapped[[3, 4]] = swapped[[4, 3]]
+    assert "2 of its 30 modes are not the other's" in fingerprints_mismatch(
+        fp, basis_fingerprint(swapped))
+    assert "covers 30 modes, the other covers 20" in fingerprints_mismatch(
+        fp, basis_fingerprint(m2c[:20]))
+    assert fingerprints_mismatch(fp, "junk") is not None
+    a = {"m2c_sha256": matrix_sha256(m2c), "m2c_fingerprint": fp}
+    b = {"m2c_sha256": "another hash", "m2c_fingerprint": other}
+    assert basis_identity_mismatch(a, b) is None                 # the fingerprints decide
+    assert basis_identity_mismatch(a, {"m2c_sha256": a["m2c_sha256"]}) is None
+    assert "hashes differ" in basis_identity_mismatch(a, {"m2c_sha256": "another hash"})
+    assert basis_identity_mismatch({}, {}) is None               # neither names its modes

@@ -51,6 +51,28 @@ def test_inconsistent_or_missing_chunks_are_named(tmp_path):
         ChunkedDataset(tmp_path)
 
 
+def test_chunks_of_one_basis_hashed_differently_are_one_dataset(tmp_path):
+    """Two machines' builds of the same modes (another BLAS rounds the last bits) hash
+    differently: their chunks are still one dataset; chunks of other modes are not."""
+    from models.metadata import basis_fingerprint
+    rng = np.random.default_rng(0)
+    m2c = rng.standard_normal((5, 50))
+
+    def chunk(name, m, sha):
+        geometry = {"frame_shape": [120, 120], "basis": "fourier", "m2c_sha256": sha,
+                    "m2c_fingerprint": basis_fingerprint(m)}
+        np.savez(tmp_path / name, frames=np.zeros((2, 120, 120), np.float32),
+                 coeffs=np.zeros((2, 5), np.float32), flux=1.0, seed=0,
+                 geometry=np.array(json.dumps(geometry)))
+    chunk("chunk_0000.npz", m2c, "aaaa")
+    chunk("chunk_0001.npz", m2c * (1 + 1e-10 * rng.standard_normal(m2c.shape)), "bbbb")
+    data = ChunkedDataset(tmp_path)
+    assert len(data) == 4 and data.geometry["m2c_sha256"] == "aaaa"
+    chunk("chunk_0002.npz", m2c[::-1], "cccc")
+    with pytest.raises(ValueError, match="chunk_0002.npz: its modes are not those of"):
+        ChunkedDataset(tmp_path)
+
+
 def test_split_is_60_15_25_disjoint_and_seeded():
     train, val, test = split_indices(1000, seed=3)
     assert (len(train), len(val), len(test)) == (600, 150, 250)

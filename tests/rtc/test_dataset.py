@@ -113,6 +113,24 @@ def test_existing_chunks_are_checked_without_a_bench(tmp_path):
     check_existing_chunks(str(tmp_path), 8, 3, 5, 4, None, indices=[0])  # only those named
 
 
+def test_a_chunk_of_the_same_modes_hashed_differently_resumes(tmp_path):
+    """Resuming on a machine whose numpy or BLAS rounds the basis differently: the
+    chunks' m2c hash differs, their fingerprint matches; other modes are refused."""
+    from models.metadata import basis_fingerprint
+    from rtc.dataset import _chunk_path, _chunk_seed, check_existing_chunks
+    m2c = np.random.default_rng(0).standard_normal((3, 40))
+    there = {"basis": "fourier", "n_modes": 3, "m2c_sha256": "hash here",
+             "m2c_fingerprint": basis_fingerprint(m2c)}
+    _fake_chunk(_chunk_path(str(tmp_path), 0), _chunk_seed(5, 0), geometry=there)
+    here = dict(there, m2c_sha256="hash there",
+                m2c_fingerprint=basis_fingerprint(m2c * (1 + 1e-10)))
+    check_existing_chunks(str(tmp_path), 4, 3, 5, 4, here)
+    other = dict(here, m2c_fingerprint=basis_fingerprint(m2c[::-1]))
+    with pytest.raises(ValueError, match=r"chunk_00000.npz: it was recorded in other modes "
+                                         r"\(2 of its 3 modes"):
+        check_existing_chunks(str(tmp_path), 4, 3, 5, 4, other)
+
+
 def test_a_finished_set_is_checked_and_skipped_without_starting_a_bench(tmp_path, monkeypatch):
     import multiprocessing
     from drivers.bench.modes import make_fourier_modes
