@@ -99,35 +99,14 @@ def start_seconds(tree: str, cfg: str) -> float:
         os.makedirs(run)
         env = _env(tree, {"MILK_SHM_DIR": shm, "RTCD_RUNTIME_DIR": run})
         t = time.perf_counter()
-        proc, client, log = _launch(tree, cfg, env, run, os.path.join(work, "rtcd.log"))
+        proc, client, log = _daemon.start(["--config", cfg], env, "startup", run,
+                                          os.path.join(work, "rtcd.log"), timeout_s=180,
+                                          cwd=tree, poll_s=0.05)
         seconds = time.perf_counter() - t
         _daemon.stop(proc, client, log)
         return seconds
     finally:
         shutil.rmtree(work, ignore_errors=True)
-
-
-def _launch(tree, cfg, env, run, log_path):
-    """``rtcd start`` of ``tree`` (rtc.launch.start runs this checkout's rtcd from its
-    own root: the same steps, from the tree's folder)."""
-    from rtc.client import Client, TransportError
-    log = open(log_path, "w")
-    proc = subprocess.Popen([sys.executable, "-m", "rtc.cli.rtcd", "start", "--config", cfg],
-                            cwd=tree, env=env, stdout=log, stderr=subprocess.STDOUT)
-    client = Client(instance="startup", runtime_dir=run, timeout_s=10)
-    deadline = time.monotonic() + 180
-    while time.monotonic() < deadline and proc.poll() is None:
-        try:
-            st = client.call("status", timeout_s=2)
-            if all(p["state"] == "running" for p in st["processes"].values()):
-                return proc, client, log
-        except TransportError:
-            pass
-        time.sleep(0.05)
-    _daemon.stop(proc, client, log)
-    with open(log_path) as f:
-        tail = "".join(f.readlines()[-5:]).strip()
-    raise RuntimeError(f"{tree}: rtcd did not start: {tail}")
 
 
 def summarise(samples: list) -> dict:

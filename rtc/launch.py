@@ -17,8 +17,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def start(args: list, env: dict, instance: str, runtime_dir: str, log_path: str,
-          timeout_s: float = 120.0):
-    """``rtcd start ARGS`` in the background; returns (process, client, log file).
+          timeout_s: float = 120.0, cwd: str = ROOT, poll_s: float = 0.2):
+    """``rtcd start ARGS`` in the background, run from ``cwd`` (the checkout whose rtcd
+    runs, with ``env``'s PYTHONPATH); returns (process, client, log file) once every
+    process runs, checked every ``poll_s``.
 
     Raises
     ------
@@ -28,7 +30,7 @@ def start(args: list, env: dict, instance: str, runtime_dir: str, log_path: str,
     """
     log = open(log_path, "w")
     proc = subprocess.Popen([sys.executable, "-m", "rtc.cli.rtcd", "start", *args], env=env,
-                            cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+                            cwd=cwd, stdout=log, stderr=subprocess.STDOUT)
     client = Client(instance=instance, runtime_dir=runtime_dir, timeout_s=10)
     deadline = time.monotonic() + timeout_s
     try:
@@ -44,7 +46,7 @@ def start(args: list, env: dict, instance: str, runtime_dir: str, log_path: str,
                 with open(log_path) as f:
                     tail = "".join(f.readlines()[-5:]).strip()
                 raise RuntimeError(f"rtcd did not start (see {log_path}): {tail}")
-            time.sleep(0.2)
+            time.sleep(poll_s)
     except BaseException:
         # interrupted while it starts (Ctrl-C, SIGTERM): the caller never gets the process,
         # so it is stopped here, not left running with its workers

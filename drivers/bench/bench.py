@@ -23,7 +23,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from .atmosphere import Atmosphere, LabTurbulence
-from .config import TURBULENCE_MODES, BenchConfig, BenchConfigError  # noqa: F401  (re-exported)
+from .config import BenchConfig
 from .dms import TWEETER_ACTUATORS, WOOFER_ACTUATORS, DeformableMirrors
 from .modes import make_fourier_modes
 from .optics import (PyramidOptics, WfsCamera, make_magaox_aperture, make_magaox_pupil_grid,
