@@ -336,7 +336,7 @@ def test_a_header_overwritten_under_the_loop_opens_it_and_is_named(rtcd_factory,
     assert "overwritten by another program" in _proc(d, who)["error"]
     assert "version string now" in _proc(d, who)["error"]
     assert all(p["state"] == "running" for p in st["processes"].values()), \
-        {n: (p["state"], p.get("error")) for n, p in st["processes"].items()}
+        ({n: (p["state"], p.get("error")) for n, p in st["processes"].items()}, d.logs()[-4000:])
     with pytest.raises(protocol.CommandError, match="overwritten"):
         d.call("loop", state="close")
     for name in ("tweeter", "controller"):     # the tweeter re-creates its channels
