@@ -551,8 +551,8 @@ class Stream:
             self._cnt1[0] = cnt1
         if self.cb_data is not None:
             slot = (int(self._cbindex[0]) + 1) % self.layout.cbsize   # even if overwritten
-            if slot == 0:
-                self._cbcycle[0] += 1
+            if slot == 0:    # uint64 in the file: wraps as the C library's does, no warning
+                self._cbcycle[0] = (int(self._cbcycle[0]) + 1) & 0xFFFFFFFFFFFFFFFF
             np.copyto(self.cb_data[slot], self.data)
             at_s, at_ns = _split_ns(now if atime_ns is None else atime_ns)
             wt_s, wt_ns = _split_ns(now)

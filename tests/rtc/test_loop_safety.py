@@ -310,6 +310,26 @@ def test_a_dead_controller_leaves_the_loop_open_in_status(rtcd_factory, assets, 
     assert _wait(lambda: d.call("status")["loop"] == "closed")
 
 
+def test_the_acknowledgement_of_a_counter_past_int64_does_not_stop_the_controller():
+    """The header-overwrite test failed now and then (2 in 7 runs of its file): when the
+    controller acknowledged a frame between the overwrite and its noticing it, the
+    tweeter channel's cnt0 read 2^64 - 1, which the int64 acknowledgement cannot hold:
+    OverflowError, the controller crashed. It now says -1 (the camera waits for
+    nothing)."""
+    from types import SimpleNamespace
+    from rtc.procs.controller import ControllerWorker
+    written = []
+    fake = SimpleNamespace(ack_v=np.zeros(3, np.int64), tt_enabled=True,
+                           tweeter=SimpleNamespace(cnt0=2 ** 64 - 1),
+                           woofer=SimpleNamespace(cnt0=17),
+                           ack=SimpleNamespace(write=lambda a, **kw: written.append(a.copy())))
+    ControllerWorker._acknowledge(fake, 41, 0)
+    assert written[-1].tolist() == [41, -1, 17]
+    fake.tweeter.cnt0 = 2 ** 63 - 1                   # the largest that fits: kept
+    ControllerWorker._acknowledge(fake, 42, 0)
+    assert written[-1].tolist() == [42, 2 ** 63 - 1, 17]
+
+
 def test_a_header_overwritten_under_the_loop_opens_it_and_is_named(rtcd_factory, assets,
                                                                    tmp_path):
     """384 bytes of 0xff over the loop channel's header: the controller died on the

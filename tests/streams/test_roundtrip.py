@@ -102,6 +102,23 @@ def test_circular_buffer_wraps(shm_dir):
         w.destroy()
 
 
+def test_counters_at_the_top_of_uint64_wrap_without_a_warning(shm_dir):
+    """A header another program filled with 0xff: the writer's next frame wraps cnt0 and
+    CBcycle to 0 as the C library's unsigned arithmetic does (CBcycle used to go through
+    a numpy scalar add: a RuntimeWarning on every wrap)."""
+    import warnings
+    w = Stream.create("top", (2,), np.float32, cbsize=2)
+    try:
+        w._cnt0[0] = w._cbcycle[0] = np.uint64(2 ** 64 - 1)
+        w._cbindex[0] = 1                       # the next slot is 0: a new cycle
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            assert w.write(np.ones(2, np.float32)) == 0
+        assert w.cnt0 == 0 and w.cb_cycle == 0 and w.cb_index == 0
+    finally:
+        w.destroy()
+
+
 def test_reader_counts_missed_frames_and_timestamps(shm_dir):
     w = Stream.create("miss", (2,), np.float64)
     r = Reader("miss")
