@@ -214,7 +214,7 @@ class _Collector:
             self._check_shape(r.stream)
             c = r.last_cnt0                   # the cnt0 of the copy (Reader.read keeps it exact)
             cnt1, at, wt, exact = self._metadata(c)
-            self.meta[i] = (c, cnt1, at, wt)
+            self.meta[i] = (_int64(c), _int64(cnt1), at, wt)
             if not exact:
                 self.meta_races += 1
             self.got = i + 1
@@ -241,7 +241,7 @@ class _Collector:
                 got = s.read_cb(k, out=self.frames[i])
                 if got is None:
                     continue                 # overwritten before it was collected: lost
-                self.meta[i] = (k,) + got[1:]
+                self.meta[i] = (_int64(k), _int64(got[1])) + tuple(got[2:])
                 if k < newest:
                     self.recovered += 1
                 i += 1
@@ -252,6 +252,14 @@ class _Collector:
         if tuple(s.shape) != self.shape or np.dtype(s.dtype) != self.dtype:
             raise TelemetryError(self.name, f"stream re-created with shape {s.shape} "
                                             f"{s.dtype} (was {self.shape} {self.dtype})")
+
+
+def _int64(count: int) -> int:
+    """A stream's uint64 counter (cnt0, cnt1) as the int64 of the same bits: values past
+    2^63 - 1 (another program's cnt1, a header filled with 0xff) read negative in the
+    timing table (``.view(np.uint64)`` gives them back) instead of failing the
+    recording on OverflowError."""
+    return count - (1 << 64) if count >= 1 << 63 else count
 
 
 def _check_args(stream_names, n_frames, timeout_s):
@@ -354,7 +362,9 @@ def record(stream_names: list, n_frames: int, out_path, directory=None,
     * per stream, an int64 IMAGE extension ``NAME_T`` of numpy shape
       ``(n_frames, 4)`` whose columns are named by keys ``COL0`` .. ``COL3``:
       cnt0, cnt1, atime_ns, writetime_ns (times in ns since 1970-01-01 UTC,
-      CLOCK_REALTIME).
+      CLOCK_REALTIME; the counters, uint64 in the streams, as the int64 of the
+      same bits: a value past 2^63 - 1 reads negative, ``.view(np.uint64)``
+      gives it back).
 
     The cnt0 of each frame is exact (the reader's count for the copy it
     made). cnt1 and the timestamps are read right after the copy: from the

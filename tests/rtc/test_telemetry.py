@@ -187,6 +187,36 @@ def test_record_complex_and_half_streams_from_a_writer_thread(shm_dir, tmp_path)
     half.close()
 
 
+@pytest.mark.parametrize("cbsize", [0, 16])
+def test_a_cnt1_past_int64_is_recorded_as_its_bits_not_an_error(shm_dir, tmp_path, cbsize):
+    """Another program's cnt1 (or a header filled with 0xff) past 2^63 - 1 failed the
+    recording ("unexpected OverflowError"): the int64 timing table holds its bits."""
+    s = Stream.create("big", (2,), np.float32, cbsize=cbsize)
+    stop = threading.Event()
+
+    def write():
+        _wait_for_readers([s], 5)
+        k = 0
+        while not stop.is_set():
+            k += 1
+            s.write(np.full(2, k, np.float32), cnt1=2 ** 64 - k)
+            time.sleep(PERIOD_S)
+    t = threading.Thread(target=write, daemon=True)
+    t.start()
+    try:
+        record(["big"], 5, tmp_path / "b.fits", timeout_s=5.0)
+    finally:
+        stop.set()
+        t.join(5)
+    hdus = {name: data for name, data, _ in read_fits(tmp_path / "b.fits")}
+    table = hdus["BIG_T"]
+    k = table[:, 0]
+    np.testing.assert_array_equal(table[:, 1], -k)                  # 2^64 - k as int64
+    assert table[:, 1].view(np.uint64).tolist() == [2 ** 64 - int(x) for x in k]
+    np.testing.assert_array_equal(hdus["BIG"][:, 0], k)
+    s.destroy()
+
+
 def test_missing_stream_raises_and_writes_nothing(shm_dir, tmp_path):
     s = Stream.create("exists", (4,), np.float32)
     out = tmp_path / "none.fits"
