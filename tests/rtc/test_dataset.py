@@ -125,6 +125,14 @@ def test_a_chunk_of_the_same_modes_hashed_differently_resumes(tmp_path):
     here = dict(there, m2c_sha256="hash there",
                 m2c_fingerprint=basis_fingerprint(m2c * (1 + 1e-10)))
     check_existing_chunks(str(tmp_path), 4, 3, 5, 4, here)
+    # a chunk of a version before fingerprints: its hash decides (it was refused as
+    # "another geometry" whatever its hash: the exemption looked for a nested dict)
+    old = {k: v for k, v in there.items() if k != "m2c_fingerprint"}
+    _fake_chunk(_chunk_path(str(tmp_path), 0), _chunk_seed(5, 0), geometry=old)
+    check_existing_chunks(str(tmp_path), 4, 3, 5, 4, dict(here, m2c_sha256="hash here"))
+    with pytest.raises(ValueError, match="recorded in other modes .their m2c hashes differ"):
+        check_existing_chunks(str(tmp_path), 4, 3, 5, 4, here)
+    _fake_chunk(_chunk_path(str(tmp_path), 0), _chunk_seed(5, 0), geometry=there)
     other = dict(here, m2c_fingerprint=basis_fingerprint(m2c[::-1]))
     with pytest.raises(ValueError, match=r"chunk_00000.npz: it was recorded in other modes "
                                          r"\(2 of its 3 modes"):
