@@ -311,11 +311,11 @@ def record_through_streams(out_dir: str, n_frames: int, n_modes: int = 1000,
     first (photons when the camera is calibrated in photo-electrons). The test
     channels are cleared at the end, also on an error or SIGTERM.
     """
-    from drivers.bench.modes import make_fourier_modes
     if not (1 <= n_modes <= n_controlled):
         raise ValueError(f"need 1 <= modes <= controlled modes, got {n_modes} and {n_controlled}")
     if n_frames < 1 or chunk < 1:
         raise ValueError(f"need frames >= 1 and chunk >= 1, got {n_frames} and {chunk}")
+    from drivers.bench.modes import make_fourier_modes      # imports HCIPy: seconds
     t0 = time.monotonic()
     if os.path.isdir(out_dir):      # another set's chunks: refused before the basis is made
         check_existing_chunks(out_dir, n_frames, n_modes, seed, chunk, None)

@@ -259,8 +259,9 @@ def cmd_dataset(args) -> int:
     """Record training data through the streams; refuses while a running loop is closed."""
     from ..dataset import RESUMES, record_through_streams
     from ..interrupt import Terminated, terminate_raises
-    if args.settle < 0:
-        print(f"rtcctl: dataset: --settle must be >= 0, got {args.settle}", file=sys.stderr)
+    problem = _dataset_args_problem(args)
+    if problem:      # before the basis is built (seconds) and before any stream is touched
+        print(f"rtcctl: dataset: {problem}", file=sys.stderr)
         return 2
     if _loop_is_closed(args):
         print("rtcctl: dataset: open the loop first (rtcctl loop open)", file=sys.stderr)
@@ -281,6 +282,20 @@ def cmd_dataset(args) -> int:
           f"recorded {res['chunks_written']} chunks ({res['chunks_skipped']} already there) in "
           f"{res['seconds']} s into {args.out}")
     return 0
+
+
+def _dataset_args_problem(args) -> str | None:
+    """Impossible dataset arguments (they were refused only after the mode basis was
+    built, 8-10 s with a running loop)."""
+    for name in ("frames", "chunk", "modes"):
+        if getattr(args, name) < 1:
+            return f"--{name} must be >= 1, got {getattr(args, name)}"
+    if args.controlled_modes < args.modes:
+        return (f"--controlled-modes {args.controlled_modes} is below --modes {args.modes} "
+                "(the screens hold the loop's modes and more)")
+    if args.settle < 0:
+        return f"--settle must be >= 0, got {args.settle}"
+    return None
 
 
 def _calibrate_args_problem(args) -> str | None:

@@ -301,9 +301,14 @@ def test_rtcctl_dataset_records_through_a_running_rtcd(rtcd_factory, rtc_env, tm
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stderr
     assert json.loads(again.stdout.strip().splitlines()[-1])["chunks_skipped"] == 2
-    bad = subprocess.run(cmd[:-4] + ["--modes", "50", "--controlled-modes", "40"],
-                         capture_output=True, text=True, timeout=60)
-    assert bad.returncode == 3 and "modes" in bad.stderr
+    # impossible arguments: refused at once (exit 2), before the basis is built
+    for extra, words in ((["--modes", "50", "--controlled-modes", "40"],
+                          "--controlled-modes 40 is below --modes 50"),
+                         (["--modes", "0", "--controlled-modes", "40"], "--modes must be >= 1"),
+                         (["--modes", "20", "--controlled-modes", "40", "--chunk", "0"],
+                          "--chunk must be >= 1")):
+        bad = subprocess.run(cmd[:-4] + extra, capture_output=True, text=True, timeout=60)
+        assert bad.returncode == 2 and words in bad.stderr, bad.stderr
 
 
 @pytest.mark.parametrize("args, words", [
