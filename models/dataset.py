@@ -111,9 +111,8 @@ class ChunkedDataset:
             elif _without_basis(geom) != _without_basis(geometry):
                 raise ValueError(f"{path}: geometry {_without_basis(geom)} differs from "
                                  f"{files[0]}: {_without_basis(geometry)}")
-            elif basis_identity_mismatch(geom, geometry):
-                raise ValueError(f"{path}: its modes are not those of {files[0]}: "
-                                 f"{basis_identity_mismatch(geom, geometry)}")
+            elif why := basis_identity_mismatch(geom, geometry):
+                raise ValueError(f"{path}: its modes are not those of {files[0]}: {why}")
             elif "m2c_fingerprint" not in geom:
                 geometry = _without_fingerprint(geometry)   # chunks of an older version too
             counts.append(n)

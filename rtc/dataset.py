@@ -356,6 +356,13 @@ def generate(cfg: dict, out_dir: str, n_frames: int, n_modes: int = 1000,
     import multiprocessing as mp
     import tempfile
     t0 = time.monotonic()
+
+    def summary(written: int, skipped: int) -> dict:
+        return _write_summary(out_dir, {
+            "frames": n_frames, "n_modes": n_modes, "n_controlled_modes": n_controlled,
+            "workers": workers, "chunk": chunk, "seed": seed, "settle": settle,
+            "chunks_written": written, "chunks_skipped": skipped,
+            "seconds": round(time.monotonic() - t0, 1)})
     if os.path.isdir(out_dir):      # refuse another set's chunks before a bench starts
         check_existing_chunks(out_dir, n_frames, n_modes, seed, chunk, None)
         n_chunks = -(-n_frames // chunk)
@@ -365,11 +372,7 @@ def generate(cfg: dict, out_dir: str, n_frames: int, n_modes: int = 1000,
             geometry = dataset_geometry(cfg["camera"]["shape"], n_modes, n_controlled,
                                         make_fourier_modes(n_controlled).m2c)
             check_existing_chunks(out_dir, n_frames, n_modes, seed, chunk, geometry)
-            return _write_summary(out_dir, {
-                "frames": n_frames, "n_modes": n_modes, "n_controlled_modes": n_controlled,
-                "workers": workers, "chunk": chunk, "seed": seed, "settle": settle,
-                "chunks_written": 0, "chunks_skipped": n_chunks,
-                "seconds": round(time.monotonic() - t0, 1)})
+            return summary(0, n_chunks)
     root = tempfile.mkdtemp(prefix="rtcd-dataset-",
                             dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
     ctx = mp.get_context("spawn")
@@ -396,12 +399,7 @@ def generate(cfg: dict, out_dir: str, n_frames: int, n_modes: int = 1000,
                 _remove_runtime_files(cfg, w)     # killed outright: its daemon could not
         shutil.rmtree(root, ignore_errors=True)
     results = [results[w] for w in range(workers)]
-    summary = {"frames": n_frames, "n_modes": n_modes, "n_controlled_modes": n_controlled,
-               "workers": workers, "chunk": chunk, "seed": seed, "settle": settle,
-               "chunks_written": sum(r["written"] for r in results),
-               "chunks_skipped": sum(r["skipped"] for r in results),
-               "seconds": round(time.monotonic() - t0, 1)}
-    return _write_summary(out_dir, summary)
+    return summary(sum(r["written"] for r in results), sum(r["skipped"] for r in results))
 
 
 def _write_summary(out_dir: str, summary: dict) -> dict:

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from streams import Reader, StreamError, StreamNotFound, StreamTimeout, shm_dir
+from streams import Reader, StreamError, StreamNotFound, StreamTimeout, counter_as_int64, shm_dir
 
 from .fits import format_card, write_fits
 
@@ -214,7 +214,7 @@ class _Collector:
             self._check_shape(r.stream)
             c = r.last_cnt0                   # the cnt0 of the copy (Reader.read keeps it exact)
             cnt1, at, wt, exact = self._metadata(c)
-            self.meta[i] = (_int64(c), _int64(cnt1), at, wt)
+            self.meta[i] = (counter_as_int64(c), counter_as_int64(cnt1), at, wt)
             if not exact:
                 self.meta_races += 1
             self.got = i + 1
@@ -241,7 +241,7 @@ class _Collector:
                 got = s.read_cb(k, out=self.frames[i])
                 if got is None:
                     continue                 # overwritten before it was collected: lost
-                self.meta[i] = (_int64(k), _int64(got[1])) + tuple(got[2:])
+                self.meta[i] = (counter_as_int64(k), counter_as_int64(got[1])) + tuple(got[2:])
                 if k < newest:
                     self.recovered += 1
                 i += 1
@@ -252,14 +252,6 @@ class _Collector:
         if tuple(s.shape) != self.shape or np.dtype(s.dtype) != self.dtype:
             raise TelemetryError(self.name, f"stream re-created with shape {s.shape} "
                                             f"{s.dtype} (was {self.shape} {self.dtype})")
-
-
-def _int64(count: int) -> int:
-    """A stream's uint64 counter (cnt0, cnt1) as the int64 of the same bits: values past
-    2^63 - 1 (another program's cnt1, a header filled with 0xff) read negative in the
-    timing table (``.view(np.uint64)`` gives them back) instead of failing the
-    recording on OverflowError."""
-    return count - (1 << 64) if count >= 1 << 63 else count
 
 
 def _check_args(stream_names, n_frames, timeout_s):

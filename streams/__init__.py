@@ -9,11 +9,11 @@ from .errors import (StreamError, StreamFormatError, StreamNotFound, StreamShape
                      StreamTimeout, TooManyReaders)
 from .layout import DATATYPES, compute_layout
 from .reader import Reader
-from .stream import Stream, pid_alive, shm_dir, stream_path
+from .stream import Stream, counter_as_int64, pid_alive, shm_dir, stream_path
 from .listing import list_streams, stream_summary
 
 __all__ = [
-    "Stream", "Reader", "pid_alive", "shm_dir", "stream_path", "list_streams", "stream_summary",
+    "Stream", "Reader", "counter_as_int64", "pid_alive", "shm_dir", "stream_path", "list_streams", "stream_summary",
     "compute_layout", "DATATYPES", "StreamError", "StreamFormatError", "StreamNotFound",
     "StreamShapeError", "StreamTimeout", "TooManyReaders",
 ]

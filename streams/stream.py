@@ -76,6 +76,15 @@ def _split_ns(ns: int):
     return divmod(int(ns), 1_000_000_000)
 
 
+def counter_as_int64(count: int) -> int:
+    """A stream's uint64 counter (cnt0, cnt1, CBcycle) as the int64 of the same bits,
+    for int64 arrays: values past 2^63 - 1, which no real count reaches but another
+    program's cnt1 or a header filled with 0xff does, read negative
+    (``numpy.int64(x).view(numpy.uint64)`` gives them back) instead of raising
+    OverflowError where they are stored."""
+    return count - (1 << 64) if count >= 1 << 63 else count
+
+
 def pid_alive(pid: int) -> bool:
     """Whether process ``pid`` runs; a zombie (exited, not yet reaped, as the orphans
     of a killed parent can stay where nothing reaps them) does not."""

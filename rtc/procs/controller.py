@@ -23,7 +23,8 @@ import time
 import numpy as np
 
 from drivers.base import worth_logging
-from streams import Reader, Stream, StreamError, StreamShapeError, StreamTimeout
+from streams import (Reader, Stream, StreamError, StreamShapeError, StreamTimeout,
+                     counter_as_int64)
 
 from .. import protocol
 from ..config import loop_streams
@@ -419,9 +420,12 @@ class ControllerWorker(Worker):
 
     def _acknowledge(self, frame: int, atime: int) -> None:
         a = self.ack_v
-        a[0] = _as_int64(frame)
-        a[1] = _as_int64(self.tweeter.cnt0)
-        a[2] = _as_int64(self.woofer.cnt0) if self.tt_enabled else 0
+        # a counter past int64 (a header another program filled with 0xff) goes in as
+        # its negative bits, which the camera waits for nothing on: it raised
+        # OverflowError and the controller crashed before it noticed the overwrite
+        a[0] = counter_as_int64(frame)
+        a[1] = counter_as_int64(self.tweeter.cnt0)
+        a[2] = counter_as_int64(self.woofer.cnt0) if self.tt_enabled else 0
         self.ack.write(a, atime_ns=atime, cnt1=frame)
 
     def teardown(self) -> None:
@@ -455,12 +459,3 @@ class ControllerWorker(Worker):
                 "overhead_us": self.overhead_us.summary(),
                 "projection_us": self.project_us.summary(),
                 "controller_us": self.compute_us.summary()}
-
-
-def _as_int64(count: int) -> int:
-    """A uint64 stream counter for the int64 acknowledgement, or -1 (nothing to wait
-    for) when it does not fit: no counter gets there (2^63 frames), a header another
-    program overwrote does, and the controller stopped on OverflowError (the loop
-    opened, the process crashed) before it noticed the overwrite."""
-    return count if count < 1 << 63 else -1
-

@@ -314,8 +314,8 @@ def test_the_acknowledgement_of_a_counter_past_int64_does_not_stop_the_controlle
     """The header-overwrite test failed now and then (2 in 7 runs of its file): when the
     controller acknowledged a frame between the overwrite and its noticing it, the
     tweeter channel's cnt0 read 2^64 - 1, which the int64 acknowledgement cannot hold:
-    OverflowError, the controller crashed. It now says -1 (the camera waits for
-    nothing)."""
+    OverflowError, the controller crashed. It now holds the int64 of its bits (-1
+    here: the camera waits for nothing)."""
     from types import SimpleNamespace
     from rtc.procs.controller import ControllerWorker
     written = []
