@@ -72,7 +72,16 @@ def check_calibration(name: str, value) -> float:
 
 
 class DriverUnavailable(DriverError):
-    """The vendor SDK a driver needs cannot be imported or loaded."""
+    """The vendor SDK a driver needs cannot be imported or loaded.
+
+    Built by :func:`missing_sdk`: ``problem`` is what is missing and why
+    (without the way out), ``config_key`` the key that selects the driver.
+    """
+
+    def __init__(self, message: str, problem: str | None = None, config_key: str | None = None):
+        super().__init__(message)
+        self.problem = problem if problem is not None else message
+        self.config_key = config_key
 
 
 class CameraTimeout(DriverError):
@@ -99,13 +108,20 @@ def missing_sdk(what: str, config_key: str, cause: BaseException | None = None) 
         The error, to be raised by the caller.
     """
     reason = f": {cause}" if cause is not None else ""
+    problem = f"{what} is not available{reason}"
     return DriverUnavailable(
-        f"{what} is not available{reason}. It ships with the hardware and cannot be "
-        f"installed from a package registry; install it on the RTC computer, or use "
-        f"the simulated driver: set `{config_key}: sim` in the configuration, or add "
-        f"`--simulate` to the rtcd command (`rtcd start --simulate`, `rtcd calibrate "
-        f"--simulate`, `rtcd dataset --simulate`)."
-    )
+        f"{problem}. It ships with the hardware and cannot be installed from a package "
+        f"registry; install it on the RTC computer, or use the simulated driver: "
+        f"{simulate_hint([config_key])}.", problem=problem, config_key=config_key)
+
+
+def simulate_hint(config_keys) -> str:
+    """How to run on simulated drivers instead of those behind ``config_keys``."""
+    keys = [f"`{k}: sim`" for k in config_keys]
+    keys = keys[0] if len(keys) == 1 else ", ".join(keys[:-1]) + " and " + keys[-1]
+    return (f"set {keys} in the configuration, or add `--simulate` to the rtcd command "
+            f"(`rtcd start --simulate`, `rtcd calibrate --simulate`, `rtcd dataset "
+            f"--simulate`)")
 
 
 @dataclass

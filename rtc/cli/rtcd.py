@@ -276,8 +276,18 @@ def _hardware_check(cfg: dict) -> str | None:
         try:
             probe()
         except DriverUnavailable as exc:
-            problems.append(str(exc))
-    return "; ".join(problems) or None
+            problems.append(exc)
+    if not problems:
+        return None
+    if len(problems) == 1:
+        return str(problems[0])
+    from drivers.base import simulate_hint
+    lines = [f"{len(problems)} vendor SDKs are missing (they ship with the hardware and "
+             f"cannot be installed from a package registry):"]
+    lines += [f"  {exc.config_key}: {exc.problem}" for exc in problems]
+    lines.append("Install them on the RTC computer, or use the simulated drivers: "
+                 + simulate_hint([exc.config_key for exc in problems]) + ".")
+    return "\n".join(lines)
 
 
 def _probe_ocam():

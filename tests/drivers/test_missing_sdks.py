@@ -66,3 +66,45 @@ def test_constructing_a_driver_needs_no_sdk(monkeypatch):
     dm = AlpaoDM("BAX150", max_stroke_um=1.0, volume_factor=1.0)
     assert dm.shape == (11, 11)
     assert dm.n_actuators == 97
+
+
+def test_rtcd_names_every_missing_sdk_once_with_one_way_out(monkeypatch, tmp_path, capsys):
+    """`rtcd check` of the hardware configuration on a machine without any SDK: one line
+    per driver, its key and why, then the way out once (not three times in one line)."""
+    import os
+
+    from rtc.cli import rtcd
+
+    for name in ("asdk", "Lib64", "Lib64.asdk", "bmc"):
+        monkeypatch.setitem(sys.modules, name, None)
+
+    def no_library(name, *args, **kwargs):
+        raise OSError(f"{name}: cannot open shared object file: No such file or directory")
+
+    monkeypatch.setattr(drivers.ocam2k.ctypes, "CDLL", no_library)
+    monkeypatch.setenv("MILK_SHM_DIR", str(tmp_path))
+    config = os.path.join(os.path.dirname(__file__), "..", "..", "configs", "magaox.yaml")
+    assert rtcd.main(["check", "--config", config]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[0].startswith("rtcd: cannot start: 3 vendor SDKs are missing")
+    assert err[1].startswith("  camera.driver: The EDT PDV C library") and "libpdv" in err[1]
+    assert err[2].startswith("  dms.woofer.driver: The ALPAO SDK") and "'asdk'" in err[2]
+    assert err[3].startswith("  dms.tweeter.driver: The Boston Micromachines SDK")
+    assert "`camera.driver: sim`, `dms.woofer.driver: sim` and `dms.tweeter.driver: sim`" \
+        in err[4]
+    assert len(err) == 5 and sum("rtcd start --simulate" in line for line in err) == 1
+
+
+def test_rtcd_gives_one_missing_sdk_whole(monkeypatch, tmp_path, capsys):
+    """Only the tweeter on hardware: the driver's own message, as before."""
+    import os
+
+    from rtc.cli import rtcd
+
+    monkeypatch.setitem(sys.modules, "bmc", None)
+    monkeypatch.setenv("MILK_SHM_DIR", str(tmp_path))
+    config = os.path.join(os.path.dirname(__file__), "..", "..", "configs", "magaox.yaml")
+    assert rtcd.main(["check", "--config", config, "--set", "camera.driver=sim",
+                      "--set", "dms.woofer.driver=sim"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "'bmc'" in err and "`dms.tweeter.driver: sim`" in err
