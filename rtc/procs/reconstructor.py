@@ -175,12 +175,12 @@ class ReconstructorWorker(Worker):
             # the load's objects, out of a collection in the hot loop
             self.realtime["frozen_objects"] = settle_heap()
         except ModelError as exc:
-            raise protocol.CommandError("bad_value", f"refused {path}: {exc}") from None
+            raise protocol.CommandError("bad_value", _refusal(path, str(exc))) from None
         except protocol.CommandError:
             raise
         except Exception as exc:  # noqa: BLE001 - any failure refuses the model
-            raise protocol.CommandError("bad_value", f"refused {path}: "
-                                                     f"{type(exc).__name__}: {exc}") from None
+            raise protocol.CommandError("bad_value", _refusal(path, f"{type(exc).__name__}: "
+                                                                    f"{exc}")) from None
         return model, pre, warm_ms
 
     def command(self, cmd: str, args: dict):
@@ -375,3 +375,10 @@ class ReconstructorWorker(Worker):
                 "seconds_since_frame": round(time.perf_counter() - self.last_frame_at, 3),
                 "compute_us": self.compute_us.summary(), "process_us": self.total_us.summary(),
                 "input": self.names["input"], "output": self.names["modes"]}
+
+
+def _refusal(path: str, problem: str) -> str:
+    """'refused PATH: PROBLEM', the path said once when the problem starts with it."""
+    if problem.startswith(f"{path}: "):
+        problem = problem[len(path) + 2:]
+    return f"refused {path}: {problem}"

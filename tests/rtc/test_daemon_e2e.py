@@ -149,8 +149,9 @@ def test_bad_model_refused_on_swap_and_loop_keeps_running(rtcd_factory, assets, 
     # a valid file with the wrong number of modes
     from rtc.demo import make_assets
     other = make_assets(str(tmp_path / "other"), n_modes=7, n_frames=4, seed=1)
-    with pytest.raises(CommandError, match="7 modes, the loop controls 20"):
+    with pytest.raises(CommandError, match="7 modes, the loop controls 20") as e:
         d.call("swap", path=other["model"])
+    assert str(e.value).count(other["model"]) == 1      # the path said once
     before = d.call("status")["processes"]["controller"]["frames"]
     time.sleep(0.3)
     st = d.call("status")
