@@ -78,6 +78,7 @@ class Daemon:
         self._record_threads = []
         self._stale_streams = {}   # name -> creator PID, left by a previous rtcd that died
         self._stale_pids = set()   # that rtcd's processes, dead (their half-built files go)
+        self._restarting = {}      # name -> (client identity, request id, SIGTERM monotonic)
         self.events = []
         self.started = time.time()
         self.install_signals = True
@@ -174,6 +175,7 @@ class Daemon:
                         log.exception("handling a message from %s failed", frames[0])
             self._finish_jobs()
             self._expire_recordings()
+            self._progress_restarts()
             self._check_children()
             self._expire_pending()
             now = time.monotonic()
@@ -257,6 +259,9 @@ class Daemon:
             if c is None:
                 raise protocol.CommandError("bad_value", f"no process {name!r}; processes: "
                                             + ", ".join(self.sup.children))
+            if name in self._restarting:
+                raise protocol.CommandError("not_ready", f"the {name} process is being "
+                                                         "restarted already")
             # as when it dies: the loop opens (a restarted controller starts open), and
             # what waits for an answer from it is told now, not at its timeout
             if name == "controller":
@@ -269,16 +274,31 @@ class Daemon:
             else:
                 self._open_loop(f"rtcctl restart {name}")
             self._fail_pending(name, f"the {name} process was restarted")
-            if c.alive():
-                self.sup.terminate(c)
-            c.manual_restarts += 1      # not charged to supervision.max_restarts
-            self.sup.spawn(c)
-            self.event("process_restarted", name=name, pid=c.pid)
-            return {"restarted": name, "pid": c.pid}
+            if self.sup.begin_terminate(c):
+                # answered when it has exited and its successor is started: the daemon
+                # serves meanwhile (one that ignores SIGTERM is killed after 3 s)
+                self._restarting[name] = (ident, req_id, time.monotonic())
+                return _DEFERRED
+            return self._respawn(c)
         if cmd == "stop":
             self._stop.set()
             return {"stopping": True}
         raise protocol.CommandError("bad_request", f"unknown command {cmd!r}")
+
+    def _respawn(self, c) -> dict:
+        c.manual_restarts += 1      # not charged to supervision.max_restarts
+        self.sup.spawn(c)
+        self.event("process_restarted", name=c.name, pid=c.pid)
+        return {"restarted": c.name, "pid": c.pid}
+
+    def _progress_restarts(self) -> None:
+        """Start the successor of each process being restarted once it has exited, and
+        answer the client that asked."""
+        for name, (ident, req_id, since) in list(self._restarting.items()):
+            c = self.sup.children[name]
+            if self.sup.finish_terminate(c, since):
+                del self._restarting[name]
+                self._reply(ident, protocol.reply_ok(req_id, self._respawn(c)))
 
     def _check_loop_can_close(self) -> None:
         """Refuse to close (now or scheduled) while a process the loop needs is not
@@ -382,7 +402,8 @@ class Daemon:
         if c is None:
             return
         pid = msg.get("pid")
-        if isinstance(pid, int) and c.pid is not None and pid != c.pid:
+        if isinstance(pid, int) and c.pid is not None and pid != c.pid \
+                or c.state == "stopping":
             return      # the last words of a process replaced by rtcctl restart
         c.last_seen = time.monotonic()
         kind = msg.get("type")
@@ -630,6 +651,9 @@ class Daemon:
     # ------------------------------------------------------------------ shutdown
     def _shutdown(self) -> None:
         log.info("stopping")
+        for ident, req_id, _ in self._restarting.values():
+            self._reply(ident, protocol.reply_error(req_id, "failed", "rtcd is stopping"))
+        self._restarting.clear()
         self._stop_recordings()
         self.sup.terminate_all(["camera", "reconstructor", "controller", "tweeter", "woofer"])
         if not self.cfg["keep_streams"]:

@@ -35,6 +35,7 @@ class Child:
     last_seen: float = 0.0
     started_at: float = 0.0
     pids: list = field(default_factory=list)
+    killed: bool = False         # SIGKILLed while being stopped (rtcctl restart)
     rate_samples: list = field(default_factory=list)   # (monotonic s, frames) of recent statuses
 
     def note_frames(self, frames, now: float) -> None:
@@ -143,19 +144,36 @@ class Supervisor:
     def may_restart(self, child: Child) -> bool:
         return self.restart_policy == "on-failure" and child.restarts < self.max_restarts
 
-    def terminate(self, child: Child, grace_s: float = 3.0) -> None:
+    def begin_terminate(self, child: Child) -> bool:
+        """SIGTERM ``child`` and mark it stopping, without waiting (the daemon goes on
+        serving; :meth:`finish_terminate` completes it). False if it was not running."""
         p = child.popen
         if p is None or p.poll() is not None:
-            return
+            return False
         p.send_signal(signal.SIGTERM)
-        try:
-            p.wait(grace_s)
-        except subprocess.TimeoutExpired:
-            log.warning("%s did not stop in %.1f s: killing it", child.name, grace_s)
-            p.kill()
-            p.wait(2)
+        child.state = "stopping"
+        return True
+
+    def finish_terminate(self, child: Child, since: float, grace_s: float = 3.0) -> bool:
+        """One step of stopping a child :meth:`begin_terminate` signalled at monotonic
+        ``since``: True once it has exited (state "stopped"); SIGKILL once ``grace_s``
+        has passed."""
+        p = child.popen
+        if p.poll() is None:
+            if time.monotonic() - since < grace_s:
+                return False
+            if not child.killed:
+                log.warning("%s did not stop in %.1f s: killing it", child.name, grace_s)
+                p.kill()
+                child.killed = True
+            try:
+                p.wait(0.05)
+            except subprocess.TimeoutExpired:
+                return False
+        child.killed = False
         child.exit_code = p.returncode
         child.state = "stopped"
+        return True
 
     def terminate_all(self, order: list, grace_s: float = 3.0) -> None:
         """SIGTERM every child (in ``order``), then wait for all; kill what is left."""

@@ -15,7 +15,7 @@ from rtc.fits import read_fits
 from rtc.protocol import CommandError
 from streams import Stream
 
-from rtc_helpers import write_config
+from rtc_helpers import pid_alive, write_config
 
 
 def _second_model(assets, path):
@@ -195,6 +195,51 @@ def test_killed_child_is_reported_loop_opened_and_restarted(rtcd_factory, assets
     assert any(e["event"] == "loop_opened" for e in st["events"])
     res = d.call("restart", name="reconstructor")
     assert res["pid"] != pid
+    st = d.wait_running()
+    assert st["processes"]["reconstructor"]["restarts"] == 1
+
+
+def test_restarting_a_process_that_ignores_sigterm_keeps_the_daemon_serving(
+        rtcd_factory, assets, tmp_path):
+    """A stopped process (SIGSTOP: SIGTERM stays pending, as for one stuck in a vendor
+    call) is killed after the 3 s grace; rtcd answers status meanwhile (it used to block
+    in the wait) and refuses a second restart of it."""
+    from rtc.client import Client
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    st = d.wait_running()
+    pid = st["processes"]["reconstructor"]["pid"]
+    os.kill(pid, signal.SIGSTOP)
+    replies = []
+
+    def restart():
+        t = time.monotonic()
+        replies.append((Client(instance="test", timeout_s=10).call("restart",
+                                                                    name="reconstructor"),
+                        time.monotonic() - t))
+
+    th = threading.Thread(target=restart)
+    th.start()
+    try:
+        time.sleep(0.5)
+        assert d.call("status")["processes"]["reconstructor"]["state"] == "stopping"
+        with pytest.raises(CommandError, match="being restarted already"):
+            d.call("restart", name="reconstructor")      # 2.5 s before the kill
+        slowest, states = 0.0, set()
+        while th.is_alive():
+            t = time.monotonic()
+            states.add(d.call("status")["processes"]["reconstructor"]["state"])
+            slowest = max(slowest, time.monotonic() - t)
+            time.sleep(0.1)
+    finally:
+        th.join(15)
+        if pid_alive(pid):
+            os.kill(pid, signal.SIGKILL)
+    res, took = replies[0]
+    d.pids.add(res["pid"])
+    assert "stopping" in states and slowest < 1.0, (states, slowest)
+    assert 2.5 < took < 6.0 and res["pid"] != pid
+    assert not pid_alive(pid)
+    assert "reconstructor did not stop in 3.0 s: killing it" in d.logs()
     st = d.wait_running()
     assert st["processes"]["reconstructor"]["restarts"] == 1
 
