@@ -324,8 +324,9 @@ class Daemon:
             if c is None:
                 continue
             if c.state != "running" or not c.alive():
-                hint = ("wait until it runs (rtcctl status)" if c.state in ("new", "starting")
-                        and c.alive() else f"rtcctl restart {name}")
+                hint = ("wait until it runs (rtcctl status)"
+                        if c.state in ("new", "starting", "stopping") and c.alive()
+                        or name in self._restarting else f"rtcctl restart {name}")
                 raise protocol.CommandError(
                     "not_ready", f"cannot close the loop: the {name} process is {c.state} "
                                  f"({hint})")

@@ -224,6 +224,8 @@ def test_restarting_a_process_that_ignores_sigterm_keeps_the_daemon_serving(
         assert d.call("status")["processes"]["reconstructor"]["state"] == "stopping"
         with pytest.raises(CommandError, match="being restarted already"):
             d.call("restart", name="reconstructor")      # 2.5 s before the kill
+        with pytest.raises(CommandError, match=r"is stopping \(wait until it runs"):
+            d.call("loop", state="close")
         slowest, states = 0.0, set()
         while th.is_alive():
             t = time.monotonic()
