@@ -41,6 +41,21 @@ INDEX_RANGE = (-3.0, -1.0)
 RMS_RANGE_NM = (0.2, 600.0)
 
 
+def dataset_args_problem(frames: int, chunk: int, modes: int, controlled_modes: int,
+                         settle: int, workers: int | None = None) -> str | None:
+    """What is impossible in a dataset job's numbers (``rtcd dataset``, ``rtcctl
+    dataset``), said before any bench starts or basis is built; None if nothing."""
+    for name, value, lo in (("--frames", frames, 1), ("--chunk", chunk, 1),
+                            ("--workers", workers, 1), ("--modes", modes, 1),
+                            ("--settle", settle, 0)):
+        if value is not None and value < lo:
+            return f"{name} {value}: expected >= {lo}"
+    if controlled_modes < modes:
+        return (f"--controlled-modes {controlled_modes} is below --modes {modes}: the labels "
+                "are the first --modes of the modes the screens are drawn in")
+    return None
+
+
 def draw_screens(rng: np.random.Generator, frequencies: np.ndarray, n: int,
                  index_range=INDEX_RANGE, rms_range_nm=RMS_RANGE_NM):
     """Modal coefficients (n, n_all) in nm of random power-law screens.

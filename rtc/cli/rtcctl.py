@@ -257,9 +257,10 @@ def _loop_is_closed(args) -> bool:
 
 def cmd_dataset(args) -> int:
     """Record training data through the streams; refuses while a running loop is closed."""
-    from ..dataset import RESUMES, record_through_streams
+    from ..dataset import RESUMES, dataset_args_problem, record_through_streams
     from ..interrupt import Terminated, terminate_raises
-    problem = _dataset_args_problem(args)
+    problem = dataset_args_problem(args.frames, args.chunk, args.modes, args.controlled_modes,
+                                   args.settle)
     if problem:      # before the basis is built (seconds) and before any stream is touched
         print(f"rtcctl: dataset: {problem}", file=sys.stderr)
         return 2
@@ -282,20 +283,6 @@ def cmd_dataset(args) -> int:
           f"recorded {res['chunks_written']} chunks ({res['chunks_skipped']} already there) in "
           f"{res['seconds']} s into {args.out}")
     return 0
-
-
-def _dataset_args_problem(args) -> str | None:
-    """Impossible dataset arguments (they were refused only after the mode basis was
-    built, 8-10 s with a running loop)."""
-    for name in ("frames", "chunk", "modes"):
-        if getattr(args, name) < 1:
-            return f"--{name} must be >= 1, got {getattr(args, name)}"
-    if args.controlled_modes < args.modes:
-        return (f"--controlled-modes {args.controlled_modes} is below --modes {args.modes} "
-                "(the screens hold the loop's modes and more)")
-    if args.settle < 0:
-        return f"--settle must be >= 0, got {args.settle}"
-    return None
 
 
 def _calibrate_args_problem(args) -> str | None:

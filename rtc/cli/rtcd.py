@@ -170,14 +170,11 @@ def _check_job_args(ap, args) -> None:
     if args.workers > usable:   # each worker is a whole bench: they only share the CPUs
         print(f"rtcd: warning: --workers {args.workers} on {usable} usable CPUs: the benches "
               "will share them and each will run slower", file=sys.stderr)
-    for name, value, lo in (("--frames", args.frames, 1), ("--chunk", args.chunk, 1),
-                            ("--workers", args.workers, 1), ("--modes", args.modes, 1),
-                            ("--settle", args.settle, 0)):
-        if value < lo:
-            ap.error(f"{name} {value}: expected >= {lo}")
-    if args.controlled_modes < args.modes:
-        ap.error(f"--controlled-modes {args.controlled_modes} is below --modes {args.modes}: "
-                 "the labels are the first --modes of the modes the screens are drawn in")
+    from ..dataset import dataset_args_problem
+    problem = dataset_args_problem(args.frames, args.chunk, args.modes, args.controlled_modes,
+                                   args.settle, args.workers)
+    if problem:
+        ap.error(problem)
 
 
 def parse_set_items(items) -> list:

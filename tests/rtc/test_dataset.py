@@ -304,9 +304,9 @@ def test_rtcctl_dataset_records_through_a_running_rtcd(rtcd_factory, rtc_env, tm
     # impossible arguments: refused at once (exit 2), before the basis is built
     for extra, words in ((["--modes", "50", "--controlled-modes", "40"],
                           "--controlled-modes 40 is below --modes 50"),
-                         (["--modes", "0", "--controlled-modes", "40"], "--modes must be >= 1"),
+                         (["--modes", "0", "--controlled-modes", "40"], "--modes 0: expected >= 1"),
                          (["--modes", "20", "--controlled-modes", "40", "--chunk", "0"],
-                          "--chunk must be >= 1")):
+                          "--chunk 0: expected >= 1")):
         bad = subprocess.run(cmd[:-4] + extra, capture_output=True, text=True, timeout=60)
         assert bad.returncode == 2 and words in bad.stderr, bad.stderr
 
