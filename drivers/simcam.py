@@ -37,6 +37,8 @@ log = logging.getLogger("rtcd.simcam")
 
 SCIENCE_CB_FRAMES = 64     # 1 MiB of 64x64 float32 PSFs
 STREHL_CB_FRAMES = 1024
+STATUS_RING = 4096         # frames of step, wait and Strehl figures kept for status
+STREHL_STATUS_S = 0.1      # status gives the Strehl ratio's mean over this much bench time
 SIM_KEYS = ("lockstep", "loop_delay", "lockstep_timeout_s", "turbulence_channel",
             "turbulence_ramp_s")
 
@@ -218,8 +220,9 @@ class SimCamera(CameraDriver):
         self.lockstep_timeouts = 0
         self.late = 0
         self.bench = None
-        self._wait_ms = np.zeros(4096)
-        self._step_ms = np.zeros(4096)
+        self._wait_ms = np.zeros(STATUS_RING)
+        self._step_ms = np.zeros(STATUS_RING)
+        self._strehls = np.zeros((STATUS_RING, 2))     # (exact, measured) of recent frames
 
     # ------------------------------------------------------------------ lifetime
     def open(self) -> None:
@@ -394,6 +397,7 @@ class SimCamera(CameraDriver):
         self.psf_stream.write(frame.psf, atime_ns=now, cnt1=k)
         self.strehl[0] = frame.strehl_exact
         self.strehl[1] = frame.strehl_measured
+        self._strehls[k % STATUS_RING] = self.strehl
         self.strehl_stream.write(self.strehl, atime_ns=now, cnt1=k)
         image = frame.wfs if frame.wfs.dtype == self.dtype else frame.wfs.astype(self.dtype)
         return CameraFrame(image, now, k, 0)
@@ -419,7 +423,20 @@ class SimCamera(CameraDriver):
                 "turbulence": self.bench_config.turbulence_mode,
                 "bench_step_ms_p50": self._median(self._step_ms),
                 "lockstep_wait_ms_p50": self._median(self._wait_ms),
-                "photons_per_frame": float(self.bench.photons_per_frame) if self.bench else None}
+                "photons_per_frame": float(self.bench.photons_per_frame) if self.bench else None,
+                "strehl": self._strehl_summary()}
+
+    def _strehl_summary(self) -> dict | None:
+        """The 875 nm Strehl ratio, exact and measured, averaged over the last
+        STREHL_STATUS_S of bench time; None before the first frame."""
+        k = self.frame_number
+        if k < 1:
+            return None
+        n = int(min(k, STATUS_RING, max(1, round(STREHL_STATUS_S / self.period_s))))
+        last = np.arange(k - n + 1, k + 1) % STATUS_RING
+        exact, measured = self._strehls[last].mean(axis=0)
+        return {"exact": round(float(exact), 4), "measured": round(float(measured), 4),
+                "frames": n}
 
 
     def _median(self, ring: np.ndarray) -> float | None:

@@ -112,6 +112,11 @@ def _print_status(st: dict) -> None:
         for key in ("compute_us", "latency_us"):
             if isinstance(p.get(key), dict) and p[key].get("n"):
                 notes.append(f"{key} p50 {p[key]['p50']:.0f} p99 {p[key]['p99']:.0f}")
+        driver = p.get("driver")
+        strehl = driver.get("strehl") if isinstance(driver, dict) else None
+        if isinstance(strehl, dict) and strehl.get("measured") is not None:
+            notes.append(f"Strehl {strehl['measured']:.3f} at 875 nm (exact "
+                         f"{strehl['exact']:.3f}; mean of {strehl['frames']} frames)")
         if p.get("tripped"):
             notes.append("SATURATION TRIP")
         for key in ("bad_inputs", "bad_frames", "duplicate_frames"):

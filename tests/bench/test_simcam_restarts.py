@@ -118,3 +118,31 @@ def test_a_slow_free_running_bench_returns_within_the_read_timeout(mirrors):
         cam.close()
         for s in (cam.psf_stream, cam.strehl_stream):
             s.destroy()
+
+
+def test_status_gives_the_strehl_ratio_of_the_last_frames(mirrors):
+    """rtcctl status shows the simulated bench's Strehl: the mean over the last
+    STREHL_STATUS_S of bench time, so a poke shows within that many frames."""
+    from drivers.simcam import STREHL_STATUS_S
+    cam = _camera(lockstep=False)
+    try:
+        assert cam.status()["strehl"] is None          # no frame yet
+        cam.period_s = STREHL_STATUS_S / 2             # a mean of the last 2 frames
+        for _ in range(3):
+            cam.read(1.0)
+        flat = cam.status()["strehl"]
+        assert flat["frames"] == 2 and flat["exact"] > 0.99 and flat["measured"] > 0.9
+        poke = np.zeros((50, 50), np.float32)
+        poke[::2, :] = 0.2
+        mirrors["dm01disp"].write(poke)
+        cam.read(1.0)
+        last = float(cam.strehl[0])
+        st = cam.status()["strehl"]
+        assert last < 0.9 and st["frames"] == 2
+        assert st["exact"] == pytest.approx((flat["exact"] + last) / 2, abs=1e-3)
+        cam.read(1.0)                                  # the flat frames have gone out
+        assert cam.status()["strehl"]["exact"] == pytest.approx(last, abs=1e-3)
+    finally:
+        cam.close()
+        for s in (cam.psf_stream, cam.strehl_stream):
+            s.destroy()

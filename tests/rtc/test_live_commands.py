@@ -250,6 +250,22 @@ def test_status_without_a_controller_says_there_is_no_loop(capsys):
         capsys.readouterr().out
 
 
+def test_status_shows_the_simulated_bench_s_strehl(capsys):
+    from rtc.cli.rtcctl import _print_status
+    cam = {"state": "running", "pid": 11, "frames": 5, "restarts": 0,
+           "driver": {"driver": "sim", "strehl": {"exact": 0.8123, "measured": 0.8456,
+                                                  "frames": 200}}}
+    st = {"instance": "sim", "config": "c.yaml", "frame_rate_hz": 90.0, "reconstructor": "x",
+          "seconds_since_frame": 0.01, "dropped": 0, "processes": {"camera": cam}}
+    _print_status(st)
+    assert "Strehl 0.846 at 875 nm (exact 0.812; mean of 200 frames)" in \
+        capsys.readouterr().out
+    for driver in ({"driver": "ocam2k"}, {"driver": "sim", "strehl": None}, None):
+        cam["driver"] = driver                       # a real camera, or no frame yet
+        _print_status(st)
+        assert "Strehl" not in capsys.readouterr().out
+
+
 def test_the_daemon_removes_the_half_built_stream_files_of_its_processes_only(
         assets, tmp_path, monkeypatch, rtc_env):
     """A process killed between building a stream file and renaming it left
