@@ -3,6 +3,7 @@
 import os
 import struct
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -44,7 +45,7 @@ def test_size_does_not_match_header(shm_dir):
 
 def test_file_shorter_than_header(shm_dir):
     path = os.path.join(shm_dir, "short.im.shm")
-    open(path, "wb").write(b"2.00")
+    Path(path).write_bytes(b"2.00")
     with pytest.raises(StreamFormatError, match="shorter than the 384-byte header"):
         Stream.open("short")
 

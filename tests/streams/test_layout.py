@@ -2,6 +2,7 @@
 
 import os
 import struct
+from pathlib import Path
 
 import numpy as np
 
@@ -56,7 +57,7 @@ def test_created_file_bytes(shm_dir):
     """Read the raw file with struct, independently of the numpy header type."""
     s = Stream.create("vec", (120, 120), np.float32, cbsize=4)
     try:
-        raw = open(s.path, "rb").read()
+        raw = Path(s.path).read_bytes()
         assert len(raw) == 296128 == os.path.getsize(s.path)
         assert raw[:32] == b"2.00".ljust(32, b"\0")
         assert raw[32:112].rstrip(b"\0") == b"vec"
@@ -77,7 +78,7 @@ def test_created_file_bytes(shm_dir):
         assert struct.unpack_from("<10i", raw, 64776) == (-1,) * 10  # semWritePID
         assert raw[57984 + 16:57984 + 17] == b"N"              # keyword slot unused
         s.write(np.full((120, 120), 2.5, np.float32))
-        raw = open(s.path, "rb").read()
+        raw = Path(s.path).read_bytes()
         assert struct.unpack_from("<Q", raw, 264)[0] == 1       # cnt0
         assert raw[288] == 0                                    # write flag cleared
         assert np.frombuffer(raw, "<f4", 14400, 384).tolist() == [2.5] * 14400

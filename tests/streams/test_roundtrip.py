@@ -1,5 +1,7 @@
 """Round trips of every datatype and axis count, keywords, circular buffer."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -47,7 +49,7 @@ def test_element_order_x_fastest(shm_dir):
     w = Stream.create("order", (2, 3), np.uint8)
     try:
         w.write(np.arange(6, dtype=np.uint8).reshape(2, 3))
-        raw = open(w.path, "rb").read()
+        raw = Path(w.path).read_bytes()
         # element [y][x] at index y*size[0] + x, size[0] = 3 columns
         assert list(raw[384:390]) == [0, 1, 2, 3, 4, 5]
     finally:
