@@ -253,31 +253,34 @@ class LinearModel:
         if os.path.isdir(path):
             raise ModelError(f"{path}: a directory, not a linear model file")
         try:
-            with open(path, "rb") as f:
-                magic = f.read(4)
+            f = open(path, "rb")
         except FileNotFoundError:
             raise ModelError(f"{path}: no such file") from None
         except OSError as exc:
             raise ModelError(f"{path}: cannot be read ({exc.strerror})") from None
-        if magic[:2] != b"PK" and magic != b"\x93NUM":
-            raise ModelError(f"{path}: not a readable .npz file (no zip header): not a "
-                             "linear model file")
-        try:
-            archive = np.load(path, allow_pickle=False)
-        except FileNotFoundError:
-            raise ModelError(f"{path}: no such file") from None
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-            raise ModelError(f"{path}: not a readable .npz file ({exc})") from None
-        if not isinstance(archive, np.lib.npyio.NpzFile):
-            raise ModelError(f"{path}: a single .npy array, not an .npz linear model")
-        with archive:
-            missing = [k for k in _REQUIRED_KEYS if k not in archive.files]
-            if missing:
-                raise ModelError(f"{path}: missing keys {missing} (has {archive.files})")
+        # the file is ours to close: numpy leaves the one it opens open when the zip
+        # directory cannot be read (a truncated file)
+        with f:
+            magic = f.read(4)
+            if magic[:2] != b"PK" and magic != b"\x93NUM":
+                raise ModelError(f"{path}: not a readable .npz file (no zip header): not a "
+                                 "linear model file")
+            f.seek(0)
             try:
-                data = {k: archive[k] for k in archive.files}
+                archive = np.load(f, allow_pickle=False)
             except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-                raise ModelError(f"{path}: corrupt or truncated array data ({exc})") from None
+                raise ModelError(f"{path}: not a readable .npz file ({exc})") from None
+            if not isinstance(archive, np.lib.npyio.NpzFile):
+                raise ModelError(f"{path}: a single .npy array, not an .npz linear model")
+            with archive:
+                missing = [k for k in _REQUIRED_KEYS if k not in archive.files]
+                if missing:
+                    raise ModelError(f"{path}: missing keys {missing} (has {archive.files})")
+                try:
+                    data = {k: archive[k] for k in archive.files}
+                except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+                    raise ModelError(f"{path}: corrupt or truncated array data "
+                                     f"({exc})") from None
         if str(data["format"]) != FORMAT_NAME:
             raise ModelError(f"{path}: format is {str(data['format'])!r}, "
                              f"expected {FORMAT_NAME!r}")

@@ -119,6 +119,14 @@ def test_truncated_file_is_a_model_error(saved):
     path.write_bytes(data[: len(data) // 2])
     with pytest.raises(ModelError, match=str(path)):
         LinearModel.load(path)
+    # and the file is closed by the loader (numpy left its own open of it to the
+    # collector, which warned of an unclosed file)
+    import warnings
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        with pytest.raises(ModelError):
+            LinearModel.load(path)
+    assert not [w for w in caught if issubclass(w.category, ResourceWarning)], caught
 
 
 def test_garbage_and_missing_files_are_model_errors(tmp_path):

@@ -3,6 +3,7 @@
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -209,13 +210,13 @@ def test_rtcctl_without_daemon_says_so(rtc_env):
 
 def test_a_key_given_twice_is_refused(tmp_path, assets):
     p = tmp_path / "dup.yaml"
-    p.write_text(open(_cfg(tmp_path, assets)).read() + "loop: aol1\nloop: aol2\n")
+    p.write_text(Path(_cfg(tmp_path, assets)).read_text() + "loop: aol1\nloop: aol2\n")
     with pytest.raises(ConfigError, match="'loop' is given twice"):
         load_config(p)
 
 
 def test_the_simulation_block_names_its_keys_and_takes_overrides(tmp_path, assets):
-    cfg = yaml.safe_load(open(_cfg(tmp_path, assets)))
+    cfg = yaml.safe_load(Path(_cfg(tmp_path, assets)).read_text())
     cfg["simulation"] = {"controller": {"gain": 0.3}}
     p = tmp_path / "sim.yaml"
     p.write_text(yaml.safe_dump(cfg))

@@ -1,6 +1,7 @@
 """rtc.fits: round trips, header values, block layout, BZERO bytes, errors."""
 
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -31,7 +32,7 @@ def _sample(dtype, shape, rng):
 
 def _cards(path):
     """The cards of the primary header (up to END)."""
-    raw = open(path, "rb").read()
+    raw = Path(path).read_bytes()
     raw = raw[:raw.index(b"END     ") + CARD]
     return [raw[i:i + CARD].decode("ascii") for i in range(0, len(raw), CARD)]
 
@@ -122,7 +123,7 @@ def test_empty_primary_and_block_alignment(tmp_path):
     # one header block, one data block each for a tiny image; an exact block has no padding
     write_fits(p, [(None, np.zeros(3, np.uint8), {}), ("B", np.zeros(720, np.float32), {})])
     assert os.path.getsize(p) == 4 * BLOCK
-    raw = open(p, "rb").read()
+    raw = Path(p).read_bytes()
     assert raw[BLOCK + 3:2 * BLOCK] == b"\0" * (BLOCK - 3)  # data padded with zeros
     hdr = raw[:BLOCK].decode("ascii")
     end = hdr.index("END     ")
@@ -144,7 +145,7 @@ def test_uint16_bzero_bytes_by_hand(tmp_path):
     a = np.array([[0, 1], [32768, 65535]], np.uint16)
     p = tmp_path / "u.fits"
     write_fits(p, [(None, a, {})])
-    raw = open(p, "rb").read()
+    raw = Path(p).read_bytes()
     cards = _cards(p)
     assert "BITPIX  =                   16" in [c[:30] for c in cards]
     assert "BZERO   =                32768" in [c[:30] for c in cards]
@@ -159,7 +160,7 @@ def test_uint32_and_float_bytes_by_hand(tmp_path):
     p = tmp_path / "u.fits"
     write_fits(p, [(None, np.array([0, 2**31 + 1], np.uint32), {}),
                    ("F", np.array([1.0, -2.0], np.float32), {})])
-    raw = open(p, "rb").read()
+    raw = Path(p).read_bytes()
     assert raw[BLOCK:BLOCK + 8] == bytes([0x80, 0, 0, 0, 0, 0, 0, 0x01])
     assert raw[3 * BLOCK:3 * BLOCK + 8] == bytes([0x3F, 0x80, 0, 0, 0xC0, 0, 0, 0])
 

@@ -202,6 +202,7 @@ def test_a_stream_truncated_under_a_recording_fails_the_recording_not_rtcd(
     finally:
         writer.kill()
         writer.wait(10)
+        writer.stdout.close()
         os.unlink(os.path.join(rtc_env["shm"], "victim.im.shm"))
 
 
@@ -285,6 +286,7 @@ def test_rtcd_stopping_cancels_its_recordings_and_answers_them(rtcd_factory, ass
     finally:
         writer.kill()
         writer.wait(10)
+        writer.stdout.close()
         os.unlink(os.path.join(rtc_env["shm"], "victim.im.shm"))
 
 
@@ -305,4 +307,5 @@ def test_a_recording_child_dies_with_its_parent(tmp_path, rtc_env):
     finally:
         writer.kill()
         writer.wait(10)
+        writer.stdout.close()
         os.unlink(os.path.join(rtc_env["shm"], "victim.im.shm"))
