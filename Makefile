@@ -21,7 +21,7 @@ build/demo/assets.json:
 run: install calibrate-sim
 	rtcd start --config configs/magaox.yaml --simulate
 
-# the simulated twin's calibration (about a minute): m2c, linear model, tip-tilt matrix
+# the simulated twin's calibration (1.5-2.5 minutes here): m2c, linear model, tip-tilt matrix
 calibrate-sim: build/sim/calibration.json
 
 build/sim/calibration.json:
