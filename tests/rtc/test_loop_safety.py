@@ -457,12 +457,28 @@ def test_an_interrupt_while_rtcd_starts_stops_it(rtc_env, assets, tmp_path, monk
         return started[-1]
     monkeypatch.setattr(launch.subprocess, "Popen", recording_popen)
     cfg = write_config(tmp_path / "rtcd.yaml", assets)
-    timer = threading.Timer(1.0, lambda: os.kill(os.getpid(), signal.SIGINT))
+    # (a handler another test left in place would turn the interrupt into something else)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler, \
+        signal.getsignal(signal.SIGINT)
+    sent = []
+
+    def interrupt():
+        sent.append(time.monotonic())
+        os.kill(os.getpid(), signal.SIGINT)
+    timer = threading.Timer(1.0, interrupt)
     timer.start()
+    t0 = time.monotonic()
     try:
         with pytest.raises(KeyboardInterrupt):
-            launch.start(["--config", str(cfg)], dict(os.environ), "rtcd", rtc_env["run"],
-                         str(tmp_path / "rtcd.log"), timeout_s=60)
+            try:
+                launch.start(["--config", str(cfg)], dict(os.environ), "rtcd", rtc_env["run"],
+                             str(tmp_path / "rtcd.log"), timeout_s=30)
+            except RuntimeError as exc:     # the interrupt never came: say what was seen
+                raise AssertionError(f"no KeyboardInterrupt: SIGINT sent "
+                                     f"{[round(t - t0, 2) for t in sent]} s after the start, "
+                                     f"handler {signal.getsignal(signal.SIGINT)}, mask "
+                                     f"{signal.pthread_sigmask(signal.SIG_BLOCK, [])}, "
+                                     f"threads {threading.enumerate()}: {exc}") from None
     finally:
         timer.cancel()
     assert started and started[0].poll() is not None, "rtcd left running"
