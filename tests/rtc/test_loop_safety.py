@@ -457,9 +457,9 @@ def test_an_interrupt_while_rtcd_starts_stops_it(rtc_env, assets, tmp_path, monk
         return started[-1]
     monkeypatch.setattr(launch.subprocess, "Popen", recording_popen)
     cfg = write_config(tmp_path / "rtcd.yaml", assets)
-    # (a handler another test left in place would turn the interrupt into something else)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler, \
-        signal.getsignal(signal.SIGINT)
+    # Ctrl-C as Python handles it by default: a test run started in the background by a
+    # shell inherits SIGINT ignored (so does Python then), and the interrupt never came
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     sent = []
 
     def interrupt():
@@ -481,6 +481,7 @@ def test_an_interrupt_while_rtcd_starts_stops_it(rtc_env, assets, tmp_path, monk
                                      f"threads {threading.enumerate()}: {exc}") from None
     finally:
         timer.cancel()
+        signal.signal(signal.SIGINT, previous)
     assert started and started[0].poll() is not None, "rtcd left running"
     assert wait_until(lambda: os.listdir(rtc_env["shm"]) == [] and
                       os.listdir(rtc_env["run"]) == [], 10), (os.listdir(rtc_env["shm"]),
