@@ -111,7 +111,9 @@ def main(argv=None) -> int:
         return 2
     hw = _hardware_check(cfg)   # a missing vendor SDK is the first thing to say
     if hw:
-        print(f"rtcd: cannot start: {hw}", file=sys.stderr)
+        what = {"check": f"{args.config} cannot run here", "calibrate": "cannot calibrate",
+                "dataset": "cannot record the dataset"}.get(args.command, "cannot start")
+        print(f"rtcd: {what}: {hw}", file=sys.stderr)
         return 1
     try:
         check_config(cfg)

@@ -86,7 +86,7 @@ def test_rtcd_names_every_missing_sdk_once_with_one_way_out(monkeypatch, tmp_pat
     config = os.path.join(os.path.dirname(__file__), "..", "..", "configs", "magaox.yaml")
     assert rtcd.main(["check", "--config", config]) == 1
     err = capsys.readouterr().err.strip().splitlines()
-    assert err[0].startswith("rtcd: cannot start: 3 vendor SDKs are missing")
+    assert err[0].startswith(f"rtcd: {config} cannot run here: 3 vendor SDKs are missing")
     assert err[1].startswith("  camera.driver: The EDT PDV C library") and "libpdv" in err[1]
     assert err[2].startswith("  dms.woofer.driver: The ALPAO SDK") and "'asdk'" in err[2]
     assert err[3].startswith("  dms.tweeter.driver: The Boston Micromachines SDK")
