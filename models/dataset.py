@@ -31,7 +31,7 @@ from collections import OrderedDict
 
 import numpy as np
 
-from .metadata import basis_identity_mismatch
+from .metadata import basis_identity_mismatch, without_basis_identity
 
 __all__ = ["ChunkedDataset", "split_indices", "photon_noise", "magnitude_to_flux_scale"]
 
@@ -108,9 +108,9 @@ class ChunkedDataset:
             elif shape != frame_shape or modes != n_modes:
                 raise ValueError(f"{path}: frames {shape} x {modes} modes differ from "
                                  f"{files[0]}: {frame_shape} x {n_modes} modes")
-            elif _without_basis(geom) != _without_basis(geometry):
-                raise ValueError(f"{path}: geometry {_without_basis(geom)} differs from "
-                                 f"{files[0]}: {_without_basis(geometry)}")
+            elif without_basis_identity(geom) != without_basis_identity(geometry):
+                raise ValueError(f"{path}: geometry {without_basis_identity(geom)} differs from "
+                                 f"{files[0]}: {without_basis_identity(geometry)}")
             elif why := basis_identity_mismatch(geom, geometry):
                 raise ValueError(f"{path}: its modes are not those of {files[0]}: {why}")
             elif "m2c_fingerprint" not in geom:
@@ -274,12 +274,6 @@ def photon_noise(frame: np.ndarray, flux_photons: float, flux_scale: float,
     if dark is not None:
         noisy = noisy + dark
     return noisy.astype(np.float32)
-
-
-def _without_basis(geometry: dict) -> dict:
-    """The geometry less its basis identity (hash and fingerprint, compared apart: two
-    builds of one basis may round differently and hash differently)."""
-    return {k: v for k, v in geometry.items() if k not in ("m2c_sha256", "m2c_fingerprint")}
 
 
 def _without_fingerprint(geometry: dict) -> dict:

@@ -27,7 +27,7 @@ import json
 import numpy as np
 
 __all__ = ["MODE_UNITS", "matrix_sha256", "basis_fingerprint", "fingerprint_mismatch",
-           "fingerprints_mismatch", "basis_identity_mismatch",
+           "fingerprints_mismatch", "basis_identity_mismatch", "without_basis_identity",
            "mode_description", "check_mode_description",
            "encode_array", "decode_array",
            "to_json", "utc_now"]
@@ -120,6 +120,13 @@ def basis_identity_mismatch(a: dict, b: dict) -> str | None:
     if a.get("m2c_sha256") != b.get("m2c_sha256"):
         return "their m2c hashes differ (and one has no fingerprint to compare)"
     return None
+
+
+def without_basis_identity(description: dict) -> dict:
+    """``description`` less its basis identity (``m2c_sha256``, ``m2c_fingerprint``),
+    which :func:`basis_identity_mismatch` compares apart: two builds of one basis may
+    round differently and hash differently."""
+    return {k: v for k, v in description.items() if k not in ("m2c_sha256", "m2c_fingerprint")}
 
 
 def mode_description(basis: str, n_modes: int, m2c: np.ndarray | None = None,

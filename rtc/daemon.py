@@ -403,8 +403,8 @@ class Daemon:
         if c is None:
             return
         pid = msg.get("pid")
-        if isinstance(pid, int) and c.pid is not None and pid != c.pid \
-                or c.state == "stopping":
+        replaced = isinstance(pid, int) and c.pid is not None and pid != c.pid
+        if replaced or c.state == "stopping":
             return      # the last words of a process replaced by rtcctl restart
         c.last_seen = time.monotonic()
         kind = msg.get("type")

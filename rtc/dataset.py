@@ -136,12 +136,6 @@ def _chunk_seed(seed: int, i: int) -> int:
     return int(np.random.SeedSequence([seed, i]).generate_state(1)[0])
 
 
-def _geometry_core(g: dict) -> dict:
-    """A geometry without its basis identity (hash and fingerprint), which
-    :func:`models.metadata.basis_identity_mismatch` compares apart."""
-    return {k: v for k, v in g.items() if k not in ("m2c_sha256", "m2c_fingerprint")}
-
-
 def check_existing_chunks(out_dir: str, n_frames: int, n_modes: int, seed: int, chunk: int,
                           geometry: dict | None, indices=None) -> None:
     """ValueError naming the first chunk file in ``out_dir`` (of ``indices``, or all of
@@ -188,9 +182,9 @@ def chunk_mismatch(path: str, chunk_seed: int, n: int, n_modes: int,
         return (f"it holds {frames[0]} frames of {coeffs[1] if len(coeffs) > 1 else '?'} "
                 f"modes, this set's has {n} of {n_modes}")
     if geometry is not None:
-        from models.metadata import basis_identity_mismatch
+        from models.metadata import basis_identity_mismatch, without_basis_identity
         want = json.loads(json.dumps(geometry))
-        if _geometry_core(got_geometry) != _geometry_core(want):
+        if without_basis_identity(got_geometry) != without_basis_identity(want):
             return "it was recorded with another geometry (camera, crops, flux or modes)"
         why = basis_identity_mismatch(got_geometry, want)
         if why:
@@ -326,10 +320,9 @@ def record_through_streams(out_dir: str, n_frames: int, n_modes: int = 1000,
     first (photons when the camera is calibrated in photo-electrons). The test
     channels are cleared at the end, also on an error or SIGTERM.
     """
-    if not (1 <= n_modes <= n_controlled):
-        raise ValueError(f"need 1 <= modes <= controlled modes, got {n_modes} and {n_controlled}")
-    if n_frames < 1 or chunk < 1:
-        raise ValueError(f"need frames >= 1 and chunk >= 1, got {n_frames} and {chunk}")
+    problem = dataset_args_problem(n_frames, chunk, n_modes, n_controlled, settle)
+    if problem:
+        raise ValueError(problem)
     from drivers.bench.modes import make_fourier_modes      # imports HCIPy: seconds
     t0 = time.monotonic()
     if os.path.isdir(out_dir):      # another set's chunks: refused before the basis is made

@@ -13,7 +13,8 @@ from .stream import Stream, counter_as_int64, pid_alive, shm_dir, stream_path
 from .listing import list_streams, stream_summary
 
 __all__ = [
-    "Stream", "Reader", "counter_as_int64", "pid_alive", "shm_dir", "stream_path", "list_streams", "stream_summary",
+    "Stream", "Reader", "counter_as_int64", "pid_alive", "shm_dir", "stream_path",
+    "list_streams", "stream_summary",
     "compute_layout", "DATATYPES", "StreamError", "StreamFormatError", "StreamNotFound",
     "StreamShapeError", "StreamTimeout", "TooManyReaders",
 ]
