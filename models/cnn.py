@@ -362,7 +362,7 @@ def load_onnx_model(path):
         scale = weights["fc.weight_Transposed_scale"].astype(np.float32)
         weights["fc.weight"] = np.ascontiguousarray(((q - zero) * scale).T)
     try:
-        valid_mask = (mask_from_index(weights["valid_index"], int(config["crop_size"]))
+        valid_mask = (mask_from_index(weights["valid_index"].ravel(), int(config["crop_size"]))
                       if config.get("valid_pixels_only") else None)
         model = UNetReconstructor(int(config["n_modes"]), int(config["crop_size"]),
                                   config["channels"], valid_mask=valid_mask,

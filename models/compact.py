@@ -46,6 +46,7 @@ def compact_onnx(src: str, dst: str, min_elements: int = 100_000) -> dict:
     import onnx
     from onnx import TensorProto, helper, numpy_helper
     model = onnx.load(src)
+    gather_as_elements(model)
     graph = model.graph
     converted = []
     casts = []
@@ -94,6 +95,10 @@ def quantize_onnx(src: str, dst: str) -> dict:
     tmp = dst + ".tmp.onnx"
     quantize_dynamic(src, tmp, op_types_to_quantize=["MatMul", "Gemm"],
                      weight_type=QuantType.QUInt8)
+    import onnx
+    model = onnx.load(tmp)
+    if gather_as_elements(model):
+        onnx.save(model, tmp)
     _install_if_same_model(src, tmp, dst)
     return {"bytes_before": os.path.getsize(src), "bytes_after": os.path.getsize(dst)}
 
@@ -110,6 +115,116 @@ def _install_if_same_model(src: str, tmp: str, dst: str) -> None:
         os.unlink(tmp)
         raise ModelError(f"{src}: quantisation lost the rtcd metadata")
     os.replace(tmp, dst)
+
+
+GATHER_MIN_INDICES = 1000
+"""Gathers of at least this many columns are rewritten by :func:`gather_as_elements`."""
+
+
+def gather_as_elements(model) -> list[str]:
+    """Rewrite, in place, each column selection of a 2-D tensor as GatherElements.
+
+    The CNN selects its fully connected layer's input, the valid pupil
+    pixels, with ``Gather(flat, index, axis=1)`` (``index_select`` in torch).
+    onnxruntime copies a Gather's output element by element when each index
+    selects a single value: about 120 us for the 13,407 pixels of the shipped
+    CNN on this project's 2-core machine. ``GatherElements`` with the index
+    expanded to ``(batch, K)`` gives the same values (a copy, exact) in about
+    8 us. Only Gathers on axis 1 of a rank-2 tensor by a constant 1-D index
+    of at least :data:`GATHER_MIN_INDICES` entries are rewritten.
+
+    Returns the names of the rewritten nodes (empty when there is none).
+    """
+    import onnx
+    from onnx import helper, numpy_helper
+    if any(o.version < 15 for o in model.opset_import if o.domain in ("", "ai.onnx")):
+        return []            # Shape's start and end need opset 15; rtcd exports 17
+    graph = model.graph
+    inits = {i.name: i for i in graph.initializer}
+    try:
+        inferred = onnx.shape_inference.infer_shapes(model).graph
+    except Exception:        # an unknown operator's inference failing: leave the file as it is
+        return []
+    ranks = {v.name: len(v.type.tensor_type.shape.dim)
+             for v in list(inferred.value_info) + list(inferred.input)
+             if v.type.tensor_type.HasField("shape")}
+    done = []
+    for node in list(graph.node):
+        if node.op_type != "Gather" or node.domain not in ("", "ai.onnx"):
+            continue
+        axis = next((helper.get_attribute_value(a) for a in node.attribute if a.name == "axis"),
+                    0)
+        data, index = node.input
+        init = inits.get(index)
+        if axis not in (1, -1) or ranks.get(data) != 2 or init is None or len(init.dims) != 1 \
+                or init.dims[0] < GATHER_MIN_INDICES:
+            continue
+        values = numpy_helper.to_array(init)
+        if values.dtype not in (np.int32, np.int64):
+            continue
+        tag = (node.name or node.output[0]).strip("/").replace("/", "_")
+        shared = sum(1 for n in graph.node for i in n.input if i == index) > 1
+        # the same name when no other node reads it (models.cnn.load_onnx_model finds
+        # the CNN's valid pixels by it), now of shape (1, K)
+        row = numpy_helper.from_array(values.reshape(1, -1),
+                                      f"{index}_row" if shared else index)
+        width = numpy_helper.from_array(np.array([values.size], np.int64), f"{tag}_width")
+        if not shared:
+            graph.initializer.remove(init)
+        graph.initializer.extend([row, width])
+        new = [helper.make_node("Shape", [data], [f"{tag}_batch"], start=0, end=1,
+                                name=f"{tag}_batch"),
+               helper.make_node("Concat", [f"{tag}_batch", width.name], [f"{tag}_shape"],
+                                axis=0, name=f"{tag}_shape"),
+               helper.make_node("Expand", [row.name, f"{tag}_shape"], [f"{tag}_index"],
+                                name=f"{tag}_index"),
+               helper.make_node("GatherElements", [data, f"{tag}_index"], list(node.output),
+                                axis=1, name=f"{tag}_elements")]
+        at = list(graph.node).index(node)
+        graph.node.remove(node)
+        for j, nd in enumerate(new):
+            graph.node.insert(at + j, nd)
+        done.append(node.name or node.output[0])
+    return done
+
+
+def rewrite_gather(src: str, dst: str) -> dict:
+    """Write ``dst``: ``src`` with :func:`gather_as_elements` applied, checked exact.
+
+    For CNN files exported before the rewrite (exports and compactions now
+    apply it themselves). The result must give bit-identical outputs to
+    ``src`` on random images, at batch 1 and 3, or nothing is written.
+    """
+    import onnx
+    model = onnx.load(src)
+    done = gather_as_elements(model)
+    if not done:
+        raise ModelError(f"{src}: no column Gather to rewrite (rewritten already, or not "
+                         f"an rtcd CNN)")
+    tmp = dst + ".tmp.onnx"
+    onnx.save(model, tmp)
+    try:
+        _check_same_outputs(src, tmp)
+    except ModelError:
+        os.unlink(tmp)
+        raise
+    _install_if_same_model(src, tmp, dst)
+    return {"rewritten": done, "bytes_before": os.path.getsize(src),
+            "bytes_after": os.path.getsize(dst)}
+
+
+def _check_same_outputs(src: str, new: str) -> None:
+    """Raise ModelError unless ``new`` and ``src`` give identical outputs on random images."""
+    from .onnx_backend import load_reconstructor
+    a, b = load_reconstructor(src), load_reconstructor(new)
+    rng = np.random.default_rng(0)
+    single = rng.uniform(0.0, 1.0, a.input_shape).astype(np.float32)
+    batch = rng.uniform(0.0, 1.0, (3,) + a.input_shape).astype(np.float32)
+    for x, ya, yb in ((single, a.apply(single), b.apply(single)),
+                      (batch, a.predict(batch), b.predict(batch))):
+        if ya.shape != yb.shape or not np.array_equal(ya, yb):
+            raise ModelError(f"{src}: the rewritten graph's output differs (batch "
+                             f"{1 if x.ndim == 3 else len(x)}); nothing written")
 
 
 NBITS_BLOCK = 32
@@ -298,6 +413,7 @@ def quantize_onnx_nbits(src: str, dst: str, bits: int = 4, block: int = NBITS_BL
     if accuracy_level not in (0, 1, 2, 3, 4):
         raise ValueError(f"accuracy_level must be 0-4, got {accuracy_level}")
     model = onnx.load(src)
+    gather_as_elements(model)
     graph = model.graph
     inits = {i.name: i for i in graph.initializer}
     found = _fully_connected_nodes(graph, inits, min_elements)
@@ -350,11 +466,13 @@ def main(argv=None) -> int:
     import json
     p = argparse.ArgumentParser(prog="python -m models.compact",
                                 description="smaller and faster model files")
-    p.add_argument("kind", choices=("fp16", "int8", "int4", "linear"),
+    p.add_argument("kind", choices=("fp16", "int8", "int4", "linear", "gather"),
                    help="fp16: ONNX weights stored as float16; int8: ONNX fully connected "
                         "layer quantised (per-tensor activations); int4: the fully connected "
                         "layer in 4 bits, blockwise (the shipped CNN); linear: a linear "
-                        "model's matrix as float16")
+                        "model's matrix as float16; gather: only the CNN's pixel selection "
+                        "rewritten as GatherElements (exact, faster; for files exported "
+                        "before it, the others do it too)")
     p.add_argument("src")
     p.add_argument("dst")
     p.add_argument("--block", type=int, default=None,
@@ -389,7 +507,7 @@ def main(argv=None) -> int:
     except ValueError as exc:
         p.error(str(exc))
     fn = {"fp16": compact_onnx, "int8": quantize_onnx, "linear": compact_linear,
-          "int4": int4}[args.kind]
+          "int4": int4, "gather": rewrite_gather}[args.kind]
     from google.protobuf.message import DecodeError
     from onnx.checker import ValidationError
     try:

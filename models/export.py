@@ -14,6 +14,7 @@ import warnings
 import numpy as np
 import torch
 
+from .compact import gather_as_elements
 from .errors import ModelError
 from .metadata import encode_array, mode_description, to_json, utc_now
 from .onnx_backend import METADATA_PREFIX, ONNX_FORMAT_VERSION
@@ -128,6 +129,7 @@ def export_onnx(model, path, preprocess_params, metadata: dict, *, opset: int = 
                                         input_names=[INPUT_NAME], output_names=[OUTPUT_NAME],
                                         dynamic_shapes=({0: batch},), verbose=False)
             proto = program.model_proto
+    gather_as_elements(proto)
     del proto.metadata_props[:]
     for key, value in props.items():
         entry = proto.metadata_props.add()

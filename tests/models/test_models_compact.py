@@ -247,3 +247,82 @@ def test_int4_cli_takes_a_hessian_of_the_right_size(tmp_path, capsys):
     assert "--hessian" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["fp16", src, str(tmp_path / "h.onnx"), "--hessian", str(good)])
+
+
+def _ops(path):
+    import onnx
+    return [n.op_type for n in onnx.load(path).graph.node]
+
+
+def test_export_selects_the_valid_pixels_with_gather_elements(tmp_path):
+    """No per-element Gather left: the valid pixels go through GatherElements, and the
+    file (checked against torch by the export) still rebuilds as the same torch model."""
+    torch = pytest.importorskip("torch")
+    from models.cnn import load_onnx_model
+    src = _exported_cnn(tmp_path)
+    ops = _ops(src)
+    assert "Gather" not in ops and ops.count("GatherElements") == 1
+    model, _ = load_onnx_model(src)
+    assert int(model.valid_index.numel()) == 4 * 48 * 48
+    x = np.random.default_rng(2).uniform(0, 1, (3, 4, 64, 64)).astype(np.float32)
+    with torch.no_grad():
+        expected = model(torch.from_numpy(x)).numpy()
+    np.testing.assert_allclose(load_reconstructor(src).predict(x), expected,
+                               rtol=1e-4, atol=1e-4 * np.abs(expected).max())
+
+
+def _old_style_cnn(tmp_path, monkeypatch):
+    """A CNN exported the way rtcd did before the rewrite (Gather of the valid pixels)."""
+    import models.export
+    monkeypatch.setattr(models.export, "gather_as_elements", lambda model: [])
+    src = _exported_cnn(tmp_path)
+    monkeypatch.undo()
+    assert "Gather" in _ops(src) and "GatherElements" not in _ops(src)
+    return src
+
+
+def test_rewrite_gather_of_an_older_file_is_exact(tmp_path, monkeypatch, capsys):
+    from models.compact import main
+    src = _old_style_cnn(tmp_path, monkeypatch)
+    dst = str(tmp_path / "rewritten.onnx")
+    assert main(["gather", src, dst]) == 0
+    assert '"rewritten": ["/Gather"]' in capsys.readouterr().out
+    assert "Gather" not in _ops(dst) and "GatherElements" in _ops(dst)
+    a, b = load_reconstructor(src), load_reconstructor(dst)
+    assert b.preprocess_params.same_as(a.preprocess_params)
+    x = np.random.default_rng(5).uniform(0, 1, (5, 4, 64, 64)).astype(np.float32)
+    np.testing.assert_array_equal(b.predict(x), a.predict(x))
+    np.testing.assert_array_equal(b.apply(x[0]), a.apply(x[0]))
+    # once is enough; a file without such a Gather is named, nothing written
+    assert main(["gather", dst, str(tmp_path / "again.onnx")]) == 1
+    assert "no column Gather to rewrite" in capsys.readouterr().err
+    assert not os.path.exists(tmp_path / "again.onnx")
+
+
+@pytest.mark.parametrize("kind", ["fp16", "int8", "int4"])
+def test_compacting_an_older_file_rewrites_its_gather(tmp_path, monkeypatch, kind):
+    from models.compact import quantize_onnx, quantize_onnx_nbits
+    src = _old_style_cnn(tmp_path, monkeypatch)
+    dst = str(tmp_path / f"{kind}.onnx")
+    {"fp16": compact_onnx, "int8": quantize_onnx, "int4": quantize_onnx_nbits}[kind](src, dst)
+    assert "Gather" not in _ops(dst) and "GatherElements" in _ops(dst)
+
+
+def test_gather_rewrite_leaves_other_gathers_alone():
+    """A row Gather (axis 0), a short index and a computed index are not pixel selections."""
+    from onnx import TensorProto, helper, numpy_helper
+    from models.compact import gather_as_elements
+    idx = numpy_helper.from_array(np.arange(2000, dtype=np.int64), "idx")
+    short = numpy_helper.from_array(np.arange(10, dtype=np.int64), "short")
+    nodes = [helper.make_node("Gather", ["x", "idx"], ["rows"], axis=0),
+             helper.make_node("Gather", ["x", "short"], ["few"], axis=1),
+             helper.make_node("ArgMax", ["x"], ["am"], axis=0, keepdims=0),
+             helper.make_node("Gather", ["x", "am"], ["computed"], axis=1)]
+    graph = helper.make_graph(
+        nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [3000, 3000])],
+        [helper.make_tensor_value_info(n, TensorProto.FLOAT, None)
+         for n in ("rows", "few", "computed")], [idx, short])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    before = model.SerializeToString()
+    assert gather_as_elements(model) == []
+    assert model.SerializeToString() == before

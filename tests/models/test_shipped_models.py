@@ -92,3 +92,12 @@ def test_shipped_faint_cnn_propagates_less_noise_than_the_bright_one(bench):
     assert err["faint", "flat"] < 0.3 * err["bright", "flat"], err
     assert err["faint", "mode"] < 0.5 * err["bright", "mode"], err
     assert err["faint", "mode"] < 24.0, err
+
+
+@pytest.mark.parametrize("name", ["cnn.onnx", "cnn_faint.onnx"])
+def test_shipped_cnns_select_their_pixels_with_gather_elements(name):
+    """The shipped files carry the fast pixel selection (``models.compact gather``): a
+    per-element Gather there costs about a tenth of the whole inference."""
+    onnx = pytest.importorskip("onnx")
+    ops = [n.op_type for n in onnx.load(os.path.join(SHIPPED, name)).graph.node]
+    assert "Gather" not in ops and ops.count("GatherElements") == 1
