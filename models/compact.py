@@ -26,6 +26,11 @@ which is what the per-tensor activation quantisation of ``int8`` does (on the
 shipped CNN the int8 file's residual from 0.2 to 20 nm is 12-78% above
 float32; the 4-bit one's 0.5-3.2%, see ``models/report`` and the README). Half the bytes of
 int8 to read per frame: the last layer is bound by memory bandwidth.
+
+:func:`gather_as_elements` (applied by every function here and by
+:func:`models.export.export_onnx`; ``gather`` alone for an older file)
+selects the valid pixels with ``GatherElements`` instead of ``Gather``:
+the same values, about 120 us sooner per frame on this project's machine.
 """
 
 from __future__ import annotations
