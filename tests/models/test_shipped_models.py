@@ -101,3 +101,25 @@ def test_shipped_cnns_select_their_pixels_with_gather_elements(name):
     onnx = pytest.importorskip("onnx")
     ops = [n.op_type for n in onnx.load(os.path.join(SHIPPED, name)).graph.node]
     assert "Gather" not in ops and ops.count("GatherElements") == 1
+
+
+@pytest.fixture(scope="module")
+def twin_m2c():
+    """The basis `rtcd calibrate --simulate` makes (build/sim/m2c.npy), as it saves it."""
+    pytest.importorskip("hcipy")
+    from drivers.bench.modes import make_fourier_modes
+    return make_fourier_modes(1000).m2c.astype(np.float32)
+
+
+@pytest.mark.parametrize("name", ["cnn.onnx", "cnn_faint.onnx", "linear.npz"])
+def test_shipped_models_carry_the_simulated_twins_basis(name, twin_m2c):
+    """Their fingerprint is the simulated twin's basis (``models.fingerprint``), so the
+    loop refuses them under any other modes."""
+    from rtc.config import basis_problem
+    model = load_reconstructor(os.path.join(SHIPPED, name))
+    assert model.describe()["modes"].get("m2c_fingerprint") is not None
+    m2c = twin_m2c
+    assert basis_problem(model, m2c) is None
+    other = m2c.copy()
+    other[[500, 501]] = other[[501, 500]]
+    assert "2 of its 1000 modes are not the loop's" in basis_problem(model, other)
