@@ -38,6 +38,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 import _daemon  # noqa: E402
+import _machine  # noqa: E402
 
 CONFIG = os.path.join(ROOT, "configs", "magaox.yaml")
 
@@ -64,7 +65,7 @@ def main(argv=None):
         from drivers.bench.bench import BenchConfig, time_components
         parts = {str(n): time_components(100, BenchConfig(turbulence_mode="lab", pupil_pixels=n))
                  for n in args.pupil_pixels}
-        print(json.dumps({"bench_components_ms": parts}))
+        print(json.dumps({"bench_components_ms": parts, "machine": _machine.describe()}))
         return
     work = tempfile.mkdtemp(prefix="rtcd-throughput-",
                             dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
@@ -134,6 +135,7 @@ def main(argv=None):
         "loop": st["loop"], "lockstep_timeouts": cam["lockstep_timeouts"],
         "n_modes": p["reconstructor"].get("n_modes"),
     }
+    out["machine"] = _machine.describe()
     print(json.dumps(out))
 
 

@@ -28,6 +28,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 from models.onnx_backend import load_reconstructor  # noqa: E402
+import _machine  # noqa: E402
 
 
 def main(argv=None):
@@ -70,6 +71,7 @@ def main(argv=None):
     res["cnn_file_mb"] = round(os.path.getsize(args.cnn) / 2**20, 1)
     if args.cnn_baseline:
         res["cnn_baseline_file"] = os.path.abspath(args.cnn_baseline)
+    res["machine"] = _machine.describe()
     print(json.dumps(res))
 
 

@@ -29,6 +29,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from streams import Reader, Stream  # noqa: E402
+import _machine  # noqa: E402
 
 SHAPE = (120, 120)
 
@@ -152,6 +153,7 @@ def main(argv=None):
         "spin_us": args.spin_us,
         "max_missed_fraction": args.max_missed,
     }
+    out["machine"] = _machine.describe()
     print(json.dumps(out))
 
 
