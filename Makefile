@@ -2,7 +2,7 @@
 PYTHON ?= python3
 PIP ?= $(PYTHON) -m pip
 
-.PHONY: install install-test run run-demo test demo-assets calibrate-sim bench clean \
+.PHONY: install install-test installed run run-demo test demo-assets calibrate-sim bench clean \
 	dataset linear cnn cnn-faint report experiments
 
 # torch first, pinned: this exact version installs a CPU build without a download
@@ -12,13 +12,25 @@ install:
 
 install-test: install
 
+# install only when needed: this Python lacks the project, or pyproject.toml changed
+# since the last install from it (build/.installed names the Python it was made for)
+installed:
+	@$(PYTHON) -c "import sys, rtc, models, onnxruntime; \
+	sys.exit(open('build/.installed').read().strip() != sys.executable)" 2>/dev/null \
+		|| rm -f build/.installed
+	@$(MAKE) --no-print-directory -s build/.installed
+
+build/.installed: pyproject.toml
+	$(MAKE) --no-print-directory install
+	@mkdir -p build && $(PYTHON) -c "import sys; print(sys.executable)" > $@
+
 demo-assets: build/demo/assets.json
 
 build/demo/assets.json:
 	$(PYTHON) -m rtc.demo build/demo --modes 50 --frames 400
 
 # the main job: MagAO-X with every hardware driver replaced by its simulated twin
-run: install calibrate-sim
+run: installed calibrate-sim
 	rtcd start --config configs/magaox.yaml --simulate
 
 # the simulated twin's calibration (1.5-2.5 minutes here): m2c, linear model, tip-tilt matrix
@@ -28,7 +40,7 @@ build/sim/calibration.json:
 	rtcd calibrate --config configs/magaox.yaml --simulate --out build/sim
 
 # a loop that needs no optics at all: replayed synthetic frames
-run-demo: install demo-assets
+run-demo: installed demo-assets
 	rtcd start --config configs/demo.yaml
 
 test: install-test
