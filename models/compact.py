@@ -168,7 +168,8 @@ def gather_as_elements(model) -> list[str]:
         if values.dtype not in (np.int32, np.int64):
             continue
         tag = (node.name or node.output[0]).strip("/").replace("/", "_")
-        shared = sum(1 for n in graph.node for i in n.input if i == index) > 1
+        shared = sum(1 for n in graph.node for i in n.input if i == index) > 1 \
+            or any(i.name == index for i in graph.input)
         # the same name when no other node reads it (models.cnn.load_onnx_model finds
         # the CNN's valid pixels by it), now of shape (1, K)
         row = numpy_helper.from_array(values.reshape(1, -1),
