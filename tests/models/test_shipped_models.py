@@ -42,7 +42,7 @@ def test_shipped_model_matches_the_bench_and_reconstructs_a_known_mode(name, ben
     flat = reconstruct(bench.reference_frame())
     assert np.linalg.norm(flat) < 2.0, np.linalg.norm(flat)
     # 20 nm of one low-order mode through the tweeter comes back as that mode
-    m2c = _modes(bench, 30)
+    m2c = _modes(30)
     k = 7
     tweeter = (20.0 * m2c[k]).reshape(50, 50).astype(np.float32)
     opd = bench.opd_m(np.zeros((11, 11), np.float32), tweeter)
@@ -51,10 +51,13 @@ def test_shipped_model_matches_the_bench_and_reconstructs_a_known_mode(name, ben
     assert np.linalg.norm(np.delete(y, k)) < 4.0, np.linalg.norm(np.delete(y, k))
 
 
-def _modes(bench, n):
-    """The first n Fourier modes of the bench's tweeter as commands (um per nm RMS)."""
+def _modes(n):
+    """The first n modes of the loop's basis as tweeter commands (um per nm RMS): the
+    default ``make_fourier_modes``, which ``rtcd calibrate --simulate`` and the datasets
+    use (built on the bench's own 120-px mirrors instead, the modes above the first
+    few dozen differ: a median correlation of 0.89 over 1000)."""
     from drivers.bench.modes import make_fourier_modes
-    return make_fourier_modes(n, bench.mirrors, bench.aperture).m2c
+    return make_fourier_modes(n).m2c
 
 
 FAINT_MAGNITUDE = 8.0
@@ -74,7 +77,7 @@ def test_shipped_faint_cnn_propagates_less_noise_than_the_bright_one(bench):
     total = sum(os.path.getsize(os.path.join(SHIPPED, f)) for f in os.listdir(SHIPPED))
     assert total <= 40e6, total
     k = 7
-    tweeter = (40.0 * _modes(bench, 30)[k]).reshape(50, 50).astype(np.float32)
+    tweeter = (40.0 * _modes(30)[k]).reshape(50, 50).astype(np.float32)
     frames = {"flat": bench.reference_frame(),
               "mode": bench.wfs_intensity(bench.opd_m(np.zeros((11, 11), np.float32), tweeter))}
     truth = {"flat": np.zeros(1000), "mode": 40.0 * np.eye(1000)[k]}
@@ -88,7 +91,7 @@ def test_shipped_faint_cnn_propagates_less_noise_than_the_bright_one(bench):
                                                                scale, rng))[None])[0]
                                 - truth[what]) for _ in range(12)]
             err[name, what] = float(np.mean(e))
-    # measured: flat 7.8 against 60.7 nm, the 40 nm mode 15.7 against 65.6 nm
+    # measured: flat 7.8 against 60.7 nm, the 40 nm mode 15.6 against 64.1 nm
     assert err["faint", "flat"] < 0.3 * err["bright", "flat"], err
     assert err["faint", "mode"] < 0.5 * err["bright", "mode"], err
     assert err["faint", "mode"] < 24.0, err
