@@ -12,12 +12,15 @@ install:
 
 install-test: install
 
-# install only when needed: this Python lacks the project, or pyproject.toml changed
-# since the last install from it (build/.installed names the Python it was made for)
+# install only when needed: no rtcd command, this Python cannot import the project from
+# outside the checkout or imports another checkout's, or pyproject.toml changed since
+# the last install from it (build/.installed names the Python it was made for)
 installed:
-	@$(PYTHON) -c "import sys, rtc, models, onnxruntime; \
-	sys.exit(open('build/.installed').read().strip() != sys.executable)" 2>/dev/null \
-		|| rm -f build/.installed
+	@command -v rtcd >/dev/null && (cd / && $(PYTHON) -c "import os, sys, rtc, models, onnxruntime; \
+	here = os.path.realpath('$(CURDIR)') + os.sep; \
+	sys.exit(not os.path.realpath(rtc.__file__).startswith(here) \
+	         or open(here + 'build/.installed').read().strip() != sys.executable)") \
+		2>/dev/null || rm -f build/.installed
 	@$(MAKE) --no-print-directory -s build/.installed
 
 build/.installed: pyproject.toml
