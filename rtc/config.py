@@ -245,6 +245,10 @@ SCHEMA = Section({
                              minimum=0.05, maximum=10),
         "start_timeout_s": Field("float", 30.0, "time a process may take to report ready, s",
                                  minimum=1, maximum=3600),
+        "restart_ready_wait_s": Field("float", 20.0, "how long rtcctl restart waits for the "
+                                      "new process to report ready before it answers "
+                                      "anyway, s (rtcctl waits 40 s for the answer)", minimum=0,
+                                      maximum=30),
     }, doc="process supervision"),
 }, doc="rtcd instrument configuration")
 

@@ -79,6 +79,8 @@ class Daemon:
         self._stale_streams = {}   # name -> creator PID, left by a previous rtcd that died
         self._stale_pids = set()   # that rtcd's processes, dead (their half-built files go)
         self._restarting = {}      # name -> (client identity, request id, SIGTERM monotonic)
+        self._readying = {}        # name -> (client identity, request id, spawn monotonic,
+        #                                     the reply): a restarted process not ready yet
         self.events = []
         self.started = time.time()
         self.install_signals = True
@@ -259,7 +261,7 @@ class Daemon:
             if c is None:
                 raise protocol.CommandError("bad_value", f"no process {name!r}; processes: "
                                             + ", ".join(self.sup.children))
-            if name in self._restarting:
+            if name in self._restarting or name in self._readying:
                 raise protocol.CommandError("not_ready", f"the {name} process is being "
                                                          "restarted already")
             # as when it dies: the loop opens (a restarted controller starts open), and
@@ -275,11 +277,12 @@ class Daemon:
                 self._open_loop(f"rtcctl restart {name}")
             self._fail_pending(name, f"the {name} process was restarted")
             if self.sup.begin_terminate(c):
-                # answered when it has exited and its successor is started: the daemon
-                # serves meanwhile (one that ignores SIGTERM is killed after 3 s)
+                # answered when it has exited and its successor runs: the daemon serves
+                # meanwhile (one that ignores SIGTERM is killed after 3 s)
                 self._restarting[name] = (ident, req_id, time.monotonic())
                 return _DEFERRED
-            return self._respawn(c)
+            self._readying[name] = (ident, req_id, time.monotonic(), self._respawn(c))
+            return _DEFERRED
         if cmd == "stop":
             self._stop.set()
             return {"stopping": True}
@@ -293,12 +296,34 @@ class Daemon:
 
     def _progress_restarts(self) -> None:
         """Start the successor of each process being restarted once it has exited, and
-        answer the client that asked."""
+        answer the client that asked once the successor is ready (so that ``rtcctl
+        restart P && rtcctl loop close`` works), has failed, or has not reported ready
+        in ``supervision.restart_ready_wait_s`` (then ``"ready": false``; it goes on
+        starting)."""
         for name, (ident, req_id, since) in list(self._restarting.items()):
             c = self.sup.children[name]
             if self.sup.finish_terminate(c, since):
                 del self._restarting[name]
-                self._reply(ident, protocol.reply_ok(req_id, self._respawn(c)))
+                self._readying[name] = (ident, req_id, time.monotonic(), self._respawn(c))
+        for name, (ident, req_id, spawned, res) in list(self._readying.items()):
+            c = self.sup.children[name]
+            waited = time.monotonic() - spawned
+            if c.pid == res["pid"] and c.state == "running":
+                reply = protocol.reply_ok(req_id, dict(res, ready=True,
+                                                       ready_s=round(waited, 2)))
+            elif c.pid != res["pid"] or c.state not in ("starting", "running"):
+                # (one that died is still "starting" until the supervisor's next poll)
+                reply = protocol.reply_error(
+                    req_id, "failed", f"the new {name} process (pid {res['pid']}) "
+                    f"{'was replaced' if c.pid != res['pid'] else c.state} before it was "
+                    f"ready (rtcctl status; rtcd's log says why)")
+            elif waited > self.cfg["supervision"]["restart_ready_wait_s"]:
+                reply = protocol.reply_ok(req_id, dict(res, ready=False,
+                                                       ready_s=round(waited, 2)))
+            else:
+                continue
+            del self._readying[name]
+            self._reply(ident, reply)
 
     def _check_loop_can_close(self) -> None:
         """Refuse to close (now or scheduled) while a process the loop needs is not
@@ -326,7 +351,8 @@ class Daemon:
             if c.state != "running" or not c.alive():
                 hint = ("wait until it runs (rtcctl status)"
                         if c.state in ("new", "starting", "stopping") and c.alive()
-                        or name in self._restarting else f"rtcctl restart {name}")
+                        or name in self._restarting or name in self._readying
+                        else f"rtcctl restart {name}")
                 raise protocol.CommandError(
                     "not_ready", f"cannot close the loop: the {name} process is {c.state} "
                                  f"({hint})")
@@ -652,9 +678,10 @@ class Daemon:
     # ------------------------------------------------------------------ shutdown
     def _shutdown(self) -> None:
         log.info("stopping")
-        for ident, req_id, _ in self._restarting.values():
+        for ident, req_id, *_ in list(self._restarting.values()) + list(self._readying.values()):
             self._reply(ident, protocol.reply_error(req_id, "failed", "rtcd is stopping"))
         self._restarting.clear()
+        self._readying.clear()
         self._stop_recordings()
         self.sup.terminate_all(["camera", "reconstructor", "controller", "tweeter", "woofer"])
         if not self.cfg["keep_streams"]:
@@ -756,6 +783,7 @@ class Daemon:
 
 
 _DEFERRED = object()
+
 
 MAX_RECORD_FRAMES = 10 ** 9
 """Frames one recording may ask for (about six days at 2 kHz; memory limits it first)."""

@@ -446,7 +446,9 @@ def main(argv=None) -> int:
                 ap.error(f"record: frames must be 1..1000000000, got {args.frames}")
             res = _record(client, args)
         elif cmd == "restart":
-            res = client.call("restart", name=args.name)
+            # answered once the new process is ready: up to 5 s to stop the old one, then
+            # supervision.restart_ready_wait_s (20 s by default) for the new one
+            res = client.call("restart", timeout_s=max(args.timeout, 40.0), name=args.name)
         elif cmd == "reset-stats":
             res = client.call("reset_stats")
         elif cmd == "stop":
@@ -463,6 +465,9 @@ def main(argv=None) -> int:
         print(json.dumps(res))
     elif cmd == "status":
         _print_status(res)
+    elif cmd == "restart" and res.get("ready") is False:
+        print(f"restarted={res['restarted']} pid={res['pid']}: not ready after "
+              f"{res['ready_s']:g} s; it goes on starting (rtcctl status)")
     else:
         print(" ".join(f"{k}={v}" for k, v in (res or {}).items()) or "ok")
     return 0

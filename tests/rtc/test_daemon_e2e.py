@@ -195,8 +195,32 @@ def test_killed_child_is_reported_loop_opened_and_restarted(rtcd_factory, assets
     assert any(e["event"] == "loop_opened" for e in st["events"])
     res = d.call("restart", name="reconstructor")
     assert res["pid"] != pid
+    # answered once the new process is ready: the loop closes at once, no waiting
+    assert res["ready"] is True and res["ready_s"] > 0
+    assert d.call("status")["processes"]["reconstructor"]["state"] == "running"
+    assert d.call("loop", state="close")["closed"] is True
     st = d.wait_running()
     assert st["processes"]["reconstructor"]["restarts"] == 1
+
+
+def test_a_restart_whose_new_process_fails_is_answered_with_the_failure(rtcd_factory, assets,
+                                                                        tmp_path):
+    """The model file is gone when the reconstructor restarts: the new process dies in
+    its setup, and rtcctl restart says so (it used to answer as soon as it was spawned)."""
+    import shutil
+    model = tmp_path / "model.npz"
+    shutil.copy(assets["model"], model)
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets,
+                                  reconstructor={"model": str(model)}))
+    d.wait_running()
+    model.unlink()
+    with pytest.raises(CommandError, match=r"the new reconstructor process \(pid \d+\) "
+                                           r"crashed before it was ready"):
+        d.call("restart", name="reconstructor")
+    st = d.call("status")
+    assert st["processes"]["reconstructor"]["state"] == "crashed"
+    with pytest.raises(CommandError, match="rtcctl restart reconstructor"):
+        d.call("loop", state="close")
 
 
 def test_restarting_a_process_that_ignores_sigterm_keeps_the_daemon_serving(
@@ -239,7 +263,7 @@ def test_restarting_a_process_that_ignores_sigterm_keeps_the_daemon_serving(
     res, took = replies[0]
     d.pids.add(res["pid"])
     assert "stopping" in states and slowest < 1.0, (states, slowest)
-    assert 2.5 < took < 6.0 and res["pid"] != pid
+    assert 2.5 < took < 8.0 and res["pid"] != pid and res["ready"] is True
     assert not pid_alive(pid)
     assert "reconstructor did not stop in 3.0 s: killing it" in d.logs()
     st = d.wait_running()

@@ -136,7 +136,8 @@ def test_a_process_waiting_for_its_input_stops_at_once_when_restarted(rtcd_facto
                                                                       tmp_path):
     # a foreign camera stream nobody writes: the reconstructor waits for it in its setup
     cfg = write_config(tmp_path / "rtcd.yaml", assets, camera={"driver": "stream"},
-                       supervision={"heartbeat_s": 0.1, "start_timeout_s": 30})
+                       supervision={"heartbeat_s": 0.1, "start_timeout_s": 30,
+                                    "restart_ready_wait_s": 0.5})
     d = rtcd_factory(cfg)
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:
@@ -157,6 +158,8 @@ def test_a_process_waiting_for_its_input_stops_at_once_when_restarted(rtcd_facto
     d.pids.add(rec["pid"])
     r = d.call("restart", name="reconstructor")
     d.pids.add(r["pid"])
+    # its successor waits for camwfs too: answered after restart_ready_wait_s, not ready
+    assert r["ready"] is False and r["ready_s"] >= 0.5, r
     logs = d.logs()
     assert "reconstructor: stopped while starting" in logs, logs
     assert "did not stop in" not in logs          # not killed after the grace period
