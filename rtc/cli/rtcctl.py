@@ -408,8 +408,15 @@ def main(argv=None) -> int:
             res = client.call("zero")
         elif cmd == "modal-gains":
             if bool(args.file) == bool(args.blocks):
-                print("rtcctl: modal-gains needs a FILE or --blocks (one of the two)",
-                      file=sys.stderr)
+                if not args.file:
+                    why = "needs a FILE or --blocks (one of the two)"
+                elif "=" in args.file and ":" in args.file:   # a second block, space-separated
+                    why = (f"takes a FILE or --blocks, not both: {args.file!r} looks like a "
+                           f"block; join blocks with commas (--blocks "
+                           f"{args.blocks},{args.file})")
+                else:
+                    why = f"takes a FILE or --blocks, not both (got {args.file!r} and --blocks)"
+                print(f"rtcctl: modal-gains {why}", file=sys.stderr)
                 return 2
             if args.file:
                 try:

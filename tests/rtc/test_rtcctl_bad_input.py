@@ -54,6 +54,10 @@ def test_bad_input_is_named_and_changes_nothing(rtcd_factory, assets, tmp_path):
     assert code == 2 and "START must be below END" in err
     code, _, err = rtcctl("modal-gains")
     assert code == 2 and "one of the two" in err
+    code, _, err = rtcctl("modal-gains", "--blocks", "0:10=1", "10:20=0.5")   # space, not comma
+    assert code == 2 and "join blocks with commas (--blocks 0:10=1,10:20=0.5)" in err, err
+    code, _, err = rtcctl("modal-gains", "--blocks", "0:10=1", str(tmp_path / "nan.npy"))
+    assert code == 2 and "not both" in err, err
 
     # swap-reconstructor
     (tmp_path / "dir.npz").mkdir()
