@@ -248,20 +248,35 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _loop_is_closed(args) -> bool:
-    """True when a running rtcd reports its loop closed (no daemon: the streams may be a
-    foreign program's, and nothing here can tell)."""
+def _job_refusal(args, job: str) -> str | None:
+    """Why the running rtcd must not be poked by a ``job`` ('calibrate' or 'dataset') now,
+    or None: its loop is closed (the loop would fight the pokes), or it runs the simulated
+    bench with turbulence on (every poke would be measured through it; ``rtcd calibrate``
+    and ``rtcd dataset`` turn it off). None as well when no rtcd answers: the streams may
+    be a foreign program's, and nothing here can tell."""
     from ..client import Client
     try:
         st = Client(args.endpoint, instance=args.instance or _instance_default(args.runtime_dir),
                     runtime_dir=args.runtime_dir, timeout_s=2).call("status")
-        return st.get("loop") == "closed"
     except Exception:  # noqa: BLE001 - no daemon (TransportError) or no answer
-        return False
+        return None
+    if st.get("loop") == "closed":
+        return "open the loop first (rtcctl loop open)"
+    driver = ((st.get("processes") or {}).get("camera") or {}).get("driver")
+    turbulence = driver.get("turbulence") if isinstance(driver, dict) else None
+    if isinstance(driver, dict) and driver.get("driver") == "sim" \
+            and turbulence not in (None, "none"):
+        wrong = "the interaction matrix" if job == "calibrate" else "the frames"
+        return (f"the simulated bench's turbulence is on ({turbulence}): every poke would be "
+                f"measured through it and {wrong} would be wrong; start rtcd with --set "
+                f"camera.sim.turbulence_mode=none, or run rtcd {job} --simulate (which turns "
+                f"it off) instead")
+    return None
 
 
 def cmd_dataset(args) -> int:
-    """Record training data through the streams; refuses while a running loop is closed."""
+    """Record training data through the streams; refused while a running loop is closed
+    or its simulated bench has turbulence on."""
     from ..dataset import RESUMES, dataset_args_problem, record_through_streams
     from ..interrupt import Terminated, terminate_raises
     problem = dataset_args_problem(args.frames, args.chunk, args.modes, args.controlled_modes,
@@ -269,8 +284,9 @@ def cmd_dataset(args) -> int:
     if problem:      # before the basis is built (seconds) and before any stream is touched
         print(f"rtcctl: dataset: {problem}", file=sys.stderr)
         return 2
-    if _loop_is_closed(args):
-        print("rtcctl: dataset: open the loop first (rtcctl loop open)", file=sys.stderr)
+    refusal = _job_refusal(args, "dataset")
+    if refusal:
+        print(f"rtcctl: dataset: {refusal}", file=sys.stderr)
         return 3
     try:
         with terminate_raises():
@@ -307,10 +323,12 @@ def _calibrate_args_problem(args) -> str | None:
 
 
 def cmd_calibrate(args) -> int:
-    """Calibrate through the streams; refuses while a running loop is closed."""
+    """Calibrate through the streams; refused while a running loop is closed or its
+    simulated bench has turbulence on."""
     from ..calibrate import calibrate
-    if _loop_is_closed(args):
-        print("rtcctl: calibrate: open the loop first (rtcctl loop open)", file=sys.stderr)
+    refusal = _job_refusal(args, "calibrate")
+    if refusal:
+        print(f"rtcctl: calibrate: {refusal}", file=sys.stderr)
         return 3
     from ..interrupt import Terminated, terminate_raises
     problem = _calibrate_args_problem(args)

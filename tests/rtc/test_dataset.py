@@ -273,6 +273,32 @@ def test_a_worker_killed_outright_is_named_and_the_rest_cleaned_up(rtc_env, tmp_
     assert not _dataset_roots() - roots_before
 
 
+def test_rtcctl_jobs_refuse_a_simulated_bench_with_turbulence_on(rtcd_factory, rtc_env,
+                                                                tmp_path):
+    """rtcctl calibrate / dataset through a running simulated bench whose turbulence is on
+    measured every poke through it (a 20-mode calibration validated at 12 nm for 10 nm of
+    input); they are refused, naming the way out, before any poke."""
+    cfg = {"instance": "test",
+           "camera": {"driver": "sim", "rate_hz": 2000.0,
+                      "sim": {"seed": 1, "turbulence_mode": "lab"}},
+           "reconstructor": {"model": None}, "controller": {"m2c": None},
+           "supervision": {"heartbeat_s": 0.2}}
+    path = tmp_path / "rtcd.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    d = rtcd_factory(str(path))
+    d.wait_running(timeout=90)
+    for job, extra in (("calibrate", ["--modes", "5"]),
+                       ("dataset", ["--frames", "20", "--modes", "5", "--controlled-modes", "10"])):
+        out = tmp_path / job
+        r = subprocess.run([sys.executable, "-m", "rtc.cli.rtcctl", job, "--out", str(out),
+                            *extra], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 3, (job, r.stderr)
+        assert "the simulated bench's turbulence is on (lab)" in r.stderr, r.stderr
+        assert "--set camera.sim.turbulence_mode=none" in r.stderr
+        assert f"rtcd {job} --simulate" in r.stderr
+        assert not out.exists()
+
+
 def test_rtcctl_dataset_records_through_a_running_rtcd(rtcd_factory, rtc_env, tmp_path):
     """The instrument's way: screens through the running daemon's test channel."""
     from streams import Stream
