@@ -316,7 +316,7 @@ def load_config(path, simulate_hardware: bool = False, overrides: dict | None = 
     try:
         raw = yaml.load(text, Loader=_UniqueKeyLoader)
     except yaml.YAMLError as exc:
-        raise ConfigError("<file>", str(path), f"valid YAML ({exc})") from None
+        raise ConfigError("<file>", str(path), f"valid YAML ({yaml_problem(exc)})") from None
     overrides = dict(overrides or {})
     if isinstance(raw, dict) and isinstance(overrides.get("simulation"), dict):
         # --set simulation.KEY=... edits the block that --simulate merges
@@ -341,6 +341,23 @@ def load_config(path, simulate_hardware: bool = False, overrides: dict | None = 
     if check_files:
         check_config(cfg)
     return cfg
+
+
+def yaml_problem(exc: "yaml.YAMLError") -> str:
+    """One line for a YAML parse error: where (1-based line and column) and what, and
+    where the construct it was in started; PyYAML's own text spans several lines, each
+    mark quoting the source."""
+    mark, problem = getattr(exc, "problem_mark", None), getattr(exc, "problem", None)
+    if mark is None or not problem:
+        return " ".join(str(exc).split())
+    out = f"line {mark.line + 1}, column {mark.column + 1}: {problem}"
+    context, cmark = getattr(exc, "context", None), getattr(exc, "context_mark", None)
+    if context:
+        where = (f" at line {cmark.line + 1}, column {cmark.column + 1}"
+                 if cmark is not None and (cmark.line, cmark.column) != (mark.line, mark.column)
+                 else "")
+        out += f" ({context}{where})"
+    return out
 
 
 class _UniqueKeyLoader(yaml.SafeLoader):

@@ -186,6 +186,8 @@ def parse_set_items(items) -> list:
     directory (the daemon resolves the file's own paths against the file).
     """
     import yaml
+
+    from ..config import yaml_problem
     out = []
     for item in items or ():
         key, sep, text = item.partition("=")
@@ -196,7 +198,8 @@ def parse_set_items(items) -> list:
         try:
             value = yaml.safe_load(text) if text.strip() else None
         except yaml.YAMLError as exc:
-            raise ValueError(f"{item!r}: VALUE is not valid YAML ({exc})") from None
+            raise ValueError(f"{item!r}: VALUE is not valid YAML ({yaml_problem(exc)})") \
+                from None
         if key in PATH_KEYS and isinstance(value, str):
             value = os.path.abspath(os.path.expanduser(value))
         out.append((key, value))

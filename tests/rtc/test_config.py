@@ -165,7 +165,15 @@ def test_crop_outside_the_frame(tmp_path, assets):
 def test_unreadable_yaml_and_missing_file(tmp_path):
     p = tmp_path / "broken.yaml"
     p.write_text("camera: [unclosed")
-    with pytest.raises(ConfigError, match="valid YAML"):
+    with pytest.raises(ConfigError, match="valid YAML") as e:
+        load_config(p)
+    # one line: where and what, not PyYAML's quoted source ("in <unicode string>")
+    assert "\n" not in str(e.value) and "unicode string" not in str(e.value)
+    assert ("line 1, column 18: expected ',' or ']', but got '<stream end>' (while parsing "
+            "a flow sequence at line 1, column 9)") in str(e.value), str(e.value)
+    p.write_text("camera:\n  driver: sim\n   rate_hz: 5\n")
+    with pytest.raises(ConfigError, match=r"valid YAML \(line 3, column 11: mapping values "
+                                          r"are not allowed here\)"):
         load_config(p)
     with pytest.raises(ConfigError, match="a readable YAML file"):
         load_config(tmp_path / "nope.yaml")
