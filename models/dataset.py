@@ -91,7 +91,8 @@ class ChunkedDataset:
         files = sorted(f for f in glob.glob(os.path.join(directory, "*.npz"))
                        if not f.endswith(".tmp.npz"))     # a writer's unfinished chunk
         if not files:
-            raise FileNotFoundError(f"no *.npz chunk in {directory}")
+            raise FileNotFoundError(f"no *.npz chunk in {directory}" if os.path.isdir(directory)
+                                    else f"{directory}: no such folder of dataset chunks")
         self.directory = directory
         self.files = files
         self._cache: OrderedDict[int, dict] = OrderedDict()

@@ -56,6 +56,9 @@ def test_train_and_fit_linear_name_a_bad_data_folder(tmp_path):
     (empty / "chunk_00000.npz").write_bytes(os.urandom(100))
     code, err = run("models.fit_linear", "--data", str(empty), "--out", str(tmp_path / "l.npz"))
     assert code == 2 and "chunk_00000.npz" in err
+    code, err = run("models.fit_linear", "--data", str(tmp_path / "missing"), "--out",
+                    str(tmp_path / "l.npz"))       # it said "no *.npz chunk in" a folder not there
+    assert code == 2 and "missing: no such folder of dataset chunks" in err, err
 
 
 def test_outputs_are_checked_before_the_work(tmp_path):
