@@ -108,17 +108,19 @@ def quantize_onnx(src: str, dst: str) -> dict:
     return {"bytes_before": os.path.getsize(src), "bytes_after": os.path.getsize(dst)}
 
 
-def _install_if_same_model(src: str, tmp: str, dst: str) -> None:
-    """Rename the quantised ``tmp`` to ``dst`` if it loads with ``src``'s rtcd metadata."""
+def _install_if_same_model(src: str, tmp: str, dst: str, exact: bool = False) -> None:
+    """Rename the rewritten ``tmp`` to ``dst`` if it loads with ``src``'s rtcd metadata
+    (and, with ``exact``, gives bit-identical outputs: :func:`_check_same_outputs`)."""
     from .onnx_backend import load_reconstructor
     try:
         a, b = load_reconstructor(src), load_reconstructor(tmp)
+        if not b.preprocess_params.same_as(a.preprocess_params) or b.n_modes != a.n_modes:
+            raise ModelError(f"{src}: quantisation lost the rtcd metadata")
+        if exact:
+            _check_same_outputs(src, a, b)
     except ModelError:
         os.unlink(tmp)
         raise
-    if not b.preprocess_params.same_as(a.preprocess_params) or b.n_modes != a.n_modes:
-        os.unlink(tmp)
-        raise ModelError(f"{src}: quantisation lost the rtcd metadata")
     os.replace(tmp, dst)
 
 
@@ -209,20 +211,14 @@ def rewrite_gather(src: str, dst: str) -> dict:
                          f"an rtcd CNN)")
     tmp = dst + ".tmp.onnx"
     onnx.save(model, tmp)
-    try:
-        _check_same_outputs(src, tmp)
-    except ModelError:
-        os.unlink(tmp)
-        raise
-    _install_if_same_model(src, tmp, dst)
+    _install_if_same_model(src, tmp, dst, exact=True)
     return {"rewritten": done, "bytes_before": os.path.getsize(src),
             "bytes_after": os.path.getsize(dst)}
 
 
-def _check_same_outputs(src: str, new: str) -> None:
-    """Raise ModelError unless ``new`` and ``src`` give identical outputs on random images."""
-    from .onnx_backend import load_reconstructor
-    a, b = load_reconstructor(src), load_reconstructor(new)
+def _check_same_outputs(src: str, a, b) -> None:
+    """Raise ModelError unless the loaded models ``a`` (of ``src``) and ``b`` give
+    identical outputs on random images."""
     rng = np.random.default_rng(0)
     single = rng.uniform(0.0, 1.0, a.input_shape).astype(np.float32)
     batch = rng.uniform(0.0, 1.0, (3,) + a.input_shape).astype(np.float32)

@@ -69,7 +69,7 @@ def add_fingerprint(src: str, dst: str, m2c: np.ndarray) -> dict:
         if model.kind == "onnx":
             _write_onnx(src, tmp, new_modes)
         else:
-            _write_linear(src, tmp, new_modes)
+            _write_linear(src, model, tmp, new_modes)
         again = load_reconstructor(tmp)
         if fingerprint_mismatch(again.describe()["modes"].get("m2c_fingerprint"), m2c):
             raise ModelError(f"{dst}: the fingerprint did not survive writing; nothing written")
@@ -95,11 +95,10 @@ def _write_onnx(src: str, dst: str, modes: dict) -> None:
     onnx.save_model(proto, dst, save_as_external_data=False)
 
 
-def _write_linear(src: str, dst: str, modes: dict) -> None:
-    from .linear import LinearModel
+def _write_linear(src: str, model, dst: str, modes: dict) -> None:
+    """``model`` (loaded from ``src``) saved with ``modes``, its matrix in the file's dtype."""
     with np.load(src, allow_pickle=False) as data:
         matrix_dtype = data["R"].dtype       # float16 when models.compact made it
-    model = LinearModel.load(src)
     model.modes = dict(modes)
     model.save(dst, matrix_dtype=matrix_dtype)
 

@@ -261,7 +261,7 @@ class Daemon:
             if c is None:
                 raise protocol.CommandError("bad_value", f"no process {name!r}; processes: "
                                             + ", ".join(self.sup.children))
-            if name in self._restarting or name in self._readying:
+            if self._being_restarted(name):
                 raise protocol.CommandError("not_ready", f"the {name} process is being "
                                                          "restarted already")
             # as when it dies: the loop opens (a restarted controller starts open), and
@@ -287,6 +287,10 @@ class Daemon:
             self._stop.set()
             return {"stopping": True}
         raise protocol.CommandError("bad_request", f"unknown command {cmd!r}")
+
+    def _being_restarted(self, name: str) -> bool:
+        """An rtcctl restart of ``name`` is not answered yet (stopping or starting)."""
+        return name in self._restarting or name in self._readying
 
     def _respawn(self, c) -> dict:
         c.manual_restarts += 1      # not charged to supervision.max_restarts
@@ -351,8 +355,7 @@ class Daemon:
             if c.state != "running" or not c.alive():
                 hint = ("wait until it runs (rtcctl status)"
                         if c.state in ("new", "starting", "stopping") and c.alive()
-                        or name in self._restarting or name in self._readying
-                        else f"rtcctl restart {name}")
+                        or self._being_restarted(name) else f"rtcctl restart {name}")
                 raise protocol.CommandError(
                     "not_ready", f"cannot close the loop: the {name} process is {c.state} "
                                  f"({hint})")
@@ -783,7 +786,6 @@ class Daemon:
 
 
 _DEFERRED = object()
-
 
 MAX_RECORD_FRAMES = 10 ** 9
 """Frames one recording may ask for (about six days at 2 kHz; memory limits it first)."""

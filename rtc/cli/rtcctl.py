@@ -263,9 +263,10 @@ def _job_refusal(args, job: str) -> str | None:
     if st.get("loop") == "closed":
         return "open the loop first (rtcctl loop open)"
     driver = ((st.get("processes") or {}).get("camera") or {}).get("driver")
-    turbulence = driver.get("turbulence") if isinstance(driver, dict) else None
-    if isinstance(driver, dict) and driver.get("driver") == "sim" \
-            and turbulence not in (None, "none"):
+    if not isinstance(driver, dict) or driver.get("driver") != "sim":
+        return None
+    turbulence = driver.get("turbulence")
+    if turbulence not in (None, "none"):
         wrong = "the interaction matrix" if job == "calibrate" else "the frames"
         return (f"the simulated bench's turbulence is on ({turbulence}): every poke would be "
                 f"measured through it and {wrong} would be wrong; start rtcd with --set "

@@ -273,20 +273,26 @@ def test_a_worker_killed_outright_is_named_and_the_rest_cleaned_up(rtc_env, tmp_
     assert not _dataset_roots() - roots_before
 
 
-def test_rtcctl_jobs_refuse_a_simulated_bench_with_turbulence_on(rtcd_factory, rtc_env,
-                                                                tmp_path):
-    """rtcctl calibrate / dataset through a running simulated bench whose turbulence is on
-    measured every poke through it (a 20-mode calibration validated at 12 nm for 10 nm of
-    input); they are refused, naming the way out, before any poke."""
+def _bench_daemon(rtcd_factory, tmp_path, **sim):
+    """A running rtcd on the simulated bench (camera and DMs only), ``sim`` its
+    ``camera.sim`` options besides the seed."""
     cfg = {"instance": "test",
-           "camera": {"driver": "sim", "rate_hz": 2000.0,
-                      "sim": {"seed": 1, "turbulence_mode": "lab"}},
+           "camera": {"driver": "sim", "rate_hz": 2000.0, "sim": {"seed": 1, **sim}},
            "reconstructor": {"model": None}, "controller": {"m2c": None},
            "supervision": {"heartbeat_s": 0.2}}
     path = tmp_path / "rtcd.yaml"
     path.write_text(yaml.safe_dump(cfg))
     d = rtcd_factory(str(path))
     d.wait_running(timeout=90)
+    return d
+
+
+def test_rtcctl_jobs_refuse_a_simulated_bench_with_turbulence_on(rtcd_factory, rtc_env,
+                                                                tmp_path):
+    """rtcctl calibrate / dataset through a running simulated bench whose turbulence is on
+    measured every poke through it (a 20-mode calibration validated at 12 nm for 10 nm of
+    input); they are refused, naming the way out, before any poke."""
+    _bench_daemon(rtcd_factory, tmp_path, turbulence_mode="lab")
     for job, extra in (("calibrate", ["--modes", "5"]),
                        ("dataset", ["--frames", "20", "--modes", "5", "--controlled-modes", "10"])):
         out = tmp_path / job
@@ -302,13 +308,7 @@ def test_rtcctl_jobs_refuse_a_simulated_bench_with_turbulence_on(rtcd_factory, r
 def test_rtcctl_dataset_records_through_a_running_rtcd(rtcd_factory, rtc_env, tmp_path):
     """The instrument's way: screens through the running daemon's test channel."""
     from streams import Stream
-    cfg = {"instance": "test", "camera": {"driver": "sim", "rate_hz": 2000.0, "sim": {"seed": 1}},
-           "reconstructor": {"model": None}, "controller": {"m2c": None},
-           "supervision": {"heartbeat_s": 0.2}}
-    path = tmp_path / "rtcd.yaml"
-    path.write_text(yaml.safe_dump(cfg))
-    d = rtcd_factory(str(path))
-    d.wait_running(timeout=90)
+    _bench_daemon(rtcd_factory, tmp_path)
     out = tmp_path / "data"
     cmd = [sys.executable, "-m", "rtc.cli.rtcctl", "--json", "dataset", "--out", str(out),
            "--frames", "40", "--chunk", "20", "--modes", "20", "--controlled-modes", "40"]
