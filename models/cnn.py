@@ -159,6 +159,35 @@ class UNetReconstructor(nn.Module):
             flat = flat.index_select(1, self.valid_index)
         return flat
 
+    def keep_features(self, positions) -> None:
+        """Restrict the fully connected layer to some of its inputs, in place.
+
+        ``positions`` index the current :meth:`features` (increasing, unique):
+        the valid-pixel mask shrinks to those pixels and the layer keeps their
+        weights (its bias unchanged). The U-net is untouched, so the model then
+        computes what it did with the other pixels' weights set to zero; a
+        closed-form refit (:mod:`models.refit` ``--pixels``) re-solves the kept
+        weights. A smaller layer is a faster one: it dominates the model's cost.
+        """
+        positions = np.asarray(positions, dtype=np.int64).ravel()
+        n_in = self.fc.in_features
+        if positions.size == 0:
+            raise ValueError("keep_features needs at least one input to keep")
+        if positions.min() < 0 or positions.max() >= n_in or np.any(np.diff(positions) <= 0):
+            raise ValueError(f"keep_features needs increasing, unique positions in "
+                             f"[0, {n_in}), got {positions.size} positions from "
+                             f"{positions.min()} to {positions.max()}")
+        index = (torch.arange(n_in) if self.valid_index is None
+                 else self.valid_index.detach().cpu())
+        keep = torch.from_numpy(positions)
+        fc = nn.Linear(positions.size, self.fc.out_features)
+        with torch.no_grad():
+            fc.weight.copy_(self.fc.weight.detach().cpu()[:, keep])
+            fc.bias.copy_(self.fc.bias.detach().cpu())
+        device = self.output_scale.device
+        self.fc = fc.to(device)
+        self.valid_index = index[keep].to(device)
+
     def set_dropout(self, rates) -> None:
         """Set the three dropout rates (after the first and second convolutions and
         before the fully connected layer), e.g. to fine-tune without the last one."""

@@ -3,7 +3,8 @@
 Usage::
 
     python -m models.refit --data DIR --init model.pt|model.onnx --out DIR \\
-        [--n-train N] [--n-val 5000] [--ridge R [R ...]] [--eps-nm 2] [--threads 2]
+        [--n-train N] [--n-val 5000] [--ridge R [R ...]] [--eps-nm 2] [--threads 2] \\
+        [--pixels K] [--save-gram]
 
 The fully connected layer is linear in its input (the corrected image's
 valid pixels, :meth:`models.cnn.UNetReconstructor.features`), so with the
@@ -29,6 +30,12 @@ itself competes, so the result is never worse on validation than the input
 model. One pass over the data: the Gram matrix (n x n, n ~ 10,000 pixels) is
 accumulated in float64 from float32 products, then one Cholesky solve per R.
 
+``--pixels K`` also makes the layer smaller, which makes the model faster
+(the layer is most of its cost): the K valid pixels whose weights matter most
+for that objective are kept by backward elimination on the same normal
+equations (:func:`select_features`, no second pass over the data) and the
+layer is refitted on them alone.
+
 Writes ``OUT/model.pt`` (for ``--init`` of further training), ``OUT/model.onnx``
 (float32; compact it with :mod:`models.compact`) and ``OUT/refit.json``
 (validation loss for every R, the choice, the seconds taken).
@@ -49,7 +56,7 @@ from .errors import ModelError
 from .metadata import model_data_mismatch
 from .preprocess import Preprocessor
 
-__all__ = ["refit_last_layer", "main"]
+__all__ = ["refit_last_layer", "normal_equations", "solve_refit", "select_features", "main"]
 
 DEFAULT_RIDGE = (1e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0)
 
@@ -86,7 +93,8 @@ def _features(model, images, torch):
 
 def refit_last_layer(model, data: ChunkedDataset, params, train_idx, val_idx,
                      ridge=DEFAULT_RIDGE, eps_nm: float = 2.0, batch: int = 500,
-                     progress=None, magnitude_range=None, seed: int = 0) -> dict:
+                     progress=None, magnitude_range=None, seed: int = 0,
+                     n_pixels: int | None = None, prune_progress=None) -> dict:
     """Refit ``model.fc`` in place (the model left in eval mode); return what was done.
 
     ``model`` is a :class:`models.cnn.UNetReconstructor`, ``params`` its
@@ -101,11 +109,36 @@ def refit_last_layer(model, data: ChunkedDataset, params, train_idx, val_idx,
     ``eps_nm`` and ``gram``, the (n, n) float32 weighted Gram matrix of the
     layer's input over the training frames (per frame), the ``--hessian`` of
     ``models.compact int4``.
+
+    With ``n_pixels`` the layer is also made smaller: after the ridge path on
+    all its pixels, :func:`select_features` keeps the ``n_pixels`` whose
+    weights matter most at the best ridge, the model's valid-pixel mask
+    shrinks to them (:meth:`models.cnn.UNetReconstructor.keep_features`) and
+    the ridge path is solved again on them alone (the trained layer, which
+    reads every pixel, no longer competes). ``result["pixels"]`` records the
+    sizes and the validation losses on all pixels; ``gram`` is the kept
+    pixels'. ``prune_progress(kept)`` is called after each elimination round.
     """
-    torch = _torch()
-    from .cnn import relative_loss
     if not ridge or min(ridge) <= 0:
         raise ValueError(f"ridge values must be > 0, got {list(ridge)!r}")
+    equations = normal_equations(model, data, params, train_idx, val_idx, eps_nm, batch,
+                                 progress, magnitude_range, seed)
+    return solve_refit(model, equations, ridge, n_pixels, prune_progress)
+
+
+def normal_equations(model, data: ChunkedDataset, params, train_idx, val_idx,
+                     eps_nm: float = 2.0, batch: int = 500, progress=None,
+                     magnitude_range=None, seed: int = 0) -> dict:
+    """One pass over the data: the refit's normal equations and validation features.
+
+    Returns a dict of float64 tensors (the bias as a last, constant feature):
+    ``gram`` (n + 1, n + 1) and ``cross`` (n + 1, m), summed over the training
+    frames with the relative loss's weights; ``B0`` (m, n + 1), the trained
+    layer in nm; ``scale``, the output scale; ``xv`` (float32) and ``tv``, the
+    validation features and targets; and ``n_train``, ``eps_nm``. The
+    arguments are :func:`refit_last_layer`'s; :func:`solve_refit` finishes.
+    """
+    torch = _torch()
     if len(train_idx) == 0 or len(val_idx) == 0:
         raise ValueError("refit needs training and validation frames")
     model.eval()
@@ -133,36 +166,143 @@ def refit_last_layer(model, data: ChunkedDataset, params, train_idx, val_idx,
                     for _, images in _batches(data, val_idx, pre, batch, magnitude_range,
                                               seed)])
     tv = torch.from_numpy(coeffs[val_idx].astype(np.float64))
+    return dict(gram=gram, cross=cross, B0=B0, scale=scale, xv=xv, tv=tv,
+                n_train=int(len(train_idx)), eps_nm=float(eps_nm))
+
+
+def solve_refit(model, equations: dict, ridge=DEFAULT_RIDGE, n_pixels: int | None = None,
+                prune_progress=None) -> dict:
+    """Solve :func:`normal_equations`' system into ``model.fc``; see :func:`refit_last_layer`.
+
+    ``equations`` is not modified, so one pass over the data can serve several
+    solves (each on its own copy of the model).
+    """
+    torch = _torch()
+    from .cnn import relative_loss
+    if not ridge or min(ridge) <= 0:
+        raise ValueError(f"ridge values must be > 0, got {list(ridge)!r}")
+    gram, cross, B0, scale = (equations[k] for k in ("gram", "cross", "B0", "scale"))
+    tv, eps_nm, n_train = equations["tv"], equations["eps_nm"], equations["n_train"]
+    n = gram.shape[0]
+    features = {"xv": equations["xv"]}
 
     def val_loss(B):
-        return float(relative_loss(tv, (xv @ B.float().T).double(), eps_nm))
+        pred = (features["xv"] @ B.float().T).double()
+        return float(relative_loss(tv, pred, eps_nm))
 
-    result = dict(n_train=int(len(train_idx)), n_val=int(len(val_idx)),
+    result = dict(n_train=n_train, n_val=int(len(tv)),
                   eps_nm=float(eps_nm), ridge=[float(r) for r in ridge], val_loss={})
-    best_key, best_B = "trained", B0
-    result["val_loss"]["trained"] = best = val_loss(B0)
     if not (bool(torch.isfinite(gram).all()) and bool(torch.isfinite(cross).all())):
         raise ValueError("the normal equations hold NaN or Inf (the U-net's features of some "
                          "training frame are not finite): no fit is possible")
-    level = float(torch.trace(gram)) / n
-    for r in ridge:
-        rho = r * level
-        system = gram + rho * torch.eye(n, dtype=torch.float64)
-        factor, info = torch.linalg.cholesky_ex(system)
-        if int(info) != 0:
-            result["val_loss"][f"{r:g}"] = None      # not positive definite at this ridge
-            continue
-        B = torch.cholesky_solve(cross + rho * B0.T, factor).T
-        loss = val_loss(B)
-        result["val_loss"][f"{r:g}"] = loss
-        if loss < best:
-            best_key, best_B, best = f"{r:g}", B, loss
+    result["val_loss"]["trained"] = val_loss(B0)
+    losses, best_key, best_B = _ridge_path(gram, cross, B0, ridge, val_loss, torch)
+    if n_pixels is None:
+        result["val_loss"].update(losses)
+        if best_key is None or losses[best_key] >= result["val_loss"]["trained"]:
+            best_key, best_B = "trained", B0
+        kept = None
+    else:
+        if not 1 <= n_pixels < n - 1:
+            raise ValueError(f"--pixels must be from 1 to {n - 2} (the layer reads {n - 1} "
+                             f"pixels), got {n_pixels}")
+        if best_key is None:
+            raise ValueError("no ridge value gives a positive definite system on all the "
+                             "pixels, so none can choose which to keep; try larger --ridge")
+        selection_key = best_key
+        rho = float(best_key) * float(torch.trace(gram)) / n
+        kept = select_features(gram, cross + rho * B0.T, rho, n_pixels, progress=prune_progress)
+        features["xv"] = features["xv"][:, kept]
+        losses_sub, best_key, best_B = _ridge_path(gram[kept][:, kept], cross[kept], B0[:, kept],
+                                                   ridge, val_loss, torch)
+        if best_key is None:
+            raise ValueError(f"no ridge value gives a positive definite system on the "
+                             f"{n_pixels} kept pixels; try larger --ridge")
+        result["pixels"] = {"before": n - 1, "kept": int(n_pixels), "selection_ridge": selection_key,
+                            "val_loss_all_pixels": losses}
+        result["val_loss"].update(losses_sub)
+        gram = gram[kept][:, kept]
     result["chosen"] = best_key
-    result["gram"] = (gram[:-1, :-1] / len(train_idx)).float().numpy()   # main writes it (--save-gram)
+    result["gram"] = (gram[:-1, :-1] / n_train).float().numpy()   # main writes it (--save-gram)
+    if kept is not None:
+        model.keep_features(kept[:-1].numpy())
     with torch.no_grad():
         model.fc.weight.copy_((best_B[:, :-1] / scale[:, None]).float())
         model.fc.bias.copy_((best_B[:, -1] / scale).float())
     return result
+
+
+def _ridge_path(gram, cross, B0, ridge, val_loss, torch):
+    """Solve the refit for every ridge value R (rho = R x mean Gram diagonal).
+
+    Returns ``(losses, best_key, best_B)``: the validation loss per R (None where
+    the system is not positive definite), the best R's key (None if none solved)
+    and its (m, n) weights.
+    """
+    n = gram.shape[0]
+    level = float(torch.trace(gram)) / n
+    losses, best_key, best_B, best = {}, None, None, np.inf
+    for r in ridge:
+        rho = r * level
+        system = gram + rho * torch.eye(n, dtype=torch.float64)
+        factor, info = torch.linalg.cholesky_ex(system)
+        del system
+        if int(info) != 0:
+            losses[f"{r:g}"] = None      # not positive definite at this ridge
+            continue
+        B = torch.cholesky_solve(cross + rho * B0.T, factor).T
+        del factor
+        loss = val_loss(B)
+        losses[f"{r:g}"] = loss
+        if loss < best:
+            best_key, best_B, best = f"{r:g}", B, loss
+    return losses, best_key, best_B
+
+
+def select_features(gram, rhs, rho: float, n_keep: int, step: float = 0.05, progress=None):
+    """Choose ``n_keep`` of a least-squares problem's features by backward elimination.
+
+    The problem is ``min_B  tr(B A B^T) - 2 tr(B rhs)`` with ``A = gram + rho I``
+    (``gram`` (n, n) float64, ``rhs`` (n, m)); its last feature (the constant of
+    the bias) is always kept. Each round drops the ``step`` fraction of the
+    remaining features whose removal raises the minimum least: removing feature
+    i alone costs ``||X_i||^2 / (A^-1)_ii`` (X = A^-1 rhs, the solution), and
+    both X and A^-1 are updated exactly for the removed block (a Schur
+    complement, O(n^2 r) a round), so the features are never re-solved from
+    scratch. Returns the kept positions (increasing, the last one n - 1).
+    ``progress(kept)`` is called after each round.
+    """
+    torch = _torch()
+    n = gram.shape[0]
+    if not 1 <= n_keep < n - 1:
+        raise ValueError(f"n_keep must be from 1 to {n - 2}, got {n_keep}")
+    system = gram + rho * torch.eye(n, dtype=torch.float64)
+    factor, info = torch.linalg.cholesky_ex(system)
+    del system
+    if int(info) != 0:
+        raise ValueError("the regularised Gram matrix is not positive definite")
+    inv = torch.cholesky_inverse(factor)
+    del factor
+    X = inv @ rhs
+    active = torch.arange(n)
+    while len(active) - 1 > n_keep:
+        cost = (X * X).sum(dim=1) / torch.diagonal(inv)
+        cost[-1] = float("inf")                         # the constant stays
+        r = min(max(1, int(step * (len(active) - 1))), len(active) - 1 - n_keep)
+        drop = torch.topk(cost, r, largest=False).indices
+        keep = torch.ones(len(active), dtype=torch.bool)
+        keep[drop] = False
+        stay = keep.nonzero().squeeze(1)
+        inv_sr = inv[stay][:, drop]
+        sol = torch.linalg.solve(inv[drop][:, drop], torch.cat([inv_sr.T, X[drop]], dim=1))
+        X = X[stay] - inv_sr @ sol[:, len(stay):]
+        inv = inv[stay][:, stay]
+        inv -= inv_sr @ sol[:, :len(stay)]
+        del inv_sr, sol
+        active = active[stay]
+        if progress:
+            progress(len(active) - 1)
+    return active
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -183,6 +323,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the photon noise")
     p.add_argument("--batch", type=int, default=500, help="frames per Gram update")
     p.add_argument("--threads", type=int, help="torch intra-op threads")
+    p.add_argument("--pixels", type=int, metavar="K",
+                   help="keep only the K valid pixels that matter most (backward elimination "
+                        "on the normal equations) and refit on them: a smaller, faster "
+                        "last layer (default: keep them all)")
     p.add_argument("--save-gram", action="store_true",
                    help="also write OUT/gram.npy, the weighted Gram matrix of the layer's "
                         "input (float32, n x n), for models.compact int4 --hessian")
@@ -231,6 +375,15 @@ def main(argv=None) -> int:
         print(f"\rrefit: {done}/{total} frames ({time.monotonic() - t0:.0f} s)", end="",
               file=sys.stderr, flush=True)
 
+    def prune_progress(kept):
+        print(f"\rrefit: {kept} pixels kept ({time.monotonic() - t0:.0f} s)", end="",
+              file=sys.stderr, flush=True)
+
+    if args.pixels is not None and args.pixels < 1:
+        raise SystemExit(f"--pixels must be at least 1, got {args.pixels}")
+    if args.pixels is not None and args.pixels >= model.fc.in_features:
+        raise SystemExit(f"--pixels must be from 1 to {model.fc.in_features - 1} (the layer "
+                         f"of --init reads {model.fc.in_features} pixels), got {args.pixels}")
     params = info["preprocess_params"]
     magnitudes = list(args.magnitude_range) if args.magnitude_range else None
     if magnitudes and not (np.all(np.isfinite(magnitudes)) and magnitudes[0] <= magnitudes[1]):
@@ -238,7 +391,8 @@ def main(argv=None) -> int:
                          f"{magnitudes}")
     try:
         result = refit_last_layer(model, data, params, train_idx, val_idx, args.ridge,
-                                  args.eps_nm, args.batch, progress, magnitudes, args.seed)
+                                  args.eps_nm, args.batch, progress, magnitudes, args.seed,
+                                  n_pixels=args.pixels, prune_progress=prune_progress)
     except ValueError as exc:
         raise SystemExit(f"refit: {exc}") from None
     print(file=sys.stderr)
@@ -261,11 +415,17 @@ def main(argv=None) -> int:
         "training_flux_photons": flux, "training_magnitude_range": magnitudes,
         "frame_shape": data.frame_shape,
         "extra": {"refit": {k: result[k] for k in ("chosen", "val_loss", "n_train", "n_val",
-                                                   "eps_nm")}, "init": str(args.init)}})
+                                                   "eps_nm", "pixels") if k in result},
+                  "init": str(args.init)}})
     with open(os.path.join(args.out, "refit.json"), "w") as f:
         json.dump(result, f, indent=1)
+    kept = ""
+    if "pixels" in result:
+        pix = result["pixels"]
+        kept = (f" on {pix['kept']} of its {pix['before']} pixels (all of them: "
+                f"{pix['val_loss_all_pixels'][pix['selection_ridge']]:.4f})")
     print(f"refit: validation loss {result['val_loss']['trained']:.4f} (trained layer) -> "
-          f"{result['val_loss'][result['chosen']]:.4f} (ridge {result['chosen']}), "
+          f"{result['val_loss'][result['chosen']]:.4f} (ridge {result['chosen']}){kept}, "
           f"{result['seconds']} s")
     return 0
 

@@ -188,3 +188,106 @@ def test_normal_equations_with_nan_are_an_error_not_a_kept_layer(dataset):
     train = np.concatenate([[3], train[train != 3]])
     with pytest.raises(ValueError, match="normal equations hold NaN or Inf"):
         refit_last_layer(model, _Relabelled(data, coeffs), params, train, val, ridge=[1e-3])
+
+
+def _features_needed_by(x, needed, rng, n_modes=N_MODES):
+    """Targets (nm) linear in the ``needed`` columns of ``x`` alone, plus a bias."""
+    B = np.zeros((n_modes, x.shape[1]))
+    B[:, needed] = rng.normal(size=(n_modes, len(needed))) * 20.0
+    return (x @ B.T + rng.normal(size=n_modes) * 3.0).astype(np.float32)
+
+
+def test_select_features_keeps_the_features_the_targets_need():
+    from models.refit import select_features
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(500, 30))
+    x[:, 7] = 0.9 * x[:, 3] + 0.1 * x[:, 7]      # correlated with a needed one, not needed
+    needed = [3, 5, 11, 17, 26]
+    t = _features_needed_by(x, needed, rng)
+    xb = np.hstack([x, np.ones((len(x), 1))])
+    gram, rhs = torch.from_numpy(xb.T @ xb), torch.from_numpy(xb.T @ t.astype(np.float64))
+    rounds = []
+    kept = select_features(gram, rhs, 1e-6, len(needed), step=0.2, progress=rounds.append)
+    assert kept.tolist() == needed + [30]          # the constant is always kept
+    assert rounds[-1] == len(needed) and rounds == sorted(rounds, reverse=True)
+    assert len(rounds) > 1                         # several rounds, each updated exactly
+    with pytest.raises(ValueError, match="n_keep must be from 1 to 29"):
+        select_features(gram, rhs, 1e-6, 30)
+
+
+def test_refit_to_fewer_pixels_shrinks_the_layer_and_beats_random_pixels(dataset):
+    data = ChunkedDataset(dataset)
+    params = _params(data)
+    train, val, test = split_indices(len(data))
+    model = _model(seed=4)
+    pixels_before = model.valid_index.clone()
+    result = refit_last_layer(model, data, params, train, val, ridge=[1e-3, 1e-1],
+                              n_pixels=8)
+    assert model.fc.in_features == 8 and result["gram"].shape == (8, 8)
+    kept = model.valid_index.tolist()
+    assert kept == sorted(kept) and set(kept) <= set(pixels_before.tolist())
+    assert result["pixels"]["before"] == 40 and result["pixels"]["kept"] == 8
+    assert set(result["pixels"]["val_loss_all_pixels"]) == {"0.001", "0.1"}
+    assert result["chosen"] in ("0.001", "0.1")    # the 40-pixel layer cannot be kept
+    chosen = result["val_loss"][result["chosen"]]
+    # the same refit on 8 pixels drawn at random is worse than on the chosen ones
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        other = _model(seed=4)
+        other.keep_features(np.sort(rng.choice(40, 8, replace=False)))
+        loss = refit_last_layer(other, data, params, train, val, ridge=[1e-3, 1e-1])["val_loss"]
+        assert chosen < min(v for v in loss.values() if v is not None)
+    with pytest.raises(ValueError, match="--pixels must be from 1 to 7"):
+        refit_last_layer(model, data, params, train, val, n_pixels=8)
+
+
+def test_keep_features_is_the_layer_with_the_other_weights_zeroed(dataset):
+    data = ChunkedDataset(dataset)
+    params = _params(data)
+    model = _model(seed=6)
+    _, images = _features(model, data, params)
+    keep = np.array([0, 3, 4, 20, 39])
+    zeroed = _model(seed=6)
+    with torch.no_grad():
+        others = np.setdiff1d(np.arange(40), keep)
+        zeroed.fc.weight[:, others] = 0.0
+        expected = zeroed(torch.from_numpy(images[:8])).numpy()
+    index = model.valid_index.clone()
+    model.keep_features(keep)
+    assert model.valid_mask().sum() == len(keep)
+    assert model.valid_index.tolist() == index[keep].tolist()
+    with torch.no_grad():
+        np.testing.assert_allclose(model(torch.from_numpy(images[:8])).numpy(), expected,
+                                   rtol=1e-5, atol=1e-5)
+    for bad, why in (([], "at least one"), ([2, 2], "increasing, unique"),
+                     ([5, 3], "increasing, unique"), ([0, 5], r"in \[0, 5\)")):
+        with pytest.raises(ValueError, match=why):
+            model.keep_features(bad)
+
+
+def test_cli_pixels_writes_a_smaller_model_that_runs_as_the_torch_one(dataset, tmp_path,
+                                                                      capsys):
+    data = ChunkedDataset(dataset)
+    init = _saved_model(tmp_path, data)
+    out = tmp_path / "small"
+    assert main(["--data", dataset, "--init", str(init), "--out", str(out), "--threads", "1",
+                 "--n-val", "40", "--ridge", "1e-6", "1e-3", "--batch", "64", "--pixels", "12",
+                 "--save-gram"]) == 0
+    assert "on 12 of its 40 pixels" in capsys.readouterr().out
+    report = json.loads((out / "refit.json").read_text())
+    assert report["pixels"]["kept"] == 12 and report["chosen"] in ("1e-06", "0.001")
+    assert np.load(out / "gram.npy").shape == (12, 12)
+    model, _ = load_model(out / "model.pt")
+    assert model.fc.in_features == 12
+    rec = load_reconstructor(out / "model.onnx")
+    assert rec.metadata["extra"]["refit"]["pixels"]["kept"] == 12
+    image = Preprocessor(rec.preprocess_params, data.frame_shape)(data.frame(9))
+    with torch.no_grad():
+        expected = model(torch.from_numpy(image[None]))[0].numpy()
+    np.testing.assert_allclose(rec.apply(image), expected, rtol=1e-4,
+                               atol=1e-4 * np.abs(expected).max())
+    for value, why in (("0", "--pixels must be at least 1"),
+                       ("40", "--pixels must be from 1 to 39")):
+        with pytest.raises(SystemExit, match=why):
+            main(["--data", dataset, "--init", str(init), "--out", str(tmp_path / "o"),
+                  "--n-val", "40", "--ridge", "1e-3", "--pixels", value])
