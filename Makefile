@@ -68,7 +68,7 @@ linear:
 cnn:
 	$(PYTHON) -m models.train --data data/bench --out runs/cnn --m2c build/sim/m2c.npy --threads 2
 	$(PYTHON) -m models.refit --data data/bench --init runs/cnn/model.pt --out runs/cnn_refit \
-		--threads 2 --save-gram
+		--pixels 9500 --threads 2 --save-gram
 	$(PYTHON) -m models.compact int4 runs/cnn_refit/model.onnx models/shipped/cnn.onnx \
 		--hessian runs/cnn_refit/gram.npy
 
