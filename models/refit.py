@@ -184,21 +184,22 @@ def solve_refit(model, equations: dict, ridge=DEFAULT_RIDGE, n_pixels: int | Non
     gram, cross, B0, scale = (equations[k] for k in ("gram", "cross", "B0", "scale"))
     tv, eps_nm, n_train = equations["tv"], equations["eps_nm"], equations["n_train"]
     n = gram.shape[0]
-    features = {"xv": equations["xv"]}
 
-    def val_loss(B):
-        pred = (features["xv"] @ B.float().T).double()
-        return float(relative_loss(tv, pred, eps_nm))
+    def loss_on(xv):
+        """The validation loss of weights B on the features ``xv``."""
+        return lambda B: float(relative_loss(tv, (xv @ B.float().T).double(), eps_nm))
 
+    val_loss = loss_on(equations["xv"])
     result = dict(n_train=n_train, n_val=int(len(tv)),
                   eps_nm=float(eps_nm), ridge=[float(r) for r in ridge], val_loss={})
     if not (bool(torch.isfinite(gram).all()) and bool(torch.isfinite(cross).all())):
         raise ValueError("the normal equations hold NaN or Inf (the U-net's features of some "
                          "training frame are not finite): no fit is possible")
     result["val_loss"]["trained"] = val_loss(B0)
-    losses, best_key, best_B = _ridge_path(gram, cross, B0, ridge, val_loss, torch)
+    losses, best_r, best_B = _ridge_path(gram, cross, B0, ridge, val_loss)
     if n_pixels is None:
         result["val_loss"].update(losses)
+        best_key = None if best_r is None else f"{best_r:g}"
         if best_key is None or losses[best_key] >= result["val_loss"]["trained"]:
             best_key, best_B = "trained", B0
         kept = None
@@ -206,22 +207,21 @@ def solve_refit(model, equations: dict, ridge=DEFAULT_RIDGE, n_pixels: int | Non
         if not 1 <= n_pixels < n - 1:
             raise ValueError(f"--pixels must be from 1 to {n - 2} (the layer reads {n - 1} "
                              f"pixels), got {n_pixels}")
-        if best_key is None:
+        if best_r is None:
             raise ValueError("no ridge value gives a positive definite system on all the "
                              "pixels, so none can choose which to keep; try larger --ridge")
-        selection_key = best_key
-        rho = float(best_key) * float(torch.trace(gram)) / n
+        rho = best_r * float(torch.trace(gram)) / n
         kept = select_features(gram, cross + rho * B0.T, rho, n_pixels, progress=prune_progress)
-        features["xv"] = features["xv"][:, kept]
-        losses_sub, best_key, best_B = _ridge_path(gram[kept][:, kept], cross[kept], B0[:, kept],
-                                                   ridge, val_loss, torch)
-        if best_key is None:
+        result["pixels"] = {"before": n - 1, "kept": int(n_pixels),
+                            "selection_ridge": f"{best_r:g}", "val_loss_all_pixels": losses}
+        gram = gram[kept][:, kept]
+        losses, best_r, best_B = _ridge_path(gram, cross[kept], B0[:, kept], ridge,
+                                             loss_on(equations["xv"][:, kept]))
+        if best_r is None:
             raise ValueError(f"no ridge value gives a positive definite system on the "
                              f"{n_pixels} kept pixels; try larger --ridge")
-        result["pixels"] = {"before": n - 1, "kept": int(n_pixels), "selection_ridge": selection_key,
-                            "val_loss_all_pixels": losses}
-        result["val_loss"].update(losses_sub)
-        gram = gram[kept][:, kept]
+        result["val_loss"].update(losses)
+        best_key = f"{best_r:g}"
     result["chosen"] = best_key
     result["gram"] = (gram[:-1, :-1] / n_train).float().numpy()   # main writes it (--save-gram)
     if kept is not None:
@@ -232,16 +232,17 @@ def solve_refit(model, equations: dict, ridge=DEFAULT_RIDGE, n_pixels: int | Non
     return result
 
 
-def _ridge_path(gram, cross, B0, ridge, val_loss, torch):
+def _ridge_path(gram, cross, B0, ridge, val_loss):
     """Solve the refit for every ridge value R (rho = R x mean Gram diagonal).
 
-    Returns ``(losses, best_key, best_B)``: the validation loss per R (None where
-    the system is not positive definite), the best R's key (None if none solved)
-    and its (m, n) weights.
+    Returns ``(losses, best_r, best_B)``: the validation loss per R, keyed
+    ``f"{R:g}"`` (None where the system is not positive definite), the best R
+    (None if none solved) and its (m, n) weights.
     """
+    torch = _torch()
     n = gram.shape[0]
     level = float(torch.trace(gram)) / n
-    losses, best_key, best_B, best = {}, None, None, np.inf
+    losses, best_r, best_B, best = {}, None, None, np.inf
     for r in ridge:
         rho = r * level
         system = gram + rho * torch.eye(n, dtype=torch.float64)
@@ -255,8 +256,8 @@ def _ridge_path(gram, cross, B0, ridge, val_loss, torch):
         loss = val_loss(B)
         losses[f"{r:g}"] = loss
         if loss < best:
-            best_key, best_B, best = f"{r:g}", B, loss
-    return losses, best_key, best_B
+            best_r, best_B, best = r, B, loss
+    return losses, best_r, best_B
 
 
 def select_features(gram, rhs, rho: float, n_keep: int, step: float = 0.05, progress=None):
@@ -293,10 +294,12 @@ def select_features(gram, rhs, rho: float, n_keep: int, step: float = 0.05, prog
         keep = torch.ones(len(active), dtype=torch.bool)
         keep[drop] = False
         stay = keep.nonzero().squeeze(1)
-        inv_sr = inv[stay][:, drop]
+        rows = inv[stay]
+        inv_sr = rows[:, drop]
         sol = torch.linalg.solve(inv[drop][:, drop], torch.cat([inv_sr.T, X[drop]], dim=1))
         X = X[stay] - inv_sr @ sol[:, len(stay):]
-        inv = inv[stay][:, stay]
+        inv = rows[:, stay]
+        del rows
         inv -= inv_sr @ sol[:, :len(stay)]
         del inv_sr, sol
         active = active[stay]
