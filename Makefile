@@ -66,7 +66,8 @@ linear:
 
 # train, refit the last layer in closed form, quantise it to 4 bits with error compensation
 cnn:
-	$(PYTHON) -m models.train --data data/bench --out runs/cnn --m2c build/sim/m2c.npy --threads 2
+	$(PYTHON) -m models.train --data data/bench --out runs/cnn --m2c build/sim/m2c.npy \
+		--channels 8 16 32 64 64 --threads 2
 	$(PYTHON) -m models.refit --data data/bench --init runs/cnn/model.pt --out runs/cnn_refit \
 		--pixels 9500 --threads 2 --save-gram
 	$(PYTHON) -m models.compact int4 runs/cnn_refit/model.onnx models/shipped/cnn.onnx \
