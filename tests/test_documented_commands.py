@@ -1,0 +1,134 @@
+"""The commands the Makefile and the README give are ones the project accepts.
+
+The recipes that make the shipped models and their figures (``make dataset linear
+cnn cnn-faint report experiments``) run for hours, so CI cannot run them; a renamed
+or misspelt option would only show when someone does. Each command of ``make -n``
+and of the README's code blocks is run here up to its argument parsing and stopped
+there, so nothing is computed and no file is written; and the README's list of the
+steps that make the shipped models is the Makefile's.
+"""
+import argparse
+import os
+import runpy
+import shlex
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TARGETS = ("calibrate-sim", "demo-assets", "dataset", "linear", "cnn", "cnn-faint", "report",
+           "experiments", "bench")
+ENTRY_POINTS = {"rtcd": "rtc.cli.rtcd", "rtcctl": "rtc.cli.rtcctl"}
+PYTHONS = ("python", "python3")
+MODEL_TARGETS = ("dataset", "linear", "cnn", "cnn-faint", "report")
+
+
+class Parsed(BaseException):
+    """Raised by the patched parse_args once a command line has parsed."""
+
+    def __init__(self, namespace):
+        super().__init__()
+        self.namespace = namespace
+
+
+def recipe_commands(targets=TARGETS, python="python3") -> list:
+    """The command lines ``make -n -B`` prints for ``targets``, continuations joined."""
+    out = subprocess.run(["make", "-n", "-B", "--no-print-directory", f"PYTHON={python}",
+                          *targets], cwd=ROOT, capture_output=True, text=True, check=True)
+    text = out.stdout.replace("\\\n", " ")
+    return [shlex.split(line) for line in text.splitlines()
+            if line.strip() and not line.startswith("make")]
+
+
+def readme_commands() -> list:
+    """The rtcd, rtcctl and python command lines of the README's indented code blocks
+    (continuations joined, comments dropped)."""
+    with open(os.path.join(ROOT, "README.md")) as f:
+        text = f.read().replace("\\\n", " ")
+    programs = (*ENTRY_POINTS, *PYTHONS)
+    return [shlex.split(line, comments=True) for line in text.splitlines()
+            if line.startswith("    ") and line.split()[0] in programs]
+
+
+def normalised(argv: list) -> list:
+    """``argv`` with the interpreter spelt one way."""
+    return ["python3", *argv[1:]] if argv[0] in PYTHONS else list(argv)
+
+
+def parse_only(argv: list, monkeypatch):
+    """Run ``argv`` (a recipe line) in this process up to its first parse_args: the
+    namespace it parsed, or the SystemExit argparse raised on a bad option."""
+    original = argparse.ArgumentParser.parse_args
+
+    def parse_and_stop(self, args=None, namespace=None):
+        raise Parsed(original(self, args, namespace))
+
+    monkeypatch.setattr(argparse.ArgumentParser, "parse_args", parse_and_stop)
+    monkeypatch.chdir(ROOT)
+    if argv[0] in ENTRY_POINTS:
+        run, target, rest = runpy.run_module, ENTRY_POINTS[argv[0]], argv[1:]
+    elif argv[0] in PYTHONS and argv[1] == "-m":
+        run, target, rest = runpy.run_module, argv[2], argv[3:]
+    elif argv[0] in PYTHONS and argv[1].endswith(".py"):
+        run, target, rest = runpy.run_path, os.path.join(ROOT, argv[1]), argv[2:]
+    else:
+        raise AssertionError(f"a recipe line this test cannot run: {shlex.join(argv)}")
+    if run is runpy.run_path:            # as `python script.py`: its folder first on the path
+        monkeypatch.syspath_prepend(os.path.dirname(target))
+    monkeypatch.setattr(sys, "argv", [target, *rest])
+    try:
+        run(target, run_name="__main__")
+    except Parsed as done:
+        return done.namespace
+    raise AssertionError(f"{shlex.join(argv)} finished without parsing its arguments")
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
+def test_every_recipe_line_is_understood():
+    lines = recipe_commands()
+    programs = {line[2] if line[1:2] == ["-m"] else line[1] if line[0] == "python3"
+                else line[0] for line in lines}
+    # the recipes this test exists for are all there
+    for name in ("rtcd", "models.train", "models.refit", "models.compact", "models.fit_linear",
+                 "models.evaluate", "benchmarks/inference.py"):
+        assert name in programs, f"make -n no longer prints a {name} line"
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
+@pytest.mark.parametrize("argv", (recipe_commands() if shutil.which("make") else [])
+                         + readme_commands(), ids=lambda a: " ".join(a[:4]))
+def test_recipe_options_parse(argv, monkeypatch, capsys):
+    try:
+        namespace = parse_only(argv, monkeypatch)
+    except SystemExit as exc:
+        raise AssertionError(f"`{shlex.join(argv)}` is refused by its parser: "
+                             f"{capsys.readouterr().err.strip().splitlines()[-1]}") from None
+    assert isinstance(namespace, argparse.Namespace)
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
+def test_readme_lists_the_makefile_steps():
+    """The README's block of the steps that make the shipped models and their report is
+    the Makefile's recipes, in their order (the calibration, a prerequisite, apart)."""
+    make = [normalised(a) for a in recipe_commands(MODEL_TARGETS) if a[:2] != ["rtcd", "calibrate"]]
+    readme = [normalised(a) for a in readme_commands()]
+    first = readme.index(make[0]) if make[0] in readme else None
+    assert first is not None, f"the README has no `{shlex.join(make[0])}`"
+    block = readme[first:first + len(make)]
+    for k, (m, r) in enumerate(zip(make, block)):
+        assert m == r, f"step {k + 1}: the Makefile runs `{shlex.join(m)}`, the README says " \
+                       f"`{shlex.join(r)}`"
+    assert len(block) == len(make), "the README's list stops before the Makefile's"
+
+
+def test_a_misspelt_option_is_caught(monkeypatch, capsys):
+    """The check above can fail: an option the command does not have is refused."""
+    with pytest.raises(SystemExit):
+        parse_only(["python3", "-m", "models.refit", "--data", "data/bench", "--init",
+                    "runs/cnn/model.pt", "--out", "runs/x", "--pixles", "9500"], monkeypatch)
+    assert "--pixles" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        parse_only(["rtcd", "dataset", "--config", "configs/magaox.yaml", "--frams", "10"],
+                   monkeypatch)
