@@ -102,7 +102,7 @@ def test_every_recipe_line_is_understood():
 def test_recipe_options_parse(argv, monkeypatch, capsys):
     try:
         namespace = parse_only(argv, monkeypatch)
-    except SystemExit as exc:
+    except SystemExit:
         raise AssertionError(f"`{shlex.join(argv)}` is refused by its parser: "
                              f"{capsys.readouterr().err.strip().splitlines()[-1]}") from None
     assert isinstance(namespace, argparse.Namespace)
