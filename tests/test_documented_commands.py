@@ -9,6 +9,7 @@ steps that make the shipped models is the Makefile's.
 """
 import argparse
 import os
+import re
 import runpy
 import shlex
 import shutil
@@ -50,6 +51,35 @@ def readme_commands() -> list:
     programs = (*ENTRY_POINTS, *PYTHONS)
     return [shlex.split(line, comments=True) for line in text.splitlines()
             if line.startswith("    ") and line.split()[0] in programs]
+
+
+DOCUMENTS = ("README.md", os.path.join("models", "report", "README.md"))
+PLACEHOLDERS = ("...", "[", "{", "|", "<")
+METAVAR = re.compile(r"[A-Z][A-Z0-9_]*(\.[a-z]+)?")     # FILE, DIR, N, M2C.npy
+LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
+
+
+def inline_commands() -> list:
+    """The project's commands quoted in the prose of the README files (`rtcd ...`,
+    `rtcctl ...`, `python -m models.X ...`, `python benchmarks/X.py ...`), split at
+    ``&&``; those that spell out a syntax (``[--simulate]``, ``{fp16,int8}``, ``...``,
+    ``<file>``, ``--out DIR``) are left out."""
+    found = []
+    for name in DOCUMENTS:
+        with open(os.path.join(ROOT, name)) as f:
+            text = re.sub(r"\s*\n\s*", " ", f.read())
+        for quoted in re.findall(r"`((?:rtcd|rtcctl|python3?) [^`]+)`", text):
+            for part in quoted.split("&&"):
+                argv = shlex.split(part)
+                if (not argv or any(p in part for p in PLACEHOLDERS)
+                        or any(METAVAR.fullmatch(w) and w not in LEVELS for w in argv)):
+                    continue
+                ours = (argv[0] in ENTRY_POINTS or argv[1:2] == ["-m"] and
+                        argv[2].split(".")[0] in ("models", "rtc")
+                        or argv[1].startswith("benchmarks/"))
+                if ours and argv not in found:
+                    found.append(argv)
+    return found
 
 
 def normalised(argv: list) -> list:
@@ -106,6 +136,31 @@ def test_recipe_options_parse(argv, monkeypatch, capsys):
         raise AssertionError(f"`{shlex.join(argv)}` is refused by its parser: "
                              f"{capsys.readouterr().err.strip().splitlines()[-1]}") from None
     assert isinstance(namespace, argparse.Namespace)
+
+
+REQUIRED = "the following arguments are required"
+
+
+@pytest.mark.parametrize("argv", inline_commands(), ids=lambda a: " ".join(a[:4]))
+def test_quoted_commands_parse(argv, monkeypatch, capsys):
+    """A command quoted in the prose may be a fragment (`rtcctl swap-reconstructor`,
+    the rest of the line in the sentence; `rtcctl calibrate --settle`, an option
+    named), so a missing required argument, or the value of an option that ends the
+    quote, is let through; an option or a value its parser does not know is not."""
+    try:
+        parse_only(argv, monkeypatch)
+    except SystemExit:
+        why = capsys.readouterr().err.strip().splitlines()[-1]
+        named = argv[-1].startswith("--") and f"argument {argv[-1]}: expected" in why
+        if REQUIRED not in why and not named:
+            raise AssertionError(f"`{shlex.join(argv)}` is refused by its parser: {why}") \
+                from None
+
+
+def test_quoted_commands_are_found():
+    quoted = inline_commands()
+    assert len(quoted) > 50, len(quoted)
+    assert ["rtcctl", "loop", "close", "--at-frame", "500"] in quoted
 
 
 @pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
