@@ -97,6 +97,18 @@ def parse_only(argv: list, monkeypatch):
 
     monkeypatch.setattr(argparse.ArgumentParser, "parse_args", parse_and_stop)
     monkeypatch.chdir(ROOT)
+    monkeypatch.setattr(sys, "path", list(sys.path))      # the scripts' insertions undone
+    before = set(sys.modules)
+    try:
+        return _run_to_parse(argv)
+    finally:                    # the benchmarks' helper modules are not left importable
+        benchmarks = os.path.join(ROOT, "benchmarks") + os.sep
+        for name in set(sys.modules) - before:
+            if (getattr(sys.modules[name], "__file__", None) or "").startswith(benchmarks):
+                del sys.modules[name]
+
+
+def _run_to_parse(argv: list):
     if argv[0] in ENTRY_POINTS:
         run, target, rest = runpy.run_module, ENTRY_POINTS[argv[0]], argv[1:]
     elif argv[0] in PYTHONS and argv[1] == "-m":
@@ -106,12 +118,14 @@ def parse_only(argv: list, monkeypatch):
     else:
         raise AssertionError(f"a recipe line this test cannot run: {shlex.join(argv)}")
     if run is runpy.run_path:            # as `python script.py`: its folder first on the path
-        monkeypatch.syspath_prepend(os.path.dirname(target))
-    monkeypatch.setattr(sys, "argv", [target, *rest])
+        sys.path.insert(0, os.path.dirname(target))
+    saved, sys.argv = sys.argv, [target, *rest]
     try:
         run(target, run_name="__main__")
     except Parsed as done:
         return done.namespace
+    finally:
+        sys.argv = saved
     raise AssertionError(f"{shlex.join(argv)} finished without parsing its arguments")
 
 
