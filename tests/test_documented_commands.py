@@ -18,6 +18,10 @@ import sys
 
 import pytest
 
+# running a module of an imported package as __main__ is what this test does
+pytestmark = pytest.mark.filterwarnings(
+    "ignore:.*found in sys.modules after import of package:RuntimeWarning")
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TARGETS = ("calibrate-sim", "demo-assets", "dataset", "linear", "cnn", "cnn-faint", "report",
            "experiments", "bench")
@@ -141,8 +145,17 @@ def test_every_recipe_line_is_understood():
 
 
 @pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
-@pytest.mark.parametrize("argv", (recipe_commands() if shutil.which("make") else [])
-                         + readme_commands(), ids=lambda a: " ".join(a[:4]))
+def unique(commands: list) -> list:
+    """``commands`` without the repeats (python and python3 the same)."""
+    seen = []
+    for argv in commands:
+        if normalised(argv) not in (normalised(a) for a in seen):
+            seen.append(argv)
+    return seen
+
+
+@pytest.mark.parametrize("argv", unique((recipe_commands() if shutil.which("make") else [])
+                                        + readme_commands()), ids=lambda a: " ".join(a[:4]))
 def test_recipe_options_parse(argv, monkeypatch, capsys):
     try:
         namespace = parse_only(argv, monkeypatch)
@@ -155,7 +168,7 @@ def test_recipe_options_parse(argv, monkeypatch, capsys):
 REQUIRED = "the following arguments are required"
 
 
-@pytest.mark.parametrize("argv", inline_commands(), ids=lambda a: " ".join(a[:4]))
+@pytest.mark.parametrize("argv", unique(inline_commands()), ids=lambda a: " ".join(a[:4]))
 def test_quoted_commands_parse(argv, monkeypatch, capsys):
     """A command quoted in the prose may be a fragment (`rtcctl swap-reconstructor`,
     the rest of the line in the sentence; `rtcctl calibrate --settle`, an option
