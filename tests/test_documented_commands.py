@@ -144,7 +144,6 @@ def test_every_recipe_line_is_understood():
         assert name in programs, f"make -n no longer prints a {name} line"
 
 
-@pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
 def unique(commands: list) -> list:
     """``commands`` without the repeats (python and python3 the same)."""
     seen = []
@@ -194,7 +193,8 @@ def test_quoted_commands_are_found():
 def test_readme_lists_the_makefile_steps():
     """The README's block of the steps that make the shipped models and their report is
     the Makefile's recipes, in their order (the calibration, a prerequisite, apart)."""
-    make = [normalised(a) for a in recipe_commands(MODEL_TARGETS) if a[:2] != ["rtcd", "calibrate"]]
+    make = [normalised(a) for a in recipe_commands(MODEL_TARGETS)
+            if a[:2] != ["rtcd", "calibrate"]]
     readme = [normalised(a) for a in readme_commands()]
     first = readme.index(make[0]) if make[0] in readme else None
     assert first is not None, f"the README has no `{shlex.join(make[0])}`"
