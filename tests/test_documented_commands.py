@@ -92,8 +92,8 @@ def normalised(argv: list) -> list:
 
 
 def parse_only(argv: list, monkeypatch):
-    """Run ``argv`` (a recipe line) in this process up to its first parse_args: the
-    namespace it parsed, or the SystemExit argparse raised on a bad option."""
+    """Run ``argv`` (a documented command) in this process up to its first parse_args
+    and return the namespace it parsed; a bad option raises argparse's SystemExit."""
     original = argparse.ArgumentParser.parse_args
 
     def parse_and_stop(self, args=None, namespace=None):
@@ -134,7 +134,7 @@ def _run_to_parse(argv: list):
 
 
 @pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
-def test_every_recipe_line_is_understood():
+def test_the_recipes_are_all_found():
     lines = recipe_commands()
     programs = {line[2] if line[1:2] == ["-m"] else line[1] if line[0] == "python3"
                 else line[0] for line in lines}
@@ -145,12 +145,11 @@ def test_every_recipe_line_is_understood():
 
 
 def unique(commands: list) -> list:
-    """``commands`` without the repeats (python and python3 the same)."""
-    seen = []
+    """``commands`` without the repeats (python and python3 the same), in order."""
+    first = {}
     for argv in commands:
-        if normalised(argv) not in (normalised(a) for a in seen):
-            seen.append(argv)
-    return seen
+        first.setdefault(tuple(normalised(argv)), argv)
+    return list(first.values())
 
 
 @pytest.mark.parametrize("argv", unique((recipe_commands() if shutil.which("make") else [])
