@@ -291,3 +291,40 @@ def test_cli_pixels_writes_a_smaller_model_that_runs_as_the_torch_one(dataset, t
         with pytest.raises(SystemExit, match=why):
             main(["--data", dataset, "--init", str(init), "--out", str(tmp_path / "o"),
                   "--n-val", "40", "--ridge", "1e-3", "--pixels", value])
+
+
+def test_last_layer_rank_benchmark_full_rank_is_the_layer_and_less_drops_signal(
+        dataset, tmp_path, capsys):
+    """benchmarks/last_layer_rank.py: the full rank reproduces the refitted layer's
+    held-out loss exactly, and the signal each rank drops is the eigenvalue tail of
+    W G W^T, computed here independently."""
+    from bench_scripts import load_benchmark
+    rank = load_benchmark("last_layer_rank")
+    data = ChunkedDataset(dataset)
+    out = tmp_path / "refit"
+    assert main(["--data", dataset, "--init", str(_saved_model(tmp_path, data)), "--out",
+                 str(out), "--threads", "1", "--n-val", "40", "--ridge", "1e-3",
+                 "--batch", "64", "--save-gram"]) == 0
+    capsys.readouterr()
+    args = ["--model", str(out / "model.pt"), "--gram", str(out / "gram.npy"), "--data",
+            dataset, "--n", "60", "--threads", "1", "--ranks", "1", "3", str(N_MODES)]
+    assert rank.main(args) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["pixels"] == 40 and res["n"] == 60
+    full = res["ranks"][str(N_MODES)]
+    assert full["loss"] == pytest.approx(res["full"]["loss"], rel=1e-6)
+    assert full["signal_lost"] == pytest.approx(0.0, abs=1e-9)
+    model, _ = load_model(out / "model.pt")
+    w = (model.fc.weight.detach().double() * model.output_scale.detach().double()[:, None]).numpy()
+    ev = np.sort(np.linalg.eigvalsh(w @ np.load(out / "gram.npy").astype(np.float64) @ w.T))[::-1]
+    for r in (1, 3):
+        got = res["ranks"][str(r)]
+        assert got["signal_lost"] == pytest.approx(ev[r:].sum() / ev.sum(), abs=1e-4)
+        assert got["macs_fraction"] == pytest.approx((40 + N_MODES) * r / (40 * N_MODES),
+                                                     abs=1e-3)
+    assert res["ranks"]["1"]["signal_lost"] > res["ranks"]["3"]["signal_lost"] > 0
+    assert rank.main(args + ["--ranks", "0"]) == 1
+    assert "--ranks must be from 1 to 6, got [0]" in capsys.readouterr().err
+    missing = [str(out / "missing.npy") if a.endswith("gram.npy") else a for a in args]
+    assert rank.main(missing) == 1
+    assert "missing.npy" in capsys.readouterr().err
