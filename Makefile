@@ -64,24 +64,14 @@ linear:
 	$(PYTHON) -m models.fit_linear --data data/bench --out runs/linear_i8.npz \
 		--reference build/sim/reference.npy --n-train 8000 --magnitude 8 --max-rms-nm 100
 
-# train, refit the last layer in closed form, then twice: fine-tune the U-net under that
-# frozen layer and refit it again; quantise it to 4 bits with error compensation
+# train, refit the last layer in closed form, quantise it to 4 bits with error compensation
 cnn:
 	$(PYTHON) -m models.train --data data/bench --out runs/cnn --m2c build/sim/m2c.npy \
 		--channels 8 16 32 64 64 --threads 2
 	$(PYTHON) -m models.refit --data data/bench --init runs/cnn/model.pt --out runs/cnn_refit \
-		--pixels 9500 --threads 2
-	$(PYTHON) -m models.train --data data/bench --out runs/cnn_tuned1 --init runs/cnn_refit/model.pt \
-		--freeze-last --dropout 0.1 0.1 0 --lr 3e-4 --epochs 3 --threads 2
-	$(PYTHON) -m models.refit --data data/bench --init runs/cnn_tuned1/model.pt \
-		--out runs/cnn_tuned1_refit --threads 2
-	$(PYTHON) -m models.train --data data/bench --out runs/cnn_tuned2 \
-		--init runs/cnn_tuned1_refit/model.pt --freeze-last --dropout 0.1 0.1 0 --lr 3e-4 \
-		--epochs 3 --threads 2
-	$(PYTHON) -m models.refit --data data/bench --init runs/cnn_tuned2/model.pt \
-		--out runs/cnn_tuned2_refit --threads 2 --save-gram
-	$(PYTHON) -m models.compact int4 runs/cnn_tuned2_refit/model.onnx models/shipped/cnn.onnx \
-		--hessian runs/cnn_tuned2_refit/gram.npy
+		--pixels 9500 --threads 2 --save-gram
+	$(PYTHON) -m models.compact int4 runs/cnn_refit/model.onnx models/shipped/cnn.onnx \
+		--hessian runs/cnn_refit/gram.npy
 
 # the "faint" CNN: transfer learning from the CNN's float32 weights (before their refit) on
 # magnitudes 0-10 (8.5 min an epoch here), its last layer refitted on noisy frames, 4 bits
