@@ -6,6 +6,18 @@ Like the real optics, it reads the combined DM shapes ``dm00disp`` and
 measured). In lab mode the turbulence goes in through the tweeter's
 turbulence channel ``dm01disp10``, as on the bench in the paper.
 
+With ``camera.sim.truth: true`` it also writes, for every frame, the true
+residual of that frame in the loop's modes (``<loop>_modevalTrue``, nm, the
+same length and order as ``<loop>_modevalWFS``): the least-squares
+coefficients on the modes of ``controller.m2c`` of the wavefront both
+mirrors make (:func:`drivers.bench.modes.command_to_modes`). The lab
+turbulence is a tweeter command, so that is the whole residual the loop has
+to correct; the bench's static aberration is not in it (the calibration's
+reference image holds it), and the ``atmosphere`` turbulence, which is not
+a DM command, is refused. It is the ground truth against which a
+reconstructor's estimate can be scored in closed loop, and with which
+frames recorded in closed loop become training data.
+
 Time:
 
 - lockstep (default): each frame advances simulated time by one frame
@@ -40,7 +52,7 @@ STREHL_CB_FRAMES = 1024
 STATUS_RING = 4096         # frames of step, wait and Strehl figures kept for status
 STREHL_STATUS_S = 0.1      # status gives the Strehl ratio's mean over this much bench time
 SIM_KEYS = ("lockstep", "loop_delay", "lockstep_timeout_s", "turbulence_channel",
-            "turbulence_ramp_s")
+            "turbulence_ramp_s", "truth")
 
 
 class SimConfigError(DriverError):
@@ -189,12 +201,16 @@ class SimCamera(CameraDriver):
         many seconds of bench time (0: full from the first frame). With the
         loop closed before the ramp ends, a reconstructor is tested on
         tracking the turbulence rather than on capturing it from an open loop.
+    truth_m2c : numpy.ndarray, optional
+        The loop's (n_modes, 2500) mode-to-command matrix: also write every
+        frame's true residual on those modes to ``names["truth"]`` (module
+        docstring). Default: no truth stream.
     """
 
     def __init__(self, bench_config, names: dict, tweeter_name: str, loop_channels=(3, 3),
                  lockstep: bool = True, loop_delay: int = 1, lockstep_timeout_s: float = 1.0,
                  turbulence_channel: int = 10, stream_mode: int = 0o660,
-                 turbulence_ramp_s: float = 0.0):
+                 turbulence_ramp_s: float = 0.0, truth_m2c: np.ndarray | None = None):
         if int(loop_delay) < 1:
             raise DriverError(f"camera.sim.loop_delay must be >= 1 frame, got {loop_delay}")
         try:
@@ -205,6 +221,17 @@ class SimCamera(CameraDriver):
             raise DriverError(f"camera.sim.turbulence_ramp_s must be seconds >= 0, "
                               f"got {turbulence_ramp_s!r}")
         self.turbulence_ramp_s = ramp
+        if truth_m2c is not None:
+            truth_m2c = np.asarray(truth_m2c)
+            if truth_m2c.ndim != 2 or truth_m2c.shape[1] != 2500:
+                raise DriverError(f"camera.sim.truth: controller.m2c must be (n_modes, 2500) "
+                                  f"for the 50x50 tweeter, got {truth_m2c.shape}")
+            if bench_config.turbulence_mode == "atmosphere":
+                raise DriverError("camera.sim.truth: the 'atmosphere' turbulence is not a DM "
+                                  "command, so its residual is not known in the loop's "
+                                  "modes; use turbulence_mode 'lab' or 'none'")
+        self.truth_m2c = truth_m2c
+        self.truth_stream = None
         self.bench_config = bench_config
         self.names = names
         self.tweeter_name = tweeter_name
@@ -249,6 +276,16 @@ class SimCamera(CameraDriver):
         self.strehl_stream = Stream.create(self.names["strehl"], (2,), np.float32,
                                            mode=self.stream_mode, cbsize=STREHL_CB_FRAMES)
         self.strehl = np.zeros(2, np.float32)
+        if self.truth_m2c is not None:
+            from .bench.modes import command_to_modes
+            try:
+                self._truth_maps = command_to_modes(self.truth_m2c, self.bench.mirrors,
+                                                    self.bench.aperture)
+            except ValueError as exc:
+                raise DriverError(f"camera.sim.truth: controller.m2c: {exc}") from None
+            self.truth = np.zeros(len(self.truth_m2c), np.float32)
+            self.truth_stream = Stream.create(self.names["truth"], self.truth.shape, np.float32,
+                                              mode=self.stream_mode, cbsize=STREHL_CB_FRAMES)
         self.period_s = 1.0 / self.bench_config.frame_rate_hz
         self._next = time.perf_counter()
         self._next_follow = self._next + FOLLOW_EVERY_S
@@ -268,7 +305,7 @@ class SimCamera(CameraDriver):
             s = getattr(self, attr, None)
             if s is not None:
                 s.close()
-        for attr in ("psf_stream", "strehl_stream"):
+        for attr in ("psf_stream", "strehl_stream", "truth_stream"):
             s = getattr(self, attr, None)
             if s is not None:
                 s.close()
@@ -399,6 +436,11 @@ class SimCamera(CameraDriver):
         self.strehl[1] = frame.strehl_measured
         self._strehls[k % STATUS_RING] = self.strehl
         self.strehl_stream.write(self.strehl, atime_ns=now, cnt1=k)
+        if self.truth_stream is not None:     # the mirrors' shapes this frame was made with
+            woofer_map, tweeter_map = self._truth_maps
+            np.matmul(tweeter_map, self.t_buf.ravel(), out=self.truth)
+            self.truth += woofer_map @ self.w_buf.ravel()
+            self.truth_stream.write(self.truth, atime_ns=now, cnt1=k)
         image = frame.wfs if frame.wfs.dtype == self.dtype else frame.wfs.astype(self.dtype)
         return CameraFrame(image, now, k, 0)
 
@@ -424,7 +466,9 @@ class SimCamera(CameraDriver):
                 "bench_step_ms_p50": self._median(self._step_ms),
                 "lockstep_wait_ms_p50": self._median(self._wait_ms),
                 "photons_per_frame": float(self.bench.photons_per_frame) if self.bench else None,
-                "strehl": self._strehl_summary()}
+                "strehl": self._strehl_summary(),
+                "truth_rms_nm": (round(float(np.sqrt(np.sum(self.truth ** 2))), 3)
+                                 if self.truth_stream is not None else None)}
 
     def _strehl_summary(self) -> dict | None:
         """The 875 nm Strehl ratio, exact and measured, averaged over the last
@@ -466,8 +510,17 @@ def check_sim_camera(cfg: dict):
         raise DriverError("the simulated bench has an 11x11 woofer and a 50x50 tweeter "
                           "(dms.woofer.shape, dms.tweeter.shape)")
     bc = bench_config_from(sim, cam["rate_hz"], cam["dtype"])
-    if "lockstep" in sim and not isinstance(sim["lockstep"], bool):
-        raise SimConfigError("camera.sim.lockstep", sim["lockstep"], "true or false")
+    for key in ("lockstep", "truth"):
+        if key in sim and not isinstance(sim[key], bool):
+            raise SimConfigError(f"camera.sim.{key}", sim[key], "true or false")
+    if sim.get("truth"):
+        if cfg["controller"].get("m2c") is None:
+            raise SimConfigError("camera.sim.truth", True, "controller.m2c set: the truth is "
+                                 "given in the loop's modes")
+        if bc.turbulence_mode == "atmosphere":
+            raise SimConfigError("camera.sim.truth", True, "turbulence_mode 'lab' or 'none' "
+                                 "(the 'atmosphere' turbulence is not a DM command, so its "
+                                 "residual in the loop's modes is not known)")
     for key, integer, lo, hi in (("loop_delay", True, 1, 1000),
                                  ("lockstep_timeout_s", False, 1e-9, 10.0),
                                  ("turbulence_ramp_s", False, 0.0, math.inf)):
@@ -497,10 +550,16 @@ def make_sim_camera(cfg: dict) -> SimCamera:
     sim = dict(cam.get("sim") or {})
     bc = check_sim_camera(cfg)
     ctl = cfg["controller"]
+    truth_m2c = None
+    if sim.get("truth"):
+        try:
+            truth_m2c = np.load(ctl["m2c"], allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise DriverError(f"camera.sim.truth: controller.m2c {ctl['m2c']}: {exc}") from None
     return SimCamera(bc, loop_streams(cfg), cfg["dms"]["tweeter"]["name"],
                      loop_channels=(ctl["tweeter_channel"], ctl["tip_tilt"]["woofer_channel"]),
                      lockstep=sim.get("lockstep", True), loop_delay=sim.get("loop_delay", 1),
                      lockstep_timeout_s=sim.get("lockstep_timeout_s", 1.0),
                      turbulence_channel=sim.get("turbulence_channel", 10),
                      stream_mode=cfg["stream_mode"],
-                     turbulence_ramp_s=sim.get("turbulence_ramp_s", 0.0))
+                     turbulence_ramp_s=sim.get("turbulence_ramp_s", 0.0), truth_m2c=truth_m2c)

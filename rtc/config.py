@@ -443,7 +443,7 @@ def loop_streams(cfg: dict) -> dict:
     ctl = cfg["controller"]
     tw = cfg["dms"]["tweeter"]
     wf = cfg["dms"]["woofer"]
-    return {
+    names = {
         "camera": cfg["camera"]["stream"],
         "input": rec["input"] or cfg["camera"]["stream"],
         "modes": rec["output"] or f"{loop}_modevalWFS",
@@ -459,11 +459,15 @@ def loop_streams(cfg: dict) -> dict:
         "science": "camsci",
         "strehl": "strehl",
     }
+    cam = cfg["camera"]
+    if cam["driver"] == "sim" and (cam.get("sim") or {}).get("truth") is True:
+        names["truth"] = f"{loop}_modevalTrue"     # the simulated bench's ground truth
+    return names
 
 
 _STREAM_KEYS = {"camera": "camera.stream", "input": "reconstructor.input",
                 "modes": "reconstructor.output", "tip_tilt": "loop",
-                "recon_time": "loop", "ack": "loop",
+                "recon_time": "loop", "ack": "loop", "truth": "loop",
                 "tweeter_loop": "controller.tweeter_channel",
                 "woofer_loop": "controller.tip_tilt.woofer_channel",
                 "tweeter": "dms.tweeter.name", "woofer": "dms.woofer.name",

@@ -324,3 +324,60 @@ def make_fourier_modes(n_modes: int = 1000, mirrors: DeformableMirrors | None = 
 def _remove_piston(wavefronts: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """Return ``wavefronts`` (pixels, n) minus their weighted mean over the pupil."""
     return wavefronts - (weights @ wavefronts) / weights.sum()
+
+
+def command_to_modes(m2c: np.ndarray, mirrors: DeformableMirrors,
+                     aperture: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The linear maps from the two DMs' commands to coefficients on the modes of ``m2c``.
+
+    A coefficient is the least-squares fit, for the inner product the modes are
+    orthonormal under (``sum(w a b)``, w the aperture transmission), of the
+    wavefront the commands make on the pupil, piston removed, by the modes'
+    own wavefronts (``m2c`` through the tweeter's influence functions). A
+    tweeter command that is a combination of the modes gives back its
+    coefficients exactly; anything else (the woofer's shape, higher tweeter
+    modes) its projection, as the loop's reconstructor should estimate it.
+
+    Parameters
+    ----------
+    m2c : numpy.ndarray
+        (n_modes, 2500) mode-to-command matrix, micrometres of tweeter surface
+        per nm RMS of mode (the loop's ``controller.m2c``).
+    mirrors : DeformableMirrors
+        The bench's DM model, on its pupil grid.
+    aperture : numpy.ndarray
+        The aperture transmission on the same grid.
+
+    Returns
+    -------
+    (woofer_map, tweeter_map) : numpy.ndarray, float32
+        Shapes (n_modes, 121) and (n_modes, 2500): nm of mode per micrometre of
+        command on each actuator (row-major), so the coefficients of a pair of
+        commands are ``woofer_map @ w.ravel() + tweeter_map @ t.ravel()``.
+
+    Raises
+    ------
+    ValueError
+        ``m2c`` has the wrong shape or is not finite, or its modes are not
+        independent on the pupil.
+    """
+    import scipy.linalg
+    m2c = np.asarray(m2c, dtype=np.float64)
+    if m2c.ndim != 2 or m2c.shape[1] != TWEETER_ACTUATORS ** 2 or not m2c.shape[0]:
+        raise ValueError(f"m2c must be (n_modes, {TWEETER_ACTUATORS ** 2}), got {m2c.shape}")
+    if not np.all(np.isfinite(m2c)):
+        raise ValueError("m2c holds NaN or Inf")
+    w = np.ravel(aperture).astype(np.float64)
+    tweeter = 2000.0 * mirrors.tweeter_influence       # nm of wavefront per um of command
+    woofer = 2000.0 * mirrors.woofer_influence
+    basis = _remove_piston(np.asarray(tweeter @ m2c.T, dtype=np.float64), w)
+    weighted = basis * w[:, None]
+    try:
+        factor = scipy.linalg.cho_factor(basis.T @ weighted)
+    except np.linalg.LinAlgError:
+        raise ValueError(f"the {m2c.shape[0]} modes of m2c are not independent on the "
+                         f"pupil") from None
+    # basis has no piston, so the commands' piston drops out of basis.T @ W @ wavefront
+    maps = [scipy.linalg.cho_solve(factor, np.asarray(dm.T @ weighted).T)
+            for dm in (woofer, tweeter)]
+    return maps[0].astype(np.float32), maps[1].astype(np.float32)

@@ -83,3 +83,61 @@ def test_sigterm_stops_a_calibration_and_its_bench(rtc_env, tmp_path):
     assert "stopped by SIGTERM" in err
     assert processes_mentioning(rtc_env["run"]) == []
     assert os.listdir(rtc_env["shm"]) == [] and os.listdir(rtc_env["run"]) == []
+
+
+def test_the_bench_publishes_each_frames_true_residual_in_the_loops_modes(rtcd_factory,
+                                                                          rtc_env, tmp_path):
+    """camera.sim.truth: a mode poked on the test channel appears, at its amplitude, in
+    <loop>_modevalTrue, the frame number as cnt1; the stream is removed at stop (the
+    fixture checks)."""
+    import numpy as np
+    import yaml
+    from drivers.bench.modes import make_fourier_modes
+    m2c = make_fourier_modes(20).m2c.astype(np.float32)
+    np.save(tmp_path / "m2c.npy", m2c)
+    cfg = {"instance": "test",
+           "camera": {"driver": "sim", "rate_hz": 2000.0,
+                      "sim": {"seed": 1, "truth": True, "lockstep": False,
+                              "pupil_pixels": 60, "turbulence_mode": "none"}},
+           "reconstructor": {"model": None}, "controller": {"m2c": str(tmp_path / "m2c.npy")},
+           "supervision": {"heartbeat_s": 0.2}}
+    (tmp_path / "truth.yaml").write_text(yaml.safe_dump(cfg))
+    d = rtcd_factory(str(tmp_path / "truth.yaml"))
+    d.wait_running(timeout=90)
+    truth = Stream.wait_open("aol1_modevalTrue", 10)
+    poke = Stream.wait_open("dm01disp02", 10)
+    try:
+        assert truth.shape == (20,)
+        coeffs = np.zeros(20, np.float32)
+        coeffs[[4, 11]] = [25.0, -10.0]
+        poke.write((coeffs @ m2c).reshape(50, 50))
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            values, _ = truth.copy_frame()
+            if abs(values[4] - 25.0) < 0.01:
+                break
+            time.sleep(0.05)
+        np.testing.assert_allclose(values, coeffs, atol=0.01)
+        deadline = time.monotonic() + 5          # status comes with the next heartbeat
+        while time.monotonic() < deadline:
+            camera = d.call("status")["processes"]["camera"]["driver"]
+            if camera["truth_rms_nm"]:
+                break
+            time.sleep(0.1)
+        assert camera["truth_rms_nm"] == pytest.approx(np.hypot(25, 10), abs=0.05)
+        assert 0 < truth.cnt1 <= camera["frames"] + 100
+        # rtcctl record takes it with the frames, frame numbers with it
+        from rtc.fits import read_fits
+        out = tmp_path / "telemetry.fits"
+        result = d.client.call("record", timeout_s=60, frames=30, out=str(out),
+                               streams=["camwfs", "aol1_modevalTrue"])
+        assert result["frames"] == 30, result
+        hdus = {name: data for name, data, _ in read_fits(out)}
+        assert hdus["AOL1_MODEVALTRUE"].shape == (30, 20)
+        np.testing.assert_allclose(hdus["AOL1_MODEVALTRUE"], np.tile(coeffs, (30, 1)), atol=0.01)
+        frames = hdus["AOL1_MODEVALTRUE_T"][:, 1]             # cnt1: the camera frame
+        assert np.all(np.diff(frames) == 1)
+        np.testing.assert_array_equal(frames, hdus["CAMWFS_T"][:, 1])   # frame for frame
+    finally:
+        truth.close()
+        poke.close()

@@ -1,0 +1,132 @@
+"""The simulated camera's ground truth (camera.sim.truth): every frame's residual in the
+loop's modes, from the mirror shapes that made that frame."""
+
+import os
+
+import numpy as np
+import pytest
+
+from drivers.base import DriverError
+from drivers.bench.modes import command_to_modes, make_fourier_modes
+from drivers.simcam import SimCamera, bench_config_from
+from streams import Stream
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+NAMES = {"woofer": "dm00disp", "tweeter": "dm01disp", "woofer_sources": "dm00disp_src",
+         "tweeter_sources": "dm01disp_src", "ack": "aol1_loopack", "science": "camsci",
+         "strehl": "strehl", "truth": "aol1_modevalTrue"}
+
+
+@pytest.fixture(scope="module")
+def modes60(mirrors, aperture):
+    """60 modes made on the bench's own optics (the conftest's 60-px pupil)."""
+    return make_fourier_modes(60, mirrors, aperture)
+
+
+def test_a_combination_of_the_modes_gives_back_its_coefficients(modes60, mirrors, aperture):
+    m2c = modes60.m2c[:40]
+    woofer_map, tweeter_map = command_to_modes(m2c, mirrors, aperture)
+    assert woofer_map.shape == (40, 121) and tweeter_map.shape == (40, 2500)
+    coeffs = np.random.default_rng(1).normal(0, 20, 40)
+    np.testing.assert_allclose(tweeter_map @ (coeffs @ m2c), coeffs, atol=1e-3)
+    # a higher mode, orthogonal to these 40 on the pupil, is not mistaken for them
+    np.testing.assert_allclose(tweeter_map @ (20 * modes60.m2c[50]), 0, atol=1e-3)
+    # the woofer's wavefront counts too: a woofer tilt is mostly modes 0 and 1 (tip, tilt)
+    ramp = np.tile(np.linspace(-1, 1, 11), (11, 1))
+    from_woofer = woofer_map @ ramp.ravel()
+    assert np.sum(from_woofer[:2] ** 2) > 0.95 * np.sum(from_woofer ** 2) > 0
+
+
+def test_bad_mode_matrices_are_refused(modes60, mirrors, aperture):
+    with pytest.raises(ValueError, match=r"m2c must be \(n_modes, 2500\)"):
+        command_to_modes(np.zeros((5, 121)), mirrors, aperture)
+    twice = np.vstack([modes60.m2c[:3], modes60.m2c[:1]])
+    with pytest.raises(ValueError, match="4 modes of m2c are not independent"):
+        command_to_modes(twice, mirrors, aperture)
+    nan = modes60.m2c[:3].copy()
+    nan[1, 7] = np.nan
+    with pytest.raises(ValueError, match="NaN or Inf"):
+        command_to_modes(nan, mirrors, aperture)
+
+
+@pytest.fixture
+def streams(tmp_path, monkeypatch):
+    monkeypatch.setenv("MILK_SHM_DIR", str(tmp_path))
+    made = {"dm00disp": Stream.create("dm00disp", (11, 11)),
+            "dm01disp": Stream.create("dm01disp", (50, 50)),
+            "dm00disp_src": Stream.create("dm00disp_src", (12,), np.uint64),
+            "dm01disp_src": Stream.create("dm01disp_src", (12,), np.uint64),
+            "dm01disp10": Stream.create("dm01disp10", (50, 50))}
+    yield made
+    for s in made.values():
+        s.destroy()
+
+
+def test_the_truth_stream_holds_each_frames_residual_in_the_loops_modes(streams, modes60):
+    m2c = modes60.m2c[:40].astype(np.float32)
+    config = bench_config_from({"turbulence_mode": "none", "seed": 1, "pupil_pixels": 60},
+                               2000)
+    cam = SimCamera(config, NAMES, "dm01", lockstep=False, truth_m2c=m2c)
+    cam.open()
+    try:
+        assert cam.status()["truth_rms_nm"] == 0.0
+        truth = Stream.open("aol1_modevalTrue")
+        coeffs = np.zeros(40, np.float32)
+        coeffs[[3, 17]] = [30.0, -12.0]
+        streams["dm01disp"].write((coeffs @ m2c).reshape(50, 50))
+        frame = cam.read(1.0)
+        got, _ = truth.copy_frame()
+        assert truth.shape == (40,) and truth.cnt1 == frame.frame_number
+        np.testing.assert_allclose(got, coeffs, atol=1e-3)
+        assert cam.status()["truth_rms_nm"] == pytest.approx(np.hypot(30, 12), abs=1e-2)
+        streams["dm01disp"].write(np.zeros((50, 50), np.float32))   # the next frame's mirror
+        cam.read(1.0)
+        np.testing.assert_allclose(truth.copy_frame()[0], 0, atol=1e-4)
+        truth.close()
+    finally:
+        cam.close()
+        for name in ("camsci", "strehl", "aol1_modevalTrue"):
+            Stream.open(name).destroy()
+
+
+def test_without_truth_no_stream_is_made(streams):
+    config = bench_config_from({"turbulence_mode": "none", "seed": 1, "pupil_pixels": 60},
+                               2000)
+    cam = SimCamera(config, NAMES, "dm01", lockstep=False)
+    cam.open()
+    try:
+        cam.read(1.0)
+        assert cam.status()["truth_rms_nm"] is None
+        assert not os.path.exists(os.path.join(os.environ["MILK_SHM_DIR"],
+                                               "aol1_modevalTrue.im.shm"))
+    finally:
+        cam.close()
+        for name in ("camsci", "strehl"):
+            Stream.open(name).destroy()
+
+
+def test_the_truth_refuses_a_turbulence_it_cannot_know_and_a_bad_m2c():
+    atmosphere = bench_config_from({"turbulence_mode": "atmosphere"}, 2000)
+    with pytest.raises(DriverError, match="'atmosphere' turbulence is not a DM command"):
+        SimCamera(atmosphere, NAMES, "dm01", truth_m2c=np.zeros((10, 2500), np.float32))
+    lab = bench_config_from({"turbulence_mode": "lab"}, 2000)
+    with pytest.raises(DriverError, match=r"must be \(n_modes, 2500\).*got \(10, 121\)"):
+        SimCamera(lab, NAMES, "dm01", truth_m2c=np.zeros((10, 121), np.float32))
+
+
+def test_the_configuration_names_what_the_truth_needs():
+    from rtc.config import load_config
+    cfg = os.path.join(ROOT, "configs", "magaox.yaml")
+
+    def load(sim, **extra):
+        return load_config(cfg, simulate_hardware=True, check_files=False,
+                           overrides={"camera": {"sim": sim}, **extra})
+
+    from drivers.simcam import check_sim_camera
+    for sim, extra, why in (
+            ({"truth": "yes"}, {}, "camera.sim.truth.*true or false"),
+            ({"truth": True, "turbulence_mode": "atmosphere"}, {}, "'lab' or 'none'"),
+            ({"truth": True}, {"controller": {"m2c": None}}, "controller.m2c set")):
+        with pytest.raises(DriverError, match=why):
+            check_sim_camera(load(sim, **extra))
+    assert check_sim_camera(load({"truth": True})).turbulence_mode == "lab"
