@@ -13,16 +13,9 @@ NAMES = {"woofer": "dm00disp", "tweeter": "dm01disp", "woofer_sources": "dm00dis
 
 
 @pytest.fixture
-def mirrors(tmp_path, monkeypatch):
-    monkeypatch.setenv("MILK_SHM_DIR", str(tmp_path))
-    made = {"dm00disp": Stream.create("dm00disp", (11, 11)),
-            "dm01disp": Stream.create("dm01disp", (50, 50)),
-            "dm00disp_src": Stream.create("dm00disp_src", (12,), np.uint64),
-            "dm01disp_src": Stream.create("dm01disp_src", (12,), np.uint64),
-            "dm01disp10": Stream.create("dm01disp10", (50, 50))}
-    yield made
-    for s in made.values():
-        s.destroy()
+def mirrors(bench_streams):
+    """The mirror streams (the conftest's), under the name these tests give them."""
+    return bench_streams
 
 
 def _camera(**kw):

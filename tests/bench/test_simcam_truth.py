@@ -49,20 +49,7 @@ def test_bad_mode_matrices_are_refused(modes60, mirrors, aperture):
         command_to_modes(nan, mirrors, aperture)
 
 
-@pytest.fixture
-def streams(tmp_path, monkeypatch):
-    monkeypatch.setenv("MILK_SHM_DIR", str(tmp_path))
-    made = {"dm00disp": Stream.create("dm00disp", (11, 11)),
-            "dm01disp": Stream.create("dm01disp", (50, 50)),
-            "dm00disp_src": Stream.create("dm00disp_src", (12,), np.uint64),
-            "dm01disp_src": Stream.create("dm01disp_src", (12,), np.uint64),
-            "dm01disp10": Stream.create("dm01disp10", (50, 50))}
-    yield made
-    for s in made.values():
-        s.destroy()
-
-
-def test_the_truth_stream_holds_each_frames_residual_in_the_loops_modes(streams, modes60):
+def test_the_truth_stream_holds_each_frames_residual_in_the_loops_modes(bench_streams, modes60):
     m2c = modes60.m2c[:40].astype(np.float32)
     config = bench_config_from({"turbulence_mode": "none", "seed": 1, "pupil_pixels": 60},
                                2000)
@@ -73,13 +60,13 @@ def test_the_truth_stream_holds_each_frames_residual_in_the_loops_modes(streams,
         truth = Stream.open("aol1_modevalTrue")
         coeffs = np.zeros(40, np.float32)
         coeffs[[3, 17]] = [30.0, -12.0]
-        streams["dm01disp"].write((coeffs @ m2c).reshape(50, 50))
+        bench_streams["dm01disp"].write((coeffs @ m2c).reshape(50, 50))
         frame = cam.read(1.0)
         got, _ = truth.copy_frame()
         assert truth.shape == (40,) and truth.cnt1 == frame.frame_number
         np.testing.assert_allclose(got, coeffs, atol=1e-3)
         assert cam.status()["truth_rms_nm"] == pytest.approx(np.hypot(30, 12), abs=1e-2)
-        streams["dm01disp"].write(np.zeros((50, 50), np.float32))   # the next frame's mirror
+        bench_streams["dm01disp"].write(np.zeros((50, 50), np.float32))   # the next frame's mirror
         cam.read(1.0)
         np.testing.assert_allclose(truth.copy_frame()[0], 0, atol=1e-4)
         truth.close()
@@ -89,7 +76,7 @@ def test_the_truth_stream_holds_each_frames_residual_in_the_loops_modes(streams,
             Stream.open(name).destroy()
 
 
-def test_without_truth_no_stream_is_made(streams):
+def test_without_truth_no_stream_is_made(bench_streams):
     config = bench_config_from({"turbulence_mode": "none", "seed": 1, "pupil_pixels": 60},
                                2000)
     cam = SimCamera(config, NAMES, "dm01", lockstep=False)
