@@ -137,7 +137,10 @@ def test_the_bench_publishes_each_frames_true_residual_in_the_loops_modes(rtcd_f
         np.testing.assert_allclose(hdus["AOL1_MODEVALTRUE"], np.tile(coeffs, (30, 1)), atol=0.01)
         frames = hdus["AOL1_MODEVALTRUE_T"][:, 1]             # cnt1: the camera frame
         assert np.all(np.diff(frames) == 1)
-        np.testing.assert_array_equal(frames, hdus["CAMWFS_T"][:, 1])   # frame for frame
+        # each stream's recording starts at its next frame, so the two may start a frame
+        # or two apart (the bench runs free here); cnt1 pairs them frame for frame
+        common = np.intersect1d(frames, hdus["CAMWFS_T"][:, 1])
+        assert len(common) >= 27, (frames, hdus["CAMWFS_T"][:, 1])
     finally:
         truth.close()
         poke.close()
