@@ -284,6 +284,7 @@ class SimCamera(CameraDriver):
             except ValueError as exc:
                 raise DriverError(f"camera.sim.truth: controller.m2c: {exc}") from None
             self.truth = np.zeros(len(self.truth_m2c), np.float32)
+            self._truth_woofer = np.zeros_like(self.truth)      # scratch: no per-frame array
             self.truth_stream = Stream.create(self.names["truth"], self.truth.shape, np.float32,
                                               mode=self.stream_mode, cbsize=STREHL_CB_FRAMES)
         self.period_s = 1.0 / self.bench_config.frame_rate_hz
@@ -439,7 +440,7 @@ class SimCamera(CameraDriver):
         if self.truth_stream is not None:     # the mirrors' shapes this frame was made with
             woofer_map, tweeter_map = self._truth_maps
             np.matmul(tweeter_map, self.t_buf.ravel(), out=self.truth)
-            self.truth += woofer_map @ self.w_buf.ravel()
+            self.truth += np.matmul(woofer_map, self.w_buf.ravel(), out=self._truth_woofer)
             self.truth_stream.write(self.truth, atime_ns=now, cnt1=k)
         image = frame.wfs if frame.wfs.dtype == self.dtype else frame.wfs.astype(self.dtype)
         return CameraFrame(image, now, k, 0)
@@ -467,7 +468,7 @@ class SimCamera(CameraDriver):
                 "lockstep_wait_ms_p50": self._median(self._wait_ms),
                 "photons_per_frame": float(self.bench.photons_per_frame) if self.bench else None,
                 "strehl": self._strehl_summary(),
-                "truth_rms_nm": (round(float(np.sqrt(np.sum(self.truth ** 2))), 3)
+                "truth_rms_nm": (round(float(np.linalg.norm(self.truth)), 3)
                                  if self.truth_stream is not None else None)}
 
     def _strehl_summary(self) -> dict | None:
