@@ -33,7 +33,7 @@ import numpy as np
 
 from .metadata import basis_identity_mismatch, without_basis_identity
 
-__all__ = ["ChunkedDataset", "split_indices", "photon_noise", "magnitude_to_flux_scale"]
+__all__ = ["ChunkedDataset", "ConcatDataset", "open_dataset", "split_dataset", "split_indices", "photon_noise", "magnitude_to_flux_scale"]
 
 _LOCAL_HEADER = struct.Struct("<4s5H3L2H")  # zip local file header, 30 bytes
 
@@ -212,6 +212,89 @@ class ChunkedDataset:
             return make_crop_centres(self.frame_shape, float(g["pupil_separation_px"]))
         raise ValueError(f"{self.directory}: geometry has neither crop_centres nor "
                          "pupil_separation_px; give the centres explicitly")
+
+
+class ConcatDataset:
+    """Several datasets of the same bench seen as one (``--data A --data B``).
+
+    It has the interface of :class:`ChunkedDataset` (global indices run through
+    the parts in order). :func:`split_dataset` splits each part on its own, so a
+    frame held out of one dataset stays held out when it is mixed with another.
+
+    Raises
+    ------
+    ValueError
+        If the parts disagree on frame shape, number of modes or geometry (the
+        camera, pupil layout and modes must be the same), naming both folders.
+    """
+
+    def __init__(self, parts):
+        self.parts = list(parts)
+        if not self.parts:
+            raise ValueError("no dataset given")
+        first = self.parts[0]
+        for p in self.parts[1:]:
+            if p.frame_shape != first.frame_shape or p.n_modes != first.n_modes:
+                raise ValueError(f"{p.directory}: frames {p.frame_shape} x {p.n_modes} modes "
+                                 f"differ from {first.directory}: {first.frame_shape} x "
+                                 f"{first.n_modes} modes")
+            if without_basis_identity(p.geometry) != without_basis_identity(first.geometry):
+                raise ValueError(f"{p.directory}: geometry {without_basis_identity(p.geometry)} "
+                                 f"differs from {first.directory}'s: "
+                                 f"{without_basis_identity(first.geometry)}")
+            why = basis_identity_mismatch(p.geometry, first.geometry)
+            if why:
+                raise ValueError(f"{p.directory}: its modes are not those of "
+                                 f"{first.directory}: {why}")
+        self.directory = ",".join(p.directory for p in self.parts)
+        self.files = [f for p in self.parts for f in p.files]
+        self.frame_shape = first.frame_shape
+        self.n_modes = first.n_modes
+        self.geometry = first.geometry
+        self._starts = np.concatenate([[0], np.cumsum([len(p) for p in self.parts])])
+        self.n_frames = int(self._starts[-1])
+        self.coeffs = np.concatenate([p.coeffs for p in self.parts])
+        self.flux = np.concatenate([p.flux for p in self.parts])
+
+    def __len__(self) -> int:
+        return self.n_frames
+
+    def locate(self, index: int) -> tuple[int, int]:
+        """(part number, index inside the part) of a global frame index."""
+        if not 0 <= index < self.n_frames:
+            raise IndexError(f"frame index {index} outside 0..{self.n_frames - 1}")
+        k = int(np.searchsorted(self._starts, index, side="right") - 1)
+        return k, int(index - self._starts[k])
+
+    def frame(self, index: int) -> np.ndarray:
+        k, j = self.locate(int(index))
+        return self.parts[k].frame(j)
+
+    def frames(self, indices) -> np.ndarray:
+        return np.stack([self.frame(i) for i in indices])
+
+    def crop_centres(self):
+        return self.parts[0].crop_centres()
+
+
+def open_dataset(directories, cache_chunks: int = 4):
+    """A :class:`ChunkedDataset` of one folder, a :class:`ConcatDataset` of several."""
+    if isinstance(directories, (str, os.PathLike)):
+        directories = [directories]
+    parts = [ChunkedDataset(d, cache_chunks) for d in directories]
+    return parts[0] if len(parts) == 1 else ConcatDataset(parts)
+
+
+def split_dataset(data, seed: int = 0, fractions=(0.60, 0.15, 0.25)):
+    """:func:`split_indices` of a dataset; of a :class:`ConcatDataset`, each part split
+    on its own (the same as its folder alone) and the global indices joined."""
+    if not isinstance(data, ConcatDataset):
+        return split_indices(len(data), seed, fractions)
+    out = ([], [], [])
+    for start, part in zip(data._starts, data.parts):
+        for got, idx in zip(out, split_indices(len(part), seed, fractions)):
+            got.append(idx + int(start))
+    return tuple(np.concatenate(g).astype(np.int64) for g in out)
 
 
 def split_indices(n: int, seed: int = 0, fractions=(0.60, 0.15, 0.25)):

@@ -51,7 +51,8 @@ import time
 
 import numpy as np
 
-from .dataset import ChunkedDataset, magnitude_to_flux_scale, photon_noise, split_indices
+from .dataset import (ChunkedDataset, ConcatDataset, magnitude_to_flux_scale, open_dataset,
+                      photon_noise, split_dataset)
 from .errors import ModelError
 from .metadata import model_data_mismatch
 from .preprocess import Preprocessor
@@ -308,14 +309,29 @@ def select_features(gram, rhs, rho: float, n_keep: int, step: float = 0.05, prog
     return active
 
 
+def first_of_each_part(data, indices, n: int):
+    """The first ``n`` of ``indices`` in each part of a :class:`ConcatDataset` (of the
+    whole of a single dataset): ``--n-train`` and ``--n-val`` count per ``--data``."""
+    if not isinstance(data, ConcatDataset):
+        return indices[:n]
+    starts = data._starts
+    part = np.searchsorted(starts, indices, side="right") - 1
+    return np.concatenate([indices[part == k][:n] for k in range(len(data.parts))])
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m models.refit",
                                 description=__doc__.split("\n")[0])
-    p.add_argument("--data", required=True, help="directory of *.npz chunks")
+    p.add_argument("--data", required=True, action="append",
+                   help="directory of *.npz chunks; repeat it to mix datasets of the same "
+                        "bench (e.g. rtcd dataset's and rtcd loop-dataset's), each split "
+                        "60/15/25 on its own")
     p.add_argument("--init", required=True, help="trained model.pt or exported .onnx")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--n-train", type=int, help="at most this many training frames (default all)")
-    p.add_argument("--n-val", type=int, default=5000, help="validation frames (default 5000)")
+    p.add_argument("--n-train", type=int,
+                   help="at most this many training frames of each --data (default all)")
+    p.add_argument("--n-val", type=int, default=5000,
+                   help="validation frames of each --data (default 5000)")
     p.add_argument("--ridge", type=float, nargs="+", default=list(DEFAULT_RIDGE),
                    help="ridge values R (rho = R x mean Gram diagonal) to try")
     p.add_argument("--eps-nm", type=float, default=2.0, help="epsilon of the relative loss, nm")
@@ -344,10 +360,11 @@ def main(argv=None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     t0 = time.monotonic()
+    data_name = " --data ".join(args.data)
     try:
-        data = ChunkedDataset(args.data)
+        data = open_dataset(args.data)
     except (OSError, ValueError) as exc:
-        raise SystemExit(f"--data {args.data}: {exc}") from None
+        raise SystemExit(f"--data {data_name}: {exc}") from None
     loader = load_onnx_model if str(args.init).endswith(".onnx") else load_model
     try:
         model, info = loader(args.init)
@@ -359,13 +376,13 @@ def main(argv=None) -> int:
     problem = model_data_mismatch(info.get("modes"), info.get("frame_shape"),
                                   data.frame_shape, data.geometry)
     if problem:
-        raise ValueError(f"--init {args.init}: not a model of {args.data}: {problem}")
-    train_idx, val_idx, _ = split_indices(len(data), seed=args.split_seed)
+        raise ValueError(f"--init {args.init}: not a model of {data_name}: {problem}")
+    train_idx, val_idx, _ = split_dataset(data, seed=args.split_seed)
     if args.n_train:
-        train_idx = train_idx[:args.n_train]
-    val_idx = val_idx[:args.n_val]
+        train_idx = first_of_each_part(data, train_idx, args.n_train)
+    val_idx = first_of_each_part(data, val_idx, args.n_val)
     if len(train_idx) == 0 or len(val_idx) == 0:
-        raise ValueError(f"--data {args.data}: {len(train_idx)} training and {len(val_idx)} "
+        raise ValueError(f"--data {data_name}: {len(train_idx)} training and {len(val_idx)} "
                          f"validation frames; each needs at least one")
     for name in ("model.pt", "model.onnx"):     # --out the --init's folder replaced it
         target = os.path.join(args.out, name)
@@ -404,12 +421,12 @@ def main(argv=None) -> int:
         np.save(os.path.join(args.out, "gram.npy"), gram)
     del gram
     result["init"] = str(args.init)
-    result["data"] = str(args.data)
+    result["data"] = args.data if len(args.data) > 1 else args.data[0]
     result["seconds"] = round(time.monotonic() - t0, 1)
     modes = info["modes"]
     flux = float(np.mean(data.flux))
     training = dict(info.get("training") or {})
-    training.update({"refit": dict(result), "data": str(args.data),
+    training.update({"refit": dict(result), "data": result["data"],
                      "training_flux_photons": flux, "magnitude_range": magnitudes})
     save_model(os.path.join(args.out, "model.pt"), model, params, modes, training)
     export_onnx(model.cpu(), os.path.join(args.out, "model.onnx"), params, {

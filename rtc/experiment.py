@@ -45,6 +45,7 @@ modes could do; no temporal error, no noise).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import os
@@ -168,50 +169,26 @@ def run_once(config: str, condition: Condition, seed: int, iterations: int,
         closed-loop frames) and ``psf_frames``, ``lost`` frames, the
         daemon's lockstep timeouts and its status at the end.
     """
-    if work_root is None and os.path.isdir("/dev/shm"):
-        work_root = "/dev/shm"
-    work = tempfile.mkdtemp(prefix="rtcd-experiment-", dir=work_root)
-    shm, run = os.path.join(work, "shm"), os.path.join(work, "run")
-    os.makedirs(shm)
-    env = dict(os.environ, MILK_SHM_DIR=shm, RTCD_RUNTIME_DIR=run)
     sets = {"camera.sim.turbulence_mode": "lab",
             "camera.sim.seeing_arcsec": condition.seeing_arcsec,
             "camera.sim.wind_mps": condition.wind_mps,
             "camera.sim.nd": condition.nd,
             "camera.sim.seed": int(seed),
             "camera.sim.lockstep": True,
-            "reconstructor.model": os.path.abspath(condition.model),
-            "instance": "experiment"}
+            "reconstructor.model": os.path.abspath(condition.model)}
     sets.update(settings or {})
-    args = ["--config", os.path.abspath(config), "--simulate", "--log-level", "WARNING"]
-    for k, v in sets.items():
-        args += ["--set", f"{k}={json.dumps(v)}"]
-    log_path = os.path.join(work, "rtcd.log")
     n_total = open_iterations + iterations
     measured = np.full(n_total, np.nan, np.float32)
     exact = np.full(n_total, np.nan, np.float32)
     psf_sum = None
     psf_frames = 0
-    try:
-        try:
-            proc, client, log = start_daemon(args, env, "experiment", run, log_path)
-        except RuntimeError as exc:
-            raise RuntimeError(str(exc).split(" (see ")[0] + ": " + _log_tail(log_path)) from None
-        recorder = None
-        lost = 0
-        failure = None
+    recorder = None
+    with simulated_daemon(config, sets, work_root, keep_log=keep_log) as (client, shm):
         try:
             first = int(close_at_frame) - open_iterations + 1 if close_at_frame else None
             recorder = _Recorder(shm, first=first)
             if close_at_frame:
-                try:
-                    client.call("loop", state="close", at_frame=int(close_at_frame))
-                except CommandError as exc:
-                    if exc.code != "too_late":
-                        raise
-                    raise RuntimeError(f"{exc}: the bench ran past frame {close_at_frame} "
-                                       f"before the run could schedule the closing; use a "
-                                       f"larger --close-at-frame") from None
+                close_loop_at(client, close_at_frame)
             n = 0
             close_at = None
             while n < n_total:
@@ -232,12 +209,47 @@ def run_once(config: str, condition: Condition, seed: int, iterations: int,
                     # frames already written before the close took effect are open-loop
                     recorder.last = recorder.strehl.cnt0
             status = client.call("status")
+        finally:
+            lost = recorder.lost if recorder is not None else 0
+            if recorder is not None:
+                recorder.close()
+    cam = status["processes"]["camera"]["driver"]
+    return {"strehl_measured": measured, "strehl_exact": exact,
+            "psf_sum": psf_sum, "psf_frames": psf_frames, "lost": lost,
+            "lockstep_timeouts": cam.get("lockstep_timeouts"),
+            "loop": status.get("loop"),
+            "reconstructor_status": status["processes"]["reconstructor"].get("model")}
+
+
+@contextlib.contextmanager
+def simulated_daemon(config: str, sets: dict, work_root: str | None = None,
+                     keep_log: str | None = None, instance: str = "experiment"):
+    """``rtcd start --config CONFIG --simulate`` with ``--set`` of each of ``sets`` in a
+    private stream and runtime folder (under ``work_root``, default /dev/shm where it
+    exists), removed after; yields (client, stream folder). The daemon is stopped on the
+    way out; any failure inside comes out as a RuntimeError that quotes the daemon's log
+    (copied to ``keep_log`` if given)."""
+    if work_root is None and os.path.isdir("/dev/shm"):
+        work_root = "/dev/shm"
+    work = tempfile.mkdtemp(prefix=f"rtcd-{instance}-", dir=work_root)
+    shm, run = os.path.join(work, "shm"), os.path.join(work, "run")
+    os.makedirs(shm)
+    env = dict(os.environ, MILK_SHM_DIR=shm, RTCD_RUNTIME_DIR=run)
+    args = ["--config", os.path.abspath(config), "--simulate", "--log-level", "WARNING"]
+    for k, v in {**sets, "instance": instance}.items():
+        args += ["--set", f"{k}={json.dumps(v)}"]
+    log_path = os.path.join(work, "rtcd.log")
+    try:
+        try:
+            proc, client, log = start_daemon(args, env, instance, run, log_path)
+        except RuntimeError as exc:
+            raise RuntimeError(str(exc).split(" (see ")[0] + ": " + _log_tail(log_path)) from None
+        failure = None
+        try:
+            yield client, shm
         except Exception as exc:  # noqa: BLE001 - any failure of the run: say what and where
             failure = exc
         finally:
-            if recorder is not None:
-                lost = recorder.lost
-                recorder.close()
             stop_daemon(proc, client, log)
             if keep_log:
                 shutil.copyfile(log_path, keep_log)
@@ -246,12 +258,17 @@ def run_once(config: str, condition: Condition, seed: int, iterations: int,
                                f"{_log_tail(log_path)})") from failure
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    cam = status["processes"]["camera"]["driver"]
-    return {"strehl_measured": measured, "strehl_exact": exact,
-            "psf_sum": psf_sum, "psf_frames": psf_frames, "lost": lost,
-            "lockstep_timeouts": cam.get("lockstep_timeouts"),
-            "loop": status.get("loop"),
-            "reconstructor_status": status["processes"]["reconstructor"].get("model")}
+
+
+def close_loop_at(client, frame: int) -> None:
+    """``loop close --at-frame FRAME``, with a clear error when the bench is already past it."""
+    try:
+        client.call("loop", state="close", at_frame=int(frame))
+    except CommandError as exc:
+        if exc.code != "too_late":
+            raise
+        raise RuntimeError(f"{exc}: the bench ran past frame {frame} before the run could "
+                           f"schedule the closing; use a larger --close-at-frame") from None
 
 
 def _log_tail(path: str, lines: int = 4) -> str:

@@ -8,6 +8,9 @@
     rtcd schema                               every configuration key
     rtcd experiment --config FILE --out DIR --reconstructor NAME=FILE ...
                                               closed-loop runs on the simulated bench
+    rtcd loop-dataset --config FILE --out DIR --reconstructor FILE ...
+                                              training frames and their truth, recorded
+                                              in closed loop on the simulated bench
 
 Stays in the foreground (as systemd wants), logs to stderr, stops on SIGTERM,
 SIGINT or ``rtcctl stop``. Exit codes: 0 clean stop, 2 bad usage or bad
@@ -27,11 +30,17 @@ def main(argv=None) -> int:
     if argv[:1] == ["experiment"]:
         from ..experiment import main as experiment_main
         return experiment_main(argv[1:])
+    if argv[:1] == ["loop-dataset"]:
+        from ..loop_dataset import main as loop_dataset_main
+        return loop_dataset_main(argv[1:])
     ap = argparse.ArgumentParser(prog="rtcd", description="real-time AO controller daemon")
     sub = ap.add_subparsers(dest="command", required=True)
     sub.add_parser("experiment", add_help=False,
                    help="closed-loop experiments on the simulated bench "
                         "(rtcd experiment --help)")
+    sub.add_parser("loop-dataset", add_help=False,
+                   help="training data recorded in closed loop on the simulated bench "
+                        "(rtcd loop-dataset --help)")
     for name, text in (("start", "run the controller"), ("check", "validate a configuration")):
         p = sub.add_parser(name, help=text)
         p.add_argument("--config", required=True, help="instrument YAML file")

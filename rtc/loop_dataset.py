@@ -1,0 +1,422 @@
+"""Training data recorded in closed loop on the simulated bench: ``rtcd loop-dataset``.
+
+``rtcd dataset`` records the frames of random screens put on a flat mirror.
+A running loop never shows the reconstructor such wavefronts: the loop brings
+the controlled modes down and leaves the turbulence beyond them (and whatever
+the reconstructor does not see) at full strength. This command records the
+wavefronts a loop does show. For every condition (seeing, wind, loop gain) and
+every turbulence seed it starts ``rtcd start --simulate`` in lockstep with the
+lab turbulence, the given reconstructor and the simulated camera's ground
+truth (``camera.sim.truth``), closes the loop on a fixed bench frame, and
+records each camera frame of ``camwfs`` with the true residual of that same
+frame in the loop's modes (``<loop>_modevalTrue``, paired by the bench frame
+number). The capture is included unless ``--skip`` leaves it out.
+
+The chunks have the format of :mod:`models.dataset` (``frames``, ``coeffs``:
+the true residual in nm on the modes of ``controller.m2c``, ``flux``,
+``seed``, ``geometry``) plus ``bench_frame``, ``rms_loop_modes_nm`` and
+``condition`` (a JSON string: seeing, wind, gain, ND, seed, reconstructor and
+its sha256, the closing frame and ``--skip``), so they mix with an ``rtcd
+dataset`` set of the same bench: ``python -m models.refit --data data/bench
+--data data/closed_loop`` (each folder split 60/15/25 on its own, so the
+held-out quarter of each stays held out).
+
+Run ``r`` of the grid (wind, then seeing, gain and seed, the last varying
+fastest) writes ``chunk_RRRR_JJ.npz``, each atomically; a run whose chunks
+are all there and were recorded with the same arguments is skipped, so the
+same command resumes an interrupted recording. Chunks of other arguments in
+``--out`` are refused, naming the file.
+
+    rtcd loop-dataset --config configs/magaox.yaml --out data/closed_loop \\
+        --reconstructor models/shipped/cnn.onnx --seeing 0.55 0.7 1.1 --wind 18 36 \\
+        --seed 200 --repeats 3 --frames 2000
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import hashlib
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+FORMAT_NAME = "rtcd.loop-dataset"
+SEED_DEFAULT = 200
+"""First turbulence seed: away from ``rtcd experiment``'s (100 on), so the grid that
+scores a model trained on these frames never runs on the turbulence it was fitted to."""
+RUN_KEYS = ("camera.sim.seeing_arcsec", "camera.sim.wind_mps", "camera.sim.nd",
+            "camera.sim.seed", "camera.sim.lockstep", "camera.sim.turbulence_mode",
+            "camera.sim.truth", "camera.cbsize", "reconstructor.model", "controller.gain",
+            "instance")
+"""Keys each run sets itself: a --set of one is refused (the chunks would name other values)."""
+CAMERA_CB_FRAMES = 1024
+"""Circular buffer of ``camwfs`` during a recording: frames this process may lag behind."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="rtcd loop-dataset", description=__doc__.split("\n")[0])
+    p.add_argument("--config", required=True, help="instrument YAML (run with --simulate)")
+    p.add_argument("--out", required=True, help="output folder of the chunks")
+    p.add_argument("--reconstructor", required=True, metavar="FILE",
+                   help="the model that runs the loop (.onnx or linear .npz)")
+    p.add_argument("--seeing", type=float, nargs="+", default=[0.55, 0.7, 1.1],
+                   help="arcsec at 500 nm")
+    p.add_argument("--wind", type=float, nargs="+", default=[18.0, 36.0], help="m/s")
+    p.add_argument("--gain", type=float, nargs="+", default=None,
+                   help="loop gains (default: the configuration's controller.gain)")
+    p.add_argument("--nd", type=float, default=2.0, help="ND filter (2: the training flux)")
+    p.add_argument("--seed", type=int, default=SEED_DEFAULT,
+                   help=f"first turbulence seed (default {SEED_DEFAULT}, away from rtcd "
+                        f"experiment's)")
+    p.add_argument("--repeats", type=int, default=2, help="turbulence seeds per condition")
+    p.add_argument("--frames", type=int, default=2000, help="frames recorded per run")
+    p.add_argument("--skip", type=int, default=0,
+                   help="closed-loop frames left out after the closing (0: keep the capture)")
+    p.add_argument("--close-at-frame", type=int, default=500, metavar="K",
+                   help="bench frame on which the loop closes")
+    p.add_argument("--chunk", type=int, default=1000, help="frames per chunk file")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one configuration value for every run (VALUE is YAML)")
+    p.add_argument("--work-dir", default=None,
+                   help="where each run's stream folder goes (default /dev/shm)")
+    return p
+
+
+def check_arguments(args, settings: dict) -> str | None:
+    """What is wrong with the numbers and paths, before any configuration is read."""
+    for name, value, lo in (("--repeats", args.repeats, 1), ("--frames", args.frames, 1),
+                            ("--chunk", args.chunk, 1), ("--skip", args.skip, 0),
+                            ("--close-at-frame", args.close_at_frame, 1),
+                            ("--seed", args.seed, 0)):
+        if value < lo:
+            return f"{name} {value}: expected >= {lo}"
+    for name, values, lo in (("--seeing", args.seeing, 0.0), ("--wind", args.wind, None),
+                             ("--gain", args.gain or [], 0.0)):
+        for v in values:
+            if not np.isfinite(v) or (lo is not None and v <= lo) or v < 0:
+                return f"{name} {v:g}: expected a finite number " + (
+                    "> 0" if lo is not None else ">= 0")
+    if args.gain and max(args.gain) > 1.0:
+        return f"--gain {max(args.gain):g}: a loop gain above 1 diverges"
+    if not os.path.isfile(args.reconstructor):
+        return f"--reconstructor {args.reconstructor}: not a file"
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        return f"--out {args.out}: exists and is not a folder"
+    if args.work_dir is not None and not os.path.isdir(args.work_dir):
+        return f"--work-dir {args.work_dir}: no such folder"
+    owned = sorted(k for k in settings if k in RUN_KEYS)
+    if owned:
+        return (f"--set {owned[0]}: each run sets it (--seeing, --wind, --gain, --nd, --seed, "
+                f"--reconstructor); it cannot be set for all of them")
+    return None
+
+
+def file_sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def grid(args, default_gain: float) -> list:
+    """The runs, in order: dicts of seeing, wind, gain, nd and seed."""
+    gains = args.gain or [default_gain]
+    return [{"seeing_arcsec": float(s), "wind_mps": float(w), "gain": float(g),
+             "nd": float(args.nd), "seed": int(args.seed + i)}
+            for w in args.wind for s in args.seeing for g in gains
+            for i in range(args.repeats)]
+
+
+def run_condition(run: dict, args, model_sha: str) -> dict:
+    """What a run's chunks carry and a resumed run must find again."""
+    return {**run, "reconstructor": os.path.abspath(args.reconstructor),
+            "reconstructor_sha256": model_sha, "close_at_frame": int(args.close_at_frame),
+            "skip": int(args.skip), "frames": int(args.frames), "chunk": int(args.chunk)}
+
+
+def chunk_paths(out_dir: str, r: int, frames: int, chunk: int) -> list:
+    return [os.path.join(out_dir, f"chunk_{r:04d}_{j:02d}.npz")
+            for j in range(-(-frames // chunk))]
+
+
+def stored_condition(path: str) -> dict | None:
+    """The ``condition`` a chunk was recorded with, or None when it cannot be read."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return json.loads(str(z["condition"]))
+    except (OSError, KeyError, ValueError, EOFError) as exc:
+        del exc
+        return None
+
+
+def check_out(out_dir: str, conditions: list, geometry: dict) -> list:
+    """Which runs are already complete in ``out_dir`` (list of booleans).
+
+    Raises ValueError naming a chunk that belongs to another recording (other
+    arguments, reconstructor file or bench) or a chunk file the grid does not
+    write; a run with some of its chunks only is recorded again.
+    """
+    from models.metadata import without_basis_identity
+    expected = {}
+    for r, cond in enumerate(conditions):
+        for path in chunk_paths(out_dir, r, cond["frames"], cond["chunk"]):
+            expected[os.path.abspath(path)] = cond
+    for path in sorted(glob.glob(os.path.join(out_dir, "*.npz"))):
+        if path.endswith(".tmp.npz"):
+            continue
+        cond = expected.get(os.path.abspath(path))
+        if cond is None:
+            raise ValueError(f"{path}: not a chunk of this recording (another --frames, "
+                             f"--chunk or grid?): record into another --out, or remove it")
+        got = stored_condition(path)
+        if got is None:
+            raise ValueError(f"{path}: unreadable chunk (no condition): remove it to record "
+                             f"its run again")
+        if got != json.loads(json.dumps(cond)):
+            diff = sorted(k for k in set(got) | set(cond) if got.get(k) != cond.get(k))
+            raise ValueError(f"{path}: recorded with other {', '.join(diff)} than this "
+                             f"command's: record into another --out, or remove it")
+        with np.load(path, allow_pickle=False) as z:
+            got_geometry = json.loads(str(z["geometry"]))
+        if without_basis_identity(got_geometry) != without_basis_identity(
+                json.loads(json.dumps(geometry))) or got_geometry.get("m2c_sha256") != \
+                geometry.get("m2c_sha256"):
+            raise ValueError(f"{path}: recorded on another bench geometry or modes "
+                             f"(controller.m2c, camera): record into another --out")
+    return [all(os.path.exists(p) for p in chunk_paths(out_dir, r, c["frames"], c["chunk"]))
+            for r, c in enumerate(conditions)]
+
+
+class PairedRecorder:
+    """Each ``camwfs`` frame with the bench's truth of the same bench frame.
+
+    Both streams have circular buffers, so frames written while this process
+    was not scheduled are fetched from them; a frame missing from either
+    buffer is an error (the recording must be every frame of the run).
+    """
+
+    def __init__(self, directory: str, camera: str, truth: str, timeout_s: float = 60.0):
+        from streams import Reader, Stream
+        self.reader = Reader.wait_for(camera, timeout_s, directory=directory)
+        self.camera = self.reader.stream
+        self.truth = Stream.wait_open(truth, timeout_s, directory=directory)
+        if self.camera.cb_records is None or self.truth.cb_records is None:
+            raise RuntimeError(f"{camera} and {truth} need circular buffers")
+        self.last = self.camera.cnt0
+        self._image = np.empty(self.camera.shape, self.camera.dtype)
+        self._value = np.empty(self.truth.shape, np.float32)
+
+    def _truth_of(self, frame: int):
+        """The truth written with cnt1 = ``frame``: its cnt0 is found from the newest
+        record (one truth per bench frame), then checked."""
+        slot = self.truth.cb_index
+        rec = self.truth.cb_records[slot]
+        cnt0 = int(rec["cnt0"]) - (int(rec["cnt1"]) - frame)
+        got = self.truth.read_cb(cnt0, self._value)
+        if got is None or int(got[1]) != frame:
+            return None
+        return got[0]
+
+    def pairs(self, timeout_s: float):
+        """Block for new camera frames; yield (bench frame, image, truth) of each."""
+        c = self.reader.wait(timeout_s)
+        for k in range(self.last + 1, c + 1):
+            got = self.camera.read_cb(k, self._image)
+            if got is None:
+                raise RuntimeError(f"camera frame {k} was overwritten in the circular buffer "
+                                   f"before it could be recorded")
+            frame = int(got[1])
+            truth = self._truth_of(frame)
+            if truth is None:
+                raise RuntimeError(f"no truth for bench frame {frame} in the circular buffer")
+            yield frame, got[0], truth
+        self.last = max(self.last, c)
+
+    def close(self) -> None:
+        self.reader.close()
+        self.truth.close()
+
+
+def record_run(config: str, cond: dict, settings: dict, loop: str, camera: str,
+               work_root: str | None = None, frame_timeout_s: float = 30.0):
+    """One run through a fresh ``rtcd start --simulate``; (frames, truth, bench frames)."""
+    from .experiment import close_loop_at, simulated_daemon
+    sets = {"camera.sim.turbulence_mode": "lab", "camera.sim.truth": True,
+            "camera.sim.seeing_arcsec": cond["seeing_arcsec"],
+            "camera.sim.wind_mps": cond["wind_mps"], "camera.sim.nd": cond["nd"],
+            "camera.sim.seed": cond["seed"], "camera.sim.lockstep": True,
+            "camera.cbsize": CAMERA_CB_FRAMES, "controller.gain": cond["gain"],
+            "reconstructor.model": cond["reconstructor"], **settings}
+    first = cond["close_at_frame"] + 1 + cond["skip"]
+    n = cond["frames"]
+    frames = numbers = truth = None
+    recorder = None
+    with simulated_daemon(config, sets, work_root, instance="loopdata") as (client, shm):
+        try:
+            recorder = PairedRecorder(shm, camera, f"{loop}_modevalTrue")
+            close_loop_at(client, cond["close_at_frame"])
+            got = 0
+            while got < n:
+                for frame, image, value in recorder.pairs(frame_timeout_s):
+                    if frame < first or got >= n:
+                        continue
+                    if frame != first + got:
+                        raise RuntimeError(f"bench frame {frame} came where {first + got} "
+                                           f"was expected")
+                    if frames is None:
+                        frames = np.empty((n,) + image.shape, image.dtype)
+                        truth = np.empty((n,) + value.shape, np.float32)
+                        numbers = np.empty(n, np.int64)
+                    frames[got], truth[got], numbers[got] = image, value, frame
+                    got += 1
+        finally:
+            if recorder is not None:
+                recorder.close()
+    return frames, truth, numbers
+
+
+def write_chunks(paths: list, frames, truth, numbers, flux: float, seed: int,
+                 geometry: dict, condition: dict, chunk: int) -> None:
+    """The run's chunks, each written to a temporary name and renamed."""
+    geometry_json = np.array(json.dumps(geometry, sort_keys=True))
+    condition_json = np.array(json.dumps(condition, sort_keys=True))
+    for j, path in enumerate(paths):
+        s = slice(j * chunk, (j + 1) * chunk)
+        tmp = path + ".tmp.npz"
+        try:
+            np.savez(tmp, frames=frames[s], coeffs=truth[s], flux=np.float64(flux),
+                     seed=np.int64(seed), geometry=geometry_json, condition=condition_json,
+                     bench_frame=numbers[s],
+                     rms_loop_modes_nm=np.linalg.norm(truth[s], axis=1).astype(np.float32))
+            os.replace(tmp, path)
+        except BaseException:       # interrupted or failed: no partial chunk stays
+            if os.path.exists(tmp):
+                os.remove(tmp)
+            raise
+
+
+def _check_bench(cfg: dict, args, conditions: list) -> str | None:
+    """What would make a run fail, found before the first one starts."""
+    import copy
+
+    from drivers.base import DriverError
+    from drivers.simcam import check_sim_camera
+
+    from .config import ConfigError, check_config, check_model_fits
+    if cfg["camera"]["driver"] != "sim":
+        return "the camera of this configuration is not the simulated bench"
+    if not cfg["controller"].get("m2c"):
+        return ("controller.m2c is not set: the truth is in its modes (rtcd calibrate "
+                "--simulate makes it)")
+    for cond in conditions:
+        trial = copy.deepcopy(cfg)
+        trial["camera"]["sim"] = {**(trial["camera"]["sim"] or {}), "turbulence_mode": "lab",
+                                  "truth": True, "seeing_arcsec": cond["seeing_arcsec"],
+                                  "wind_mps": cond["wind_mps"], "nd": cond["nd"]}
+        trial["controller"]["gain"] = cond["gain"]
+        try:
+            check_sim_camera(trial)
+            check_config(trial)
+        except (DriverError, ConfigError) as exc:
+            return (f"--seeing {cond['seeing_arcsec']:g} --wind {cond['wind_mps']:g} "
+                    f"--gain {cond['gain']:g}: {exc}")
+    m2c = np.load(cfg["controller"]["m2c"], mmap_mode="r")
+    try:
+        check_model_fits(cfg, args.reconstructor, int(m2c.shape[0]), key="--reconstructor",
+                         m2c=m2c)
+    except ConfigError as exc:
+        return str(exc)
+    return None
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    import signal
+
+    from .experiment import Terminated, _raise_interrupt
+    signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        return _main(args)
+    except KeyboardInterrupt as exc:
+        how = "SIGTERM" if isinstance(exc, Terminated) else "Ctrl-C"
+        print(f"rtcd loop-dataset: stopped by {how}; the complete runs are kept in "
+              f"{args.out} and the same command resumes", file=sys.stderr)
+        return 143 if isinstance(exc, Terminated) else 130
+
+
+def _main(args) -> int:
+    from .cli.rtcd import parse_overrides, parse_set_items
+    from .config import ConfigError, load_config
+    from .dataset import dataset_geometry
+    try:
+        settings = dict(parse_set_items(args.set))
+        overrides = parse_overrides(args.set) or {}
+    except ValueError as exc:
+        print(f"rtcd loop-dataset: {exc}", file=sys.stderr)
+        return 2
+    problem = check_arguments(args, settings)
+    if problem:
+        print(f"rtcd loop-dataset: {problem}", file=sys.stderr)
+        return 2
+    try:
+        cfg = load_config(args.config, simulate_hardware=True, overrides=overrides)
+    except ConfigError as exc:
+        print(f"rtcd loop-dataset: bad configuration: {exc}", file=sys.stderr)
+        return 2
+    runs = grid(args, float(cfg["controller"]["gain"]))
+    problem = _check_bench(cfg, args, runs)
+    if problem:
+        print(f"rtcd loop-dataset: {problem}", file=sys.stderr)
+        return 2
+    from drivers.bench.optics import photons_per_frame
+    sim = cfg["camera"]["sim"] or {}
+    flux = photons_per_frame(sim.get("magnitude", 0.0), args.nd, cfg["camera"]["rate_hz"])
+    m2c = np.load(cfg["controller"]["m2c"])
+    geometry = dataset_geometry(cfg["camera"]["shape"], int(m2c.shape[0]), 1600, m2c)
+    model_sha = file_sha256(args.reconstructor)
+    conditions = [run_condition(r, args, model_sha) for r in runs]
+    try:
+        done = check_out(args.out, conditions, geometry) if os.path.isdir(args.out) else \
+            [False] * len(conditions)
+    except ValueError as exc:
+        print(f"rtcd loop-dataset: {exc}", file=sys.stderr)
+        return 1
+    os.makedirs(args.out, exist_ok=True)
+    t0 = time.monotonic()
+    written = 0
+    for r, cond in enumerate(conditions):
+        label = (f"[{r + 1}/{len(conditions)}] seeing {cond['seeing_arcsec']:g} wind "
+                 f"{cond['wind_mps']:g} gain {cond['gain']:g} seed {cond['seed']}")
+        if done[r]:
+            print(f"{label}: already recorded", file=sys.stderr)
+            continue
+        t_run = time.monotonic()
+        try:
+            frames, truth, numbers = record_run(args.config, cond, settings, cfg["loop"],
+                                                cfg["camera"]["stream"], args.work_dir)
+        except RuntimeError as exc:
+            print(f"rtcd loop-dataset: {label} failed: {exc}; the complete runs are kept "
+                  f"(the same command resumes)", file=sys.stderr)
+            return 1
+        write_chunks(chunk_paths(args.out, r, cond["frames"], cond["chunk"]), frames, truth,
+                     numbers, flux, cond["seed"], geometry, cond, cond["chunk"])
+        written += 1
+        rms = np.linalg.norm(truth, axis=1)
+        print(f"{label}: {len(frames)} frames, true residual median {np.median(rms):.1f} nm "
+              f"(first 100: {np.median(rms[:100]):.1f}), {time.monotonic() - t_run:.0f} s",
+              file=sys.stderr, flush=True)
+    summary = {"format": FORMAT_NAME, "runs": len(conditions), "runs_written": written,
+               "runs_skipped": len(conditions) - written,
+               "frames": int(sum(c["frames"] for c in conditions)),
+               "reconstructor": os.path.abspath(args.reconstructor), "flux": flux,
+               "seconds": round(time.monotonic() - t0, 1),
+               "conditions": conditions}
+    with open(os.path.join(args.out, "dataset.json"), "w") as f:
+        json.dump(summary, f, indent=1)
+    print(json.dumps({k: v for k, v in summary.items() if k != "conditions"}))
+    return 0

@@ -1,0 +1,116 @@
+"""rtcd loop-dataset: camera frames and their true residual, recorded in closed loop."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from rtc_helpers import write_bench_config
+
+pytest.importorskip("hcipy")
+
+
+def _rtcd(*args, timeout=600):
+    return subprocess.run([sys.executable, "-m", "rtc.cli.rtcd", *args], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+@pytest.fixture
+def calibrated(tmp_path):
+    cfg = write_bench_config(tmp_path / "bench.yaml", lab_modes=60)
+    r = _rtcd("calibrate", "--config", cfg, "--out", str(tmp_path / "cal"), "--modes", "60",
+              "--average", "2", "--validation", "20", timeout=300)
+    assert r.returncode == 0, r.stderr
+    return cfg, str(tmp_path / "cal")
+
+
+def test_a_closed_loop_recording_pairs_each_frame_with_its_truth_and_resumes(
+        rtc_env, calibrated, tmp_path):
+    cfg, cal = calibrated
+    out = tmp_path / "loop"
+    cmd = ["loop-dataset", "--config", cfg, "--out", str(out),
+           "--reconstructor", os.path.join(cal, "linear.npz"), "--seeing", "0.3",
+           "--wind", "18", "--repeats", "1", "--frames", "120", "--chunk", "50",
+           "--close-at-frame", "40", "--work-dir", rtc_env["root"]]
+    r = _rtcd(*cmd)
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert summary["runs_written"] == 1 and summary["frames"] == 120
+    names = sorted(os.listdir(out))
+    assert names == ["chunk_0000_00.npz", "chunk_0000_01.npz", "chunk_0000_02.npz",
+                     "dataset.json"]
+    chunks = [np.load(out / n) for n in names[:3]]
+    frames = np.concatenate([c["bench_frame"] for c in chunks])
+    # every frame from the first closed-loop one on, in order, none missing
+    np.testing.assert_array_equal(frames, np.arange(41, 161))
+    truth = np.concatenate([c["coeffs"] for c in chunks])
+    assert truth.shape == (120, 60) and np.isfinite(truth).all()
+    images = np.concatenate([c["frames"] for c in chunks])
+    assert images.shape[0] == 120 and images.dtype == np.uint16
+    assert len({images[i].tobytes() for i in range(0, 120, 10)}) == 12   # frames, not copies
+    rms = np.linalg.norm(truth, axis=1)
+    np.testing.assert_allclose(np.concatenate([c["rms_loop_modes_nm"] for c in chunks]), rms,
+                               rtol=1e-5)
+    # the capture is in it: the loop brings the residual of its modes down
+    assert np.median(rms[:3]) > 2 * np.median(rms[-40:]), rms
+    cond = json.loads(str(chunks[0]["condition"]))
+    assert cond["seeing_arcsec"] == 0.3 and cond["wind_mps"] == 18 and cond["seed"] == 200
+    assert cond["gain"] == 0.4 and cond["close_at_frame"] == 40 and cond["skip"] == 0
+    # mixable with rtcd dataset's chunks: the same geometry and modes
+    from models.dataset import open_dataset
+    from rtc.dataset import dataset_geometry
+    data = open_dataset(str(out))
+    assert len(data) == 120 and data.n_modes == 60
+    m2c = np.load(os.path.join(cal, "m2c.npy"))
+    assert data.geometry["m2c_sha256"] == dataset_geometry((120, 120), 60, 1600,
+                                                           m2c)["m2c_sha256"]
+    assert float(chunks[0]["flux"]) > 0
+    # the same command again: nothing recorded, nothing changed
+    stamps = [os.stat(out / n).st_mtime_ns for n in names[:3]]
+    r = _rtcd(*cmd)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "already recorded" in r.stderr
+    assert json.loads(r.stdout.strip().splitlines()[-1])["runs_skipped"] == 1
+    assert [os.stat(out / n).st_mtime_ns for n in names[:3]] == stamps
+    # other arguments into the same folder: refused, naming the chunk and what differs
+    r = _rtcd(*cmd, "--gain", "0.3")
+    assert r.returncode == 1
+    assert "chunk_0000_00.npz" in r.stderr and "gain" in r.stderr, r.stderr
+    # a run interrupted between its chunks is recorded again
+    os.remove(out / names[2])
+    r = _rtcd(*cmd)
+    assert r.returncode == 0 and sorted(os.listdir(out)) == names, r.stderr[-2000:]
+    assert not [n for n in os.listdir(rtc_env["root"]) if n.startswith("rtcd-loopdata")]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--gain", "1.5"], "--gain 1.5: a loop gain above 1"),
+    (["--gain", "0"], "--gain 0: expected a finite number > 0"),
+    (["--frames", "0"], "--frames 0: expected >= 1"),
+    (["--seeing", "-1"], "--seeing -1"),
+    (["--set", "camera.sim.seed=3"], "--set camera.sim.seed: each run sets it"),
+    (["--set", "controller.gain=0.3"], "--set controller.gain: each run sets it"),
+])
+def test_bad_arguments_are_refused_before_any_bench_starts(tmp_path, args, message):
+    model = tmp_path / "m.npz"
+    model.write_bytes(b"x")
+    r = _rtcd("loop-dataset", "--config", "configs/magaox.yaml", "--out",
+              str(tmp_path / "o"), "--reconstructor", str(model), *args, timeout=60)
+    assert r.returncode == 2 and message in r.stderr, r.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_missing_model_and_a_foreign_chunk_are_named(tmp_path):
+    r = _rtcd("loop-dataset", "--config", "configs/magaox.yaml", "--out", str(tmp_path / "o"),
+              "--reconstructor", str(tmp_path / "none.onnx"), timeout=60)
+    assert r.returncode == 2 and "none.onnx: not a file" in r.stderr
+    from rtc.loop_dataset import check_out
+    (tmp_path / "o").mkdir()
+    np.savez(tmp_path / "o" / "chunk_00000.npz", frames=np.zeros((1, 2, 2)))
+    cond = {"frames": 10, "chunk": 10}
+    with pytest.raises(ValueError, match="chunk_00000.npz: not a chunk of this recording"):
+        check_out(str(tmp_path / "o"), [cond], {})
+    assert check_out(str(tmp_path / "none"), [cond], {}) == [False]
