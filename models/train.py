@@ -63,7 +63,8 @@ from torch.utils.data import DataLoader, Dataset
 from torch.utils.data.distributed import DistributedSampler
 
 from .cnn import UNetReconstructor, load_model, load_onnx_model, relative_loss, save_model
-from .dataset import ChunkedDataset, magnitude_to_flux_scale, photon_noise, split_indices
+from .dataset import (ChunkedDataset, magnitude_to_flux_scale, open_dataset, photon_noise,
+                      split_dataset)
 from .errors import ModelError
 from .metadata import mode_description, model_data_mismatch, utc_now
 from .preprocess import (PreprocessParams, Preprocessor, pupil_mask_from_images,
@@ -119,7 +120,9 @@ class FrameDataset(Dataset):
 # ---------------------------------------------------------------- arguments
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m models.train", description=__doc__.split("\n")[0])
-    p.add_argument("--data", required=True, help="directory of *.npz chunks")
+    p.add_argument("--data", required=True, action="append",
+                   help="directory of *.npz chunks; repeat it to mix datasets of the same "
+                        "bench, each split 60/15/25 on its own")
     p.add_argument("--out", required=True, help="output directory (checkpoints, model, curves)")
     p.add_argument("--epochs", type=int, default=30, help="total number of epochs (default 30)")
     p.add_argument("--batch-size", type=int, default=32, help="samples per step per process")
@@ -413,7 +416,7 @@ def _build(args, data: ChunkedDataset, train_idx, checkpoint):
         problem = model_data_mismatch(info.get("modes"), info.get("frame_shape"),
                                       data.frame_shape, data.geometry)
         if problem:
-            raise ValueError(f"--init {args.init}: not a model of {args.data}: {problem}")
+            raise ValueError(f"--init {args.init}: not a model of {_data_name(args)}: {problem}")
         have = model.config["channels"]
         if args.channels and list(args.channels) != have:
             if len(args.channels) <= len(have) or list(args.channels[:len(have)]) != have:
@@ -443,6 +446,16 @@ def _build(args, data: ChunkedDataset, train_idx, checkpoint):
     model = UNetReconstructor(data.n_modes, args.crop_size, args.channels, valid_mask=mask,
                               output_scale=std)
     return params, model, modes
+
+
+def _data_name(args) -> str:
+    return " --data ".join(args.data)
+
+
+def _data_paths(args):
+    """The absolute --data folder (a list of them when several are mixed)."""
+    paths = [os.path.abspath(d) for d in args.data]
+    return paths[0] if len(paths) == 1 else paths
 
 
 def dataset_identity(data: ChunkedDataset) -> dict:
@@ -486,8 +499,9 @@ def _check_args(parser, args) -> None:
         parser.error(f"--magnitude-range needs finite MIN <= MAX, got {args.magnitude_range}")
     if os.path.exists(args.out) and not os.path.isdir(args.out):
         parser.error(f"--out {args.out}: exists and is not a folder")
-    if not os.path.isdir(args.data):
-        parser.error(f"--data {args.data}: no such folder of dataset chunks")
+    for folder in args.data:
+        if not os.path.isdir(folder):
+            parser.error(f"--data {folder}: no such folder of dataset chunks")
 
 
 def train(argv=None) -> int:
@@ -538,10 +552,10 @@ def _train(args, d: _Dist) -> int:
                             f"not used: the checkpoint's preprocessing and modes are kept")
         else:
             _log(d, f"resume: no checkpoint in {args.out}, starting from scratch")
-    data = ChunkedDataset(args.data)
-    train_idx, val_idx, test_idx = split_indices(len(data), seed=args.split_seed)
+    data = open_dataset(args.data)
+    train_idx, val_idx, test_idx = split_dataset(data, seed=args.split_seed)
     if min(len(train_idx), len(val_idx), len(test_idx)) == 0:
-        raise ValueError(f"--data {args.data}: {len(data)} frames split into {len(train_idx)} "
+        raise ValueError(f"--data {_data_name(args)}: {len(data)} frames split into {len(train_idx)} "
                          f"training, {len(val_idx)} validation and {len(test_idx)} test "
                          f"frames; each needs at least one (give at least 4 frames)")
     identity = dataset_identity(data)
@@ -549,10 +563,10 @@ def _train(args, d: _Dist) -> int:
         saved = checkpoint["data"]
         if saved["n_frames"] != len(data):
             raise SystemExit(f"resume: checkpoint was made on {saved['n_frames']} "
-                             f"frames, {args.data} has {len(data)}")
+                             f"frames, {_data_name(args)} has {len(data)}")
         if "identity" in saved and saved["identity"] != identity:
             raise ValueError(f"resume: the checkpoint was made on another dataset "
-                             f"({saved.get('path')}) than --data {args.data}: its chunks, "
+                             f"({saved.get('path')}) than --data {_data_name(args)}: its chunks, "
                              f"seeds, modes or geometry differ")
         if checkpoint["batch"] and len(checkpoint["ranks"]) != d.world:
             raise ValueError(f"resume: the checkpoint stopped inside an epoch with "
@@ -594,7 +608,7 @@ def _train(args, d: _Dist) -> int:
                 f"step {step}")
     else:
         torch.manual_seed(args.seed + 1000 * d.rank)
-    training_info = {"data": os.path.abspath(args.data), "n_train": len(train_set),
+    training_info = {"data": _data_paths(args), "n_train": len(train_set),
                      "n_val": len(val_set), "n_test": len(test_set),
                      "training_flux_photons": float(np.mean(data.flux)),
                      "magnitude_range": list(magnitudes) if magnitudes else None,
@@ -627,7 +641,7 @@ def _train(args, d: _Dist) -> int:
                 "dark": None if params.dark is None else torch.from_numpy(params.dark),
                 "modes": modes, "saved": utc_now(),
                 "data": {"n_frames": len(data), "identity": identity,
-                         "path": os.path.abspath(args.data)},
+                         "path": _data_paths(args)},
             }, ckpt_path)
         d.barrier()
 

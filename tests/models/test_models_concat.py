@@ -112,3 +112,21 @@ def test_refit_on_two_folders_counts_validation_per_folder(two_sets, tmp_path, c
     single = json.loads((one / "refit.json").read_text())
     assert single["n_train"] == 240 and single["n_val"] == 20 and single["data"] == a
     capsys.readouterr()
+
+
+def test_train_on_two_folders_splits_each_and_a_resume_must_find_both(two_sets, tmp_path,
+                                                                     capsys):
+    pytest.importorskip("torch")
+    from models.train import train
+    a, b = two_sets
+    out = tmp_path / "run"
+    tiny = ["--channels", "4", "8", "--threads", "1", "--log-every", "50"]
+    assert train(["--data", a, "--data", b, "--out", str(out), "--epochs", "1", *tiny]) == 0
+    info = json.loads((out / "config.json").read_text())["training"]
+    assert info["data"] == [os.path.abspath(a), os.path.abspath(b)]
+    assert (info["n_train"], info["n_val"], info["n_test"]) == (240 + 120, 60 + 30, 100 + 50)
+    with pytest.raises(SystemExit, match="checkpoint was made on 600 frames"):
+        train(["--data", a, "--out", str(out), "--epochs", "2", "--resume", *tiny])
+    with pytest.raises(SystemExit):
+        train(["--data", a, "--data", str(tmp_path / "none"), "--out", str(tmp_path / "x")])
+    assert "--data " + str(tmp_path / "none") in capsys.readouterr().err
