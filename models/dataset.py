@@ -170,10 +170,7 @@ class ChunkedDataset:
 
     def locate(self, index: int) -> tuple[int, int]:
         """(chunk number, index inside the chunk) of a global frame index."""
-        if not 0 <= index < self.n_frames:
-            raise IndexError(f"frame index {index} outside 0..{self.n_frames - 1}")
-        k = int(np.searchsorted(self._starts, index, side="right") - 1)
-        return k, int(index - self._starts[k])
+        return _locate(self._starts, index)
 
     def _chunk_frames(self, k: int) -> np.ndarray:
         if self._frames[k] is not None:
@@ -261,10 +258,7 @@ class ConcatDataset:
 
     def locate(self, index: int) -> tuple[int, int]:
         """(part number, index inside the part) of a global frame index."""
-        if not 0 <= index < self.n_frames:
-            raise IndexError(f"frame index {index} outside 0..{self.n_frames - 1}")
-        k = int(np.searchsorted(self._starts, index, side="right") - 1)
-        return k, int(index - self._starts[k])
+        return _locate(self._starts, index)
 
     def frame(self, index: int) -> np.ndarray:
         k, j = self.locate(int(index))
@@ -295,6 +289,15 @@ def split_dataset(data, seed: int = 0, fractions=(0.60, 0.15, 0.25)):
         for got, idx in zip(out, split_indices(len(part), seed, fractions)):
             got.append(idx + int(start))
     return tuple(np.concatenate(g).astype(np.int64) for g in out)
+
+
+def _locate(starts: np.ndarray, index: int) -> tuple[int, int]:
+    """(piece, index inside it) of global frame ``index``; ``starts`` the pieces' first
+    indices, then the total."""
+    if not 0 <= index < starts[-1]:
+        raise IndexError(f"frame index {index} outside 0..{int(starts[-1]) - 1}")
+    k = int(np.searchsorted(starts, index, side="right") - 1)
+    return k, int(index - starts[k])
 
 
 def split_indices(n: int, seed: int = 0, fractions=(0.60, 0.15, 0.25)):
