@@ -95,7 +95,8 @@ def _features(model, images, torch):
 def refit_last_layer(model, data: ChunkedDataset, params, train_idx, val_idx,
                      ridge=DEFAULT_RIDGE, eps_nm: float = 2.0, batch: int = 500,
                      progress=None, magnitude_range=None, seed: int = 0,
-                     n_pixels: int | None = None, prune_progress=None) -> dict:
+                     n_pixels: int | None = None, prune_progress=None, weights=None,
+                     parts=None) -> dict:
     """Refit ``model.fc`` in place (the model left in eval mode); return what was done.
 
     ``model`` is a :class:`models.cnn.UNetReconstructor`, ``params`` its
@@ -119,25 +120,32 @@ def refit_last_layer(model, data: ChunkedDataset, params, train_idx, val_idx,
     reads every pixel, no longer competes). ``result["pixels"]`` records the
     sizes and the validation losses on all pixels; ``gram`` is the kept
     pixels'. ``prune_progress(kept)`` is called after each elimination round.
+
+    ``weights`` (one per frame of ``data``, default all 1) scales each frame's
+    term of the objective, in the fit and in the validation loss (then a
+    weighted mean); ``parts`` (one integer per frame of ``data``: which
+    ``--data`` it came from) adds ``val_loss_by_part``, each ridge value's
+    validation loss on each part's frames alone.
     """
     if not ridge or min(ridge) <= 0:
         raise ValueError(f"ridge values must be > 0, got {list(ridge)!r}")
     equations = normal_equations(model, data, params, train_idx, val_idx, eps_nm, batch,
-                                 progress, magnitude_range, seed)
+                                 progress, magnitude_range, seed, weights, parts)
     return solve_refit(model, equations, ridge, n_pixels, prune_progress)
 
 
 def normal_equations(model, data: ChunkedDataset, params, train_idx, val_idx,
                      eps_nm: float = 2.0, batch: int = 500, progress=None,
-                     magnitude_range=None, seed: int = 0) -> dict:
+                     magnitude_range=None, seed: int = 0, weights=None, parts=None) -> dict:
     """One pass over the data: the refit's normal equations and validation features.
 
     Returns a dict of float64 tensors (the bias as a last, constant feature):
     ``gram`` (n + 1, n + 1) and ``cross`` (n + 1, m), summed over the training
     frames with the relative loss's weights; ``B0`` (m, n + 1), the trained
     layer in nm; ``scale``, the output scale; ``xv`` (float32) and ``tv``, the
-    validation features and targets; and ``n_train``, ``eps_nm``. The
-    arguments are :func:`refit_last_layer`'s; :func:`solve_refit` finishes.
+    validation features and targets; ``qv``, the validation frames' weights,
+    and ``pv``, their parts (None when not given); and ``n_train``, ``eps_nm``.
+    The arguments are :func:`refit_last_layer`'s; :func:`solve_refit` finishes.
     """
     torch = _torch()
     if len(train_idx) == 0 or len(val_idx) == 0:
@@ -157,6 +165,8 @@ def normal_equations(model, data: ChunkedDataset, params, train_idx, val_idx,
         x = _features(model, images, torch)
         t = torch.from_numpy(coeffs[idx].astype(np.float64))
         w = 1.0 / (torch.linalg.vector_norm(t, dim=1) + eps_nm)
+        if weights is not None:
+            w = w * torch.from_numpy(np.sqrt(np.asarray(weights, np.float64)[idx]))
         xw = (x * w[:, None]).float()
         gram += (xw.T @ xw).double()
         cross += xw.double().T @ (t * w[:, None])
@@ -167,7 +177,10 @@ def normal_equations(model, data: ChunkedDataset, params, train_idx, val_idx,
                     for _, images in _batches(data, val_idx, pre, batch, magnitude_range,
                                               seed)])
     tv = torch.from_numpy(coeffs[val_idx].astype(np.float64))
-    return dict(gram=gram, cross=cross, B0=B0, scale=scale, xv=xv, tv=tv,
+    qv = None if weights is None else torch.from_numpy(
+        np.asarray(weights, np.float64)[val_idx])
+    pv = None if parts is None else np.asarray(parts)[val_idx]
+    return dict(gram=gram, cross=cross, B0=B0, scale=scale, xv=xv, tv=tv, qv=qv, pv=pv,
                 n_train=int(len(train_idx)), eps_nm=float(eps_nm))
 
 
@@ -186,9 +199,22 @@ def solve_refit(model, equations: dict, ridge=DEFAULT_RIDGE, n_pixels: int | Non
     tv, eps_nm, n_train = equations["tv"], equations["eps_nm"], equations["n_train"]
     n = gram.shape[0]
 
-    def loss_on(xv):
-        """The validation loss of weights B on the features ``xv``."""
-        return lambda B: float(relative_loss(tv, (xv @ B.float().T).double(), eps_nm))
+    qv, pv = equations.get("qv"), equations.get("pv")
+
+    def loss_on(xv, rows=None):
+        """The validation loss of weights B on the features ``xv`` (its ``rows`` only)."""
+        t, q = (tv, qv) if rows is None else (tv[rows], None if qv is None else qv[rows])
+        if rows is not None:
+            xv = xv[rows]
+        if q is None:
+            return lambda B: float(relative_loss(t, (xv @ B.float().T).double(), eps_nm))
+
+        def weighted(B):
+            pred = (xv @ B.float().T).double()
+            each = torch.linalg.vector_norm(t - pred, dim=1) / (
+                torch.linalg.vector_norm(t, dim=1) + eps_nm)
+            return float(torch.sum(q * each) / torch.sum(q))
+        return weighted
 
     val_loss = loss_on(equations["xv"])
     result = dict(n_train=n_train, n_val=int(len(tv)),
@@ -197,7 +223,16 @@ def solve_refit(model, equations: dict, ridge=DEFAULT_RIDGE, n_pixels: int | Non
         raise ValueError("the normal equations hold NaN or Inf (the U-net's features of some "
                          "training frame are not finite): no fit is possible")
     result["val_loss"]["trained"] = val_loss(B0)
-    losses, best_r, best_B = _ridge_path(gram, cross, B0, ridge, val_loss)
+
+    def by_part(xv):
+        """Each part's validation loss function (empty without parts)."""
+        if pv is None or len(np.unique(pv)) < 2:
+            return None
+        return {str(int(k)): loss_on(xv, torch.from_numpy(np.flatnonzero(pv == k)))
+                for k in np.unique(pv)}
+    parts = by_part(equations["xv"])
+    trained_by_part = {k: fn(B0) for k, fn in (parts or {}).items()}
+    losses, best_r, best_B = _ridge_path(gram, cross, B0, ridge, val_loss, parts)
     if n_pixels is None:
         result["val_loss"].update(losses)
         best_key = None if best_r is None else f"{best_r:g}"
@@ -216,14 +251,18 @@ def solve_refit(model, equations: dict, ridge=DEFAULT_RIDGE, n_pixels: int | Non
         result["pixels"] = {"before": n - 1, "kept": int(n_pixels),
                             "selection_ridge": f"{best_r:g}", "val_loss_all_pixels": losses}
         gram = gram[kept][:, kept]
+        parts = by_part(equations["xv"][:, kept])
         losses, best_r, best_B = _ridge_path(gram, cross[kept], B0[:, kept], ridge,
-                                             loss_on(equations["xv"][:, kept]))
+                                             loss_on(equations["xv"][:, kept]), parts)
         if best_r is None:
             raise ValueError(f"no ridge value gives a positive definite system on the "
                              f"{n_pixels} kept pixels; try larger --ridge")
         result["val_loss"].update(losses)
         best_key = f"{best_r:g}"
     result["chosen"] = best_key
+    if parts:
+        result["val_loss_by_part"] = {k: {"trained": trained_by_part.get(k), **v}
+                                      for k, v in parts.items()}
     result["gram"] = (gram[:-1, :-1] / n_train).float().numpy()   # main writes it (--save-gram)
     if kept is not None:
         model.keep_features(kept[:-1].numpy())
@@ -233,13 +272,15 @@ def solve_refit(model, equations: dict, ridge=DEFAULT_RIDGE, n_pixels: int | Non
     return result
 
 
-def _ridge_path(gram, cross, B0, ridge, val_loss):
+def _ridge_path(gram, cross, B0, ridge, val_loss, also=None):
     """Solve the refit for every ridge value R (rho = R x mean Gram diagonal).
 
     Returns ``(losses, best_r, best_B)``: the validation loss per R, keyed
     ``f"{R:g}"`` (None where the system is not positive definite), the best R
-    (None if none solved) and its (m, n) weights.
+    (None if none solved) and its (m, n) weights. ``also`` (name -> loss
+    function) is filled in place with name -> {R: that loss} (not used to choose).
     """
+    also_losses = {name: {} for name in (also or {})}
     torch = _torch()
     n = gram.shape[0]
     level = float(torch.trace(gram)) / n
@@ -256,8 +297,13 @@ def _ridge_path(gram, cross, B0, ridge, val_loss):
         del factor
         loss = val_loss(B)
         losses[f"{r:g}"] = loss
+        for name, fn in (also or {}).items():
+            also_losses[name][f"{r:g}"] = fn(B)
         if loss < best:
             best_r, best_B, best = r, B, loss
+    if also is not None:
+        also.clear()
+        also.update(also_losses)
     return losses, best_r, best_B
 
 
@@ -334,6 +380,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="validation frames of each --data (default 5000)")
     p.add_argument("--ridge", type=float, nargs="+", default=list(DEFAULT_RIDGE),
                    help="ridge values R (rho = R x mean Gram diagonal) to try")
+    p.add_argument("--weight", type=float, nargs="+", metavar="W",
+                   help="one weight per --data, in order: each frame's term of the objective "
+                        "(fit and validation) is multiplied by its folder's (default all 1)")
     p.add_argument("--eps-nm", type=float, default=2.0, help="epsilon of the relative loss, nm")
     p.add_argument("--split-seed", type=int, default=0, help="seed of the 60/15/25 split")
     p.add_argument("--magnitude-range", type=float, nargs=2, metavar=("MIN", "MAX"),
@@ -404,6 +453,17 @@ def main(argv=None) -> int:
     if args.pixels is not None and args.pixels >= model.fc.in_features:
         raise SystemExit(f"--pixels must be from 1 to {model.fc.in_features - 1} (the layer "
                          f"of --init reads {model.fc.in_features} pixels), got {args.pixels}")
+    weights = parts = None
+    if isinstance(data, ConcatDataset):
+        parts = np.repeat(np.arange(len(data.parts)), [len(p) for p in data.parts])
+    if args.weight is not None:
+        if len(args.weight) != len(args.data):
+            raise SystemExit(f"--weight: {len(args.weight)} value(s) for {len(args.data)} "
+                             f"--data folder(s); give one per folder")
+        if not all(np.isfinite(w) and w > 0 for w in args.weight):
+            raise SystemExit(f"--weight must be finite numbers > 0, got {args.weight}")
+        weights = np.repeat(np.asarray(args.weight, np.float64),
+                            [len(p) for p in getattr(data, "parts", [data])])
     params = info["preprocess_params"]
     magnitudes = list(args.magnitude_range) if args.magnitude_range else None
     if magnitudes and not (np.all(np.isfinite(magnitudes)) and magnitudes[0] <= magnitudes[1]):
@@ -412,7 +472,8 @@ def main(argv=None) -> int:
     try:
         result = refit_last_layer(model, data, params, train_idx, val_idx, args.ridge,
                                   args.eps_nm, args.batch, progress, magnitudes, args.seed,
-                                  n_pixels=args.pixels, prune_progress=prune_progress)
+                                  n_pixels=args.pixels, prune_progress=prune_progress,
+                                  weights=weights, parts=parts)
     except ValueError as exc:
         raise SystemExit(f"refit: {exc}") from None
     print(file=sys.stderr)
@@ -421,6 +482,8 @@ def main(argv=None) -> int:
         np.save(os.path.join(args.out, "gram.npy"), gram)
     del gram
     result["init"] = str(args.init)
+    if args.weight is not None:
+        result["weight"] = list(args.weight)
     result["data"] = args.data if len(args.data) > 1 else args.data[0]
     result["seconds"] = round(time.monotonic() - t0, 1)
     modes = info["modes"]
@@ -444,9 +507,15 @@ def main(argv=None) -> int:
         pix = result["pixels"]
         kept = (f" on {pix['kept']} of its {pix['before']} pixels (all of them: "
                 f"{pix['val_loss_all_pixels'][pix['selection_ridge']]:.4f})")
+    each = ""
+    if "val_loss_by_part" in result:
+        each = "; by --data: " + ", ".join(
+            f"{args.data[int(k)]} {v['trained']:.4f} -> {v[result['chosen']]:.4f}"
+            for k, v in result["val_loss_by_part"].items()
+            if v.get(result["chosen"]) is not None and v.get("trained") is not None)
     print(f"refit: validation loss {result['val_loss']['trained']:.4f} (trained layer) -> "
           f"{result['val_loss'][result['chosen']]:.4f} (ridge {result['chosen']}){kept}, "
-          f"{result['seconds']} s")
+          f"{result['seconds']} s{each}")
     return 0
 
 

@@ -106,11 +106,34 @@ def test_refit_on_two_folders_counts_validation_per_folder(two_sets, tmp_path, c
     assert report["n_train"] == 240 + 120   # each folder's 60%
     assert report["data"] == [a, b]
     assert report["val_loss"]["0.001"] < report["val_loss"]["trained"]
+    # each folder's validation loss is reported on its own; the overall one is their mean
+    by_part = report["val_loss_by_part"]
+    assert set(by_part) == {"0", "1"} and set(by_part["0"]) == {"trained", "0.001"}
+    assert report["val_loss"]["0.001"] == pytest.approx(
+        (by_part["0"]["0.001"] + by_part["1"]["0.001"]) / 2, rel=1e-9)
+    # --weight: the second folder's frames count three times, in the fit and the loss
+    heavy = tmp_path / "heavy"
+    assert main(["--data", a, "--data", b, "--init", str(init), "--out", str(heavy),
+                 "--threads", "1", "--n-val", "20", "--ridge", "1e-3", "--batch", "64",
+                 "--weight", "1", "3"]) == 0
+    weighted = json.loads((heavy / "refit.json").read_text())
+    parts = weighted["val_loss_by_part"]
+    assert weighted["weight"] == [1.0, 3.0]
+    assert weighted["val_loss"]["0.001"] == pytest.approx(
+        (parts["0"]["0.001"] + 3 * parts["1"]["0.001"]) / 4, rel=1e-9)
+    assert parts["1"]["0.001"] < by_part["1"]["0.001"]      # the heavier folder fits better
+    with pytest.raises(SystemExit, match="--weight: 1 value.* for 2 --data"):
+        main(["--data", a, "--data", b, "--init", str(init), "--out", str(tmp_path / "w"),
+              "--weight", "2"])
+    with pytest.raises(SystemExit, match="--weight must be finite numbers > 0"):
+        main(["--data", a, "--data", b, "--init", str(init), "--out", str(tmp_path / "w"),
+              "--weight", "1", "0"])
     one = tmp_path / "one"
     assert main(["--data", a, "--init", str(init), "--out", str(one), "--threads", "1",
                  "--n-val", "20", "--ridge", "1e-3", "--batch", "64"]) == 0
     single = json.loads((one / "refit.json").read_text())
     assert single["n_train"] == 240 and single["n_val"] == 20 and single["data"] == a
+    assert "val_loss_by_part" not in single
     capsys.readouterr()
 
 
