@@ -12,6 +12,10 @@ records each camera frame of ``camwfs`` with the true residual of that same
 frame in the loop's modes (``<loop>_modevalTrue``, paired by the bench frame
 number). The capture is included unless ``--skip`` leaves it out.
 
+The truth exists only on the simulated bench, so this is a bench tool: a
+model refitted on its frames is the bench's; on the instrument, fine-tune it
+on an ``rtcctl dataset`` recording.
+
 The chunks have the format of :mod:`models.dataset` (``frames``, ``coeffs``:
 the true residual in nm on the modes of ``controller.m2c``, ``flux``,
 ``seed``, ``geometry``) plus ``bench_frame``, ``rms_loop_modes_nm`` and
