@@ -114,3 +114,22 @@ def test_a_missing_model_and_a_foreign_chunk_are_named(tmp_path):
     with pytest.raises(ValueError, match="chunk_00000.npz: not a chunk of this recording"):
         check_out(str(tmp_path / "o"), [cond], {})
     assert check_out(str(tmp_path / "none"), [cond], {}) == [False]
+
+
+def test_the_grid_runs_wind_then_seeing_gain_and_seed_and_names_its_chunks():
+    from argparse import Namespace
+
+    from rtc.loop_dataset import chunk_paths, grid
+    args = Namespace(seeing=[0.55, 1.1], wind=[18.0, 36.0], gain=[0.3, 0.5], nd=2.0,
+                     seed=200, repeats=2)
+    runs = grid(args, default_gain=0.4)
+    assert len(runs) == 16
+    assert [(r["wind_mps"], r["seeing_arcsec"], r["gain"], r["seed"]) for r in runs[:5]] == [
+        (18.0, 0.55, 0.3, 200), (18.0, 0.55, 0.3, 201), (18.0, 0.55, 0.5, 200),
+        (18.0, 0.55, 0.5, 201), (18.0, 1.1, 0.3, 200)]
+    assert runs[-1] == {"seeing_arcsec": 1.1, "wind_mps": 36.0, "gain": 0.5, "nd": 2.0,
+                        "seed": 201}
+    args.gain = None            # the configuration's gain
+    assert {r["gain"] for r in grid(args, default_gain=0.4)} == {0.4}
+    assert [os.path.basename(p) for p in chunk_paths("d", 7, 2500, 1000)] == [
+        "chunk_0007_00.npz", "chunk_0007_01.npz", "chunk_0007_02.npz"]
