@@ -34,7 +34,7 @@ def test_a_closed_loop_recording_pairs_each_frame_with_its_truth_and_resumes(
     cmd = ["loop-dataset", "--config", cfg, "--out", str(out),
            "--reconstructor", os.path.join(cal, "linear.npz"), "--seeing", "0.3",
            "--wind", "18", "--repeats", "1", "--frames", "120", "--chunk", "50",
-           "--close-at-frame", "40", "--work-dir", rtc_env["root"]]
+           "--close-at-frame", "300", "--work-dir", rtc_env["root"]]
     r = _rtcd(*cmd)
     assert r.returncode == 0, r.stderr[-3000:]
     summary = json.loads(r.stdout.strip().splitlines()[-1])
@@ -45,7 +45,7 @@ def test_a_closed_loop_recording_pairs_each_frame_with_its_truth_and_resumes(
     chunks = [np.load(out / n) for n in names[:3]]
     frames = np.concatenate([c["bench_frame"] for c in chunks])
     # every frame from the first closed-loop one on, in order, none missing
-    np.testing.assert_array_equal(frames, np.arange(41, 161))
+    np.testing.assert_array_equal(frames, np.arange(301, 421))
     truth = np.concatenate([c["coeffs"] for c in chunks])
     assert truth.shape == (120, 60) and np.isfinite(truth).all()
     images = np.concatenate([c["frames"] for c in chunks])
@@ -58,7 +58,7 @@ def test_a_closed_loop_recording_pairs_each_frame_with_its_truth_and_resumes(
     assert np.median(rms[:3]) > 2 * np.median(rms[-40:]), rms
     cond = json.loads(str(chunks[0]["condition"]))
     assert cond["seeing_arcsec"] == 0.3 and cond["wind_mps"] == 18 and cond["seed"] == 200
-    assert cond["gain"] == 0.4 and cond["close_at_frame"] == 40 and cond["skip"] == 0
+    assert cond["gain"] == 0.4 and cond["close_at_frame"] == 300 and cond["skip"] == 0
     # mixable with rtcd dataset's chunks: the same geometry and modes
     from models.dataset import open_dataset
     from rtc.dataset import dataset_geometry
