@@ -106,14 +106,9 @@ class ChunkedDataset:
             n, shape, modes, flux, geom, frames_map = self._scan(path)
             if frame_shape is None:
                 frame_shape, n_modes, geometry = shape, modes, geom
-            elif shape != frame_shape or modes != n_modes:
-                raise ValueError(f"{path}: frames {shape} x {modes} modes differ from "
-                                 f"{files[0]}: {frame_shape} x {n_modes} modes")
-            elif without_basis_identity(geom) != without_basis_identity(geometry):
-                raise ValueError(f"{path}: geometry {without_basis_identity(geom)} differs from "
-                                 f"{files[0]}: {without_basis_identity(geometry)}")
-            elif why := basis_identity_mismatch(geom, geometry):
-                raise ValueError(f"{path}: its modes are not those of {files[0]}: {why}")
+            elif problem := _mismatch((shape, modes, geom), (frame_shape, n_modes, geometry),
+                                      files[0]):
+                raise ValueError(f"{path}: {problem}")
             elif "m2c_fingerprint" not in geom:
                 geometry = _without_fingerprint(geometry)   # chunks of an older version too
             counts.append(n)
@@ -231,25 +226,21 @@ class ConcatDataset:
             raise ValueError("no dataset given")
         first = self.parts[0]
         for p in self.parts[1:]:
-            if p.frame_shape != first.frame_shape or p.n_modes != first.n_modes:
-                raise ValueError(f"{p.directory}: frames {p.frame_shape} x {p.n_modes} modes "
-                                 f"differ from {first.directory}: {first.frame_shape} x "
-                                 f"{first.n_modes} modes")
-            if without_basis_identity(p.geometry) != without_basis_identity(first.geometry):
-                raise ValueError(f"{p.directory}: geometry {without_basis_identity(p.geometry)} "
-                                 f"differs from {first.directory}'s: "
-                                 f"{without_basis_identity(first.geometry)}")
-            why = basis_identity_mismatch(p.geometry, first.geometry)
-            if why:
-                raise ValueError(f"{p.directory}: its modes are not those of "
-                                 f"{first.directory}: {why}")
+            problem = _mismatch((p.frame_shape, p.n_modes, p.geometry),
+                                (first.frame_shape, first.n_modes, first.geometry),
+                                first.directory)
+            if problem:
+                raise ValueError(f"{p.directory}: {problem}")
         self.directory = ",".join(p.directory for p in self.parts)
         self.files = [f for p in self.parts for f in p.files]
         self.frame_shape = first.frame_shape
         self.n_modes = first.n_modes
         self.geometry = first.geometry
-        self._starts = np.concatenate([[0], np.cumsum([len(p) for p in self.parts])])
+        sizes = [len(p) for p in self.parts]
+        self._starts = np.concatenate([[0], np.cumsum(sizes)])
         self.n_frames = int(self._starts[-1])
+        self.part_of = np.repeat(np.arange(len(self.parts)), sizes)
+        """Which part (``--data``, in order) each frame comes from."""
         self.coeffs = np.concatenate([p.coeffs for p in self.parts])
         self.flux = np.concatenate([p.flux for p in self.parts])
 
@@ -289,6 +280,21 @@ def split_dataset(data, seed: int = 0, fractions=(0.60, 0.15, 0.25)):
         for got, idx in zip(out, split_indices(len(part), seed, fractions)):
             got.append(idx + int(start))
     return tuple(np.concatenate(g).astype(np.int64) for g in out)
+
+
+def _mismatch(got, want, want_name: str) -> str | None:
+    """Why a chunk or dataset (frame shape, number of modes, geometry) is not of the
+    same bench as ``want`` (named ``want_name``), or None."""
+    shape, modes, geom = got
+    want_shape, want_modes, want_geom = want
+    if shape != want_shape or modes != want_modes:
+        return (f"frames {shape} x {modes} modes differ from {want_name}: {want_shape} x "
+                f"{want_modes} modes")
+    if without_basis_identity(geom) != without_basis_identity(want_geom):
+        return (f"geometry {without_basis_identity(geom)} differs from {want_name}: "
+                f"{without_basis_identity(want_geom)}")
+    why = basis_identity_mismatch(geom, want_geom)
+    return f"its modes are not those of {want_name}: {why}" if why else None
 
 
 def _locate(starts: np.ndarray, index: int) -> tuple[int, int]:

@@ -360,8 +360,7 @@ def first_of_each_part(data, indices, n: int):
     whole of a single dataset): ``--n-train`` and ``--n-val`` count per ``--data``."""
     if not isinstance(data, ConcatDataset):
         return indices[:n]
-    starts = data._starts
-    part = np.searchsorted(starts, indices, side="right") - 1
+    part = data.part_of[indices]
     return np.concatenate([indices[part == k][:n] for k in range(len(data.parts))])
 
 
@@ -453,17 +452,16 @@ def main(argv=None) -> int:
     if args.pixels is not None and args.pixels >= model.fc.in_features:
         raise SystemExit(f"--pixels must be from 1 to {model.fc.in_features - 1} (the layer "
                          f"of --init reads {model.fc.in_features} pixels), got {args.pixels}")
-    weights = parts = None
-    if isinstance(data, ConcatDataset):
-        parts = np.repeat(np.arange(len(data.parts)), [len(p) for p in data.parts])
+    parts = data.part_of if isinstance(data, ConcatDataset) else None
+    weights = None
     if args.weight is not None:
         if len(args.weight) != len(args.data):
             raise SystemExit(f"--weight: {len(args.weight)} value(s) for {len(args.data)} "
                              f"--data folder(s); give one per folder")
         if not all(np.isfinite(w) and w > 0 for w in args.weight):
             raise SystemExit(f"--weight must be finite numbers > 0, got {args.weight}")
-        weights = np.repeat(np.asarray(args.weight, np.float64),
-                            [len(p) for p in getattr(data, "parts", [data])])
+        weights = np.asarray(args.weight, np.float64)[0 if parts is None else parts]
+        weights = np.broadcast_to(weights, (len(data),))
     params = info["preprocess_params"]
     magnitudes = list(args.magnitude_range) if args.magnitude_range else None
     if magnitudes and not (np.all(np.isfinite(magnitudes)) and magnitudes[0] <= magnitudes[1]):

@@ -583,25 +583,40 @@ def main(argv=None) -> int:
         return 143 if isinstance(exc, Terminated) else 130
 
 
-def _main(args, argv) -> int:
+def load_job(prog: str, args, check):
+    """The start of ``rtcd experiment`` and ``rtcd loop-dataset``: ``--set`` parsed,
+    ``check(args, settings)`` (a problem or None) asked, the configuration loaded with
+    ``--simulate``. Returns (settings, cfg), or an exit status once it has said why."""
     from .cli.rtcd import parse_overrides, parse_set_items
     from .config import ConfigError, load_config
     try:
-        recons = parse_reconstructors(args.reconstructor)
         settings = dict(parse_set_items(args.set))
         overrides = parse_overrides(args.set) or {}
     except ValueError as exc:
-        print(f"rtcd experiment: {exc}", file=sys.stderr)
+        print(f"{prog}: {exc}", file=sys.stderr)
         return 2
-    problem = check_arguments(args, settings)
+    problem = check(args, settings)
     if problem:
-        print(f"rtcd experiment: {problem}", file=sys.stderr)
+        print(f"{prog}: {problem}", file=sys.stderr)
         return 2
     try:
         cfg = load_config(args.config, simulate_hardware=True, overrides=overrides)
     except ConfigError as exc:
-        print(f"rtcd experiment: bad configuration: {exc}", file=sys.stderr)
+        print(f"{prog}: bad configuration: {exc}", file=sys.stderr)
         return 2
+    return settings, cfg
+
+
+def _main(args, argv) -> int:
+    try:
+        recons = parse_reconstructors(args.reconstructor)
+    except ValueError as exc:
+        print(f"rtcd experiment: {exc}", file=sys.stderr)
+        return 2
+    job = load_job("rtcd experiment", args, check_arguments)
+    if isinstance(job, int):
+        return job
+    settings, cfg = job
     if cfg["camera"]["driver"] != "sim":
         print("rtcd experiment: the camera of this configuration is not the simulated bench",
               file=sys.stderr)
@@ -696,7 +711,7 @@ def _main(args, argv) -> int:
     return 0
 
 
-def _file_sha256(path: str) -> str | None:
+def file_sha256(path: str) -> str | None:
     try:
         h = hashlib.sha256()
         with open(path, "rb") as f:
@@ -731,9 +746,9 @@ def run_signature(model: str, iterations: int, open_iterations: int, settings, c
     does not silently reuse the runs of the old one. (``close_at_frame`` 0,
     the closing of earlier versions, leaves the signature as it was.)
     """
-    sig = {"model": model, "model_sha256": _file_sha256(model),
+    sig = {"model": model, "model_sha256": file_sha256(model),
            "iterations": iterations, "open": open_iterations, "settings": settings,
-           "config": os.path.abspath(config), "config_sha256": _file_sha256(config)}
+           "config": os.path.abspath(config), "config_sha256": file_sha256(config)}
     if close_at_frame:
         sig["close_at_frame"] = int(close_at_frame)
     return json.dumps(sig, sort_keys=True)

@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import argparse
 import glob
-import hashlib
 import json
 import os
 import sys
@@ -119,14 +118,6 @@ def check_arguments(args, settings: dict) -> str | None:
     return None
 
 
-def file_sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def grid(args, default_gain: float) -> list:
     """The runs, in order: dicts of seeing, wind, gain, nd and seed."""
     gains = args.gain or [default_gain]
@@ -148,13 +139,12 @@ def chunk_paths(out_dir: str, r: int, frames: int, chunk: int) -> list:
             for j in range(-(-frames // chunk))]
 
 
-def stored_condition(path: str) -> dict | None:
-    """The ``condition`` a chunk was recorded with, or None when it cannot be read."""
+def stored_condition(path: str):
+    """(condition, geometry) a chunk was recorded with, or None when it cannot be read."""
     try:
         with np.load(path, allow_pickle=False) as z:
-            return json.loads(str(z["condition"]))
-    except (OSError, KeyError, ValueError, EOFError) as exc:
-        del exc
+            return json.loads(str(z["condition"])), json.loads(str(z["geometry"]))
+    except (OSError, KeyError, ValueError, EOFError):
         return None
 
 
@@ -177,16 +167,15 @@ def check_out(out_dir: str, conditions: list, geometry: dict) -> list:
         if cond is None:
             raise ValueError(f"{path}: not a chunk of this recording (another --frames, "
                              f"--chunk or grid?): record into another --out, or remove it")
-        got = stored_condition(path)
-        if got is None:
+        stored = stored_condition(path)
+        if stored is None:
             raise ValueError(f"{path}: unreadable chunk (no condition): remove it to record "
                              f"its run again")
+        got, got_geometry = stored
         if got != json.loads(json.dumps(cond)):
             diff = sorted(k for k in set(got) | set(cond) if got.get(k) != cond.get(k))
             raise ValueError(f"{path}: recorded with other {', '.join(diff)} than this "
                              f"command's: record into another --out, or remove it")
-        with np.load(path, allow_pickle=False) as z:
-            got_geometry = json.loads(str(z["geometry"]))
         if without_basis_identity(got_geometry) != without_basis_identity(
                 json.loads(json.dumps(geometry))) or got_geometry.get("m2c_sha256") != \
                 geometry.get("m2c_sha256"):
@@ -354,24 +343,12 @@ def main(argv=None) -> int:
 
 
 def _main(args) -> int:
-    from .cli.rtcd import parse_overrides, parse_set_items
-    from .config import ConfigError, load_config
     from .dataset import dataset_geometry
-    try:
-        settings = dict(parse_set_items(args.set))
-        overrides = parse_overrides(args.set) or {}
-    except ValueError as exc:
-        print(f"rtcd loop-dataset: {exc}", file=sys.stderr)
-        return 2
-    problem = check_arguments(args, settings)
-    if problem:
-        print(f"rtcd loop-dataset: {problem}", file=sys.stderr)
-        return 2
-    try:
-        cfg = load_config(args.config, simulate_hardware=True, overrides=overrides)
-    except ConfigError as exc:
-        print(f"rtcd loop-dataset: bad configuration: {exc}", file=sys.stderr)
-        return 2
+    from .experiment import file_sha256, load_job
+    job = load_job("rtcd loop-dataset", args, check_arguments)
+    if isinstance(job, int):
+        return job
+    settings, cfg = job
     runs = grid(args, float(cfg["controller"]["gain"]))
     problem = _check_bench(cfg, args, runs)
     if problem:
