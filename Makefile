@@ -66,7 +66,8 @@ linear:
 
 # train, refit the last layer in closed form on 9,500 pixels, quantise it to 4 bits with
 # error compensation; run the loop with that file and record 36,000 closed-loop frames with
-# the bench's truth; refit the layer again on both sets (the loop's frames at weight 0.25)
+# the bench's truth; refit the layer again on both sets (the loop's frames at weight 0.25);
+# fine-tune the U-net on both under that layer, frozen, and refit the layer once more
 cnn:
 	$(PYTHON) -m models.train --data data/bench --out runs/cnn --m2c build/sim/m2c.npy \
 		--channels 8 16 32 64 64 --threads 2
@@ -78,8 +79,14 @@ cnn:
 		--reconstructor runs/cnn_refit/cnn_int4.onnx --seed 200 --repeats 3 --frames 2000
 	$(PYTHON) -m models.refit --data data/bench --data data/loop_cnn --weight 1 0.25 \
 		--ridge 0.1 --init runs/cnn_refit/model.pt --out runs/cnn_loop --threads 2 --save-gram
-	$(PYTHON) -m models.compact int4 runs/cnn_loop/model.onnx models/shipped/cnn.onnx \
-		--hessian runs/cnn_loop/gram.npy
+	$(PYTHON) -m models.train --data data/bench --data data/loop_cnn --out runs/cnn_loop_ft \
+		--init runs/cnn_loop/model.pt --freeze-last --dropout 0.1 0.1 0 --lr 3e-4 --epochs 2 \
+		--threads 2
+	$(PYTHON) -m models.refit --data data/bench --data data/loop_cnn --weight 1 0.25 \
+		--ridge 0.1 --init runs/cnn_loop_ft/model.pt --out runs/cnn_loop_ft_refit --threads 2 \
+		--save-gram
+	$(PYTHON) -m models.compact int4 runs/cnn_loop_ft_refit/model.onnx models/shipped/cnn.onnx \
+		--hessian runs/cnn_loop_ft_refit/gram.npy
 
 # the "faint" CNN: transfer learning from the CNN's float32 weights (before their refit) on
 # magnitudes 0-10 (8.5 min an epoch here), its last layer refitted on noisy frames, 4 bits
