@@ -329,6 +329,39 @@ def load_model(path, map_location="cpu"):
                    "training": payload.get("training", {}), "config": payload["config"]}
 
 
+def load_initial_model(path, data, data_name: str):
+    """The ``--init`` model of ``models.train`` and ``models.refit``, checked against the data.
+
+    ``path`` is a ``model.pt`` or an exported ``.onnx`` (:func:`load_model`,
+    :func:`load_onnx_model`); ``data`` the dataset it will be trained or
+    refitted on (``n_modes``, ``frame_shape``, ``geometry``), ``data_name``
+    how the command line named it. Returns ``(model, info)``.
+
+    Raises
+    ------
+    SystemExit
+        The file cannot be read as an rtcd CNN, or it has another number of
+        modes than the data (the message names the file).
+    ValueError
+        Its modes or frame geometry are not the data's (names both).
+    """
+    from .errors import ModelError
+    from .metadata import model_data_mismatch
+    loader = load_onnx_model if str(path).endswith(".onnx") else load_model
+    try:
+        model, info = loader(path)
+    except ModelError as exc:
+        raise SystemExit(f"--init: {exc}") from None
+    if model.n_modes != data.n_modes:
+        raise SystemExit(f"--init {path}: model has {model.n_modes} modes, the data "
+                         f"{data.n_modes}")
+    problem = model_data_mismatch(info.get("modes"), info.get("frame_shape"),
+                                  data.frame_shape, data.geometry)
+    if problem:
+        raise ValueError(f"--init {path}: not a model of {data_name}: {problem}")
+    return model, info
+
+
 def load_onnx_model(path):
     """Rebuild a trainable model from an exported rtcd CNN (``.onnx``).
 

@@ -53,8 +53,6 @@ import numpy as np
 
 from .dataset import (ChunkedDataset, ConcatDataset, magnitude_to_flux_scale, open_dataset,
                       photon_noise, split_dataset)
-from .errors import ModelError
-from .metadata import model_data_mismatch
 from .preprocess import Preprocessor
 
 __all__ = ["refit_last_layer", "normal_equations", "solve_refit", "select_features", "main"]
@@ -403,7 +401,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     torch = _torch()
-    from .cnn import load_model, load_onnx_model, save_model
+    from .cnn import load_initial_model, save_model
     from .export import export_onnx
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -413,18 +411,7 @@ def main(argv=None) -> int:
         data = open_dataset(args.data)
     except (OSError, ValueError) as exc:
         raise SystemExit(f"--data {data_name}: {exc}") from None
-    loader = load_onnx_model if str(args.init).endswith(".onnx") else load_model
-    try:
-        model, info = loader(args.init)
-    except ModelError as exc:
-        raise SystemExit(f"--init: {exc}") from None
-    if model.n_modes != data.n_modes:
-        raise SystemExit(f"--init {args.init}: model has {model.n_modes} modes, the data "
-                         f"{data.n_modes}")
-    problem = model_data_mismatch(info.get("modes"), info.get("frame_shape"),
-                                  data.frame_shape, data.geometry)
-    if problem:
-        raise ValueError(f"--init {args.init}: not a model of {data_name}: {problem}")
+    model, info = load_initial_model(args.init, data, data_name)
     train_idx, val_idx, _ = split_dataset(data, seed=args.split_seed)
     if args.n_train:
         train_idx = first_of_each_part(data, train_idx, args.n_train)

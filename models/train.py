@@ -62,11 +62,11 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset
 from torch.utils.data.distributed import DistributedSampler
 
-from .cnn import UNetReconstructor, load_model, load_onnx_model, relative_loss, save_model
+from .cnn import (UNetReconstructor, load_initial_model, load_model, relative_loss,
+                  save_model)
 from .dataset import (ChunkedDataset, magnitude_to_flux_scale, open_dataset, photon_noise,
                       split_dataset)
-from .errors import ModelError
-from .metadata import mode_description, model_data_mismatch, utc_now
+from .metadata import mode_description, utc_now
 from .preprocess import (PreprocessParams, Preprocessor, pupil_mask_from_images,
                          suggest_norm_constant)
 
@@ -404,19 +404,8 @@ def _build(args, data: ChunkedDataset, train_idx, checkpoint):
                              m2c_sha256=geometry.get("m2c_sha256"),
                              m2c_fingerprint=geometry.get("m2c_fingerprint"))
     if args.init:
-        loader = load_onnx_model if str(args.init).endswith(".onnx") else load_model
-        try:
-            model, info = loader(args.init)
-        except ModelError as exc:
-            raise SystemExit(f"--init: {exc}") from None
+        model, info = load_initial_model(args.init, data, _data_name(args))
         params = info["preprocess_params"]
-        if model.n_modes != data.n_modes:
-            raise SystemExit(f"--init {args.init}: model has {model.n_modes} modes, the data "
-                             f"{data.n_modes}")
-        problem = model_data_mismatch(info.get("modes"), info.get("frame_shape"),
-                                      data.frame_shape, data.geometry)
-        if problem:
-            raise ValueError(f"--init {args.init}: not a model of {_data_name(args)}: {problem}")
         have = model.config["channels"]
         if args.channels and list(args.channels) != have:
             if len(args.channels) <= len(have) or list(args.channels[:len(have)]) != have:

@@ -138,3 +138,16 @@ def test_setup_options_given_with_resume_are_named_as_unused(two_sets, tmp_path,
                 "--stop-after-batches", "1") == 0
     text = capsys.readouterr()
     assert "resume: --crop-size 48 is not used" in text.out + text.err
+
+
+def test_an_init_model_of_other_modes_or_an_unreadable_one_is_refused(two_sets, tmp_path):
+    a, _ = two_sets
+    four = tmp_path / "four"
+    write_dataset(four, 100, n_modes=4, chunk=100, seed=1)
+    assert _run(str(four), tmp_path / "run4", "--epochs", "1", "--no-export") == 0
+    with pytest.raises(SystemExit, match="--init .*model has 4 modes, the data 6"):
+        _run(a, tmp_path / "o", "--epochs", "1", "--init", str(tmp_path / "run4" / "model.pt"))
+    (tmp_path / "junk.onnx").write_bytes(b"junk")
+    with pytest.raises(SystemExit, match="--init: .*junk.onnx"):
+        _run(a, tmp_path / "o", "--epochs", "1", "--init", str(tmp_path / "junk.onnx"))
+    assert not (tmp_path / "o" / "model.pt").exists()
