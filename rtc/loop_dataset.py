@@ -156,10 +156,10 @@ def check_out(out_dir: str, conditions: list, geometry: dict) -> list:
     write; a run with some of its chunks only is recorded again.
     """
     from models.metadata import without_basis_identity
-    expected = {}
-    for r, cond in enumerate(conditions):
-        for path in chunk_paths(out_dir, r, cond["frames"], cond["chunk"]):
-            expected[os.path.abspath(path)] = cond
+    runs = [chunk_paths(out_dir, r, c["frames"], c["chunk"]) for r, c in enumerate(conditions)]
+    expected = {os.path.abspath(path): cond for cond, paths in zip(conditions, runs)
+                for path in paths}
+    want_geometry = without_basis_identity(json.loads(json.dumps(geometry)))
     for path in sorted(glob.glob(os.path.join(out_dir, "*.npz"))):
         if path.endswith(".tmp.npz"):
             continue
@@ -176,13 +176,11 @@ def check_out(out_dir: str, conditions: list, geometry: dict) -> list:
             diff = sorted(k for k in set(got) | set(cond) if got.get(k) != cond.get(k))
             raise ValueError(f"{path}: recorded with other {', '.join(diff)} than this "
                              f"command's: record into another --out, or remove it")
-        if without_basis_identity(got_geometry) != without_basis_identity(
-                json.loads(json.dumps(geometry))) or got_geometry.get("m2c_sha256") != \
-                geometry.get("m2c_sha256"):
+        if without_basis_identity(got_geometry) != want_geometry or \
+                got_geometry.get("m2c_sha256") != geometry.get("m2c_sha256"):
             raise ValueError(f"{path}: recorded on another bench geometry or modes "
                              f"(controller.m2c, camera): record into another --out")
-    return [all(os.path.exists(p) for p in chunk_paths(out_dir, r, c["frames"], c["chunk"]))
-            for r, c in enumerate(conditions)]
+    return [all(os.path.exists(p) for p in paths) for paths in runs]
 
 
 class PairedRecorder:
