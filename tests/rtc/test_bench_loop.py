@@ -136,11 +136,21 @@ def test_the_bench_publishes_each_frames_true_residual_in_the_loops_modes(rtcd_f
         assert hdus["AOL1_MODEVALTRUE"].shape == (30, 20)
         np.testing.assert_allclose(hdus["AOL1_MODEVALTRUE"], np.tile(coeffs, (30, 1)), atol=0.01)
         frames = hdus["AOL1_MODEVALTRUE_T"][:, 1]             # cnt1: the camera frame
-        assert np.all(np.diff(frames) == 1)
+        cam_frames = hdus["CAMWFS_T"][:, 1]
+        # the bench runs free at 2 kHz: on a loaded machine a collector may fall behind and
+        # skip a frame, which the recording reports (MISSED); every gap in the frame numbers
+        # must be one it reported, and no frame may repeat
+        lost = 0
+        for name, numbers in (("aol1_modevalTrue", frames), ("camwfs", cam_frames)):
+            info = result["streams"][name]
+            assert np.all(np.diff(numbers) >= 1), (name, numbers)
+            assert int((np.diff(numbers) - 1).sum()) <= info["missed"] + info["meta_races"], \
+                (name, numbers, info)
+            lost += info["missed"] + info["meta_races"]
         # each stream's recording starts at its next frame, so the two may start a frame
-        # or two apart (the bench runs free here); cnt1 pairs them frame for frame
-        common = np.intersect1d(frames, hdus["CAMWFS_T"][:, 1])
-        assert len(common) >= 27, (frames, hdus["CAMWFS_T"][:, 1])
+        # or two apart; cnt1 pairs them frame for frame
+        common = np.intersect1d(frames, cam_frames)
+        assert len(common) >= 27 - lost, (frames, cam_frames, result["streams"])
     finally:
         truth.close()
         poke.close()
