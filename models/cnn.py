@@ -339,9 +339,10 @@ def load_initial_model(path, data, data_name: str):
 
     Raises
     ------
-    SystemExit
+    ModelError
         The file cannot be read as an rtcd CNN, or it has another number of
-        modes than the data (the message names the file).
+        modes than the data (the message names the file; the commands'
+        :func:`models.errors.run_cli` turns it into one line and exit 2).
     ValueError
         Its modes or frame geometry are not the data's (names both).
     """
@@ -351,9 +352,9 @@ def load_initial_model(path, data, data_name: str):
     try:
         model, info = loader(path)
     except ModelError as exc:
-        raise SystemExit(f"--init: {exc}") from None
+        raise ModelError(f"--init: {exc}") from None
     if model.n_modes != data.n_modes:
-        raise SystemExit(f"--init {path}: model has {model.n_modes} modes, the data "
+        raise ModelError(f"--init {path}: model has {model.n_modes} modes, the data "
                          f"{data.n_modes}")
     problem = model_data_mismatch(info.get("modes"), info.get("frame_shape"),
                                   data.frame_shape, data.geometry)

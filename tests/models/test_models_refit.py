@@ -9,6 +9,7 @@ torch = pytest.importorskip("torch")
 
 from models.cnn import UNetReconstructor, load_model, save_model  # noqa: E402
 from models.dataset import ChunkedDataset, split_indices  # noqa: E402
+from models.errors import ModelError  # noqa: E402
 from models.metadata import mode_description  # noqa: E402
 from models.onnx_backend import load_reconstructor  # noqa: E402
 from models.preprocess import (PreprocessParams, Preprocessor, make_crop_centres,  # noqa: E402
@@ -140,9 +141,9 @@ def test_cli_writes_a_model_an_onnx_file_and_a_report(dataset, tmp_path, capsys)
 def test_cli_errors_name_the_problem(dataset, tmp_path):
     data = ChunkedDataset(dataset)
     wrong = _saved_model(tmp_path, data, n_modes=4)
-    with pytest.raises(SystemExit, match="model has 4 modes, the data 6"):
+    with pytest.raises(ModelError, match="model has 4 modes, the data 6"):
         main(["--data", dataset, "--init", str(wrong), "--out", str(tmp_path / "o")])
-    with pytest.raises(SystemExit, match="--init: .*cannot read torch model"):
+    with pytest.raises(ModelError, match="--init: .*cannot read torch model"):
         (tmp_path / "junk.pt").write_bytes(b"junk")
         main(["--data", dataset, "--init", str(tmp_path / "junk.pt"), "--out", str(tmp_path / "o")])
     with pytest.raises(SystemExit, match="ridge values must be > 0"):

@@ -14,6 +14,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from models.dataset import ChunkedDataset  # noqa: E402
+from models.errors import ModelError  # noqa: E402
 from models.train import train  # noqa: E402
 from models_synthetic import write_dataset  # noqa: E402
 
@@ -140,14 +141,23 @@ def test_setup_options_given_with_resume_are_named_as_unused(two_sets, tmp_path,
     assert "resume: --crop-size 48 is not used" in text.out + text.err
 
 
-def test_an_init_model_of_other_modes_or_an_unreadable_one_is_refused(two_sets, tmp_path):
+def test_an_init_model_of_other_modes_or_an_unreadable_one_is_refused(two_sets, tmp_path,
+                                                                      capsys):
     a, _ = two_sets
     four = tmp_path / "four"
     write_dataset(four, 100, n_modes=4, chunk=100, seed=1)
     assert _run(str(four), tmp_path / "run4", "--epochs", "1", "--no-export") == 0
-    with pytest.raises(SystemExit, match="--init .*model has 4 modes, the data 6"):
+    with pytest.raises(ModelError, match="--init .*model has 4 modes, the data 6"):
         _run(a, tmp_path / "o", "--epochs", "1", "--init", str(tmp_path / "run4" / "model.pt"))
     (tmp_path / "junk.onnx").write_bytes(b"junk")
-    with pytest.raises(SystemExit, match="--init: .*junk.onnx"):
+    with pytest.raises(ModelError, match="--init: .*junk.onnx"):
         _run(a, tmp_path / "o", "--epochs", "1", "--init", str(tmp_path / "junk.onnx"))
+    # the command line gives one line naming the file and exit status 2, no traceback
+    from models.errors import run_cli
+    assert run_cli(train, "models.train", ["--data", a, "--out", str(tmp_path / "o"), *TINY,
+                                           "--epochs", "1", "--init",
+                                           str(tmp_path / "junk.onnx")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("models.train: --init: ") and "junk.onnx" in err, err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
     assert not (tmp_path / "o" / "model.pt").exists()
