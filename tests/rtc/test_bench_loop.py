@@ -138,13 +138,16 @@ def test_the_bench_publishes_each_frames_true_residual_in_the_loops_modes(rtcd_f
         frames = hdus["AOL1_MODEVALTRUE_T"][:, 1]             # cnt1: the camera frame
         cam_frames = hdus["CAMWFS_T"][:, 1]
         # the bench runs free at 2 kHz: on a loaded machine a collector may fall behind and
-        # skip a frame, which the recording reports (MISSED); every gap in the frame numbers
-        # must be one it reported, and no frame may repeat
+        # skip a frame (MISSED), or read a frame's cnt1 from the header after the next frame
+        # was published (METARACE: that frame shows the next one's number); every gap and
+        # every repeated number must be one the recording reported, and none may go back
         lost = 0
         for name, numbers in (("aol1_modevalTrue", frames), ("camwfs", cam_frames)):
             info = result["streams"][name]
-            assert np.all(np.diff(numbers) >= 1), (name, numbers)
-            assert int((np.diff(numbers) - 1).sum()) <= info["missed"] + info["meta_races"], \
+            steps = np.diff(numbers)
+            assert np.all(steps >= 0), (name, numbers)
+            assert int(np.count_nonzero(steps == 0)) <= info["meta_races"], (name, numbers, info)
+            assert int((steps[steps > 1] - 1).sum()) <= info["missed"] + info["meta_races"], \
                 (name, numbers, info)
             lost += info["missed"] + info["meta_races"]
         # each stream's recording starts at its next frame, so the two may start a frame
