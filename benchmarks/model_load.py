@@ -15,7 +15,11 @@ does, records its longest pause and its pauses over 1 ms during each load, and
 during a quiet stretch of the same length before it (the machine's own
 preemptions), with the loop's 0.5 ms switch interval:
 ``"lock_holds": {"quiet_max_ms", "load_max_ms", "load_pauses_over_1ms",
-"load_ms_in_pauses_over_1ms"}`` (medians over the loads, with their maxima).
+"load_ms_in_pauses_over_1ms", "free_ms", "free_max_ms"}`` (medians over the
+loads, with their maxima). ``free_ms`` is how long dropping the last
+reference to a loaded model takes (what the reconstructor's control thread
+does with a model swapped out) and ``free_max_ms`` the ticker's longest pause
+from then until 5 ms after.
 
     python benchmarks/model_load.py [--model FILE] [--precision int8] [--n 6] [--lock-holds]
 """
@@ -80,14 +84,21 @@ def lock_holds(load, n: int) -> dict:
     gc.collect()
     gc.freeze()
     ticker = Ticker()
-    quiet, during, over, over_ms = [], [], [], []
+    quiet, during, over, over_ms, free_ms, free_max = [], [], [], [], [], []
     try:
         time.sleep(0.05)
         for _ in range(n):
             t = time.perf_counter()
             m = load()
             t1 = time.perf_counter()
-            del m
+            time.sleep(0.02)
+            f0 = time.perf_counter()
+            del m                              # as the control thread drops a retired model
+            f1 = time.perf_counter()
+            time.sleep(0.005)
+            f = ticker.pauses(f0, time.perf_counter())
+            free_ms.append((f1 - f0) * 1e3)
+            free_max.append(float(f.max()) * 1e3 if f.size else (f1 - f0) * 1e3)
             time.sleep(0.02)
             q0 = time.perf_counter()
             time.sleep(t1 - t)
@@ -103,7 +114,8 @@ def lock_holds(load, n: int) -> dict:
     def stat(v):
         return {"p50": round(float(np.median(v)), 2), "max": round(float(np.max(v)), 2)}
     return {"quiet_max_ms": stat(quiet), "load_max_ms": stat(during),
-            "load_pauses_over_1ms": stat(over), "load_ms_in_pauses_over_1ms": stat(over_ms)}
+            "load_pauses_over_1ms": stat(over), "load_ms_in_pauses_over_1ms": stat(over_ms),
+            "free_ms": stat(free_ms), "free_max_ms": stat(free_max)}
 
 
 def main(argv=None) -> int:
