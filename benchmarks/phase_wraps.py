@@ -64,8 +64,6 @@ def _parse_reconstructor(text: str) -> tuple[str, str]:
     name, sep, path = text.partition("=")
     if not sep or not name or not path:
         raise argparse.ArgumentTypeError(f"expected NAME=FILE, got {text!r}")
-    if not os.path.isfile(path):
-        raise argparse.ArgumentTypeError(f"{path}: no such file")
     return name, os.path.abspath(path)
 
 
@@ -84,6 +82,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if min(args.at) <= args.close_at_frame:
         ap.error("--at: every frame must come after --close-at-frame")
+    for name, path in args.reconstructor:
+        if not os.path.isfile(path):
+            ap.error(f"--reconstructor {name}={path}: no such file")
 
     from drivers.bench.bench import Bench
     from drivers.simcam import bench_config_from

@@ -31,8 +31,12 @@ def test_a_patch_one_wave_away_leaves_the_wrapped_wavefront_as_it_was(wraps):
     assert other["wrapped_rms_nm"] > 2 * plain["wrapped_rms_nm"]
 
 
-def test_the_frames_must_follow_the_closing(wraps, capsys):
+def test_the_frames_must_follow_the_closing_and_the_files_exist(wraps, capsys, tmp_path):
     with pytest.raises(SystemExit):
         wraps.main(["--reconstructor", f"x={__file__}", "--close-at-frame", "500",
                     "--at", "400"])
     assert "--at" in capsys.readouterr().err
+    missing = tmp_path / "none.onnx"
+    with pytest.raises(SystemExit):
+        wraps.main(["--reconstructor", f"x={missing}"])
+    assert f"--reconstructor x={missing}: no such file" in capsys.readouterr().err
