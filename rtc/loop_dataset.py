@@ -16,6 +16,12 @@ The truth exists only on the simulated bench, so this is a bench tool: a
 model refitted on its frames is the bench's; on the instrument, fine-tune it
 on an ``rtcctl dataset`` recording.
 
+The truth is the mirrors' wavefront as it is. A loop can hold a patch of the
+pupil a whole wave (at the WFS wavelength) away from where the turbulence
+needs it, which the monochromatic simulated pyramid cannot see; the truth,
+and so the label, counts that patch in full (``benchmarks/phase_wraps.py``
+measures it). Such labels hold what no frame can show.
+
 The chunks have the format of :mod:`models.dataset` (``frames``, ``coeffs``:
 the true residual in nm on the modes of ``controller.m2c``, ``flux``,
 ``seed``, ``geometry``) plus ``bench_frame``, ``rms_loop_modes_nm`` and
