@@ -90,17 +90,18 @@ def main(argv=None) -> int:
     from drivers.simcam import bench_config_from
     from rtc.cli.rtcd import parse_overrides
     from rtc.config import load_config, loop_streams
-    from rtc.experiment import close_loop_at, simulated_daemon
+    from rtc.experiment import bench_run_sets, close_loop_at, simulated_daemon
     from streams import Stream
 
+    def run_sets(model: str) -> dict:
+        return {**bench_run_sets(args.seeing, args.wind, args.nd, args.seed, model),
+                "camera.sim.truth": True}
+
     t0 = time.monotonic()
-    sets = {"camera.sim.turbulence_mode": "lab", "camera.sim.truth": True,
-            "camera.sim.seeing_arcsec": args.seeing, "camera.sim.wind_mps": args.wind,
-            "camera.sim.nd": args.nd, "camera.sim.seed": args.seed,
-            "camera.sim.lockstep": True}
+    first = run_sets(args.reconstructor[0][1])   # the optics are the same in every run
     cfg = load_config(args.config, simulate_hardware=True, check_files=False,
                       overrides=parse_overrides([f"{k}={json.dumps(v)}"
-                                                 for k, v in sets.items()]))
+                                                 for k, v in first.items()]))
     names = loop_streams(cfg)
     bench_cfg = bench_config_from(cfg["camera"]["sim"], cfg["camera"]["rate_hz"])
     bench = Bench(bench_cfg)              # the run's optics: its mirrors and aperture
@@ -109,8 +110,7 @@ def main(argv=None) -> int:
     runs = {}
     for name, path in args.reconstructor:
         rows = []
-        with simulated_daemon(args.config, {**sets, "reconstructor.model": path},
-                              instance="wraps") as (client, shm):
+        with simulated_daemon(args.config, run_sets(path), instance="wraps") as (client, shm):
             close_loop_at(client, args.close_at_frame)
             opened = {key: Stream.wait_open(names[key], 30, directory=shm)
                       for key in ("camera", "woofer", "tweeter", "truth")}

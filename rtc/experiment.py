@@ -169,13 +169,8 @@ def run_once(config: str, condition: Condition, seed: int, iterations: int,
         closed-loop frames) and ``psf_frames``, ``lost`` frames, the
         daemon's lockstep timeouts and its status at the end.
     """
-    sets = {"camera.sim.turbulence_mode": "lab",
-            "camera.sim.seeing_arcsec": condition.seeing_arcsec,
-            "camera.sim.wind_mps": condition.wind_mps,
-            "camera.sim.nd": condition.nd,
-            "camera.sim.seed": int(seed),
-            "camera.sim.lockstep": True,
-            "reconstructor.model": os.path.abspath(condition.model)}
+    sets = bench_run_sets(condition.seeing_arcsec, condition.wind_mps, condition.nd, seed,
+                          condition.model)
     sets.update(settings or {})
     n_total = open_iterations + iterations
     measured = np.full(n_total, np.nan, np.float32)
@@ -219,6 +214,20 @@ def run_once(config: str, condition: Condition, seed: int, iterations: int,
             "lockstep_timeouts": cam.get("lockstep_timeouts"),
             "loop": status.get("loop"),
             "reconstructor_status": status["processes"]["reconstructor"].get("model")}
+
+
+def bench_run_sets(seeing_arcsec: float, wind_mps: float, nd: float, seed: int,
+                   model: str) -> dict:
+    """The ``--set`` overrides of one reproducible closed-loop run on the simulated bench:
+    lab turbulence at that seeing and wind, ND filter and turbulence seed, in lockstep,
+    with ``model`` (made absolute) as the reconstructor."""
+    return {"camera.sim.turbulence_mode": "lab",
+            "camera.sim.seeing_arcsec": seeing_arcsec,
+            "camera.sim.wind_mps": wind_mps,
+            "camera.sim.nd": nd,
+            "camera.sim.seed": int(seed),
+            "camera.sim.lockstep": True,
+            "reconstructor.model": os.path.abspath(model)}
 
 
 @contextlib.contextmanager

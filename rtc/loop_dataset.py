@@ -242,13 +242,11 @@ class PairedRecorder:
 def record_run(config: str, cond: dict, settings: dict, loop: str, camera: str,
                work_root: str | None = None, frame_timeout_s: float = 30.0):
     """One run through a fresh ``rtcd start --simulate``; (frames, truth, bench frames)."""
-    from .experiment import close_loop_at, simulated_daemon
-    sets = {"camera.sim.turbulence_mode": "lab", "camera.sim.truth": True,
-            "camera.sim.seeing_arcsec": cond["seeing_arcsec"],
-            "camera.sim.wind_mps": cond["wind_mps"], "camera.sim.nd": cond["nd"],
-            "camera.sim.seed": cond["seed"], "camera.sim.lockstep": True,
-            "camera.cbsize": CAMERA_CB_FRAMES, "controller.gain": cond["gain"],
-            "reconstructor.model": cond["reconstructor"], **settings}
+    from .experiment import bench_run_sets, close_loop_at, simulated_daemon
+    sets = {**bench_run_sets(cond["seeing_arcsec"], cond["wind_mps"], cond["nd"],
+                             cond["seed"], cond["reconstructor"]),
+            "camera.sim.truth": True, "camera.cbsize": CAMERA_CB_FRAMES,
+            "controller.gain": cond["gain"], **settings}
     first = cond["close_at_frame"] + 1 + cond["skip"]
     n = cond["frames"]
     frames = numbers = truth = None
