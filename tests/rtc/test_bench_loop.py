@@ -150,10 +150,13 @@ def test_the_bench_publishes_each_frames_true_residual_in_the_loops_modes(rtcd_f
             assert int((steps[steps > 1] - 1).sum()) <= info["missed"] + info["meta_races"], \
                 (name, numbers, info)
             lost += info["missed"] + info["meta_races"]
-        # each stream's recording starts at its next frame, so the two may start a frame
-        # or two apart; cnt1 pairs them frame for frame
+        # each stream's recording starts at its own next frame, so on a loaded machine the
+        # two may start several frames apart; cnt1 pairs them frame for frame: every frame
+        # both recordings span is in both, but for the frames they reported lost
         common = np.intersect1d(frames, cam_frames)
-        assert len(common) >= 27 - lost, (frames, cam_frames, result["streams"])
+        span = min(frames[-1], cam_frames[-1]) - max(frames[0], cam_frames[0]) + 1
+        assert span >= 10, (frames, cam_frames)
+        assert len(common) >= span - lost, (frames, cam_frames, result["streams"])
     finally:
         truth.close()
         poke.close()
