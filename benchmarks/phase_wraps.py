@@ -48,11 +48,10 @@ def wrap_stats(opd_nm: np.ndarray, wavelength_nm: float) -> dict:
     """RMS of a pupil wavefront (nm, the aperture's points only), of the same wavefront
     wrapped to within half a wave of ``wavelength_nm`` about its mean phase, and the
     fraction of points where the two differ by more than half a wave."""
+    from drivers.bench.modes import wrap_to_wave
     opd = np.asarray(opd_nm, dtype=np.float64).ravel()
     opd = opd - opd.mean()
-    phasor = np.exp(2j * np.pi * opd / wavelength_nm)
-    phasor *= np.exp(-1j * np.angle(phasor.mean()))
-    wrapped = np.angle(phasor) * wavelength_nm / (2 * np.pi)
+    wrapped = wrap_to_wave(opd, wavelength_nm)
     wrapped -= wrapped.mean()
     off = np.abs((opd - wrapped) - np.median(opd - wrapped)) > wavelength_nm / 2
     return {"opd_rms_nm": round(float(opd.std()), 2),

@@ -18,6 +18,15 @@ a DM command, is refused. It is the ground truth against which a
 reconstructor's estimate can be scored in closed loop, and with which
 frames recorded in closed loop become training data.
 
+With ``camera.sim.truth_wrapped: true`` as well it writes
+``<loop>_modevalTrueWrapped``: the same fit of the same wavefront once it is
+brought to within half a wave of the WFS wavelength about its mean phase
+(:func:`drivers.bench.modes.wrap_to_wave`). The simulated pyramid is
+monochromatic, so a patch of the pupil a whole wave off gives the same frame
+as none: the wrapped truth is the part of the residual the frames can show,
+and where the two truths differ the loop holds whole waves no frame shows
+(``benchmarks/phase_wraps.py``).
+
 Time:
 
 - lockstep (default): each frame advances simulated time by one frame
@@ -52,7 +61,7 @@ STREHL_CB_FRAMES = 1024
 STATUS_RING = 4096         # frames of step, wait and Strehl figures kept for status
 STREHL_STATUS_S = 0.1      # status gives the Strehl ratio's mean over this much bench time
 SIM_KEYS = ("lockstep", "loop_delay", "lockstep_timeout_s", "turbulence_channel",
-            "turbulence_ramp_s", "truth")
+            "turbulence_ramp_s", "truth", "truth_wrapped")
 
 
 class SimConfigError(DriverError):
@@ -205,12 +214,16 @@ class SimCamera(CameraDriver):
         The loop's (n_modes, 2500) mode-to-command matrix: also write every
         frame's true residual on those modes to ``names["truth"]`` (module
         docstring). Default: no truth stream.
+    truth_wrapped : bool
+        With ``truth_m2c``, also write the residual wrapped at the WFS
+        wavelength to ``names["truth_wrapped"]`` (module docstring).
     """
 
     def __init__(self, bench_config, names: dict, tweeter_name: str, loop_channels=(3, 3),
                  lockstep: bool = True, loop_delay: int = 1, lockstep_timeout_s: float = 1.0,
                  turbulence_channel: int = 10, stream_mode: int = 0o660,
-                 turbulence_ramp_s: float = 0.0, truth_m2c: np.ndarray | None = None):
+                 turbulence_ramp_s: float = 0.0, truth_m2c: np.ndarray | None = None,
+                 truth_wrapped: bool = False):
         if int(loop_delay) < 1:
             raise DriverError(f"camera.sim.loop_delay must be >= 1 frame, got {loop_delay}")
         try:
@@ -230,8 +243,11 @@ class SimCamera(CameraDriver):
                 raise DriverError("camera.sim.truth: the 'atmosphere' turbulence is not a DM "
                                   "command, so its residual is not known in the loop's "
                                   "modes; use turbulence_mode 'lab' or 'none'")
+        if truth_wrapped and truth_m2c is None:
+            raise DriverError("camera.sim.truth_wrapped needs camera.sim.truth")
         self.truth_m2c = truth_m2c
-        self.truth_stream = None
+        self.truth_wrapped = bool(truth_wrapped)
+        self.truth_stream = self.wrapped_stream = None
         self.bench_config = bench_config
         self.names = names
         self.tweeter_name = tweeter_name
@@ -287,6 +303,18 @@ class SimCamera(CameraDriver):
             self._truth_woofer = np.zeros_like(self.truth)      # scratch: no per-frame array
             self.truth_stream = Stream.create(self.names["truth"], self.truth.shape, np.float32,
                                               mode=self.stream_mode, cbsize=STREHL_CB_FRAMES)
+        if self.truth_wrapped:
+            from .bench.modes import pupil_to_modes
+            self._pixel_map, inside = pupil_to_modes(self.truth_m2c, self.bench.mirrors,
+                                                     self.bench.aperture)
+            self._inside = np.flatnonzero(inside)
+            w = np.ravel(self.bench.aperture)[inside].astype(np.float64)
+            self._inside_weights = w / w.sum()
+            self._wavelength_nm = self.bench_config.wavelength_wfs * 1e9
+            self.truth_w = np.zeros(len(self.truth_m2c), np.float32)
+            self.wrapped_stream = Stream.create(self.names["truth_wrapped"], self.truth_w.shape,
+                                                np.float32, mode=self.stream_mode,
+                                                cbsize=STREHL_CB_FRAMES)
         self.period_s = 1.0 / self.bench_config.frame_rate_hz
         self._next = time.perf_counter()
         self._next_follow = self._next + FOLLOW_EVERY_S
@@ -306,7 +334,7 @@ class SimCamera(CameraDriver):
             s = getattr(self, attr, None)
             if s is not None:
                 s.close()
-        for attr in ("psf_stream", "strehl_stream", "truth_stream"):
+        for attr in ("psf_stream", "strehl_stream", "truth_stream", "wrapped_stream"):
             s = getattr(self, attr, None)
             if s is not None:
                 s.close()
@@ -442,6 +470,12 @@ class SimCamera(CameraDriver):
             np.matmul(tweeter_map, self.t_buf.ravel(), out=self.truth)
             self.truth += np.matmul(woofer_map, self.w_buf.ravel(), out=self._truth_woofer)
             self.truth_stream.write(self.truth, atime_ns=now, cnt1=k)
+        if self.wrapped_stream is not None:   # the same wavefront, as the WFS sees it
+            from .bench.modes import wrap_to_wave
+            opd_nm = self.bench.mirrors.opd_m(self.w_buf, self.t_buf).ravel()[self._inside]
+            wrapped = wrap_to_wave(opd_nm * 1e9, self._wavelength_nm, self._inside_weights)
+            np.matmul(self._pixel_map, wrapped.astype(np.float32), out=self.truth_w)
+            self.wrapped_stream.write(self.truth_w, atime_ns=now, cnt1=k)
         image = frame.wfs if frame.wfs.dtype == self.dtype else frame.wfs.astype(self.dtype)
         return CameraFrame(image, now, k, 0)
 
@@ -511,9 +545,12 @@ def check_sim_camera(cfg: dict):
         raise DriverError("the simulated bench has an 11x11 woofer and a 50x50 tweeter "
                           "(dms.woofer.shape, dms.tweeter.shape)")
     bc = bench_config_from(sim, cam["rate_hz"], cam["dtype"])
-    for key in ("lockstep", "truth"):
+    for key in ("lockstep", "truth", "truth_wrapped"):
         if key in sim and not isinstance(sim[key], bool):
             raise SimConfigError(f"camera.sim.{key}", sim[key], "true or false")
+    if sim.get("truth_wrapped") and not sim.get("truth"):
+        raise SimConfigError("camera.sim.truth_wrapped", True, "camera.sim.truth: true as "
+                             "well (the wrapped truth is a second fit of the same wavefront)")
     if sim.get("truth"):
         if cfg["controller"].get("m2c") is None:
             raise SimConfigError("camera.sim.truth", True, "controller.m2c set: the truth is "
@@ -563,4 +600,5 @@ def make_sim_camera(cfg: dict) -> SimCamera:
                      lockstep_timeout_s=sim.get("lockstep_timeout_s", 1.0),
                      turbulence_channel=sim.get("turbulence_channel", 10),
                      stream_mode=cfg["stream_mode"],
-                     turbulence_ramp_s=sim.get("turbulence_ramp_s", 0.0), truth_m2c=truth_m2c)
+                     turbulence_ramp_s=sim.get("turbulence_ramp_s", 0.0), truth_m2c=truth_m2c,
+                     truth_wrapped=bool(sim.get("truth_wrapped", False)))

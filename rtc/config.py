@@ -462,12 +462,14 @@ def loop_streams(cfg: dict) -> dict:
     cam = cfg["camera"]
     if cam["driver"] == "sim" and (cam.get("sim") or {}).get("truth") is True:
         names["truth"] = f"{loop}_modevalTrue"     # the simulated bench's ground truth
+        if cam["sim"].get("truth_wrapped") is True:
+            names["truth_wrapped"] = f"{loop}_modevalTrueWrapped"   # what the WFS can see
     return names
 
 
 _STREAM_KEYS = {"camera": "camera.stream", "input": "reconstructor.input",
                 "modes": "reconstructor.output", "tip_tilt": "loop",
-                "recon_time": "loop", "ack": "loop", "truth": "loop",
+                "recon_time": "loop", "ack": "loop", "truth": "loop", "truth_wrapped": "loop",
                 "tweeter_loop": "controller.tweeter_channel",
                 "woofer_loop": "controller.tip_tilt.woofer_channel",
                 "tweeter": "dms.tweeter.name", "woofer": "dms.woofer.name",

@@ -16,17 +16,24 @@ The truth exists only on the simulated bench, so this is a bench tool: a
 model refitted on its frames is the bench's; on the instrument, fine-tune it
 on an ``rtcctl dataset`` recording.
 
-The truth is the mirrors' wavefront as it is. A loop can hold a patch of the
-pupil a whole wave (at the WFS wavelength) away from where the turbulence
-needs it, which the monochromatic simulated pyramid cannot see; the truth,
-and so the label, counts that patch in full (``benchmarks/phase_wraps.py``
-measures it). Such labels hold what no frame can show.
+Two truths are recorded of every frame. ``wavefront`` is the mirrors'
+wavefront as it is. A loop can hold a patch of the pupil a whole wave (at
+the WFS wavelength) away from where the turbulence needs it, which the
+monochromatic simulated pyramid cannot see; that truth counts the patch in
+full (``benchmarks/phase_wraps.py`` measures it), so such labels hold what no
+frame can show. ``wrapped`` is the same wavefront brought to within half a
+wave of the WFS wavelength before the fit (``camera.sim.truth_wrapped``):
+what the frames can show. ``--labels`` picks the one the chunks carry as
+``coeffs``; the other is kept beside it (``coeffs_wrapped`` or
+``coeffs_wavefront``), with ``parked_rms_nm``, the RMS of their difference
+per frame: how much of the wavefront truth is whole waves.
 
 The chunks have the format of :mod:`models.dataset` (``frames``, ``coeffs``:
 the true residual in nm on the modes of ``controller.m2c``, ``flux``,
-``seed``, ``geometry``) plus ``bench_frame``, ``rms_loop_modes_nm`` and
-``condition`` (a JSON string: seeing, wind, gain, ND, seed, reconstructor and
-its sha256, the closing frame and ``--skip``), so they mix with an ``rtcd
+``seed``, ``geometry``) plus ``bench_frame``, ``rms_loop_modes_nm``, the
+other truth and ``parked_rms_nm`` (above), and ``condition`` (a JSON string:
+seeing, wind, gain, ND, seed, reconstructor and its sha256, the closing
+frame, ``--skip`` and ``--labels``), so they mix with an ``rtcd
 dataset`` set of the same bench: ``python -m models.refit --data data/bench
 --data data/closed_loop`` (each folder split 60/15/25 on its own, so the
 held-out quarter of each stays held out).
@@ -59,9 +66,11 @@ SEED_DEFAULT = 200
 scores a model trained on these frames never runs on the turbulence it was fitted to."""
 RUN_KEYS = ("camera.sim.seeing_arcsec", "camera.sim.wind_mps", "camera.sim.nd",
             "camera.sim.seed", "camera.sim.lockstep", "camera.sim.turbulence_mode",
-            "camera.sim.truth", "camera.cbsize", "reconstructor.model", "controller.gain",
+            "camera.sim.truth", "camera.sim.truth_wrapped", "camera.cbsize", "reconstructor.model", "controller.gain",
             "instance")
 """Keys each run sets itself: a --set of one is refused (the chunks would name other values)."""
+LABELS = ("wavefront", "wrapped")
+"""The two truths of a frame (module docstring), in the order the bench's streams give them."""
 CAMERA_CB_FRAMES = 1024
 """Circular buffer of ``camwfs`` during a recording: frames this process may lag behind."""
 
@@ -88,6 +97,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--close-at-frame", type=int, default=500, metavar="K",
                    help="bench frame on which the loop closes")
     p.add_argument("--chunk", type=int, default=1000, help="frames per chunk file")
+    p.add_argument("--labels", choices=LABELS, default="wavefront",
+                   help="the truth the chunks carry as coeffs: the mirrors' wavefront as it "
+                        "is, or wrapped at the WFS wavelength (what a frame can show); the "
+                        "other is kept beside it (default wavefront)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override one configuration value for every run (VALUE is YAML)")
     p.add_argument("--work-dir", default=None,
@@ -137,7 +150,8 @@ def run_condition(run: dict, args, model_sha: str) -> dict:
     """What a run's chunks carry and a resumed run must find again."""
     return {**run, "reconstructor": os.path.abspath(args.reconstructor),
             "reconstructor_sha256": model_sha, "close_at_frame": int(args.close_at_frame),
-            "skip": int(args.skip), "frames": int(args.frames), "chunk": int(args.chunk)}
+            "skip": int(args.skip), "frames": int(args.frames), "chunk": int(args.chunk),
+            "labels": args.labels}
 
 
 def chunk_paths(out_dir: str, r: int, frames: int, chunk: int) -> list:
@@ -190,37 +204,46 @@ def check_out(out_dir: str, conditions: list, geometry: dict) -> list:
 
 
 class PairedRecorder:
-    """Each ``camwfs`` frame with the bench's truth of the same bench frame.
+    """Each ``camwfs`` frame with the bench's truths of the same bench frame.
 
-    Both streams have circular buffers, so frames written while this process
-    was not scheduled are fetched from them; a frame missing from either
+    All the streams have circular buffers, so frames written while this
+    process was not scheduled are fetched from them; a frame missing from any
     buffer is an error (the recording must be every frame of the run).
     """
 
-    def __init__(self, directory: str, camera: str, truth: str, timeout_s: float = 60.0):
+    def __init__(self, directory: str, camera: str, truths: list, timeout_s: float = 60.0):
         from streams import Reader, Stream
         self.reader = Reader.wait_for(camera, timeout_s, directory=directory)
         self.camera = self.reader.stream
-        self.truth = Stream.wait_open(truth, timeout_s, directory=directory)
-        if self.camera.cb_records is None or self.truth.cb_records is None:
-            raise RuntimeError(f"{camera} and {truth} need circular buffers")
+        self.truths = []
+        try:
+            for name in truths:
+                self.truths.append(Stream.wait_open(name, timeout_s, directory=directory))
+                if self.truths[-1].cb_records is None:
+                    raise RuntimeError(f"{name} needs a circular buffer")
+            if self.camera.cb_records is None:
+                raise RuntimeError(f"{camera} needs a circular buffer")
+        except BaseException:
+            self.close()
+            raise
+        self.names = list(truths)
         self.last = self.camera.cnt0
         self._image = np.empty(self.camera.shape, self.camera.dtype)
-        self._value = np.empty(self.truth.shape, np.float32)
+        self._values = [np.empty(t.shape, np.float32) for t in self.truths]
 
-    def _truth_of(self, frame: int):
-        """The truth written with cnt1 = ``frame``: its cnt0 is found from the newest
+    @staticmethod
+    def _truth_of(stream, frame: int, out: np.ndarray):
+        """The value written with cnt1 = ``frame``: its cnt0 is found from the newest
         record (one truth per bench frame), then checked."""
-        slot = self.truth.cb_index
-        rec = self.truth.cb_records[slot]
+        rec = stream.cb_records[stream.cb_index]
         cnt0 = int(rec["cnt0"]) - (int(rec["cnt1"]) - frame)
-        got = self.truth.read_cb(cnt0, self._value)
+        got = stream.read_cb(cnt0, out)
         if got is None or int(got[1]) != frame:
             return None
         return got[0]
 
     def pairs(self, timeout_s: float):
-        """Block for new camera frames; yield (bench frame, image, truth) of each."""
+        """Block for new camera frames; yield (bench frame, image, [truths]) of each."""
         c = self.reader.wait(timeout_s)
         for k in range(self.last + 1, c + 1):
             got = self.camera.read_cb(k, self._image)
@@ -228,36 +251,43 @@ class PairedRecorder:
                 raise RuntimeError(f"camera frame {k} was overwritten in the circular buffer "
                                    f"before it could be recorded")
             frame = int(got[1])
-            truth = self._truth_of(frame)
-            if truth is None:
-                raise RuntimeError(f"no truth for bench frame {frame} in the circular buffer")
-            yield frame, got[0], truth
+            values = []
+            for name, stream, out in zip(self.names, self.truths, self._values):
+                value = self._truth_of(stream, frame, out)
+                if value is None:
+                    raise RuntimeError(f"no {name} for bench frame {frame} in the circular "
+                                       f"buffer")
+                values.append(value)
+            yield frame, got[0], values
         self.last = max(self.last, c)
 
     def close(self) -> None:
         self.reader.close()
-        self.truth.close()
+        for stream in self.truths:
+            stream.close()
 
 
 def record_run(config: str, cond: dict, settings: dict, loop: str, camera: str,
                work_root: str | None = None, frame_timeout_s: float = 30.0):
-    """One run through a fresh ``rtcd start --simulate``; (frames, truth, bench frames)."""
+    """One run through a fresh ``rtcd start --simulate``: (frames, truths, bench frames),
+    truths a dict of the two truths of :data:`LABELS`, each (frames, n_modes)."""
     from .experiment import bench_run_sets, close_loop_at, simulated_daemon
     sets = {**bench_run_sets(cond["seeing_arcsec"], cond["wind_mps"], cond["nd"],
                              cond["seed"], cond["reconstructor"]),
-            "camera.sim.truth": True, "camera.cbsize": CAMERA_CB_FRAMES,
-            "controller.gain": cond["gain"], **settings}
+            "camera.sim.truth": True, "camera.sim.truth_wrapped": True,
+            "camera.cbsize": CAMERA_CB_FRAMES, "controller.gain": cond["gain"], **settings}
     first = cond["close_at_frame"] + 1 + cond["skip"]
     n = cond["frames"]
-    frames = numbers = truth = None
+    frames = numbers = truths = None
     recorder = None
     with simulated_daemon(config, sets, work_root, instance="loopdata") as (client, shm):
         try:
-            recorder = PairedRecorder(shm, camera, f"{loop}_modevalTrue")
+            recorder = PairedRecorder(shm, camera, [f"{loop}_modevalTrue",
+                                                    f"{loop}_modevalTrueWrapped"])
             close_loop_at(client, cond["close_at_frame"])
             got = 0
             while got < n:
-                for frame, image, value in recorder.pairs(frame_timeout_s):
+                for frame, image, values in recorder.pairs(frame_timeout_s):
                     if frame < first or got >= n:
                         continue
                     if frame != first + got:
@@ -265,29 +295,39 @@ def record_run(config: str, cond: dict, settings: dict, loop: str, camera: str,
                                            f"was expected")
                     if frames is None:
                         frames = np.empty((n,) + image.shape, image.dtype)
-                        truth = np.empty((n,) + value.shape, np.float32)
+                        truths = {k: np.empty((n,) + v.shape, np.float32)
+                                  for k, v in zip(LABELS, values)}
                         numbers = np.empty(n, np.int64)
-                    frames[got], truth[got], numbers[got] = image, value, frame
+                    frames[got], numbers[got] = image, frame
+                    for key, value in zip(LABELS, values):
+                        truths[key][got] = value
                     got += 1
         finally:
             if recorder is not None:
                 recorder.close()
-    return frames, truth, numbers
+    return frames, truths, numbers
 
 
-def write_chunks(paths: list, frames, truth, numbers, flux: float, seed: int,
+def write_chunks(paths: list, frames, truths: dict, numbers, flux: float, seed: int,
                  geometry: dict, condition: dict, chunk: int) -> None:
-    """The run's chunks, each written to a temporary name and renamed."""
+    """The run's chunks, each written to a temporary name and renamed; ``truths`` the
+    two of :data:`LABELS`, ``condition["labels"]`` the one that becomes ``coeffs``."""
     geometry_json = np.array(json.dumps(geometry, sort_keys=True))
     condition_json = np.array(json.dumps(condition, sort_keys=True))
+    label = condition["labels"]
+    (other,) = [k for k in LABELS if k != label]
+    labels, kept = truths[label], truths[other]
+    parked = (np.linalg.norm(truths["wavefront"] - truths["wrapped"], axis=1)
+              .astype(np.float32))
     for j, path in enumerate(paths):
         s = slice(j * chunk, (j + 1) * chunk)
         tmp = path + ".tmp.npz"
         try:
-            np.savez(tmp, frames=frames[s], coeffs=truth[s], flux=np.float64(flux),
+            np.savez(tmp, frames=frames[s], coeffs=labels[s], flux=np.float64(flux),
                      seed=np.int64(seed), geometry=geometry_json, condition=condition_json,
                      bench_frame=numbers[s],
-                     rms_loop_modes_nm=np.linalg.norm(truth[s], axis=1).astype(np.float32))
+                     rms_loop_modes_nm=np.linalg.norm(labels[s], axis=1).astype(np.float32),
+                     parked_rms_nm=parked[s], **{f"coeffs_{other}": kept[s]})
             os.replace(tmp, path)
         except BaseException:       # interrupted or failed: no partial chunk stays
             if os.path.exists(tmp):
@@ -311,7 +351,7 @@ def _check_bench(cfg: dict, args, conditions: list) -> str | None:
     for cond in conditions:
         trial = copy.deepcopy(cfg)
         trial["camera"]["sim"] = {**(trial["camera"]["sim"] or {}), "turbulence_mode": "lab",
-                                  "truth": True, "seeing_arcsec": cond["seeing_arcsec"],
+                                  "truth": True, "truth_wrapped": True, "seeing_arcsec": cond["seeing_arcsec"],
                                   "wind_mps": cond["wind_mps"], "nd": cond["nd"]}
         trial["controller"]["gain"] = cond["gain"]
         try:
@@ -380,18 +420,20 @@ def _main(args) -> int:
             continue
         t_run = time.monotonic()
         try:
-            frames, truth, numbers = record_run(args.config, cond, settings, cfg["loop"],
+            frames, truths, numbers = record_run(args.config, cond, settings, cfg["loop"],
                                                 cfg["camera"]["stream"], args.work_dir)
         except RuntimeError as exc:
             print(f"rtcd loop-dataset: {label} failed: {exc}; the complete runs are kept "
                   f"(the same command resumes)", file=sys.stderr)
             return 1
-        write_chunks(chunk_paths(args.out, r, cond["frames"], cond["chunk"]), frames, truth,
+        write_chunks(chunk_paths(args.out, r, cond["frames"], cond["chunk"]), frames, truths,
                      numbers, flux, cond["seed"], geometry, cond, cond["chunk"])
         written += 1
-        rms = np.linalg.norm(truth, axis=1)
-        print(f"{label}: {len(frames)} frames, true residual median {np.median(rms):.1f} nm "
-              f"(first 100: {np.median(rms[:100]):.1f}), {time.monotonic() - t_run:.0f} s",
+        rms = np.linalg.norm(truths[args.labels], axis=1)
+        parked = np.linalg.norm(truths["wavefront"] - truths["wrapped"], axis=1)
+        print(f"{label}: {len(frames)} frames, true residual ({args.labels}) median "
+              f"{np.median(rms):.1f} nm (first 100: {np.median(rms[:100]):.1f}), whole waves "
+              f"median {np.median(parked):.1f} nm, {time.monotonic() - t_run:.0f} s",
               file=sys.stderr, flush=True)
     summary = {"format": FORMAT_NAME, "runs": len(conditions), "runs_written": written,
                "runs_skipped": len(conditions) - written,

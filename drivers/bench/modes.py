@@ -362,6 +362,60 @@ def command_to_modes(m2c: np.ndarray, mirrors: DeformableMirrors,
         independent on the pupil.
     """
     import scipy.linalg
+    factor, weighted = _mode_fit(m2c, mirrors, aperture)
+    woofer = 2000.0 * mirrors.woofer_influence         # nm of wavefront per um of command
+    tweeter = 2000.0 * mirrors.tweeter_influence
+    # basis has no piston, so the commands' piston drops out of basis.T @ W @ wavefront
+    maps = [scipy.linalg.cho_solve(factor, np.asarray(dm.T @ weighted).T)
+            for dm in (woofer, tweeter)]
+    return maps[0].astype(np.float32), maps[1].astype(np.float32)
+
+
+def pupil_to_modes(m2c: np.ndarray, mirrors: DeformableMirrors,
+                   aperture: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The linear map from a wavefront on the pupil to coefficients on the modes of ``m2c``.
+
+    The same least-squares fit as :func:`command_to_modes`, applied to any
+    wavefront sampled on the pupil grid rather than to DM commands: for the
+    wavefront the commands make, ``pixel_map @ wavefront[inside]`` equals
+    their coefficients from :func:`command_to_modes`.
+
+    Returns
+    -------
+    (pixel_map, inside) : numpy.ndarray
+        float32 (n_modes, n_inside), nm of mode per nm of wavefront on each
+        pupil point where the aperture transmits, and the boolean mask of
+        those points on the raveled grid.
+
+    Raises
+    ------
+    ValueError
+        As :func:`command_to_modes`.
+    """
+    import scipy.linalg
+    factor, weighted = _mode_fit(m2c, mirrors, aperture)
+    inside = np.ravel(aperture) > 0
+    return scipy.linalg.cho_solve(factor, weighted[inside].T).astype(np.float32), inside
+
+
+def wrap_to_wave(opd_nm: np.ndarray, wavelength_nm: float,
+                 weights: np.ndarray | None = None) -> np.ndarray:
+    """A wavefront (nm) brought to within half a wave of ``wavelength_nm`` about its
+    mean phase (the phase of the weighted mean of its phasor): the representative
+    of the light's phase closest to flat, which is all a monochromatic sensor at
+    that wavelength can see. A wavefront already within half a wave of its mean
+    comes back unchanged but for piston."""
+    opd = np.asarray(opd_nm, dtype=np.float64)
+    phasor = np.exp((2j * np.pi / wavelength_nm) * opd)
+    mean = phasor.mean() if weights is None else (weights * phasor).sum()
+    phasor *= np.exp(-1j * np.angle(mean))
+    return np.angle(phasor) * (wavelength_nm / (2 * np.pi))
+
+
+def _mode_fit(m2c: np.ndarray, mirrors: DeformableMirrors, aperture: np.ndarray):
+    """Cholesky factor of the modes' Gram matrix on the pupil and the modes' weighted
+    wavefronts, (pixels, n_modes): the two halves of the least-squares fit."""
+    import scipy.linalg
     m2c = np.asarray(m2c, dtype=np.float64)
     if m2c.ndim != 2 or m2c.shape[1] != TWEETER_ACTUATORS ** 2 or not m2c.shape[0]:
         raise ValueError(f"m2c must be (n_modes, {TWEETER_ACTUATORS ** 2}), got {m2c.shape}")
@@ -369,7 +423,6 @@ def command_to_modes(m2c: np.ndarray, mirrors: DeformableMirrors,
         raise ValueError("m2c holds NaN or Inf")
     w = np.ravel(aperture).astype(np.float64)
     tweeter = 2000.0 * mirrors.tweeter_influence       # nm of wavefront per um of command
-    woofer = 2000.0 * mirrors.woofer_influence
     basis = _remove_piston(np.asarray(tweeter @ m2c.T, dtype=np.float64), w)
     weighted = basis * w[:, None]
     try:
@@ -377,7 +430,4 @@ def command_to_modes(m2c: np.ndarray, mirrors: DeformableMirrors,
     except np.linalg.LinAlgError:
         raise ValueError(f"the {m2c.shape[0]} modes of m2c are not independent on the "
                          f"pupil") from None
-    # basis has no piston, so the commands' piston drops out of basis.T @ W @ wavefront
-    maps = [scipy.linalg.cho_solve(factor, np.asarray(dm.T @ weighted).T)
-            for dm in (woofer, tweeter)]
-    return maps[0].astype(np.float32), maps[1].astype(np.float32)
+    return factor, weighted

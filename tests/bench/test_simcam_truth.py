@@ -117,3 +117,86 @@ def test_the_configuration_names_what_the_truth_needs():
         with pytest.raises(DriverError, match=why):
             check_sim_camera(load(sim, **extra))
     assert check_sim_camera(load({"truth": True})).turbulence_mode == "lab"
+
+
+def test_the_pupil_fit_matches_the_command_fit_and_a_wrap_keeps_what_the_wfs_sees(
+        modes60, mirrors, aperture):
+    from drivers.bench.modes import pupil_to_modes, wrap_to_wave
+    m2c = modes60.m2c[:40]
+    woofer_map, tweeter_map = command_to_modes(m2c, mirrors, aperture)
+    pixel_map, inside = pupil_to_modes(m2c, mirrors, aperture)
+    assert pixel_map.shape == (40, int(inside.sum())) and inside.shape == (60 * 60,)
+    rng = np.random.default_rng(3)
+    woofer, tweeter = rng.normal(0, 0.05, (11, 11)), rng.normal(0, 0.05, (50, 50))
+    opd_nm = mirrors.opd_m(woofer.astype(np.float32), tweeter.astype(np.float32)).ravel() * 1e9
+    np.testing.assert_allclose(pixel_map @ opd_nm[inside],
+                               woofer_map @ woofer.ravel() + tweeter_map @ tweeter.ravel(),
+                               atol=0.05)
+    # within half a wave of its mean a wavefront comes back as it was, but for piston
+    small = opd_nm[inside] + 300.0
+    assert np.abs(small - small.mean()).max() < 400
+    kept = wrap_to_wave(small, 842.0)
+    np.testing.assert_allclose(kept - kept.mean(), small - small.mean(), atol=1e-3)
+    # a patch one wave up, and another two waves down, are gone; other wavelengths see them
+    steps = small.copy()
+    steps[:100] += 842.0
+    steps[200:260] -= 2 * 842.0
+    wrapped = wrap_to_wave(steps, 842.0)
+    np.testing.assert_allclose(wrapped - wrapped.mean(), small - small.mean(), atol=1e-3)
+    other = wrap_to_wave(steps, 875.0)
+    assert np.std(other - wrapped) > 10
+
+
+def test_the_wrapped_truth_drops_a_whole_wave_the_truth_counts(bench_streams, modes60):
+    m2c = modes60.m2c[:40].astype(np.float32)
+    config = bench_config_from({"turbulence_mode": "none", "seed": 1, "pupil_pixels": 60},
+                               2000)
+    names = {**NAMES, "truth_wrapped": "aol1_modevalTrueWrapped"}
+    cam = SimCamera(config, names, "dm01", lockstep=False, truth_m2c=m2c, truth_wrapped=True)
+    cam.open()
+    try:
+        truth = Stream.open("aol1_modevalTrue")
+        wrapped = Stream.open("aol1_modevalTrueWrapped")
+        coeffs = np.zeros(40, np.float32)
+        coeffs[[3, 17]] = [30.0, -12.0]        # well under half a wave: the two agree
+        bench_streams["dm01disp"].write((coeffs @ m2c).reshape(50, 50))
+        frame = cam.read(1.0)
+        assert wrapped.shape == (40,) and wrapped.cnt1 == frame.frame_number
+        np.testing.assert_allclose(wrapped.copy_frame()[0], truth.copy_frame()[0], atol=0.05)
+        # a 20x20-actuator block one wave high (a surface of half the WFS wavelength)
+        wave_um = config.wavelength_wfs * 1e6 / 2
+        block = np.zeros((50, 50), np.float32)
+        block[15:35, 15:35] = wave_um
+        bench_streams["dm01disp"].write(block)
+        cam.read(1.0)
+        got_truth, got_wrapped = truth.copy_frame()[0], wrapped.copy_frame()[0]
+        assert np.linalg.norm(got_truth) > 100
+        assert np.linalg.norm(got_wrapped) < 0.5 * np.linalg.norm(got_truth)
+        truth.close()
+        wrapped.close()
+    finally:
+        cam.close()
+        for name in ("camsci", "strehl", "aol1_modevalTrue", "aol1_modevalTrueWrapped"):
+            Stream.open(name).destroy()
+
+
+def test_the_wrapped_truth_needs_the_truth():
+    from rtc.config import load_config, loop_streams
+    from drivers.simcam import check_sim_camera
+    cfg = os.path.join(ROOT, "configs", "magaox.yaml")
+
+    def load(sim):
+        return load_config(cfg, simulate_hardware=True, check_files=False,
+                           overrides={"camera": {"sim": sim}})
+
+    with pytest.raises(DriverError, match="camera.sim.truth_wrapped.*camera.sim.truth: true"):
+        check_sim_camera(load({"truth_wrapped": True}))
+    with pytest.raises(DriverError, match="camera.sim.truth_wrapped.*true or false"):
+        check_sim_camera(load({"truth": True, "truth_wrapped": 1}))
+    lab = bench_config_from({"turbulence_mode": "lab"}, 2000)
+    with pytest.raises(DriverError, match="truth_wrapped needs camera.sim.truth"):
+        SimCamera(lab, NAMES, "dm01", truth_wrapped=True)
+    both = load({"truth": True, "truth_wrapped": True})
+    check_sim_camera(both)
+    assert loop_streams(both)["truth_wrapped"] == "aol1_modevalTrueWrapped"
+    assert "truth_wrapped" not in loop_streams(load({"truth": True}))

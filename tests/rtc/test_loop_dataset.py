@@ -83,6 +83,25 @@ def test_a_closed_loop_recording_pairs_each_frame_with_its_truth_and_resumes(
     os.remove(out / names[2])
     r = _rtcd(*cmd)
     assert r.returncode == 0 and sorted(os.listdir(out)) == names, r.stderr[-2000:]
+    # both truths are kept; at 0.3" no wave is parked, so they agree
+    wrapped = np.concatenate([c["coeffs_wrapped"] for c in chunks])
+    parked = np.concatenate([c["parked_rms_nm"] for c in chunks])
+    np.testing.assert_allclose(parked, np.linalg.norm(truth - wrapped, axis=1), rtol=1e-4,
+                               atol=1e-3)
+    assert cond["labels"] == "wavefront" and np.median(parked) < 0.1 * np.median(rms)
+    # the wrapped truth as the labels: the same lockstep run, the two truths swapped
+    r = _rtcd(*cmd, "--labels", "wrapped")
+    assert r.returncode == 1 and "labels" in r.stderr, r.stderr[-2000:]
+    cmd[cmd.index("--out") + 1] = str(tmp_path / "wrapped")
+    r = _rtcd(*cmd, "--labels", "wrapped")
+    assert r.returncode == 0, r.stderr[-2000:]
+    other = [np.load(tmp_path / "wrapped" / n) for n in names[:3]]
+    assert json.loads(str(other[0]["condition"]))["labels"] == "wrapped"
+    np.testing.assert_array_equal(np.concatenate([c["frames"] for c in other]), images)
+    np.testing.assert_allclose(np.concatenate([c["coeffs"] for c in other]), wrapped,
+                               atol=1e-4)
+    np.testing.assert_allclose(np.concatenate([c["coeffs_wavefront"] for c in other]), truth,
+                               atol=1e-4)
     assert not [n for n in os.listdir(rtc_env["root"]) if n.startswith("rtcd-loopdata")]
 
 
