@@ -15,7 +15,12 @@ Prints one JSON object: per reconstructor the true residual's RMS (nm, median
 over the frames), the estimate's error RMS (median) and their ratio
 (median of the per-frame ratios), the apparent modal gain (``sum(estimate x
 truth) / sum(truth^2)``) and correlation, the same by mode group, and the
-Strehl the bench reported; plus the settings and ``seconds``.
+Strehl the bench reported; plus the settings and ``seconds``. With
+``--wrapped`` the bench also writes its wrapped truth
+(``camera.sim.truth_wrapped``: the same wavefront brought to within half a
+wave of the WFS wavelength, what a frame can show; it costs the bench about
+3 ms a frame) and each reconstructor gets the same figures against it too,
+under ``"wrapped"``.
 
     python benchmarks/closed_loop_truth.py --reconstructor models/shipped/cnn.onnx \\
         --seeing 1.1 --wind 18
@@ -84,6 +89,8 @@ def main(argv=None) -> int:
     p.add_argument("--wind", type=float, default=18.0, help="m/s (camera.sim)")
     p.add_argument("--settle", type=int, default=1500, help="bench frames after closing")
     p.add_argument("--frames", type=int, default=1000, help="frames recorded and scored")
+    p.add_argument("--wrapped", action="store_true",
+                   help="also score against the truth wrapped at the WFS wavelength")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="further configuration overrides (rtcd start --set)")
     args = p.parse_args(argv)
@@ -99,7 +106,8 @@ def main(argv=None) -> int:
     os.makedirs(env["MILK_SHM_DIR"])
     os.makedirs(env["RTCD_RUNTIME_DIR"])
     sets = ["camera.sim.truth=true", f"camera.sim.seeing_arcsec={args.seeing}",
-            f"camera.sim.wind_mps={args.wind}", *args.set]
+            f"camera.sim.wind_mps={args.wind}",
+            *(["camera.sim.truth_wrapped=true"] if args.wrapped else []), *args.set]
     start_args = ["--config", args.config, "--simulate"]
     for s in sets:
         start_args += ["--set", s]
@@ -119,14 +127,18 @@ def main(argv=None) -> int:
             while _frames(client) < start + args.settle:
                 time.sleep(0.2)
             out = os.path.join(work, "telemetry.fits")
+            truths = [names["truth"]] + ([names["truth_wrapped"]] if args.wrapped else [])
             client.call("record", frames=args.frames, out=out, timeout_s=600,
-                        streams=[names["modes"], names["truth"]])
+                        streams=[names["modes"], *truths])
             strehl = client.call("status")["processes"]["camera"]["driver"]["strehl"]
             estimate, truth, n = matched(out, names["modes"], names["truth"])
+            results[path] = dict(score(estimate, truth), frames=n, strehl=strehl)
+            if args.wrapped:
+                estimate, wrapped, n = matched(out, names["modes"], names["truth_wrapped"])
+                results[path]["wrapped"] = dict(score(estimate, wrapped), frames=n)
             os.unlink(out)
             client.call("loop", state="open")
             client.call("zero")
-            results[path] = dict(score(estimate, truth), frames=n, strehl=strehl)
     finally:
         _daemon.stop(proc, client, log)
         shutil.rmtree(work, ignore_errors=True)

@@ -19,6 +19,11 @@ surfaces, piston removed, inside the aperture) and reports:
   wave of the WFS wavelength (about the mean phase): what the WFS can see;
 - ``fraction_off_by_a_wave``: the fraction of the pupil where the two differ
   by more than half a wave;
+- ``largest_step_waves``: the largest difference, in waves;
+- ``off_near_edge``: the share of those points within ``--edge-px`` pupil
+  pixels of the aperture's boundary (its rim, the central obscuration and
+  the spiders); ``settings.pupil_near_edge`` is the share of the whole
+  pupil there, for comparison;
 - ``truth_rms_nm``: the RMS of ``<loop>_modevalTrue`` on that frame;
 - ``strehl_exact``: the bench's exact Strehl at 875 nm, mean of the last 200
   frames (the daemon's status).
@@ -44,19 +49,27 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 
-def wrap_stats(opd_nm: np.ndarray, wavelength_nm: float) -> dict:
+def wrap_stats(opd_nm: np.ndarray, wavelength_nm: float, near_edge=None) -> dict:
     """RMS of a pupil wavefront (nm, the aperture's points only), of the same wavefront
-    wrapped to within half a wave of ``wavelength_nm`` about its mean phase, and the
-    fraction of points where the two differ by more than half a wave."""
+    wrapped to within half a wave of ``wavelength_nm`` about its mean phase, the
+    fraction of points where the two differ by more than half a wave and the largest
+    difference (waves); with ``near_edge`` (a boolean per point) also the share of the
+    points a wave off that it marks."""
     from drivers.bench.modes import wrap_to_wave
     opd = np.asarray(opd_nm, dtype=np.float64).ravel()
     opd = opd - opd.mean()
     wrapped = wrap_to_wave(opd, wavelength_nm)
     wrapped -= wrapped.mean()
-    off = np.abs((opd - wrapped) - np.median(opd - wrapped)) > wavelength_nm / 2
-    return {"opd_rms_nm": round(float(opd.std()), 2),
-            "wrapped_rms_nm": round(float(wrapped.std()), 2),
-            "fraction_off_by_a_wave": round(float(off.mean()), 4)}
+    step = np.abs((opd - wrapped) - np.median(opd - wrapped))
+    off = step > wavelength_nm / 2
+    out = {"opd_rms_nm": round(float(opd.std()), 2),
+           "wrapped_rms_nm": round(float(wrapped.std()), 2),
+           "fraction_off_by_a_wave": round(float(off.mean()), 4),
+           "largest_step_waves": round(float(step.max() / wavelength_nm), 2)}
+    if near_edge is not None:
+        near = np.asarray(near_edge, dtype=bool).ravel()
+        out["off_near_edge"] = round(float(near[off].mean()), 3) if off.any() else None
+    return out
 
 
 def _parse_reconstructor(text: str) -> tuple[str, str]:
@@ -76,6 +89,8 @@ def main(argv=None) -> int:
     ap.add_argument("--nd", type=float, default=2.0)
     ap.add_argument("--seed", type=int, default=500)
     ap.add_argument("--close-at-frame", type=int, default=500)
+    ap.add_argument("--edge-px", type=float, default=3.0,
+                    help="pupil pixels from the aperture's boundary counted as near it")
     ap.add_argument("--at", type=int, nargs="+", default=[700, 1200, 1700, 2200, 2500],
                     help="bench frames to look at (after --close-at-frame)")
     args = ap.parse_args(argv)
@@ -105,6 +120,9 @@ def main(argv=None) -> int:
     bench_cfg = bench_config_from(cfg["camera"]["sim"], cfg["camera"]["rate_hz"])
     bench = Bench(bench_cfg)              # the run's optics: its mirrors and aperture
     inside = np.ravel(bench.aperture) > 0.5
+    from scipy.ndimage import distance_transform_edt
+    distance = distance_transform_edt(inside.reshape(np.shape(bench.aperture)))
+    near_edge = distance.ravel()[inside] <= args.edge_px
     wavelength_nm = bench_cfg.wavelength_wfs * 1e9
     runs = {}
     for name, path in args.reconstructor:
@@ -124,7 +142,7 @@ def main(argv=None) -> int:
                                               tweeter.astype(np.float32)).ravel() * 1e9
                     strehl = client.call("status")["processes"]["camera"]["driver"]["strehl"]
                     rows.append({"frame": int(opened["camera"].cnt1),
-                                 **wrap_stats(opd[inside], wavelength_nm),
+                                 **wrap_stats(opd[inside], wavelength_nm, near_edge),
                                  "truth_rms_nm": round(float(np.linalg.norm(truth)), 2),
                                  "strehl_exact": strehl["exact"]})
             finally:
@@ -135,6 +153,8 @@ def main(argv=None) -> int:
                                    "nd": args.nd, "seed": args.seed,
                                    "close_at_frame": args.close_at_frame,
                                    "wavelength_wfs_nm": round(wavelength_nm, 3),
+                                   "edge_px": args.edge_px,
+                                   "pupil_near_edge": round(float(near_edge.mean()), 3),
                                    "reconstructors": dict(args.reconstructor)},
                       "runs": runs, "seconds": round(time.monotonic() - t0, 1)}))
     return 0

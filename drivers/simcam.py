@@ -25,7 +25,11 @@ brought to within half a wave of the WFS wavelength about its mean phase
 monochromatic, so a patch of the pupil a whole wave off gives the same frame
 as none: the wrapped truth is the part of the residual the frames can show,
 and where the two truths differ the loop holds whole waves no frame shows
-(``benchmarks/phase_wraps.py``).
+(``benchmarks/phase_wraps.py``). With ``camera.sim.truth_wrapped: rim`` that
+stream instead removes only the whole waves of islands confined to the
+pupil's rim (within 3 pixels of the aperture's boundary, the actuators its
+edges half hide; :func:`drivers.bench.modes.remove_rim_islands`) and leaves
+any region of whole waves that reaches into the pupil in the truth.
 
 Time:
 
@@ -214,16 +218,17 @@ class SimCamera(CameraDriver):
         The loop's (n_modes, 2500) mode-to-command matrix: also write every
         frame's true residual on those modes to ``names["truth"]`` (module
         docstring). Default: no truth stream.
-    truth_wrapped : bool
+    truth_wrapped : bool or "rim"
         With ``truth_m2c``, also write the residual wrapped at the WFS
-        wavelength to ``names["truth_wrapped"]`` (module docstring).
+        wavelength (True), or with its rim's islands of whole waves removed
+        ("rim"), to ``names["truth_wrapped"]`` (module docstring).
     """
 
     def __init__(self, bench_config, names: dict, tweeter_name: str, loop_channels=(3, 3),
                  lockstep: bool = True, loop_delay: int = 1, lockstep_timeout_s: float = 1.0,
                  turbulence_channel: int = 10, stream_mode: int = 0o660,
                  turbulence_ramp_s: float = 0.0, truth_m2c: np.ndarray | None = None,
-                 truth_wrapped: bool = False):
+                 truth_wrapped: bool | str = False):
         if int(loop_delay) < 1:
             raise DriverError(f"camera.sim.loop_delay must be >= 1 frame, got {loop_delay}")
         try:
@@ -246,7 +251,10 @@ class SimCamera(CameraDriver):
         if truth_wrapped and truth_m2c is None:
             raise DriverError("camera.sim.truth_wrapped needs camera.sim.truth")
         self.truth_m2c = truth_m2c
-        self.truth_wrapped = bool(truth_wrapped)
+        if not (isinstance(truth_wrapped, bool) or truth_wrapped == "rim"):
+            raise DriverError(f"camera.sim.truth_wrapped must be true, false or 'rim', got "
+                              f"{truth_wrapped!r}")
+        self.truth_wrapped = truth_wrapped
         self.truth_stream = self.wrapped_stream = None
         self.bench_config = bench_config
         self.names = names
@@ -311,6 +319,11 @@ class SimCamera(CameraDriver):
             w = np.ravel(self.bench.aperture)[inside].astype(np.float64)
             self._inside_weights = w / w.sum()
             self._wavelength_nm = self.bench_config.wavelength_wfs * 1e9
+            if self.truth_wrapped == "rim":
+                from .bench.modes import rim_mask
+                self._inside_grid = np.ravel(self.bench.aperture).reshape(
+                    np.shape(self.bench.aperture)) > 0
+                self._rim = rim_mask(self.bench.aperture)
             self.truth_w = np.zeros(len(self.truth_m2c), np.float32)
             self.wrapped_stream = Stream.create(self.names["truth_wrapped"], self.truth_w.shape,
                                                 np.float32, mode=self.stream_mode,
@@ -471,9 +484,13 @@ class SimCamera(CameraDriver):
             self.truth += np.matmul(woofer_map, self.w_buf.ravel(), out=self._truth_woofer)
             self.truth_stream.write(self.truth, atime_ns=now, cnt1=k)
         if self.wrapped_stream is not None:   # the same wavefront, as the WFS sees it
-            from .bench.modes import wrap_to_wave
-            opd_nm = self.bench.mirrors.opd_m(self.w_buf, self.t_buf).ravel()[self._inside]
-            wrapped = wrap_to_wave(opd_nm * 1e9, self._wavelength_nm, self._inside_weights)
+            from .bench.modes import remove_rim_islands, wrap_to_wave
+            opd_nm = self.bench.mirrors.opd_m(self.w_buf, self.t_buf).ravel()[self._inside] * 1e9
+            if self.truth_wrapped == "rim":
+                wrapped = remove_rim_islands(opd_nm, self._wavelength_nm, self._inside_grid,
+                                             self._rim, self._inside_weights)
+            else:
+                wrapped = wrap_to_wave(opd_nm, self._wavelength_nm, self._inside_weights)
             np.matmul(self._pixel_map, wrapped.astype(np.float32), out=self.truth_w)
             self.wrapped_stream.write(self.truth_w, atime_ns=now, cnt1=k)
         image = frame.wfs if frame.wfs.dtype == self.dtype else frame.wfs.astype(self.dtype)
@@ -545,9 +562,12 @@ def check_sim_camera(cfg: dict):
         raise DriverError("the simulated bench has an 11x11 woofer and a 50x50 tweeter "
                           "(dms.woofer.shape, dms.tweeter.shape)")
     bc = bench_config_from(sim, cam["rate_hz"], cam["dtype"])
-    for key in ("lockstep", "truth", "truth_wrapped"):
+    for key in ("lockstep", "truth"):
         if key in sim and not isinstance(sim[key], bool):
             raise SimConfigError(f"camera.sim.{key}", sim[key], "true or false")
+    wrapped = sim.get("truth_wrapped", False)
+    if not (isinstance(wrapped, bool) or wrapped == "rim"):
+        raise SimConfigError("camera.sim.truth_wrapped", wrapped, "true, false or rim")
     if sim.get("truth_wrapped") and not sim.get("truth"):
         raise SimConfigError("camera.sim.truth_wrapped", True, "camera.sim.truth: true as "
                              "well (the wrapped truth is a second fit of the same wavefront)")
@@ -601,4 +621,4 @@ def make_sim_camera(cfg: dict) -> SimCamera:
                      turbulence_channel=sim.get("turbulence_channel", 10),
                      stream_mode=cfg["stream_mode"],
                      turbulence_ramp_s=sim.get("turbulence_ramp_s", 0.0), truth_m2c=truth_m2c,
-                     truth_wrapped=bool(sim.get("truth_wrapped", False)))
+                     truth_wrapped=sim.get("truth_wrapped", False))

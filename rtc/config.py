@@ -462,7 +462,7 @@ def loop_streams(cfg: dict) -> dict:
     cam = cfg["camera"]
     if cam["driver"] == "sim" and (cam.get("sim") or {}).get("truth") is True:
         names["truth"] = f"{loop}_modevalTrue"     # the simulated bench's ground truth
-        if cam["sim"].get("truth_wrapped") is True:
+        if cam["sim"].get("truth_wrapped") in (True, "rim"):
             names["truth_wrapped"] = f"{loop}_modevalTrueWrapped"   # what the WFS can see
     return names
 

@@ -23,10 +23,15 @@ monochromatic simulated pyramid cannot see; that truth counts the patch in
 full (``benchmarks/phase_wraps.py`` measures it), so such labels hold what no
 frame can show. ``wrapped`` is the same wavefront brought to within half a
 wave of the WFS wavelength before the fit (``camera.sim.truth_wrapped``):
-what the frames can show. ``--labels`` picks the one the chunks carry as
-``coeffs``; the other is kept beside it (``coeffs_wrapped`` or
-``coeffs_wavefront``), with ``parked_rms_nm``, the RMS of their difference
-per frame: how much of the wavefront truth is whole waves.
+what the frames can show. ``rim`` (``camera.sim.truth_wrapped: rim``, in
+place of ``wrapped``) removes only the whole waves of islands confined to
+the pupil's rim, the actuators its edges half hide, and keeps any region of
+whole waves that reaches into the pupil, which the sensor sees the edge of
+and a loop must not be taught to leave. ``--labels`` picks the one the
+chunks carry as ``coeffs``; the other recorded truth is kept beside it
+(``coeffs_wrapped``, ``coeffs_rim`` or ``coeffs_wavefront``), with
+``parked_rms_nm``, the RMS of the two truths' difference per frame: how much
+of the wavefront truth is whole waves.
 
 The chunks have the format of :mod:`models.dataset` (``frames``, ``coeffs``:
 the true residual in nm on the modes of ``controller.m2c``, ``flux``,
@@ -69,8 +74,8 @@ RUN_KEYS = ("camera.sim.seeing_arcsec", "camera.sim.wind_mps", "camera.sim.nd",
             "camera.sim.truth", "camera.sim.truth_wrapped", "camera.cbsize", "reconstructor.model", "controller.gain",
             "instance")
 """Keys each run sets itself: a --set of one is refused (the chunks would name other values)."""
-LABELS = ("wavefront", "wrapped")
-"""The two truths of a frame (module docstring), in the order the bench's streams give them."""
+LABELS = ("wavefront", "wrapped", "rim")
+"""The truths a frame can be labelled with (module docstring)."""
 CAMERA_CB_FRAMES = 1024
 """Circular buffer of ``camwfs`` during a recording: frames this process may lag behind."""
 
@@ -99,8 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--chunk", type=int, default=1000, help="frames per chunk file")
     p.add_argument("--labels", choices=LABELS, default="wavefront",
                    help="the truth the chunks carry as coeffs: the mirrors' wavefront as it "
-                        "is, or wrapped at the WFS wavelength (what a frame can show); the "
-                        "other is kept beside it (default wavefront)")
+                        "is, wrapped at the WFS wavelength (what a frame can show), or with "
+                        "the whole waves of the pupil rim's islands removed; the other "
+                        "recorded truth is kept beside it (default wavefront)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override one configuration value for every run (VALUE is YAML)")
     p.add_argument("--work-dir", default=None,
@@ -270,11 +276,12 @@ class PairedRecorder:
 def record_run(config: str, cond: dict, settings: dict, loop: str, camera: str,
                work_root: str | None = None, frame_timeout_s: float = 30.0):
     """One run through a fresh ``rtcd start --simulate``: (frames, truths, bench frames),
-    truths a dict of the two truths of :data:`LABELS`, each (frames, n_modes)."""
+    truths a dict of two truths, each (frames, n_modes): ``wavefront`` and, by
+    ``cond["labels"]``, ``rim`` or ``wrapped``."""
     from .experiment import bench_run_sets, close_loop_at, simulated_daemon
     sets = {**bench_run_sets(cond["seeing_arcsec"], cond["wind_mps"], cond["nd"],
                              cond["seed"], cond["reconstructor"]),
-            "camera.sim.truth": True, "camera.sim.truth_wrapped": True,
+            "camera.sim.truth": True, "camera.sim.truth_wrapped": _bench_wrap(cond["labels"]),
             "camera.cbsize": CAMERA_CB_FRAMES, "controller.gain": cond["gain"], **settings}
     first = cond["close_at_frame"] + 1 + cond["skip"]
     n = cond["frames"]
@@ -295,11 +302,12 @@ def record_run(config: str, cond: dict, settings: dict, loop: str, camera: str,
                                            f"was expected")
                     if frames is None:
                         frames = np.empty((n,) + image.shape, image.dtype)
+                        kinds = ("wavefront", _second(cond))
                         truths = {k: np.empty((n,) + v.shape, np.float32)
-                                  for k, v in zip(LABELS, values)}
+                                  for k, v in zip(kinds, values)}
                         numbers = np.empty(n, np.int64)
                     frames[got], numbers[got] = image, frame
-                    for key, value in zip(LABELS, values):
+                    for key, value in zip(kinds, values):
                         truths[key][got] = value
                     got += 1
         finally:
@@ -308,16 +316,26 @@ def record_run(config: str, cond: dict, settings: dict, loop: str, camera: str,
     return frames, truths, numbers
 
 
+def _second(cond: dict) -> str:
+    """The truth recorded beside the wavefront's: the labels', or the wrapped one."""
+    return "rim" if cond["labels"] == "rim" else "wrapped"
+
+
+def _bench_wrap(labels: str):
+    """``camera.sim.truth_wrapped`` for the labels: the bench's second truth."""
+    return "rim" if labels == "rim" else True
+
+
 def write_chunks(paths: list, frames, truths: dict, numbers, flux: float, seed: int,
                  geometry: dict, condition: dict, chunk: int) -> None:
-    """The run's chunks, each written to a temporary name and renamed; ``truths`` the
-    two of :data:`LABELS`, ``condition["labels"]`` the one that becomes ``coeffs``."""
+    """The run's chunks, each written to a temporary name and renamed; ``truths`` the two
+    of :func:`record_run`, ``condition["labels"]`` the one that becomes ``coeffs``."""
     geometry_json = np.array(json.dumps(geometry, sort_keys=True))
     condition_json = np.array(json.dumps(condition, sort_keys=True))
     label = condition["labels"]
-    (other,) = [k for k in LABELS if k != label]
+    (other,) = [k for k in truths if k != label]
     labels, kept = truths[label], truths[other]
-    parked = (np.linalg.norm(truths["wavefront"] - truths["wrapped"], axis=1)
+    parked = (np.linalg.norm(truths["wavefront"] - truths[_second(condition)], axis=1)
               .astype(np.float32))
     for j, path in enumerate(paths):
         s = slice(j * chunk, (j + 1) * chunk)
@@ -351,7 +369,8 @@ def _check_bench(cfg: dict, args, conditions: list) -> str | None:
     for cond in conditions:
         trial = copy.deepcopy(cfg)
         trial["camera"]["sim"] = {**(trial["camera"]["sim"] or {}), "turbulence_mode": "lab",
-                                  "truth": True, "truth_wrapped": True, "seeing_arcsec": cond["seeing_arcsec"],
+                                  "truth": True, "truth_wrapped": _bench_wrap(args.labels),
+                                  "seeing_arcsec": cond["seeing_arcsec"],
                                   "wind_mps": cond["wind_mps"], "nd": cond["nd"]}
         trial["controller"]["gain"] = cond["gain"]
         try:
@@ -430,7 +449,7 @@ def _main(args) -> int:
                      numbers, flux, cond["seed"], geometry, cond, cond["chunk"])
         written += 1
         rms = np.linalg.norm(truths[args.labels], axis=1)
-        parked = np.linalg.norm(truths["wavefront"] - truths["wrapped"], axis=1)
+        parked = np.linalg.norm(truths["wavefront"] - truths[_second(cond)], axis=1)
         print(f"{label}: {len(frames)} frames, true residual ({args.labels}) median "
               f"{np.median(rms):.1f} nm (first 100: {np.median(rms[:100]):.1f}), whole waves "
               f"median {np.median(parked):.1f} nm, {time.monotonic() - t_run:.0f} s",

@@ -412,6 +412,53 @@ def wrap_to_wave(opd_nm: np.ndarray, wavelength_nm: float,
     return np.angle(phasor) * (wavelength_nm / (2 * np.pi))
 
 
+RIM_PX = 3.0
+"""Pupil pixels from the aperture's boundary (its rim, the central obscuration and the
+spiders) that :func:`unwrap_rim_islands` counts as the rim."""
+
+
+def rim_mask(aperture: np.ndarray, rim_px: float = RIM_PX) -> np.ndarray:
+    """Boolean grid of the transmitting points within ``rim_px`` pixels of the
+    aperture's boundary."""
+    from scipy.ndimage import distance_transform_edt
+    inside = np.asarray(aperture) > 0
+    return inside & (distance_transform_edt(inside) <= rim_px)
+
+
+def remove_rim_islands(opd_nm: np.ndarray, wavelength_nm: float, inside: np.ndarray,
+                       rim: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """A pupil wavefront (nm, the ``inside`` points of a grid, in grid order) with the
+    whole waves removed from every island of points that lies within the rim.
+
+    The whole waves of a point are the integer number of waves between it and
+    the wavefront wrapped about its mean phase (:func:`wrap_to_wave`). Points
+    with the same non-zero count that touch form an island; an island all of
+    whose points are in ``rim`` (a grid mask, :func:`rim_mask`) is brought back
+    by its whole waves, any other is left as it is. The actuators the pupil's
+    edges half hide can so hold islands of whole waves that no frame shows;
+    a region of whole waves that reaches into the pupil is smooth there and
+    stays the sensor's to see, as a large wavefront is."""
+    from scipy.ndimage import label
+    opd = np.asarray(opd_nm, dtype=np.float64)
+    waves = np.rint((opd - wrap_to_wave(opd, wavelength_nm, weights)) / wavelength_nm)
+    waves -= np.median(waves)
+    if not waves.any():
+        return opd
+    grid = np.zeros(inside.shape, np.int64)
+    grid[inside] = waves
+    out = opd.copy()
+    correction = np.zeros(inside.shape)
+    for count in np.unique(waves[waves != 0]):
+        islands, n = label(grid == count)
+        if not n:
+            continue
+        outside_rim = np.unique(islands[(islands > 0) & ~rim])
+        keep = np.isin(islands, outside_rim, invert=True) & (islands > 0)
+        correction[keep] = count * wavelength_nm
+    out -= correction[inside]
+    return out
+
+
 def _mode_fit(m2c: np.ndarray, mirrors: DeformableMirrors, aperture: np.ndarray):
     """Cholesky factor of the modes' Gram matrix on the pupil and the modes' weighted
     wavefronts, (pixels, n_modes): the two halves of the least-squares fit."""

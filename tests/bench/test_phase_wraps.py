@@ -26,6 +26,13 @@ def test_a_patch_one_wave_away_leaves_the_wrapped_wavefront_as_it_was(wraps):
     assert out["opd_rms_nm"] > 400                       # the mirrors' shape: far off
     assert out["wrapped_rms_nm"] == pytest.approx(plain["wrapped_rms_nm"], rel=1e-3)
     assert out["fraction_off_by_a_wave"] == pytest.approx(0.15, abs=1e-4)
+    assert out["largest_step_waves"] == pytest.approx(2.0, abs=0.05)
+    # where they are: the first patch marked as near the edge, the second not
+    edge = np.zeros(20000, bool)
+    edge[:2000] = True
+    assert wraps.wrap_stats(parked, 842.0, edge)["off_near_edge"] == pytest.approx(2 / 3,
+                                                                                   abs=1e-3)
+    assert wraps.wrap_stats(smooth, 842.0, edge)["off_near_edge"] is None
     # the same steps at another wavelength are not whole waves there: seen
     other = wraps.wrap_stats(parked, 600.0)
     assert other["wrapped_rms_nm"] > 2 * plain["wrapped_rms_nm"]

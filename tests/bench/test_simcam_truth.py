@@ -191,7 +191,7 @@ def test_the_wrapped_truth_needs_the_truth():
 
     with pytest.raises(DriverError, match="camera.sim.truth_wrapped.*camera.sim.truth: true"):
         check_sim_camera(load({"truth_wrapped": True}))
-    with pytest.raises(DriverError, match="camera.sim.truth_wrapped.*true or false"):
+    with pytest.raises(DriverError, match="camera.sim.truth_wrapped.*true, false or rim"):
         check_sim_camera(load({"truth": True, "truth_wrapped": 1}))
     lab = bench_config_from({"turbulence_mode": "lab"}, 2000)
     with pytest.raises(DriverError, match="truth_wrapped needs camera.sim.truth"):
@@ -200,3 +200,30 @@ def test_the_wrapped_truth_needs_the_truth():
     check_sim_camera(both)
     assert loop_streams(both)["truth_wrapped"] == "aol1_modevalTrueWrapped"
     assert "truth_wrapped" not in loop_streams(load({"truth": True}))
+
+
+def test_only_the_rims_islands_of_whole_waves_are_removed(aperture):
+    from drivers.bench.modes import remove_rim_islands, rim_mask
+    inside = np.asarray(aperture) > 0
+    rim = rim_mask(aperture)
+    assert rim.any() and (rim <= inside).all() and rim.sum() < 0.5 * inside.sum()
+    yy, xx = np.indices(inside.shape)
+    rng = np.random.default_rng(5)
+    smooth = 40.0 * np.sin(xx / 7.0) + rng.normal(0, 5, inside.shape)   # nm, < half a wave
+    opd = smooth.copy()
+    # an island of two waves on rim points only, and a wave-high patch reaching inside
+    island = rim & (yy < inside.shape[0] // 2) & (xx < inside.shape[1] // 3)
+    island &= np.cumsum(island.ravel()).reshape(island.shape) <= 12
+    patch = inside & ~rim & ((yy - 30) ** 2 + (xx - 42) ** 2 < 16)
+    assert island.sum() == 12 and patch.sum() > 20
+    opd[island] += 2 * 842.0
+    opd[patch] += 842.0
+    out = remove_rim_islands(opd[inside], 842.0, inside, rim)
+    back = np.zeros(inside.shape)
+    back[inside] = out
+    np.testing.assert_allclose(back[island], smooth[island], atol=1e-9)     # removed
+    np.testing.assert_allclose(back[patch], opd[patch], atol=1e-9)          # kept
+    np.testing.assert_allclose(back[inside & ~island], opd[inside & ~island], atol=1e-9)
+    # nothing a wave off: nothing changes
+    np.testing.assert_array_equal(remove_rim_islands(smooth[inside], 842.0, inside, rim),
+                                  smooth[inside])

@@ -102,6 +102,18 @@ def test_a_closed_loop_recording_pairs_each_frame_with_its_truth_and_resumes(
                                atol=1e-4)
     np.testing.assert_allclose(np.concatenate([c["coeffs_wavefront"] for c in other]), truth,
                                atol=1e-4)
+    # the rim's islands alone removed: some of the whole waves the full wrap removes
+    cmd[cmd.index("--out") + 1] = str(tmp_path / "rim")
+    r = _rtcd(*cmd, "--labels", "rim")
+    assert r.returncode == 0, r.stderr[-2000:]
+    rim = [np.load(tmp_path / "rim" / n) for n in names[:3]]
+    assert "coeffs_wrapped" not in rim[0].files
+    np.testing.assert_allclose(np.concatenate([c["coeffs_wavefront"] for c in rim]), truth,
+                               atol=1e-4)
+    rim_parked = np.linalg.norm(np.concatenate([c["coeffs"] for c in rim]) - truth, axis=1)
+    np.testing.assert_allclose(np.concatenate([c["parked_rms_nm"] for c in rim]), rim_parked,
+                               rtol=1e-4, atol=1e-3)
+    assert rim_parked.max() > 1 and np.all(rim_parked <= 1.05 * parked + 0.5), (rim_parked, parked)
     assert not [n for n in os.listdir(rtc_env["root"]) if n.startswith("rtcd-loopdata")]
 
 
