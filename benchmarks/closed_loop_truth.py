@@ -18,8 +18,8 @@ truth) / sum(truth^2)``) and correlation, the same by mode group, and the
 Strehl the bench reported; plus the settings and ``seconds``. With
 ``--wrapped`` the bench also writes its wrapped truth
 (``camera.sim.truth_wrapped``: the same wavefront brought to within half a
-wave of the WFS wavelength, what a frame can show; it costs the bench about
-3 ms a frame) and each reconstructor gets the same figures against it too,
+wave of the WFS wavelength, what a frame can show; a second fit of the
+pupil every bench frame, which slows a free-running bench) and each reconstructor gets the same figures against it too,
 under ``"wrapped"``.
 
     python benchmarks/closed_loop_truth.py --reconstructor models/shipped/cnn.onnx \\
