@@ -312,7 +312,8 @@ class SimCamera(CameraDriver):
             self.truth_stream = Stream.create(self.names["truth"], self.truth.shape, np.float32,
                                               mode=self.stream_mode, cbsize=STREHL_CB_FRAMES)
         if self.truth_wrapped:
-            from .bench.modes import pupil_to_modes
+            from .bench.modes import pupil_to_modes, remove_rim_islands, wrap_to_wave
+            self._wrap, self._remove_rim_islands = wrap_to_wave, remove_rim_islands
             self._pixel_map, inside = pupil_to_modes(self.truth_m2c, self.bench.mirrors,
                                                      self.bench.aperture)
             self._inside = np.flatnonzero(inside)
@@ -321,8 +322,7 @@ class SimCamera(CameraDriver):
             self._wavelength_nm = self.bench_config.wavelength_wfs * 1e9
             if self.truth_wrapped == "rim":
                 from .bench.modes import rim_mask
-                self._inside_grid = np.ravel(self.bench.aperture).reshape(
-                    np.shape(self.bench.aperture)) > 0
+                self._inside_grid = np.asarray(self.bench.aperture) > 0
                 self._rim = rim_mask(self.bench.aperture)
             self.truth_w = np.zeros(len(self.truth_m2c), np.float32)
             self.wrapped_stream = Stream.create(self.names["truth_wrapped"], self.truth_w.shape,
@@ -484,13 +484,12 @@ class SimCamera(CameraDriver):
             self.truth += np.matmul(woofer_map, self.w_buf.ravel(), out=self._truth_woofer)
             self.truth_stream.write(self.truth, atime_ns=now, cnt1=k)
         if self.wrapped_stream is not None:   # the same wavefront, as the WFS sees it
-            from .bench.modes import remove_rim_islands, wrap_to_wave
             opd_nm = self.bench.mirrors.opd_m(self.w_buf, self.t_buf).ravel()[self._inside] * 1e9
             if self.truth_wrapped == "rim":
-                wrapped = remove_rim_islands(opd_nm, self._wavelength_nm, self._inside_grid,
+                wrapped = self._remove_rim_islands(opd_nm, self._wavelength_nm, self._inside_grid,
                                              self._rim, self._inside_weights)
             else:
-                wrapped = wrap_to_wave(opd_nm, self._wavelength_nm, self._inside_weights)
+                wrapped = self._wrap(opd_nm, self._wavelength_nm, self._inside_weights)
             np.matmul(self._pixel_map, wrapped.astype(np.float32), out=self.truth_w)
             self.wrapped_stream.write(self.truth_w, atime_ns=now, cnt1=k)
         image = frame.wfs if frame.wfs.dtype == self.dtype else frame.wfs.astype(self.dtype)
@@ -568,8 +567,8 @@ def check_sim_camera(cfg: dict):
     wrapped = sim.get("truth_wrapped", False)
     if not (isinstance(wrapped, bool) or wrapped == "rim"):
         raise SimConfigError("camera.sim.truth_wrapped", wrapped, "true, false or rim")
-    if sim.get("truth_wrapped") and not sim.get("truth"):
-        raise SimConfigError("camera.sim.truth_wrapped", True, "camera.sim.truth: true as "
+    if wrapped and not sim.get("truth"):
+        raise SimConfigError("camera.sim.truth_wrapped", wrapped, "camera.sim.truth: true as "
                              "well (the wrapped truth is a second fit of the same wavefront)")
     if sim.get("truth"):
         if cfg["controller"].get("m2c") is None:
