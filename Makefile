@@ -67,7 +67,9 @@ linear:
 # train, refit the last layer in closed form on 9,500 pixels, quantise it to 4 bits with
 # error compensation; run the loop with that file and record 36,000 closed-loop frames with
 # the bench's truth; refit the layer again on both sets (the loop's frames at weight 0.25);
-# fine-tune the U-net on both under that layer, frozen, and refit the layer once more
+# fine-tune the U-net on both under that layer, frozen, and refit the layer once more; then
+# a second round: that file's own loop, 36,000 frames labelled with the truth cleared of the
+# pupil rim's islands of whole waves (which no frame shows), added to the fine-tune and refit
 cnn:
 	$(PYTHON) -m models.train --data data/bench --out runs/cnn --m2c build/sim/m2c.npy \
 		--channels 8 16 32 64 64 --threads 2
@@ -85,8 +87,18 @@ cnn:
 	$(PYTHON) -m models.refit --data data/bench --data data/loop_cnn --weight 1 0.25 \
 		--ridge 0.1 --init runs/cnn_loop_ft/model.pt --out runs/cnn_loop_ft_refit --threads 2 \
 		--save-gram
-	$(PYTHON) -m models.compact int4 runs/cnn_loop_ft_refit/model.onnx models/shipped/cnn.onnx \
-		--hessian runs/cnn_loop_ft_refit/gram.npy
+	$(PYTHON) -m models.compact int4 runs/cnn_loop_ft_refit/model.onnx \
+		runs/cnn_loop_ft_refit/cnn_int4.onnx --hessian runs/cnn_loop_ft_refit/gram.npy
+	rtcd loop-dataset --config configs/magaox.yaml --out data/loop_cnn2r --labels rim \
+		--reconstructor runs/cnn_loop_ft_refit/cnn_int4.onnx --seed 400 --repeats 3 --frames 2000
+	$(PYTHON) -m models.train --data data/bench --data data/loop_cnn --data data/loop_cnn2r \
+		--out runs/cnn_dag2r --init runs/cnn_loop_ft_refit/model.pt --freeze-last \
+		--dropout 0.1 0.1 0 --lr 3e-4 --epochs 2 --threads 2
+	$(PYTHON) -m models.refit --data data/bench --data data/loop_cnn --data data/loop_cnn2r \
+		--weight 1 0.125 0.125 --ridge 0.1 --init runs/cnn_dag2r/model.pt \
+		--out runs/cnn_dag2r_refit --threads 2 --save-gram
+	$(PYTHON) -m models.compact int4 runs/cnn_dag2r_refit/model.onnx models/shipped/cnn.onnx \
+		--hessian runs/cnn_dag2r_refit/gram.npy
 
 # the "faint" CNN: transfer learning from the CNN's float32 weights (before their refit) on
 # magnitudes 0-10 (8.5 min an epoch here), its last layer refitted on noisy frames, 4 bits
