@@ -19,8 +19,8 @@ Strehl the bench reported; plus the settings and ``seconds``. With
 ``--wrapped`` the bench also writes its wrapped truth
 (``camera.sim.truth_wrapped``: the same wavefront brought to within half a
 wave of the WFS wavelength, what a frame can show; a second fit of the
-pupil every bench frame, which slows a free-running bench) and each reconstructor gets the same figures against it too,
-under ``"wrapped"``.
+pupil every bench frame, which slows a free-running bench) and each
+reconstructor gets the same figures against it too, under ``"wrapped"``.
 
     python benchmarks/closed_loop_truth.py --reconstructor models/shipped/cnn.onnx \\
         --seeing 1.1 --wind 18

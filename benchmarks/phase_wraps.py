@@ -120,9 +120,8 @@ def main(argv=None) -> int:
     bench_cfg = bench_config_from(cfg["camera"]["sim"], cfg["camera"]["rate_hz"])
     bench = Bench(bench_cfg)              # the run's optics: its mirrors and aperture
     inside = np.ravel(bench.aperture) > 0.5
-    from scipy.ndimage import distance_transform_edt
-    distance = distance_transform_edt(inside.reshape(np.shape(bench.aperture)))
-    near_edge = distance.ravel()[inside] <= args.edge_px
+    from drivers.bench.modes import rim_mask
+    near_edge = rim_mask(inside.reshape(np.shape(bench.aperture)), args.edge_px).ravel()[inside]
     wavelength_nm = bench_cfg.wavelength_wfs * 1e9
     runs = {}
     for name, path in args.reconstructor:

@@ -322,8 +322,8 @@ class SimCamera(CameraDriver):
             self._wavelength_nm = self.bench_config.wavelength_wfs * 1e9
             if self.truth_wrapped == "rim":
                 from .bench.modes import rim_mask
-                self._inside_grid = np.asarray(self.bench.aperture) > 0
-                self._rim = rim_mask(self.bench.aperture)
+                self._inside_grid = inside.reshape(np.shape(self.bench.aperture))
+                self._rim = rim_mask(self._inside_grid)
             self.truth_w = np.zeros(len(self.truth_m2c), np.float32)
             self.wrapped_stream = Stream.create(self.names["truth_wrapped"], self.truth_w.shape,
                                                 np.float32, mode=self.stream_mode,

@@ -71,7 +71,8 @@ SEED_DEFAULT = 200
 scores a model trained on these frames never runs on the turbulence it was fitted to."""
 RUN_KEYS = ("camera.sim.seeing_arcsec", "camera.sim.wind_mps", "camera.sim.nd",
             "camera.sim.seed", "camera.sim.lockstep", "camera.sim.turbulence_mode",
-            "camera.sim.truth", "camera.sim.truth_wrapped", "camera.cbsize", "reconstructor.model", "controller.gain",
+            "camera.sim.truth", "camera.sim.truth_wrapped", "camera.cbsize",
+            "reconstructor.model", "controller.gain",
             "instance")
 """Keys each run sets itself: a --set of one is refused (the chunks would name other values)."""
 LABELS = ("wavefront", "wrapped", "rim")

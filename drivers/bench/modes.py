@@ -414,12 +414,12 @@ def wrap_to_wave(opd_nm: np.ndarray, wavelength_nm: float,
 
 RIM_PX = 3.0
 """Pupil pixels from the aperture's boundary (its rim, the central obscuration and the
-spiders) that :func:`unwrap_rim_islands` counts as the rim."""
+spiders) that :func:`remove_rim_islands` counts as the rim."""
 
 
 def rim_mask(aperture: np.ndarray, rim_px: float = RIM_PX) -> np.ndarray:
-    """Boolean grid of the transmitting points within ``rim_px`` pixels of the
-    aperture's boundary."""
+    """Boolean grid of the transmitting points (``aperture > 0``; a boolean grid
+    will do) within ``rim_px`` pixels of the aperture's boundary."""
     from scipy.ndimage import distance_transform_edt
     inside = np.asarray(aperture) > 0
     return inside & (distance_transform_edt(inside) <= rim_px)
@@ -446,17 +446,13 @@ def remove_rim_islands(opd_nm: np.ndarray, wavelength_nm: float, inside: np.ndar
         return opd
     grid = np.zeros(inside.shape, np.int64)
     grid[inside] = waves
-    out = opd.copy()
     correction = np.zeros(inside.shape)
     for count in np.unique(waves[waves != 0]):
-        islands, n = label(grid == count)
-        if not n:
-            continue
-        outside_rim = np.unique(islands[(islands > 0) & ~rim])
-        keep = np.isin(islands, outside_rim, invert=True) & (islands > 0)
-        correction[keep] = count * wavelength_nm
-    out -= correction[inside]
-    return out
+        islands, _ = label(grid == count)
+        reaching_in = np.unique(islands[(islands > 0) & ~rim])
+        confined = (islands > 0) & np.isin(islands, reaching_in, invert=True)
+        correction[confined] = count * wavelength_nm
+    return opd - correction[inside]
 
 
 def _mode_fit(m2c: np.ndarray, mirrors: DeformableMirrors, aperture: np.ndarray):
