@@ -250,6 +250,10 @@ class SimCamera(CameraDriver):
                                   "modes; use turbulence_mode 'lab' or 'none'")
         if truth_wrapped and truth_m2c is None:
             raise DriverError("camera.sim.truth_wrapped needs camera.sim.truth")
+        if truth_wrapped and bench_config.wfs_bandwidth > 0:
+            raise DriverError("camera.sim.truth_wrapped must be false with a WFS band "
+                              f"(camera.sim.wfs_bandwidth {bench_config.wfs_bandwidth}): whole "
+                              "waves are hidden only from a monochromatic WFS")
         self.truth_m2c = truth_m2c
         if not (isinstance(truth_wrapped, bool) or truth_wrapped == "rim"):
             raise DriverError(f"camera.sim.truth_wrapped must be true, false or 'rim', got "
@@ -570,6 +574,10 @@ def check_sim_camera(cfg: dict):
     if wrapped and not sim.get("truth"):
         raise SimConfigError("camera.sim.truth_wrapped", wrapped, "camera.sim.truth: true as "
                              "well (the wrapped truth is a second fit of the same wavefront)")
+    if wrapped and bc.wfs_bandwidth > 0:
+        raise SimConfigError("camera.sim.truth_wrapped", wrapped, "false with a WFS band "
+                             f"(camera.sim.wfs_bandwidth {bc.wfs_bandwidth}): whole waves are "
+                             "hidden only from a monochromatic WFS")
     if sim.get("truth"):
         if cfg["controller"].get("m2c") is None:
             raise SimConfigError("camera.sim.truth", True, "controller.m2c set: the truth is "

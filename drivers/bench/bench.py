@@ -131,14 +131,22 @@ class Bench:
         self.pupil_grid = make_magaox_pupil_grid(cfg.pupil_pixels)
         self.aperture = make_magaox_aperture(self.pupil_grid)
         self.mirrors = DeformableMirrors(self.pupil_grid)
-        self.pyramid = PyramidOptics(self.pupil_grid, cfg.wavelength_wfs, q=cfg.q,
-                                     field_stop=cfg.field_stop,
-                                     edge_rounding=cfg.pyramid_edge_rounding)
+        self.wfs_wavelengths = wfs_band(cfg.wavelength_wfs, cfg.wfs_bandwidth, cfg.wfs_wavelengths)
+        self._pyramids = [PyramidOptics(self.pupil_grid, lam, q=cfg.q, field_stop=cfg.field_stop,
+                                        edge_rounding=cfg.pyramid_edge_rounding)
+                          for lam in self.wfs_wavelengths]
+        self.pyramid = (self._pyramids[0] if len(self._pyramids) == 1 else
+                        PyramidOptics(self.pupil_grid, cfg.wavelength_wfs, q=cfg.q,
+                                      field_stop=cfg.field_stop,
+                                      edge_rounding=cfg.pyramid_edge_rounding))
         self.science = ScienceCamera(self.pupil_grid, self.aperture, wavelength=cfg.wavelength_sci)
         self.photons_per_frame = photons_per_frame(cfg.magnitude, cfg.nd, cfg.frame_rate_hz)
         amplitude = self.aperture / np.sqrt(np.sum(self.aperture ** 2))
         self._wfs_amplitude = (np.sqrt(self.photons_per_frame) * amplitude).astype(np.float32)
         self._k_wfs = 2 * np.pi / cfg.wavelength_wfs
+        # each wavelength of a band carries an equal share of the photons
+        self._band_amplitude = (self._wfs_amplitude / np.sqrt(len(self.wfs_wavelengths))
+                                ).astype(np.float32)
         seeds = np.random.SeedSequence(cfg.seed).spawn(4)
         self._noise_seed, turbulence_seed, static_seed = seeds[0], seeds[1], seeds[2]
         self.atmosphere = None
@@ -263,7 +271,9 @@ class Bench:
 
     def wfs_pupil_field(self, opd_m: np.ndarray) -> np.ndarray:
         """Return the complex WFS pupil field (sqrt(photons) per pixel) for a pupil OPD:
-        the source's amplitude on the aperture times ``exp(i 2 pi OPD / lambda_wfs)``."""
+        the source's amplitude on the aperture times ``exp(i 2 pi OPD / lambda_wfs)``
+        (all the photons at the band's centre; :meth:`wfs_intensity` spreads them over
+        a band of ``wfs_bandwidth`` > 0)."""
         phase = (self._k_wfs * opd_m).astype(np.float32)
         return self._wfs_amplitude * (np.cos(phase) + 1j * np.sin(phase))
 
@@ -280,7 +290,14 @@ class Bench:
         numpy.ndarray
             float32 (120, 120) expected photons per pixel.
         """
-        return self.pyramid.intensity(self.wfs_pupil_field(opd_m))
+        if len(self._pyramids) == 1:
+            return self.pyramid.intensity(self.wfs_pupil_field(opd_m))
+        total = None
+        for lam, pyramid in zip(self.wfs_wavelengths, self._pyramids):
+            phase = ((2 * np.pi / lam) * opd_m).astype(np.float32)
+            image = pyramid.intensity(self._band_amplitude * (np.cos(phase) + 1j * np.sin(phase)))
+            total = image if total is None else np.add(total, image, out=total)
+        return total
 
     def reference_frame(self) -> np.ndarray:
         """Return the noiseless WFS image of a flat wavefront (no DM, no aberration).
@@ -291,6 +308,16 @@ class Bench:
             float32 (120, 120) expected photons per pixel.
         """
         return self.wfs_intensity(np.zeros(self.aperture.shape, dtype=np.float32))
+
+
+def wfs_band(wavelength_m: float, bandwidth: float, samples: int) -> list[float]:
+    """The wavelengths (m) that sample a WFS band: ``[wavelength_m]`` for a bandwidth
+    of 0, else ``samples`` evenly spaced from ``(1 - bandwidth / 2)`` to
+    ``(1 + bandwidth / 2)`` times ``wavelength_m``."""
+    if bandwidth == 0:
+        return [float(wavelength_m)]
+    return [float(x) for x in np.linspace(wavelength_m * (1 - bandwidth / 2),
+                                          wavelength_m * (1 + bandwidth / 2), samples)]
 
 
 def time_components(n: int = 200, config: BenchConfig | None = None) -> dict:

@@ -85,6 +85,17 @@ class BenchConfig:
         Width of the pyramid's rounded roof edges and tip in lambda/D (see
         :class:`~drivers.bench.optics.PyramidOptics`); 0, the default, is
         the ideal sharp pyramid every shipped calibration and model uses.
+    wfs_bandwidth : float
+        Full width of the WFS band as a fraction of ``wavelength_wfs``, the
+        band's centre: 0 (the default) is a monochromatic source; 0.4 is
+        674-1010 nm about 842 nm. The band is sampled by ``wfs_wavelengths``
+        wavelengths of equal flux through an achromatic pyramid (the same
+        pupil separation at every wavelength, each with its own diffraction
+        and ``2 pi OPD / lambda`` of phase), and the WFS frame is their sum.
+        Every shipped calibration and model is made with 0.
+    wfs_wavelengths : int
+        Wavelengths sampling a band of ``wfs_bandwidth`` > 0, end points
+        included; each multiplies the pyramid's cost.
     pupil_pixels : int
         Samples across the pupil grid of the optics (DMs, pyramid, science
         camera): 60 (one per WFS camera pixel; this class's default), 120
@@ -117,6 +128,8 @@ class BenchConfig:
     lab_modes: int = 2000
     lab_subharmonics: bool = False
     pyramid_edge_rounding: float = 0.0
+    wfs_bandwidth: float = 0.0
+    wfs_wavelengths: int = 5
     pupil_pixels: int = 60
 
     def __post_init__(self):
@@ -147,3 +160,7 @@ class BenchConfig:
                 "60, 120, 240 or 480 (samples across the 60/56 x D pupil grid)")
         require(np.isfinite(self.pyramid_edge_rounding) and self.pyramid_edge_rounding >= 0,
                 "pyramid_edge_rounding", "a width in lambda/D >= 0 (0: a sharp pyramid)")
+        require(np.isfinite(self.wfs_bandwidth) and 0 <= self.wfs_bandwidth < 1, "wfs_bandwidth",
+                "a fraction of the WFS wavelength in [0, 1) (0: monochromatic)")
+        require(int(self.wfs_wavelengths) == self.wfs_wavelengths and
+                2 <= self.wfs_wavelengths <= 15, "wfs_wavelengths", "an integer in [2, 15]")

@@ -198,3 +198,42 @@ def test_finer_pupil_grid_matches_hcipy_binned_and_keeps_the_frame(aperture):
     assert np.all(np.abs(fluxes / fluxes.mean() - 1) < 0.02)
     with pytest.raises(ValueError, match="pupil_pixels"):
         BenchConfig(pupil_pixels=90)
+
+
+def test_a_wfs_band_is_the_mean_of_its_wavelengths_frames(aperture):
+    """camera.sim.wfs_bandwidth: each sample wavelength carries an equal share of the
+    photons through its own pyramid; the flat frame is achromatic."""
+    from drivers.bench.bench import wfs_band
+    from drivers.bench.config import BenchConfigError
+    lams = wfs_band(842e-9, 0.4, 3)
+    np.testing.assert_allclose(lams, [673.6e-9, 842e-9, 1010.4e-9])
+    assert wfs_band(842e-9, 0.0, 5) == [842e-9]
+    band = Bench(BenchConfig(photon_noise=False, wfs_bandwidth=0.4, wfs_wavelengths=3))
+    assert band.wfs_wavelengths == lams
+    monos = [Bench(BenchConfig(photon_noise=False, wavelength_wfs=lam)) for lam in lams]
+    yy, xx = np.indices(aperture.shape)
+    opd = (300e-9 * np.sin(xx / 5.0) * np.cos(yy / 9.0)).astype(np.float32)
+    expected = sum(m.wfs_intensity(opd).astype(np.float64) for m in monos) / 3
+    got = band.wfs_intensity(opd)
+    np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-6 * expected.max())
+    assert abs(got.sum() / band.photons_per_frame - 1) < 1e-5
+    flat = np.zeros(aperture.shape, np.float32)
+    np.testing.assert_allclose(band.wfs_intensity(flat), monos[1].wfs_intensity(flat),
+                               rtol=1e-4, atol=1e-5 * expected.max())
+    for key, value in (("wfs_bandwidth", 1.0), ("wfs_bandwidth", -0.1),
+                       ("wfs_wavelengths", 1), ("wfs_wavelengths", 2.5)):
+        with pytest.raises(BenchConfigError, match=key):
+            BenchConfig(**{key: value})
+
+
+def test_a_band_shows_a_whole_wave_that_one_wavelength_does_not(aperture):
+    """A patch of the pupil one wave (842 nm) off: the same frame as a flat wavefront
+    for a monochromatic 842 nm WFS, a different one through a 40% band."""
+    mono = Bench(BenchConfig(photon_noise=False))
+    band = Bench(BenchConfig(photon_noise=False, wfs_bandwidth=0.4))
+    yy, xx = np.indices(aperture.shape)
+    opd = np.where((yy > 15) & (yy < 35) & (xx > 20) & (xx < 40), 842e-9, 0.0).astype(np.float32)
+    flat = np.zeros_like(opd)
+    ref = mono.wfs_intensity(flat)
+    assert np.abs(mono.wfs_intensity(opd) - ref).max() < 1e-3 * ref.max()
+    assert np.abs(band.wfs_intensity(opd) - band.wfs_intensity(flat)).max() > 0.1 * ref.max()

@@ -196,6 +196,11 @@ def test_the_wrapped_truth_needs_the_truth():
     lab = bench_config_from({"turbulence_mode": "lab"}, 2000)
     with pytest.raises(DriverError, match="truth_wrapped needs camera.sim.truth"):
         SimCamera(lab, NAMES, "dm01", truth_wrapped=True)
+    with pytest.raises(DriverError, match="camera.sim.truth_wrapped.*false with a WFS band"):
+        check_sim_camera(load({"truth": True, "truth_wrapped": "rim", "wfs_bandwidth": 0.4}))
+    band = bench_config_from({"turbulence_mode": "lab", "wfs_bandwidth": 0.2}, 2000)
+    with pytest.raises(DriverError, match="truth_wrapped must be false with a WFS band"):
+        SimCamera(band, NAMES, "dm01", truth_m2c=np.zeros((3, 2500)), truth_wrapped=True)
     both = load({"truth": True, "truth_wrapped": True})
     check_sim_camera(both)
     assert loop_streams(both)["truth_wrapped"] == "aol1_modevalTrueWrapped"
