@@ -20,7 +20,12 @@ the script runs it when missing). Prints one JSON object
 
 ``--components-only`` skips the daemon and prints the bench's own split for
 each pupil sampling (``BenchConfig.pupil_pixels``):
-``{"bench_components_ms": {"<pixels>": {...}}}``.
+``{"bench_components_ms": {"<pixels>": {...}}}``; with ``--wfs-bandwidths``
+for each sampling and WFS band (``BenchConfig.wfs_bandwidth``, 5
+wavelengths), keyed ``"<pixels>px_band<bandwidth>"``.
+
+    python benchmarks/bench_throughput.py --components-only --pupil-pixels 120 \
+        --wfs-bandwidths 0 0.4
 """
 
 from __future__ import annotations
@@ -60,11 +65,18 @@ def main(argv=None):
                     help="only time the bench's parts in this process, no daemon")
     ap.add_argument("--pupil-pixels", type=int, nargs="+", default=[60],
                     help="with --components-only: pupil samplings to time (60, 120, 240)")
+    ap.add_argument("--wfs-bandwidths", type=float, nargs="+", default=[0.0],
+                    help="with --components-only: WFS bands to time (BenchConfig.wfs_bandwidth, "
+                         "5 wavelengths each; 0: monochromatic)")
     args = ap.parse_args(argv)
     if args.components_only:
         from drivers.bench.bench import BenchConfig, time_components
-        parts = {str(n): time_components(100, BenchConfig(turbulence_mode="lab", pupil_pixels=n))
-                 for n in args.pupil_pixels}
+        parts = {}
+        for n in args.pupil_pixels:
+            for band in args.wfs_bandwidths:
+                key = str(n) if args.wfs_bandwidths == [0.0] else f"{n}px_band{band:g}"
+                parts[key] = time_components(100, BenchConfig(turbulence_mode="lab", pupil_pixels=n,
+                                                              wfs_bandwidth=band))
         print(json.dumps({"bench_components_ms": parts, "machine": _machine.describe()}))
         return
     work = tempfile.mkdtemp(prefix="rtcd-throughput-",

@@ -237,3 +237,14 @@ def test_a_band_shows_a_whole_wave_that_one_wavelength_does_not(aperture):
     ref = mono.wfs_intensity(flat)
     assert np.abs(mono.wfs_intensity(opd) - ref).max() < 1e-3 * ref.max()
     assert np.abs(band.wfs_intensity(opd) - band.wfs_intensity(flat)).max() > 0.1 * ref.max()
+
+
+def test_the_throughput_benchmark_times_each_band(capsys):
+    import json
+
+    from bench_scripts import load_benchmark
+    load_benchmark("bench_throughput").main(["--components-only", "--pupil-pixels", "60",
+                                             "--wfs-bandwidths", "0", "0.4"])
+    parts = json.loads(capsys.readouterr().out)["bench_components_ms"]
+    assert sorted(parts) == ["60px_band0", "60px_band0.4"]
+    assert parts["60px_band0.4"]["wfs_propagation"] > 2 * parts["60px_band0"]["wfs_propagation"]
