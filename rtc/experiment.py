@@ -57,6 +57,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .cli import Parser
 from .launch import start as start_daemon
 from .launch import stop as stop_daemon
 from .protocol import CommandError
@@ -462,7 +463,7 @@ def _record_key(r: dict) -> str:
 
 # --------------------------------------------------------------------- CLI
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="rtcd experiment", description=__doc__.split("\n")[0])
+    p = Parser(prog="rtcd experiment", description=__doc__.split("\n")[0])
     p.add_argument("--config", required=True, help="instrument YAML (run with --simulate)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--name", default="closed_loop", help="file name stem of the outputs")

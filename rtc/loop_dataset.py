@@ -65,6 +65,8 @@ import time
 
 import numpy as np
 
+from .cli import Parser
+
 FORMAT_NAME = "rtcd.loop-dataset"
 SEED_DEFAULT = 200
 """First turbulence seed: away from ``rtcd experiment``'s (100 on), so the grid that
@@ -82,7 +84,7 @@ CAMERA_CB_FRAMES = 1024
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="rtcd loop-dataset", description=__doc__.split("\n")[0])
+    p = Parser(prog="rtcd loop-dataset", description=__doc__.split("\n")[0])
     p.add_argument("--config", required=True, help="instrument YAML (run with --simulate)")
     p.add_argument("--out", required=True, help="output folder of the chunks")
     p.add_argument("--reconstructor", required=True, metavar="FILE",

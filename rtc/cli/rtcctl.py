@@ -13,7 +13,7 @@ import json
 import os
 import sys
 
-from . import streams_cmd
+from . import Parser, streams_cmd
 
 NICE = 10
 """rtcctl runs this much nicer than the loop's processes (see :func:`main`)."""
@@ -175,14 +175,14 @@ def _reads_as_number(word: str) -> bool:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="rtcctl", description="steer a running rtcd")
+    ap = Parser(prog="rtcctl", description="steer a running rtcd")
     ap.add_argument("--instance", help="rtcd instance (default $RTCD_INSTANCE, or the only "
                                        "one running)")
     ap.add_argument("--endpoint", help="request endpoint (default the instance's ipc socket)")
     ap.add_argument("--runtime-dir", help="runtime directory of the sockets")
     ap.add_argument("--timeout", type=_seconds, default=10.0, help="reply timeout, s")
     ap.add_argument("--json", action="store_true", help="print results as JSON")
-    sub = ap.add_subparsers(dest="command", required=True)
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=Parser)
     sub.add_parser("status", help="state of every process, loop, gains, model")
     p = sub.add_parser("loop", help="close or open the loop")
     p.add_argument("state", choices=("close", "open"))

@@ -19,10 +19,11 @@ configuration, 1 failure at start.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import os
 import sys
+
+from . import Parser
 
 
 def main(argv=None) -> int:
@@ -33,8 +34,8 @@ def main(argv=None) -> int:
     if argv[:1] == ["loop-dataset"]:
         from ..loop_dataset import main as loop_dataset_main
         return loop_dataset_main(argv[1:])
-    ap = argparse.ArgumentParser(prog="rtcd", description="real-time AO controller daemon")
-    sub = ap.add_subparsers(dest="command", required=True)
+    ap = Parser(prog="rtcd", description="real-time AO controller daemon")
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=Parser)
     sub.add_parser("experiment", add_help=False,
                    help="closed-loop experiments on the simulated bench "
                         "(rtcd experiment --help)")
