@@ -364,14 +364,16 @@ def generate(cfg: dict, out_dir: str, n_frames: int, n_modes: int = 1000,
     import multiprocessing as mp
     import tempfile
     t0 = time.monotonic()
+    bench = bench_optics(cfg)
 
     def summary(written: int, skipped: int) -> dict:
         return _write_summary(out_dir, {
             "frames": n_frames, "n_modes": n_modes, "n_controlled_modes": n_controlled,
             "workers": workers, "chunk": chunk, "seed": seed, "settle": settle,
-            "chunks_written": written, "chunks_skipped": skipped,
+            "bench": bench, "chunks_written": written, "chunks_skipped": skipped,
             "seconds": round(time.monotonic() - t0, 1)})
     if os.path.isdir(out_dir):      # refuse another set's chunks before a bench starts
+        check_bench_optics(out_dir, bench)
         check_existing_chunks(out_dir, n_frames, n_modes, seed, chunk, None)
         n_chunks = -(-n_frames // chunk)
         if all(os.path.exists(_chunk_path(out_dir, i)) for i in range(n_chunks)):
@@ -408,6 +410,41 @@ def generate(cfg: dict, out_dir: str, n_frames: int, n_modes: int = 1000,
         shutil.rmtree(root, ignore_errors=True)
     results = [results[w] for w in range(workers)]
     return summary(sum(r["written"] for r in results), sum(r["skipped"] for r in results))
+
+
+OPTICS_KEYS = ("pupil_pixels", "wavelength_wfs", "wfs_bandwidth", "wfs_wavelengths", "q",
+               "field_stop", "pyramid_edge_rounding", "magnitude", "nd", "photon_noise",
+               "emccd_gain", "read_noise_e", "static_aberration_nm_rms", "wfs_dtype")
+"""The simulated bench's settings that shape its WFS frames (``BenchConfig`` fields),
+recorded as ``bench`` in a dataset's ``dataset.json``."""
+
+
+def bench_optics(cfg: dict) -> dict:
+    """The :data:`OPTICS_KEYS` of the simulated bench that ``cfg`` (with --simulate) runs."""
+    from drivers.simcam import bench_config_from
+    cam = cfg["camera"]
+    bc = bench_config_from(cam.get("sim"), cam.get("rate_hz", 2000.0), cam.get("dtype", "uint16"))
+    return {k: getattr(bc, k) for k in OPTICS_KEYS}
+
+
+def check_bench_optics(out_dir: str, bench: dict) -> None:
+    """ValueError naming each setting in which the bench that recorded ``out_dir``
+    (its ``dataset.json``) differs from ``bench``: resuming there would mix the frames
+    of two optics in one set. A folder without that record (none yet, or a set from
+    before it was kept) is not checked."""
+    try:
+        with open(os.path.join(out_dir, "dataset.json")) as f:
+            before = json.load(f).get("bench")
+    except (OSError, ValueError, AttributeError):
+        return
+    if not isinstance(before, dict):
+        return
+    differ = [f"camera.sim.{k} {before[k]!r} there, {bench[k]!r} now" for k in OPTICS_KEYS
+              if k in before and before[k] != bench[k]]
+    if differ:
+        raise ValueError(f"{out_dir} was recorded by another bench ({'; '.join(differ)}): "
+                         "its frames and these would not be one set; record into another "
+                         "--out, or run with the settings it was recorded with")
 
 
 def _write_summary(out_dir: str, summary: dict) -> dict:

@@ -64,6 +64,14 @@ def test_dataset_records_chunks_and_resumes(rtc_env, tmp_path):
     assert r.returncode == 0, r.stderr
     again = json.loads(r.stdout.strip().splitlines()[-1])
     assert again["chunks_written"] == 0 and again["chunks_skipped"] == 2
+    assert summary["bench"]["wfs_bandwidth"] == 0 and summary["bench"]["nd"] == 2
+    # resuming with other optics would mix two benches' frames in one set: refused,
+    # naming the setting, before any bench starts
+    r = subprocess.run(cmd + ["--set", "camera.sim.wfs_bandwidth=0.2"], capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode != 0 and "camera.sim.wfs_bandwidth 0.0 there, 0.2 now" in r.stderr, \
+        r.stderr
+    assert "worker" not in r.stderr, r.stderr
     assert os.path.getmtime(out / "chunk_00000.npz") == first
     assert os.listdir(rtc_env["shm"]) == [] and os.listdir(rtc_env["run"]) == []
     # resuming into a folder of another set's chunks, or a damaged one, is refused
