@@ -16,6 +16,10 @@ A dataset is a directory of chunk files (sorted by name), each holding
     col)), ``pupil_separation_px``, ``pupil_diameter_px``, ``basis``,
     ``m2c_sha256``.
 
+A folder's ``dataset.json`` (``rtcd dataset``) or its chunks' ``condition``
+(``rtcd loop-dataset``) may record the simulated bench's optics as ``bench``;
+sets whose optics differ in :data:`MIX_KEYS` are not mixed unless asked.
+
 Chunks written uncompressed (``np.savez``) are memory-mapped; compressed ones
 are read whole on first use and a few are kept in memory. Numpy only.
 """
@@ -33,9 +37,15 @@ import numpy as np
 
 from .metadata import basis_identity_mismatch, without_basis_identity
 
-__all__ = ["ChunkedDataset", "ConcatDataset", "open_dataset", "split_dataset", "split_indices", "photon_noise", "magnitude_to_flux_scale"]
+__all__ = ["ChunkedDataset", "ConcatDataset", "open_dataset", "check_same_optics", "MIX_KEYS", "split_dataset", "split_indices", "photon_noise", "magnitude_to_flux_scale"]
 
 _LOCAL_HEADER = struct.Struct("<4s5H3L2H")  # zip local file header, 30 bytes
+
+MIX_KEYS = ("pupil_pixels", "wavelength_wfs", "wfs_bandwidth", "wfs_wavelengths", "q",
+            "field_stop", "pyramid_edge_rounding", "static_aberration_nm_rms")
+"""The recorded bench settings that change the noise-free frame of a wavefront: sets
+that differ in one are not mixed without ``mixed_optics`` (their flux and noise
+settings may differ: that is a set of other noise, not of other optics)."""
 
 
 def _member_memmap(path: str, info: zipfile.ZipInfo) -> np.ndarray:
@@ -121,6 +131,8 @@ class ChunkedDataset:
         self.n_frames = int(self._starts[-1])
         self.coeffs = np.concatenate(self._coeffs).astype(np.float32, copy=False)
         self.flux = np.concatenate(self._flux).astype(np.float64)
+        self.optics = _recorded_optics(directory, files[0])
+        """The simulated bench's recorded settings (``bench``), or None if not recorded."""
 
     def _scan(self, path: str):
         try:
@@ -217,10 +229,11 @@ class ConcatDataset:
     ------
     ValueError
         If the parts disagree on frame shape, number of modes or geometry (the
-        camera, pupil layout and modes must be the same), naming both folders.
+        camera, pupil layout and modes must be the same), naming both folders;
+        or, without ``mixed_optics``, on the recorded bench's :data:`MIX_KEYS`.
     """
 
-    def __init__(self, parts):
+    def __init__(self, parts, mixed_optics: bool = False):
         self.parts = list(parts)
         if not self.parts:
             raise ValueError("no dataset given")
@@ -231,6 +244,8 @@ class ConcatDataset:
                                 first.directory)
             if problem:
                 raise ValueError(f"{p.directory}: {problem}")
+        if not mixed_optics:
+            check_same_optics(self.parts)
         self.directory = ",".join(p.directory for p in self.parts)
         self.files = [f for p in self.parts for f in p.files]
         self.frame_shape = first.frame_shape
@@ -262,12 +277,49 @@ class ConcatDataset:
         return self.parts[0].crop_centres()
 
 
-def open_dataset(directories, cache_chunks: int = 4):
-    """A :class:`ChunkedDataset` of one folder, a :class:`ConcatDataset` of several."""
+def open_dataset(directories, cache_chunks: int = 4, mixed_optics: bool = False):
+    """A :class:`ChunkedDataset` of one folder, a :class:`ConcatDataset` of several
+    (``mixed_optics``: also of sets recorded with other bench optics)."""
     if isinstance(directories, (str, os.PathLike)):
         directories = [directories]
     parts = [ChunkedDataset(d, cache_chunks) for d in directories]
-    return parts[0] if len(parts) == 1 else ConcatDataset(parts)
+    return parts[0] if len(parts) == 1 else ConcatDataset(parts, mixed_optics)
+
+
+def check_same_optics(parts) -> None:
+    """ValueError naming the folders and each :data:`MIX_KEYS` setting in which two
+    sets' recorded benches differ; a set without the record is not compared."""
+    known = [p for p in parts if p.optics is not None]
+    for p in known[1:]:
+        first = known[0]
+        differ = [f"{k} {p.optics[k]!r} there, {first.optics[k]!r} in {first.directory}"
+                  for k in MIX_KEYS if k in p.optics and k in first.optics
+                  and p.optics[k] != first.optics[k]]
+        if differ:
+            raise ValueError(f"{p.directory} was recorded with other bench optics "
+                             f"(camera.sim.{'; camera.sim.'.join(differ)}): mixing them "
+                             f"trains one model for two benches; --mixed-optics if that "
+                             f"is meant")
+
+
+def _recorded_optics(directory: str, first_chunk: str) -> dict | None:
+    """The ``bench`` record of a set: its ``dataset.json``'s (``rtcd dataset``), else
+    its first chunk's ``condition``'s (``rtcd loop-dataset``), else None."""
+    try:
+        with open(os.path.join(directory, "dataset.json")) as f:
+            bench = json.load(f).get("bench")
+        if isinstance(bench, dict):
+            return bench
+    except (OSError, ValueError, AttributeError):
+        pass
+    try:
+        with np.load(first_chunk, allow_pickle=False) as z:
+            if "condition" not in z.files:
+                return None
+            bench = json.loads(str(z["condition"])).get("bench")
+    except (OSError, ValueError, AttributeError, EOFError):
+        return None
+    return bench if isinstance(bench, dict) else None
 
 
 def split_dataset(data, seed: int = 0, fractions=(0.60, 0.15, 0.25)):

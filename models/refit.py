@@ -369,6 +369,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="directory of *.npz chunks; repeat it to mix datasets of the same "
                         "bench (e.g. rtcd dataset's and rtcd loop-dataset's), each split "
                         "60/15/25 on its own")
+    p.add_argument("--mixed-optics", action="store_true",
+                   help="mix --data sets recorded with other bench optics (WFS band, "
+                        "pupil sampling...; refused without it)")
     p.add_argument("--init", required=True, help="trained model.pt or exported .onnx")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--n-train", type=int,
@@ -408,7 +411,7 @@ def main(argv=None) -> int:
     t0 = time.monotonic()
     data_name = " --data ".join(args.data)
     try:
-        data = open_dataset(args.data)
+        data = open_dataset(args.data, mixed_optics=args.mixed_optics)
     except (OSError, ValueError) as exc:
         raise SystemExit(f"--data {data_name}: {exc}") from None
     model, info = load_initial_model(args.init, data, data_name)

@@ -124,6 +124,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="directory of *.npz chunks; repeat it to mix datasets of the same "
                         "bench, each split 60/15/25 on its own")
     p.add_argument("--out", required=True, help="output directory (checkpoints, model, curves)")
+    p.add_argument("--mixed-optics", action="store_true",
+                   help="mix --data sets recorded with other bench optics (WFS band, "
+                        "pupil sampling...; refused without it)")
     p.add_argument("--epochs", type=int, default=30, help="total number of epochs (default 30)")
     p.add_argument("--batch-size", type=int, default=32, help="samples per step per process")
     p.add_argument("--lr", type=float, default=3e-3, help="initial Adam learning rate")
@@ -541,7 +544,7 @@ def _train(args, d: _Dist) -> int:
                             f"not used: the checkpoint's preprocessing and modes are kept")
         else:
             _log(d, f"resume: no checkpoint in {args.out}, starting from scratch")
-    data = open_dataset(args.data)
+    data = open_dataset(args.data, mixed_optics=args.mixed_optics)
     train_idx, val_idx, test_idx = split_dataset(data, seed=args.split_seed)
     if min(len(train_idx), len(val_idx), len(test_idx)) == 0:
         raise ValueError(f"--data {_data_name(args)}: {len(data)} frames split into {len(train_idx)} "

@@ -155,12 +155,16 @@ def grid(args, default_gain: float) -> list:
             for i in range(args.repeats)]
 
 
-def run_condition(run: dict, args, model_sha: str) -> dict:
-    """What a run's chunks carry and a resumed run must find again."""
-    return {**run, "reconstructor": os.path.abspath(args.reconstructor),
+def run_condition(run: dict, args, model_sha: str, bench: dict | None = None) -> dict:
+    """What a run's chunks carry and a resumed run must find again (``bench``: the
+    simulated bench's optics, :func:`rtc.dataset.bench_optics` less the run's ND)."""
+    cond = {**run, "reconstructor": os.path.abspath(args.reconstructor),
             "reconstructor_sha256": model_sha, "close_at_frame": int(args.close_at_frame),
             "skip": int(args.skip), "frames": int(args.frames), "chunk": int(args.chunk),
             "labels": args.labels}
+    if bench is not None:
+        cond["bench"] = {k: v for k, v in bench.items() if k != "nd"}
+    return cond
 
 
 def chunk_paths(out_dir: str, r: int, frames: int, chunk: int) -> list:
@@ -201,8 +205,19 @@ def check_out(out_dir: str, conditions: list, geometry: dict) -> list:
             raise ValueError(f"{path}: unreadable chunk (no condition): remove it to record "
                              f"its run again")
         got, got_geometry = stored
-        if got != json.loads(json.dumps(cond)):
-            diff = sorted(k for k in set(got) | set(cond) if got.get(k) != cond.get(k))
+        want = json.loads(json.dumps(cond))
+        if "bench" not in got:          # recorded before the bench's optics were kept
+            want.pop("bench", None)
+        if isinstance(got.get("bench"), dict) and isinstance(want.get("bench"), dict) and \
+                got["bench"] != want["bench"]:
+            before, now = got["bench"], want["bench"]
+            differ = [f"camera.sim.{k} {before.get(k)!r} there, {now.get(k)!r} now"
+                      for k in sorted(set(before) | set(now)) if before.get(k) != now.get(k)]
+            raise ValueError(f"{path}: recorded by another bench ({'; '.join(differ)}): "
+                             f"record into another --out, or run with the settings it was "
+                             f"recorded with")
+        if got != want:
+            diff = sorted(k for k in set(got) | set(want) if got.get(k) != want.get(k))
             raise ValueError(f"{path}: recorded with other {', '.join(diff)} than this "
                              f"command's: record into another --out, or remove it")
         if without_basis_identity(got_geometry) != want_geometry or \
@@ -407,7 +422,7 @@ def main(argv=None) -> int:
 
 
 def _main(args) -> int:
-    from .dataset import dataset_geometry
+    from .dataset import bench_optics, dataset_geometry
     from .experiment import file_sha256, load_job
     job = load_job("rtcd loop-dataset", args, check_arguments)
     if isinstance(job, int):
@@ -424,7 +439,8 @@ def _main(args) -> int:
     m2c = np.load(cfg["controller"]["m2c"])
     geometry = dataset_geometry(cfg["camera"]["shape"], int(m2c.shape[0]), 1600, m2c)
     model_sha = file_sha256(args.reconstructor)
-    conditions = [run_condition(r, args, model_sha) for r in runs]
+    bench = bench_optics(cfg)
+    conditions = [run_condition(r, args, model_sha, bench) for r in runs]
     try:
         done = check_out(args.out, conditions, geometry) if os.path.isdir(args.out) else \
             [False] * len(conditions)

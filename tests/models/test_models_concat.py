@@ -81,6 +81,57 @@ def test_datasets_of_other_benches_are_refused_naming_the_folder(two_sets, tmp_p
         ConcatDataset([])
 
 
+def _record_optics(directory, **settings):
+    optics = {"pupil_pixels": 120, "wavelength_wfs": 8.42e-07, "wfs_bandwidth": 0.0,
+              "wfs_wavelengths": 5, "q": 2, "nd": 2.0, "magnitude": 0.0, **settings}
+    with open(os.path.join(directory, "dataset.json"), "w") as f:
+        json.dump({"frames": 0, "bench": optics}, f)
+
+
+def test_sets_of_other_bench_optics_are_mixed_only_when_asked(two_sets, tmp_path):
+    a, b = two_sets
+    mono, band = tmp_path / "mono", tmp_path / "band"
+    for d in (mono, band):
+        write_dataset(d, 40, chunk=40)
+    _record_optics(mono)
+    _record_optics(band, wfs_bandwidth=0.4)
+    assert ChunkedDataset(mono).optics["wfs_bandwidth"] == 0.0
+    assert ChunkedDataset(a).optics is None          # a set without the record
+    with pytest.raises(ValueError, match=rf"{band} was recorded with other bench optics "
+                       rf"\(camera.sim.wfs_bandwidth 0.4 there, 0.0 in {mono}\).*"
+                       rf"--mixed-optics"):
+        open_dataset([str(mono), str(band)])
+    assert len(open_dataset([str(mono), str(band)], mixed_optics=True)) == 80
+    # another flux or ND is other noise, not other optics; an unrecorded set is not compared
+    _record_optics(band, nd=5.0, magnitude=8.0)
+    assert len(open_dataset([str(mono), str(band), a])) == 480
+    # a closed-loop set's record is in its chunks' condition
+    loop = tmp_path / "loop"
+    write_dataset(loop, 20, chunk=20)
+    for f in os.listdir(loop):
+        path = os.path.join(loop, f)
+        with np.load(path) as z:
+            d = dict(z)
+        d["condition"] = np.array(json.dumps({"seed": 200, "bench": {"pupil_pixels": 60}}))
+        np.savez(path, **d)
+    assert ChunkedDataset(loop).optics == {"pupil_pixels": 60}
+    with pytest.raises(ValueError, match=r"camera.sim.pupil_pixels 60 there, 120"):
+        open_dataset([str(mono), str(loop)])
+
+
+def test_training_refuses_mixed_optics_naming_the_flag(two_sets, tmp_path):
+    pytest.importorskip("torch")
+    from models.train import train
+    mono, band = tmp_path / "mono", tmp_path / "band"
+    for d in (mono, band):
+        write_dataset(d, 40, chunk=40)
+    _record_optics(mono)
+    _record_optics(band, pupil_pixels=240)
+    with pytest.raises(ValueError, match="camera.sim.pupil_pixels 240 there, 120 in"):
+        train(["--data", str(mono), "--data", str(band), "--out", str(tmp_path / "run"),
+               "--epochs", "1"])
+
+
 def test_refit_on_two_folders_counts_validation_per_folder(two_sets, tmp_path, capsys):
     torch = pytest.importorskip("torch")
     from models.cnn import UNetReconstructor, save_model

@@ -63,7 +63,7 @@ def test_a_closed_loop_recording_pairs_each_frame_with_its_truth_and_resumes(
     from models.dataset import open_dataset
     from rtc.dataset import dataset_geometry
     data = open_dataset(str(out))
-    assert len(data) == 120 and data.n_modes == 60
+    assert len(data) == 120 and data.n_modes == 60 and data.optics == cond["bench"]
     m2c = np.load(os.path.join(cal, "m2c.npy"))
     assert data.geometry["m2c_sha256"] == dataset_geometry((120, 120), 60, 1600,
                                                            m2c)["m2c_sha256"]
@@ -79,6 +79,11 @@ def test_a_closed_loop_recording_pairs_each_frame_with_its_truth_and_resumes(
     r = _rtcd(*cmd, "--gain", "0.3")
     assert r.returncode == 1
     assert "chunk_0000_00.npz" in r.stderr and "gain" in r.stderr, r.stderr
+    # ... and other optics: each setting named with both values
+    assert cond["bench"]["pyramid_edge_rounding"] == 0.0 and "nd" not in cond["bench"]
+    r = _rtcd(*cmd, "--set", "camera.sim.pyramid_edge_rounding=0.05")
+    assert r.returncode == 1, r.stderr[-2000:]
+    assert "camera.sim.pyramid_edge_rounding 0.0 there, 0.05 now" in r.stderr, r.stderr
     # a run interrupted between its chunks is recorded again
     os.remove(out / names[2])
     r = _rtcd(*cmd)
