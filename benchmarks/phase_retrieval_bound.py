@@ -8,13 +8,14 @@ L-BFGS on the normalised WFS image, through the bench's own optics (DM
 influence functions, the separable pyramid, the camera binning) written in
 torch. Screens are drawn with the training set's statistics inside
 ``--bin`` and imaged by a bench of ``--pupil-pixels`` (with photon noise at
-its ND2 flux unless ``--noiseless``).
+its ND2 flux unless ``--noiseless``; monochromatic unless ``--wfs-bandwidth``,
+whose wavelengths the fit's model sums the same way).
 
 It is a bound, not a reconstructor: it needs the exact optics, which a real
 instrument does not give, and seconds a frame. If it gets far below the
 CNN, the frames hold what a feed-forward network misses. Needs torch (the
 ``train`` extra). Prints one JSON object: ``{"bin_nm", "n", "pupil_pixels",
-"photon_noise", "iterations", "mean_input_nm", "models": {"<file>":
+"wfs_bandwidth", "photon_noise", "iterations", "mean_input_nm", "models": {"<file>":
 {"residual_nm"}}, "refined_from": "<file>", "refined_nm", "refined_median_nm",
 "refined_per_screen_nm", "start_per_screen_nm", "input_per_screen_nm",
 "index_per_screen", "fit_misfit_per_screen", "truth_misfit_per_screen",
@@ -50,23 +51,25 @@ class TorchBench:
         import torch
         self.torch = torch
         opd_per_nm = np.asarray(bench.mirrors.tweeter_opd_matrix() @ m2c.T.astype(np.float64))
-        k = 2 * np.pi / bench.config.wavelength_wfs
-        self.phase_per_nm = torch.tensor(k * opd_per_nm, dtype=torch.float32)   # (pix, modes)
+        self.opd_per_nm = torch.tensor(opd_per_nm, dtype=torch.float32)   # (pix, modes), m
         shape = bench.aperture.shape
-        amplitude = np.abs(bench.wfs_pupil_field(np.zeros(shape, np.float32)))
+        lams = bench.wfs_wavelengths       # a WFS band: each wavelength its share of the flux
+        amplitude = np.abs(bench.wfs_pupil_field(np.zeros(shape, np.float32))) / np.sqrt(len(lams))
         self.amplitude = torch.tensor(amplitude, dtype=torch.float32)
-        self.m = torch.tensor(bench.pyramid.separable_matrix())
+        self.k = [2 * np.pi / lam for lam in lams]
+        self.m = [torch.tensor(p.separable_matrix()) for p in bench._pyramids]
         self.shape = shape
         self.f = bench.pyramid.oversampling
 
     def intensity(self, coeffs):
         torch = self.torch
-        phase = (self.phase_per_nm @ coeffs).reshape(self.shape)
-        field = torch.polar(self.amplitude, phase)
-        cam = self.m @ field @ self.m.T
-        power = cam.real ** 2 + cam.imag ** 2
-        n = power.shape[0] // self.f
-        return power.reshape(n, self.f, n, self.f).sum(dim=(1, 3))
+        opd = (self.opd_per_nm @ coeffs).reshape(self.shape)
+        total = 0
+        for k, m in zip(self.k, self.m):
+            cam = m @ torch.polar(self.amplitude, k * opd) @ m.T
+            total = total + cam.real ** 2 + cam.imag ** 2
+        n = total.shape[0] // self.f
+        return total.reshape(n, self.f, n, self.f).sum(dim=(1, 3))
 
 
 INDEX_BINS = (-3.0, -2.5, -2.0, -1.5, -1.0)
@@ -157,6 +160,9 @@ def main(argv=None) -> int:
     p.add_argument("--bin", type=float, nargs=2, default=[430.0, 600.0], metavar=("LO", "HI"))
     p.add_argument("--iterations", type=int, default=1000, help="L-BFGS iterations at most")
     p.add_argument("--pupil-pixels", type=int, default=120)
+    p.add_argument("--wfs-bandwidth", type=float, default=0.0,
+                   help="the bench's WFS band (camera.sim.wfs_bandwidth; 0: monochromatic), "
+                        "in the frames and in the fit's model")
     p.add_argument("--noiseless", action="store_true", help="no photon noise")
     p.add_argument("--start", choices=("cnn", "zero"), default="cnn",
                    help="start the fit at the --cnn estimate or at a flat wavefront")
@@ -194,8 +200,13 @@ def main(argv=None) -> int:
             print(f"phase_retrieval_bound: {name}: {exc}", file=sys.stderr)
             return 2
     n_modes = models[args.cnn].n_modes
-    bench = Bench(BenchConfig(photon_noise=not args.noiseless, pupil_pixels=args.pupil_pixels,
-                              wfs_dtype="uint16", seed=args.seed))
+    try:
+        bench = Bench(BenchConfig(photon_noise=not args.noiseless,
+                                  pupil_pixels=args.pupil_pixels, wfs_dtype="uint16",
+                                  seed=args.seed, wfs_bandwidth=args.wfs_bandwidth))
+    except ValueError as exc:
+        print(f"phase_retrieval_bound: {exc}", file=sys.stderr)
+        return 2
     basis = make_fourier_modes(N_CONTROLLED)
     tb = TorchBench(bench, basis.m2c)
     coeffs, index = screens_in_bin(np.random.default_rng(args.seed), np.hypot(*basis.frequencies.T),
@@ -231,6 +242,7 @@ def main(argv=None) -> int:
                           "truth_misfit": round(truth_misfit[-1], 3)}),
               file=sys.stderr, flush=True)
     out = {"bin_nm": list(args.bin), "n": args.n, "pupil_pixels": args.pupil_pixels,
+           "wfs_bandwidth": args.wfs_bandwidth,
            "photon_noise": not args.noiseless, "iterations": args.iterations,
            "mean_input_nm": round(float(np.mean(sizes)), 1),
            "models": {name: {"residual_nm": round(float(np.mean(r)), 1)}

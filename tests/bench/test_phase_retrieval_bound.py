@@ -75,6 +75,14 @@ def test_torch_optics_equal_the_bench_and_the_fit_improves_on_its_start(capsys):
     expected = bench.wfs_intensity(opd)
     got = tb.intensity(torch.tensor(c)).numpy()
     assert np.abs(got - expected).max() < 1e-3 * expected.max()
+    # a WFS band: the same sum of wavelengths as the bench, different from one wavelength
+    band = Bench(BenchConfig(photon_noise=False, pupil_pixels=60, wfs_bandwidth=0.4,
+                             wfs_wavelengths=3))
+    expected_band = band.wfs_intensity(opd)
+    got_band = mod.TorchBench(band, basis.m2c).intensity(torch.tensor(c)).numpy()
+    assert np.abs(got_band - expected_band).max() < 1e-3 * expected_band.max()
+    assert np.abs(expected_band - expected).max() > 1e-2 * expected.max()
+    np.testing.assert_allclose(got_band.sum(), got.sum(), rtol=1e-3)
     # the whole command: 40-80 nm screens, a noiseless 60-px bench
     assert mod.main(["--cnn", CNN, "--n", "2", "--iterations", "25", "--bin", "40", "80",
                      "--pupil-pixels", "60", "--noiseless", "--threads", "1"]) == 0
