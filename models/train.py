@@ -452,14 +452,27 @@ def _data_paths(args):
 
 def dataset_identity(data: ChunkedDataset) -> dict:
     """What a resumed run must find again: the chunks (names and sizes), the screens (a
-    hash of every frame's mode coefficients and flux), the frames' shape and the geometry."""
+    hash of every frame's mode coefficients and flux), the frames' shape, the geometry
+    and each folder's recorded bench optics (the same screens imaged by other optics
+    have the same coefficients and chunk sizes)."""
     import hashlib
     h = hashlib.sha256(np.ascontiguousarray(data.coeffs).data)
     h.update(np.ascontiguousarray(data.flux).data)
+    parts = getattr(data, "parts", [data])
     return {"chunks": [[os.path.basename(f), os.path.getsize(f)] for f in data.files],
             "screens_sha256": h.hexdigest(),
             "n_modes": int(data.n_modes), "frame_shape": list(data.frame_shape),
-            "geometry": json.loads(json.dumps(data.geometry, sort_keys=True, default=str))}
+            "geometry": json.loads(json.dumps(data.geometry, sort_keys=True, default=str)),
+            "optics": [json.loads(json.dumps(p.optics, sort_keys=True, default=str))
+                       for p in parts]}
+
+
+def same_dataset(saved: dict, identity: dict) -> bool:
+    """Whether a checkpoint's dataset identity is ``identity`` (one saved before the
+    optics were part of it is compared without them)."""
+    if "optics" not in saved:
+        identity = {k: v for k, v in identity.items() if k != "optics"}
+    return saved == identity
 
 
 def _check_args(parser, args) -> None:
@@ -556,10 +569,10 @@ def _train(args, d: _Dist) -> int:
         if saved["n_frames"] != len(data):
             raise SystemExit(f"resume: checkpoint was made on {saved['n_frames']} "
                              f"frames, {_data_name(args)} has {len(data)}")
-        if "identity" in saved and saved["identity"] != identity:
+        if "identity" in saved and not same_dataset(saved["identity"], identity):
             raise ValueError(f"resume: the checkpoint was made on another dataset "
                              f"({saved.get('path')}) than --data {_data_name(args)}: its chunks, "
-                             f"seeds, modes or geometry differ")
+                             f"seeds, modes, geometry or bench optics differ")
         if checkpoint["batch"] and len(checkpoint["ranks"]) != d.world:
             raise ValueError(f"resume: the checkpoint stopped inside an epoch with "
                              f"{len(checkpoint['ranks'])} process(es); resume it with as many "

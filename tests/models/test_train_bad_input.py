@@ -53,6 +53,19 @@ def test_resuming_on_another_dataset_or_a_corrupt_checkpoint_is_refused(two_sets
     assert _run(a, out, "--epochs", "2", "--stop-after-batches", "2") == 0
     with pytest.raises(ValueError, match="made on another dataset"):
         _run(b, out, "--epochs", "2", "--resume")
+    # the same screens imaged by other optics: the same coefficients and chunk sizes
+    band = tmp_path / "band"
+    shutil.copytree(a, band)
+    (band / "dataset.json").write_text('{"bench": {"wfs_bandwidth": 0.4}}')
+    shutil.copytree(out, tmp_path / "run2")
+    with pytest.raises(ValueError, match="made on another dataset .*bench optics"):
+        _run(str(band), tmp_path / "run2", "--epochs", "2", "--resume")
+    # a checkpoint saved before the optics were recorded resumes on its own data
+    saved = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert saved["data"]["identity"]["optics"] == [None]
+    del saved["data"]["identity"]["optics"]
+    torch.save(saved, tmp_path / "run2" / "checkpoint.pt")
+    assert _run(a, tmp_path / "run2", "--epochs", "2", "--resume", "--no-export") == 0
     ckpt = out / "checkpoint.pt"
     ckpt.write_bytes(ckpt.read_bytes()[: ckpt.stat().st_size // 2])
     with pytest.raises(ValueError, match="cannot read the checkpoint .*restore it, delete it"):
