@@ -31,7 +31,10 @@ and a loop must not be taught to leave. ``--labels`` picks the one the
 chunks carry as ``coeffs``; the other recorded truth is kept beside it
 (``coeffs_wrapped``, ``coeffs_rim`` or ``coeffs_wavefront``), with
 ``parked_rms_nm``, the RMS of the two truths' difference per frame: how much
-of the wavefront truth is whole waves.
+of the wavefront truth is whole waves. With a WFS band
+(``camera.sim.wfs_bandwidth``) a whole wave of one wavelength is not one of
+the others, so there is no wrapped truth: the wavefront's alone is recorded
+(``--labels wavefront``, no other truth, no ``parked_rms_nm``).
 
 The chunks have the format of :mod:`models.dataset` (``frames``, ``coeffs``:
 the true residual in nm on the modes of ``controller.m2c``, ``flux``,
@@ -297,9 +300,11 @@ def record_run(config: str, cond: dict, settings: dict, loop: str, camera: str,
     truths a dict of two truths, each (frames, n_modes): ``wavefront`` and, by
     ``cond["labels"]``, ``rim`` or ``wrapped``."""
     from .experiment import bench_run_sets, close_loop_at, simulated_daemon
+    second = _second(cond)
     sets = {**bench_run_sets(cond["seeing_arcsec"], cond["wind_mps"], cond["nd"],
                              cond["seed"], cond["reconstructor"]),
-            "camera.sim.truth": True, "camera.sim.truth_wrapped": _bench_wrap(cond["labels"]),
+            "camera.sim.truth": True,
+            "camera.sim.truth_wrapped": _bench_wrap(cond["labels"], _in_band(cond)),
             "camera.cbsize": CAMERA_CB_FRAMES, "controller.gain": cond["gain"], **settings}
     first = cond["close_at_frame"] + 1 + cond["skip"]
     n = cond["frames"]
@@ -307,8 +312,8 @@ def record_run(config: str, cond: dict, settings: dict, loop: str, camera: str,
     recorder = None
     with simulated_daemon(config, sets, work_root, instance="loopdata") as (client, shm):
         try:
-            recorder = PairedRecorder(shm, camera, [f"{loop}_modevalTrue",
-                                                    f"{loop}_modevalTrueWrapped"])
+            recorder = PairedRecorder(shm, camera, [f"{loop}_modevalTrue"] + (
+                [f"{loop}_modevalTrueWrapped"] if second else []))
             close_loop_at(client, cond["close_at_frame"])
             got = 0
             while got < n:
@@ -320,7 +325,7 @@ def record_run(config: str, cond: dict, settings: dict, loop: str, camera: str,
                                            f"was expected")
                     if frames is None:
                         frames = np.empty((n,) + image.shape, image.dtype)
-                        kinds = ("wavefront", _second(cond))
+                        kinds = ("wavefront",) + ((second,) if second else ())
                         truths = {k: np.empty((n,) + v.shape, np.float32)
                                   for k, v in zip(kinds, values)}
                         numbers = np.empty(n, np.int64)
@@ -334,13 +339,25 @@ def record_run(config: str, cond: dict, settings: dict, loop: str, camera: str,
     return frames, truths, numbers
 
 
-def _second(cond: dict) -> str:
-    """The truth recorded beside the wavefront's: the labels', or the wrapped one."""
+def _in_band(cond: dict) -> bool:
+    """Whether the run's bench has a WFS band (its recorded optics): then there is no
+    wrapped truth (whole waves of one wavelength are not whole waves of the others)."""
+    return float((cond.get("bench") or {}).get("wfs_bandwidth", 0.0)) > 0
+
+
+def _second(cond: dict) -> str | None:
+    """The truth recorded beside the wavefront's: the labels', or the wrapped one; None
+    in a WFS band (the wavefront's alone)."""
+    if _in_band(cond):
+        return None
     return "rim" if cond["labels"] == "rim" else "wrapped"
 
 
-def _bench_wrap(labels: str):
-    """``camera.sim.truth_wrapped`` for the labels: the bench's second truth."""
+def _bench_wrap(labels: str, band: bool = False):
+    """``camera.sim.truth_wrapped`` for the labels: the bench's second truth (none in a
+    WFS band)."""
+    if band:
+        return False
     return "rim" if labels == "rim" else True
 
 
@@ -351,10 +368,13 @@ def write_chunks(paths: list, frames, truths: dict, numbers, flux: float, seed: 
     geometry_json = np.array(json.dumps(geometry, sort_keys=True))
     condition_json = np.array(json.dumps(condition, sort_keys=True))
     label = condition["labels"]
-    (other,) = [k for k in truths if k != label]
-    labels, kept = truths[label], truths[other]
-    parked = (np.linalg.norm(truths["wavefront"] - truths[_second(condition)], axis=1)
-              .astype(np.float32))
+    labels = truths[label]
+    extra = {}                     # the other truth and their difference, if there are two
+    others = [k for k in truths if k != label]
+    if others:
+        second = truths[_second(condition)]
+        parked = np.linalg.norm(truths["wavefront"] - second, axis=1).astype(np.float32)
+        extra = {"parked_rms_nm": parked, f"coeffs_{others[0]}": truths[others[0]]}
     for j, path in enumerate(paths):
         s = slice(j * chunk, (j + 1) * chunk)
         tmp = path + ".tmp.npz"
@@ -363,7 +383,7 @@ def write_chunks(paths: list, frames, truths: dict, numbers, flux: float, seed: 
                      seed=np.int64(seed), geometry=geometry_json, condition=condition_json,
                      bench_frame=numbers[s],
                      rms_loop_modes_nm=np.linalg.norm(labels[s], axis=1).astype(np.float32),
-                     parked_rms_nm=parked[s], **{f"coeffs_{other}": kept[s]})
+                     **{k: v[s] for k, v in extra.items()})
             os.replace(tmp, path)
         except BaseException:       # interrupted or failed: no partial chunk stays
             if os.path.exists(tmp):
@@ -384,10 +404,17 @@ def _check_bench(cfg: dict, args, conditions: list) -> str | None:
     if not cfg["controller"].get("m2c"):
         return ("controller.m2c is not set: the truth is in its modes (rtcd calibrate "
                 "--simulate makes it)")
+    from .dataset import bench_optics
+    band = bench_optics(cfg)["wfs_bandwidth"] > 0
+    if band and args.labels != "wavefront":
+        return (f"--labels {args.labels}: a WFS band (camera.sim.wfs_bandwidth "
+                f"{bench_optics(cfg)['wfs_bandwidth']:g}) has no wrapped truth (a whole wave "
+                f"of one wavelength is not one of the others); --labels wavefront")
     for cond in conditions:
         trial = copy.deepcopy(cfg)
         trial["camera"]["sim"] = {**(trial["camera"]["sim"] or {}), "turbulence_mode": "lab",
-                                  "truth": True, "truth_wrapped": _bench_wrap(args.labels),
+                                  "truth": True,
+                                  "truth_wrapped": _bench_wrap(args.labels, band),
                                   "seeing_arcsec": cond["seeing_arcsec"],
                                   "wind_mps": cond["wind_mps"], "nd": cond["nd"]}
         trial["controller"]["gain"] = cond["gain"]
@@ -468,11 +495,13 @@ def _main(args) -> int:
                      numbers, flux, cond["seed"], geometry, cond, cond["chunk"])
         written += 1
         rms = np.linalg.norm(truths[args.labels], axis=1)
-        parked = np.linalg.norm(truths["wavefront"] - truths[_second(cond)], axis=1)
+        waves = ""
+        if _second(cond):
+            parked = np.linalg.norm(truths["wavefront"] - truths[_second(cond)], axis=1)
+            waves = f", whole waves median {np.median(parked):.1f} nm"
         print(f"{label}: {len(frames)} frames, true residual ({args.labels}) median "
-              f"{np.median(rms):.1f} nm (first 100: {np.median(rms[:100]):.1f}), whole waves "
-              f"median {np.median(parked):.1f} nm, {time.monotonic() - t_run:.0f} s",
-              file=sys.stderr, flush=True)
+              f"{np.median(rms):.1f} nm (first 100: {np.median(rms[:100]):.1f}){waves}, "
+              f"{time.monotonic() - t_run:.0f} s", file=sys.stderr, flush=True)
     summary = {"format": FORMAT_NAME, "runs": len(conditions), "runs_written": written,
                "runs_skipped": len(conditions) - written,
                "frames": int(sum(c["frames"] for c in conditions)),

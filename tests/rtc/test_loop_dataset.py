@@ -119,6 +119,22 @@ def test_a_closed_loop_recording_pairs_each_frame_with_its_truth_and_resumes(
     np.testing.assert_allclose(np.concatenate([c["parked_rms_nm"] for c in rim]), rim_parked,
                                rtol=1e-4, atol=1e-3)
     assert rim_parked.max() > 1 and np.all(rim_parked <= 1.05 * parked + 0.5), (rim_parked, parked)
+    # in a WFS band: the wavefront's truth alone (no whole waves of every wavelength)
+    band = ["--set", "camera.sim.wfs_bandwidth=0.2", "--set", "camera.sim.wfs_wavelengths=3"]
+    cmd[cmd.index("--out") + 1] = str(tmp_path / "band")
+    r = _rtcd(*cmd, *band, "--labels", "rim")
+    assert r.returncode == 2 and "--labels rim: a WFS band" in r.stderr, r.stderr[-2000:]
+    assert not os.path.exists(tmp_path / "band")
+    r = _rtcd(*cmd, *band)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "whole waves" not in r.stderr
+    inband = [np.load(tmp_path / "band" / n) for n in names[:3]]
+    assert "coeffs_wrapped" not in inband[0].files and "parked_rms_nm" not in inband[0].files
+    assert json.loads(str(inband[0]["condition"]))["bench"]["wfs_bandwidth"] == 0.2
+    band_images = np.concatenate([c["frames"] for c in inband])
+    assert band_images.shape == images.shape and not np.array_equal(band_images, images)
+    band_rms = np.linalg.norm(np.concatenate([c["coeffs"] for c in inband]), axis=1)
+    assert np.median(band_rms[:3]) > 2 * np.median(band_rms[-40:]), band_rms
     assert not [n for n in os.listdir(rtc_env["root"]) if n.startswith("rtcd-loopdata")]
 
 
