@@ -66,6 +66,54 @@ STATUS_RING = 4096         # frames of step, wait and Strehl figures kept for st
 STREHL_STATUS_S = 0.1      # status gives the Strehl ratio's mean over this much bench time
 SIM_KEYS = ("lockstep", "loop_delay", "lockstep_timeout_s", "turbulence_channel",
             "turbulence_ramp_s", "truth", "truth_wrapped")
+SIM_KEY_DOCS = {
+    "lockstep": ("bool", True, "each frame waits for the loop's answer to the frame "
+                 "loop_delay before (false: free-run at camera.rate_hz)"),
+    "loop_delay": ("int", 1, "frames between a camera frame and the one whose DM state "
+                   "holds the loop's answer to it (1..1000)"),
+    "lockstep_timeout_s": ("float", 1.0, "longest lockstep wait for a stage; then the frame "
+                           "goes ahead and lockstep_timeouts counts it, s"),
+    "turbulence_channel": ("int", 10, "tweeter channel the lab turbulence is written to "
+                           "(dm01disp10)"),
+    "turbulence_ramp_s": ("float", 0.0, "lab turbulence ramped from 0 to full over this "
+                          "much bench time, s (0: full from the first frame)"),
+    "truth": ("bool", False, "also write every frame's true residual in the loop's modes "
+              "(<loop>_modevalTrue, nm; needs controller.m2c)"),
+    "truth_wrapped": ("bool or 'rim'", False, "with truth, also write it wrapped at the WFS "
+                      "wavelength (<loop>_modevalTrueWrapped), or with the rim's whole-wave "
+                      "islands removed ('rim'); false with a WFS band"),
+}
+"""What ``rtcd schema`` says of the camera's own ``camera.sim`` keys: (kind, default, doc)."""
+
+
+def sim_schema_lines() -> list:
+    """``rtcd schema``'s lines for ``camera.sim``: the camera's keys, then every
+    :class:`~drivers.bench.config.BenchConfig` field with its default and the first
+    sentence of its description (``frame_rate_hz`` and ``wfs_dtype`` default to the
+    camera's rate and dtype)."""
+    import re
+
+    from .bench.config import BenchConfig
+    lines = [f"camera.sim.{k} ({kind}, default {default!r}): {doc}"
+             for k, (kind, default, doc) in SIM_KEY_DOCS.items()]
+    docs, name = {}, None
+    for line in (BenchConfig.__doc__ or "").splitlines():
+        head = re.match(r"^    (\w+) : ", line)
+        if head:
+            name = head.group(1)
+            docs[name] = []
+        elif name and line.startswith("        "):
+            docs[name].append(line.strip())
+        elif line.strip() and not line.startswith("        "):
+            name = None
+    camera_default = {"frame_rate_hz": "camera.rate_hz", "wfs_dtype": "camera.dtype"}
+    for f in dataclasses.fields(BenchConfig):
+        text = " ".join(docs.get(f.name, []))
+        text = re.sub(r":\w+:`~?(?:[\w.]+\.)?([\w]+)`", r"\1", text).replace("``", "")
+        first = re.split(r"\.\s+(?=[A-Z(])", text, maxsplit=1)[0].rstrip(".")
+        default = camera_default.get(f.name, repr(f.default))
+        lines.append(f"camera.sim.{f.name} ({f.type}, default {default}): {first}")
+    return lines
 
 
 class SimConfigError(DriverError):

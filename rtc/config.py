@@ -254,8 +254,12 @@ SCHEMA = Section({
 
 
 def schema_doc() -> str:
-    """Every configuration key with its type, default and meaning."""
-    return "\n".join(describe(SCHEMA))
+    """Every configuration key with its type, default and meaning (the simulated
+    bench's ``camera.sim`` keys from its driver)."""
+    from drivers.simcam import sim_schema_lines
+    lines = describe(SCHEMA)
+    at = lines.index("camera.sim: simulated bench options") + 1
+    return "\n".join(lines[:at] + sim_schema_lines() + lines[at:])
 
 
 def _resolve(base: Path, p):

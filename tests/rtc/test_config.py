@@ -196,6 +196,27 @@ def test_schema_doc_lists_every_key():
         assert key in doc
 
 
+def test_schema_doc_lists_every_simulated_bench_key_with_its_meaning():
+    import dataclasses
+    import re
+
+    from drivers.bench.config import BenchConfig
+    from drivers.simcam import SIM_KEYS, bench_config_from
+    lines = {m.group(1): (m.group(2), m.group(3)) for m in
+             (re.match(r"camera\.sim\.(\w+) \((.+?), default (.+?)\): (.*)$", line)
+              for line in schema_doc().splitlines()) if m}
+    fields = {f.name: f for f in dataclasses.fields(BenchConfig)}
+    assert set(lines) == set(fields) | set(SIM_KEYS)
+    for key, (kind, default) in lines.items():
+        doc = [line for line in schema_doc().splitlines()
+               if line.startswith(f"camera.sim.{key} ")][0].split("): ", 1)[1]
+        assert len(doc) > 10 and "``" not in doc and ":class:" not in doc, (key, doc)
+    assert lines["wfs_bandwidth"] == ("float", "0.0")
+    assert lines["frame_rate_hz"][1] == "camera.rate_hz"
+    # a bench key and a camera key together are taken
+    bench_config_from({k: v for k, v in (("wfs_bandwidth", 0.2), ("lockstep", False))}, 2000.0)
+
+
 def _rtcd(*args, env=None):
     return subprocess.run([sys.executable, "-m", "rtc.cli.rtcd", *args], capture_output=True,
                           text=True, timeout=60, env=env)
