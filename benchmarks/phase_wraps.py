@@ -28,6 +28,11 @@ surfaces, piston removed, inside the aperture) and reports:
 - ``strehl_exact``: the bench's exact Strehl at 875 nm, mean of the last 200
   frames (the daemon's status).
 
+With ``--wfs-bandwidth`` the bench's WFS sees a band, in which a whole wave
+at the centre wavelength is no longer invisible; the wraps are still counted
+at the centre, so the figures say how much of that a loop parks when it can
+see it.
+
 Prints one JSON object ``{"settings": {...}, "runs": {NAME: [{"frame", ...},
 ...]}, "seconds"}``.
 
@@ -91,6 +96,9 @@ def main(argv=None) -> int:
     ap.add_argument("--close-at-frame", type=int, default=500)
     ap.add_argument("--edge-px", type=float, default=3.0,
                     help="pupil pixels from the aperture's boundary counted as near it")
+    ap.add_argument("--wfs-bandwidth", type=float, default=0.0,
+                    help="the bench's WFS band (camera.sim.wfs_bandwidth; 0: monochromatic); "
+                         "whole waves are counted at the band's centre")
     ap.add_argument("--at", type=int, nargs="+", default=[700, 1200, 1700, 2200, 2500],
                     help="bench frames to look at (after --close-at-frame)")
     args = ap.parse_args(argv)
@@ -109,7 +117,7 @@ def main(argv=None) -> int:
 
     def run_sets(model: str) -> dict:
         return {**bench_run_sets(args.seeing, args.wind, args.nd, args.seed, model),
-                "camera.sim.truth": True}
+                "camera.sim.truth": True, "camera.sim.wfs_bandwidth": args.wfs_bandwidth}
 
     t0 = time.monotonic()
     first = run_sets(args.reconstructor[0][1])   # the optics are the same in every run
@@ -150,6 +158,7 @@ def main(argv=None) -> int:
         runs[name] = rows
     print(json.dumps({"settings": {"seeing_arcsec": args.seeing, "wind_mps": args.wind,
                                    "nd": args.nd, "seed": args.seed,
+                                   "wfs_bandwidth": args.wfs_bandwidth,
                                    "close_at_frame": args.close_at_frame,
                                    "wavelength_wfs_nm": round(wavelength_nm, 3),
                                    "edge_px": args.edge_px,
