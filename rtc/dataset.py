@@ -439,12 +439,19 @@ def check_bench_optics(out_dir: str, bench: dict) -> None:
         return
     if not isinstance(before, dict):
         return
-    differ = [f"camera.sim.{k} {before[k]!r} there, {bench[k]!r} now" for k in OPTICS_KEYS
-              if k in before and before[k] != bench[k]]
+    differ = optics_differences(before, bench, [k for k in OPTICS_KEYS if k in before])
     if differ:
         raise ValueError(f"{out_dir} was recorded by another bench ({'; '.join(differ)}): "
                          "its frames and these would not be one set; record into another "
                          "--out, or run with the settings it was recorded with")
+
+
+def optics_differences(before: dict, now: dict, keys=None) -> list:
+    """``"camera.sim.K A there, B now"`` for each of ``keys`` (default: every key of
+    either, sorted) in which two recorded benches' optics differ."""
+    keys = sorted(set(before) | set(now)) if keys is None else keys
+    return [f"camera.sim.{k} {before.get(k)!r} there, {now.get(k)!r} now" for k in keys
+            if before.get(k) != now.get(k)]
 
 
 def _write_summary(out_dir: str, summary: dict) -> dict:

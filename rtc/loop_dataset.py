@@ -192,6 +192,8 @@ def check_out(out_dir: str, conditions: list, geometry: dict) -> list:
     write; a run with some of its chunks only is recorded again.
     """
     from models.metadata import without_basis_identity
+
+    from .dataset import optics_differences
     runs = [chunk_paths(out_dir, r, c["frames"], c["chunk"]) for r, c in enumerate(conditions)]
     expected = {os.path.abspath(path): cond for cond, paths in zip(conditions, runs)
                 for path in paths}
@@ -213,9 +215,7 @@ def check_out(out_dir: str, conditions: list, geometry: dict) -> list:
             want.pop("bench", None)
         if isinstance(got.get("bench"), dict) and isinstance(want.get("bench"), dict) and \
                 got["bench"] != want["bench"]:
-            before, now = got["bench"], want["bench"]
-            differ = [f"camera.sim.{k} {before.get(k)!r} there, {now.get(k)!r} now"
-                      for k in sorted(set(before) | set(now)) if before.get(k) != now.get(k)]
+            differ = optics_differences(got["bench"], want["bench"])
             raise ValueError(f"{path}: recorded by another bench ({'; '.join(differ)}): "
                              f"record into another --out, or run with the settings it was "
                              f"recorded with")
@@ -372,9 +372,9 @@ def write_chunks(paths: list, frames, truths: dict, numbers, flux: float, seed: 
     extra = {}                     # the other truth and their difference, if there are two
     others = [k for k in truths if k != label]
     if others:
-        second = truths[_second(condition)]
-        parked = np.linalg.norm(truths["wavefront"] - second, axis=1).astype(np.float32)
-        extra = {"parked_rms_nm": parked, f"coeffs_{others[0]}": truths[others[0]]}
+        parked = np.linalg.norm(truths["wavefront"] - truths[_second(condition)], axis=1)
+        extra = {"parked_rms_nm": parked.astype(np.float32),
+                 f"coeffs_{others[0]}": truths[others[0]]}
     for j, path in enumerate(paths):
         s = slice(j * chunk, (j + 1) * chunk)
         tmp = path + ".tmp.npz"
@@ -405,10 +405,11 @@ def _check_bench(cfg: dict, args, conditions: list) -> str | None:
         return ("controller.m2c is not set: the truth is in its modes (rtcd calibrate "
                 "--simulate makes it)")
     from .dataset import bench_optics
-    band = bench_optics(cfg)["wfs_bandwidth"] > 0
+    bandwidth = bench_optics(cfg)["wfs_bandwidth"]
+    band = bandwidth > 0
     if band and args.labels != "wavefront":
         return (f"--labels {args.labels}: a WFS band (camera.sim.wfs_bandwidth "
-                f"{bench_optics(cfg)['wfs_bandwidth']:g}) has no wrapped truth (a whole wave "
+                f"{bandwidth:g}) has no wrapped truth (a whole wave "
                 f"of one wavelength is not one of the others); --labels wavefront")
     for cond in conditions:
         trial = copy.deepcopy(cfg)

@@ -147,6 +147,7 @@ class Bench:
         # each wavelength of a band carries an equal share of the photons
         self._band_amplitude = (self._wfs_amplitude / np.sqrt(len(self.wfs_wavelengths))
                                 ).astype(np.float32)
+        self._band_k = [2 * np.pi / lam for lam in self.wfs_wavelengths]
         seeds = np.random.SeedSequence(cfg.seed).spawn(4)
         self._noise_seed, turbulence_seed, static_seed = seeds[0], seeds[1], seeds[2]
         self.atmosphere = None
@@ -293,8 +294,8 @@ class Bench:
         if len(self._pyramids) == 1:
             return self.pyramid.intensity(self.wfs_pupil_field(opd_m))
         total = None
-        for lam, pyramid in zip(self.wfs_wavelengths, self._pyramids):
-            phase = ((2 * np.pi / lam) * opd_m).astype(np.float32)
+        for k, pyramid in zip(self._band_k, self._pyramids):
+            phase = (k * opd_m).astype(np.float32)
             image = pyramid.intensity(self._band_amplitude * (np.cos(phase) + 1j * np.sin(phase)))
             total = image if total is None else np.add(total, image, out=total)
         return total
