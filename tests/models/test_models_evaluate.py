@@ -154,3 +154,47 @@ def test_evaluate_refuses_data_of_other_modes_and_too_few_test_frames(tmp_path):
     np.savez(relabelled / "chunk_0000.npz", **parts)
     with pytest.raises(ValueError, match="its modes are 'synthetic', the data's 'fourier'"):
         ev.evaluate(str(relabelled), {"linear": model}, str(tmp_path / "r2"))
+
+
+def test_gain_schedule_fits_the_scale_that_undoes_a_shrunk_output(tmp_path, capsys):
+    from models.linear import LinearModel
+    gs = load_benchmark("gain_schedule")
+    # the schedule's pieces on known numbers: outputs half the truth want gain 2
+    true = np.random.default_rng(0).standard_normal((400, 5)) * np.geomspace(1, 100, 400)[:, None]
+    edges = np.geomspace(0.1, 1000, 5)
+    g = gs.fit_schedule(0.5 * true, true, edges, min_count=5)
+    filled = np.bincount(gs.output_bin(0.5 * true, edges), minlength=4) >= 5
+    assert np.allclose(g[filled], 2.0) and np.all(g[~filled] == 1.0) and filled.sum() >= 2
+    in_filled = filled[gs.output_bin(0.5 * true, edges)]
+    assert np.allclose(gs.apply_schedule(0.5 * true, g, edges)[in_filled], true[in_filled])
+    skewed = 0.5 * true * [1, 1, 1, 1, 4]
+    gm = gs.fit_schedule(skewed, true, edges, 5, per_mode=True)
+    filled = np.bincount(gs.output_bin(skewed, edges), minlength=4) >= 5
+    assert np.allclose(gm[filled], [2, 2, 2, 2, 0.5]) and np.all(gm[~filled] == 1.0)
+    # end to end: a linear model and the same model with its matrix halved
+    data = tmp_path / "data"
+    write_dataset(str(data), 600, n_modes=6, chunk=200, seed=3)
+    model = str(tmp_path / "linear.npz")
+    assert fit_linear(["--data", str(data), "--out", model, "--max-rms-nm", "20"]) == 0
+    half = str(tmp_path / "half.npz")
+    m = LinearModel.load(model)
+    LinearModel(0.5 * m.R, m.reference, m.valid_mask, m.preprocess_params, m.modes,
+                m.metadata).save(half)
+    capsys.readouterr()
+    args = ["--data", str(data), "--n", "150", "--n-fit", "360", "--gain-bins", "4",
+            "--mode-bins", "2", "--min-count", "10"]
+    assert gs.main([model, half] + args) == 0
+    out = json.loads(capsys.readouterr().out)
+    full, halved = out["models"][model], out["models"][half]
+    assert out["n_fit"] == 360 and 0 < sum(out["count"]) <= 150
+    assert len(full["schedule"]["gain"]) == 4 and len(full["raw_nm"]) == 8
+    # the halved model's outputs fall in the same (halved) bins: twice the gains, and
+    # once scheduled the same estimates as the full model's
+    assert np.allclose(halved["schedule"]["gain"], 2 * np.array(full["schedule"]["gain"]),
+                       rtol=1e-3, atol=2e-3)
+    assert halved["scalar_nm"] == pytest.approx(full["scalar_nm"], abs=0.02)
+    assert halved["per_mode_nm"] == pytest.approx(full["per_mode_nm"], abs=0.02)
+    assert halved["raw_nm"] != full["raw_nm"]
+    with pytest.raises(SystemExit) as exc:
+        gs.main([model, "--data", str(data), "--n", "0"])
+    assert exc.value.code == 2
