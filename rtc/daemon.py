@@ -55,6 +55,31 @@ DAEMON_OPEN_WAIT_S = 5.0
 whatever its heartbeats say, if the controller does not answer the open."""
 
 
+
+def rtcd_process(pid: int) -> str | None:
+    """The command line of process ``pid`` when it is one of rtcd's (the daemon, one of
+    its processes or jobs), else None (another program, or gone)."""
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            argv = [a.decode(errors="replace") for a in f.read().split(b"\0") if a]
+    except OSError:
+        return None
+    ours = any(a in ("rtc.worker", "rtc.record_job", "rtc.cli.rtcd") for a in argv) or \
+        any(os.path.basename(a) == "rtcd" for a in argv[:2])
+    return " ".join(argv)[:200] if ours else None
+
+
+def describe_rtcd(cmdline: str) -> tuple:
+    """``(who, how to stop it)`` of an rtcd process from its command line: a daemon's
+    process names its spec file, ``<runtime dir>/<instance>.<process>.json``."""
+    spec = next((a for a in cmdline.split() if a.endswith(".json")), None)
+    if spec is None:
+        return cmdline, "rtcctl stop, with its --instance and --runtime-dir"
+    run_dir, instance = os.path.dirname(spec), os.path.basename(spec).split(".")[0]
+    return (f"instance {instance!r}, runtime directory {run_dir}",
+            f"rtcctl --instance {instance} --runtime-dir {run_dir} stop")
+
+
 class Daemon:
     """A running controller for one configuration."""
 
@@ -149,9 +174,16 @@ class Daemon:
             signal.signal(signal.SIGTERM, lambda *a: self._stop.set())
             signal.signal(signal.SIGINT, lambda *a: self._stop.set())
         self._bind()
+        try:
+            self.refuse_another_rtcds_streams()
+        except RuntimeError:
+            self._close_sockets()
+            raise
         self._note_pid(os.getpid(), first=True)
         self.sup.on_spawn = self._note_pid
-        log.info("rtcd %s: requests on %s", self.cfg["instance"], self.ep["request"])
+        from streams import shm_dir
+        log.info("rtcd %s: requests on %s, streams in %s", self.cfg["instance"],
+                 self.ep["request"], shm_dir())
         try:
             for child in self.sup.children.values():
                 self.sup.spawn(child)
@@ -717,6 +749,34 @@ class Daemon:
             names.add(f"{prefix}disp_src")
             names.update(f"{prefix}disp{k:02d}" for k in range(self.cfg["dms"]["channels"]))
         return names
+
+    def refuse_another_rtcds_streams(self) -> None:
+        """Refuse to start where a live process of another rtcd (another instance or
+        runtime directory, a calibration or dataset job) made one of this loop's
+        streams: the two would write each other's streams and delete them at their
+        stops. A stream another program made (CACAO's modal stream, a MagAO-X DM's
+        channels) is written in place, as before."""
+        from streams import shm_dir
+        found = []
+        for name in sorted(self._stream_names()):
+            try:
+                s = Stream.open(name)
+            except StreamError:
+                continue
+            try:
+                pid = int(s.header["creatorPID"])
+            finally:
+                s.close()
+            if pid != os.getpid() and pid_alive(pid) and rtcd_process(pid):
+                found.append((name, pid))
+        if found:
+            shown = ", ".join(f"{n} (PID {p})" for n, p in found[:4])
+            more = f" and {len(found) - 4} more" if len(found) > 4 else ""
+            who, stop = describe_rtcd(rtcd_process(found[0][1]) or "")
+            raise RuntimeError(
+                f"another rtcd ({who}) is using this loop's streams in {shm_dir()}: "
+                f"{shown}{more} were made by its running processes; stop it first "
+                f"({stop}), or give this one another MILK_SHM_DIR")
 
     def _adopt_stale_streams(self) -> None:
         """A previous rtcd of this instance did not stop cleanly (its request socket is

@@ -73,3 +73,16 @@ def endpoints(instance: str, configured_dir: str | None = None,
 def ipc_path(endpoint: str) -> str | None:
     """Filesystem path of an ipc:// endpoint, None for other transports."""
     return endpoint[len("ipc://"):] if endpoint.startswith("ipc://") else None
+
+
+def stream_dir_problem() -> str | None:
+    """Why the stream directory is not the one asked for, or None: ``MILK_SHM_DIR`` set to
+    what is not a directory, which milk's rule (``streams.shm_dir``) passes over for
+    ``/milk/shm`` (the instrument's live streams, where it exists) or ``/tmp``."""
+    env = os.environ.get("MILK_SHM_DIR")
+    if not env or os.path.isdir(env):
+        return None
+    what = "does not exist" if not os.path.lexists(env) else "is not a directory"
+    fallback = "/milk/shm" if os.path.isdir("/milk/shm") else "/tmp"
+    return (f"MILK_SHM_DIR={env} {what}: the streams would go to {fallback} instead; "
+            "make that folder, or unset MILK_SHM_DIR to use the default on purpose")

@@ -92,6 +92,12 @@ def main(argv=None) -> int:
         return 0
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
                         format="%(asctime)s rtcd %(levelname)s %(message)s")
+    if args.command in ("start", "check", "calibrate"):   # dataset benches use their own
+        from ..paths import stream_dir_problem
+        problem = stream_dir_problem()
+        if problem:
+            print(f"rtcd: {problem}", file=sys.stderr)
+            return 2
     try:
         overrides = parse_overrides(args.set)
     except ValueError as exc:
@@ -247,6 +253,11 @@ def _calibrate(cfg: dict, args) -> int:
     from ..interrupt import Terminated, terminate_raises
     d = Daemon(cfg)
     d.install_signals = False
+    try:
+        d.refuse_another_rtcds_streams()   # the thread below would fail where none sees it
+    except RuntimeError as exc:
+        print(f"rtcd: cannot calibrate: {exc}", file=sys.stderr)
+        return 1
     t = threading.Thread(target=d.run, daemon=True)
     try:
         with terminate_raises():       # SIGTERM: stop the daemon below, then exit 143

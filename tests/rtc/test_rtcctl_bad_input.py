@@ -313,3 +313,68 @@ def test_a_recording_child_dies_with_its_parent(tmp_path, rtc_env):
         writer.wait(10)
         writer.stdout.close()
         os.unlink(os.path.join(rtc_env["shm"], "victim.im.shm"))
+
+
+def test_a_second_rtcd_on_the_same_streams_is_refused_and_the_first_goes_on(
+        rtcd_factory, rtc_env, assets, tmp_path):
+    """Another runtime directory (root and a user) or another instance on the same stream
+    directory used to start, take over the first daemon's streams and delete them at its
+    stop, leaving the first one's processes on deleted streams."""
+    from streams import Stream
+    config = write_config(tmp_path / "rtcd.yaml", assets)
+    first = rtcd_factory(config)
+    first.wait_running()
+
+    def creators():
+        out = {}
+        for f in sorted(os.listdir(rtc_env["shm"])):
+            s = Stream.open(f[:-len(".im.shm")])
+            out[f] = int(s.header["creatorPID"])
+            s.close()
+        return out
+    before = creators()
+    other_run = os.path.join(rtc_env["root"], "run2")
+    os.makedirs(other_run)
+    for env_change, extra in (({"RTCD_RUNTIME_DIR": other_run}, []),
+                              ({}, ["--set", "instance=second"])):
+        env = {**os.environ, **env_change}
+        p = subprocess.run([sys.executable, "-m", "rtc.cli.rtcd", "start", "--config", config,
+                            *extra], env=env, capture_output=True, text=True, timeout=60)
+        assert p.returncode == 1, p.stderr
+        assert "is using this loop's streams in " + rtc_env["shm"] in p.stderr, p.stderr
+        assert "more were made by its running processes" in p.stderr, p.stderr
+        assert f"instance 'test', runtime directory {rtc_env['run']}" in p.stderr, p.stderr
+        assert f"rtcctl --instance test --runtime-dir {rtc_env['run']} stop" in p.stderr
+    # a calibration job runs the camera and DM processes on the same stream names
+    p = subprocess.run([sys.executable, "-m", "rtc.cli.rtcd", "calibrate", "--config", config,
+                        "--out", str(tmp_path / "cal")], env={**os.environ,
+                        "RTCD_RUNTIME_DIR": other_run}, capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode == 1 and "rtcd: cannot calibrate: another rtcd (instance 'test'" \
+        in p.stderr, p.stderr
+    assert os.listdir(other_run) == [] and not (tmp_path / "cal").exists()
+    assert creators() == before
+    st = first.call("status")
+    assert all(q["state"] == "running" for q in st["processes"].values())
+
+
+def test_a_stream_directory_that_is_not_there_is_refused_not_replaced(
+        rtc_env, assets, tmp_path, monkeypatch, capsys):
+    """milk's rule passes over a MILK_SHM_DIR that is not a directory for /milk/shm (the
+    instrument's live streams) or /tmp: a typo used to start the loop there, silently."""
+    from rtc.cli.rtcd import main
+    config = write_config(tmp_path / "rtcd.yaml", assets)
+    assert main(["check", "--config", config]) == 0
+    capsys.readouterr()
+    missing = os.path.join(rtc_env["root"], "shm-typo")
+    plain_file = tmp_path / "a_file"
+    plain_file.write_text("")
+    for value, what in ((missing, "does not exist"), (str(plain_file), "is not a directory")):
+        monkeypatch.setenv("MILK_SHM_DIR", value)
+        for cmd in (["check", "--config", config], ["start", "--config", config],
+                    ["calibrate", "--config", config, "--out", str(tmp_path / "cal")]):
+            assert main(cmd) == 2, cmd
+            err = capsys.readouterr().err
+            assert f"rtcd: MILK_SHM_DIR={value} {what}: the streams would go to " in err, err
+    assert not os.path.exists(missing) and not (tmp_path / "cal").exists()
+    assert os.listdir(rtc_env["run"]) == []
