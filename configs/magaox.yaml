@@ -62,7 +62,7 @@ supervision: {restart: on-failure, max_restarts: 3}
 # settings, so it runs on any machine
 simulation:
   reconstructor:
-    model: ../build/sim/linear.npz
+    model: ../models/shipped/cnn.onnx   # the twin's CNN (its calibrated linear model: ../build/sim/linear.npz)
     process: {cpus: null, rt_priority: 0, mlock: false}
   controller:
     m2c: ../build/sim/m2c.npy

@@ -104,6 +104,7 @@ class Daemon:
         self._stale_streams = {}   # name -> creator PID, left by a previous rtcd that died
         self._stale_pids = set()   # that rtcd's processes, dead (their half-built files go)
         self._restarting = {}      # name -> (client identity, request id, SIGTERM monotonic)
+        self._restart_notes = {}   # name -> what the restart's reply adds (the loop opened)
         self._readying = {}        # name -> (client identity, request id, spawn monotonic,
         #                                     the reply): a restarted process not ready yet
         self.events = []
@@ -298,9 +299,11 @@ class Daemon:
                                                          "restarted already")
             # as when it dies: the loop opens (a restarted controller starts open), and
             # what waits for an answer from it is told now, not at its timeout
+            opened = c.last_status.get("loop") == "closed" or \
+                bool(c.last_status.get("loop_scheduled"))
             if name == "controller":
                 self._daemon_opens.clear()    # the new controller starts open
-                if c.last_status.get("loop") == "closed" or c.last_status.get("loop_scheduled"):
+                if opened:
                     c.last_status["loop"] = "open"
                     c.last_status["loop_scheduled"] = None
                     self.event("loop_opened", reason="rtcctl restart controller; the mirrors "
@@ -308,6 +311,7 @@ class Daemon:
             else:
                 self._open_loop(f"rtcctl restart {name}")
             self._fail_pending(name, f"the {name} process was restarted")
+            self._restart_notes[name] = {"loop_opened": True} if opened else {}
             if self.sup.begin_terminate(c):
                 # answered when it has exited and its successor runs: the daemon serves
                 # meanwhile (one that ignores SIGTERM is killed after 3 s)
@@ -328,7 +332,7 @@ class Daemon:
         c.manual_restarts += 1      # not charged to supervision.max_restarts
         self.sup.spawn(c)
         self.event("process_restarted", name=c.name, pid=c.pid)
-        return {"restarted": c.name, "pid": c.pid}
+        return {"restarted": c.name, "pid": c.pid, **self._restart_notes.pop(c.name, {})}
 
     def _progress_restarts(self) -> None:
         """Start the successor of each process being restarted once it has exited, and
@@ -439,13 +443,13 @@ class Daemon:
             raise protocol.CommandError("not_ready", f"the {name} process is {state}")
         wid = uuid.uuid4().hex
         deadline = time.monotonic() + (timeout_s or FORWARD_TIMEOUT_S.get(cmd, 10.0))
-        self._pending[wid] = (ident, req_id, deadline, name, cmd)
+        self._pending[wid] = (ident, req_id, deadline, name, cmd, args)
         self._send_worker(name, {"v": protocol.VERSION, "id": wid, "cmd": cmd, "args": args})
         return _DEFERRED
 
     def _expire_pending(self) -> None:
         now = time.monotonic()
-        for wid, (ident, req_id, deadline, name, cmd) in list(self._pending.items()):
+        for wid, (ident, req_id, deadline, name, cmd, _) in list(self._pending.items()):
             if now > deadline:
                 del self._pending[wid]
                 self._reply(ident, protocol.reply_error(req_id, "timeout",
@@ -500,6 +504,8 @@ class Daemon:
         ident_c, req_id = pending[0], pending[1]
         if pending[4] == "loop" and msg.get("ok"):
             self._note_loop_reply(c, msg.get("result") or {})
+        elif msg.get("ok") and pending[4] == "modal_gains":
+            self._keep_modal_gains(c, pending[5].get("gains"))
         elif msg.get("ok"):
             self._note_setting(c, pending[4], msg.get("result") or {})
         msg["id"] = req_id
@@ -539,6 +545,26 @@ class Daemon:
             cfg["controller"][cmd] = result[cmd]
         else:
             cfg["controller"]["tip_tilt"][cmd[3:]] = result[cmd]
+        proc.spec = {**proc.spec, "config": cfg}
+
+    def _modal_gains_file(self) -> str:
+        return os.path.join(self.ep["runtime_dir"], f"{self.cfg['instance']}.modal_gains.npy")
+
+    def _keep_modal_gains(self, proc, gains) -> None:
+        """The modal gains the controller applied, in a file of the runtime directory that
+        its successor reads (``controller.modal_gains``): a restarted controller came
+        back with the configuration's gains (all 1 without a file) and said nothing."""
+        import numpy as np
+        path = self._modal_gains_file()
+        tmp = path + ".tmp.npy"
+        try:
+            np.save(tmp, np.asarray(gains, dtype=np.float32))
+            os.replace(tmp, path)
+        except (OSError, TypeError, ValueError) as exc:
+            log.warning("the modal gains in use could not be kept for a restart: %s", exc)
+            return
+        cfg = copy.deepcopy(proc.spec["config"])
+        cfg["controller"]["modal_gains"] = path
         proc.spec = {**proc.spec, "config": cfg}
 
     def _open_loop(self, reason: str) -> None:
@@ -615,7 +641,7 @@ class Daemon:
         if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_RECORD_FRAMES:
             raise protocol.CommandError("bad_value", f"record needs frames in 1.."
                                                      f"{MAX_RECORD_FRAMES}, got {n!r}")
-        out = _record_path(out)
+        out = _record_path(out, overwrite=args.get("overwrite") is True)
         names = args.get("streams")
         if names is None:
             names = [self.streams["input"], self.streams["modes"]]
@@ -725,6 +751,8 @@ class Daemon:
             spec = os.path.join(self.ep["runtime_dir"], f"{self.cfg['instance']}.{c.name}.json")
             if os.path.exists(spec):
                 os.unlink(spec)
+        if os.path.exists(self._modal_gains_file()):
+            os.unlink(self._modal_gains_file())
         if os.path.exists(self._pid_file()):
             os.unlink(self._pid_file())
         self._close_sockets()
@@ -874,8 +902,13 @@ def describe_exit(code: int) -> str:
     return f"was killed by signal {-code} ({sig.name}" + (f": {hint})" if hint else ")")
 
 
-def _record_path(out) -> str:
-    """The absolute FITS path of a record request, checked before any frame is taken."""
+def _record_path(out, overwrite: bool = False) -> str:
+    """The absolute FITS path of a record request, checked before any frame is taken: a
+    regular file to be (the file is written beside it and renamed onto it, which would
+    replace a device, a pipe or a symbolic link, not write through them), new unless
+    ``overwrite``, in a folder where a file can be made (tried: as root, os.access says
+    yes to /proc and to read-only mounts)."""
+    import stat
     if not isinstance(out, str) or not out.strip():
         raise protocol.CommandError("bad_value", f"record needs 'out', a FITS file name, "
                                                  f"got {out!r}")
@@ -883,10 +916,30 @@ def _record_path(out) -> str:
     if os.path.isdir(path):
         raise protocol.CommandError("bad_value", f"record: {path} is a directory; name a "
                                                  "FITS file")
+    if os.path.islink(path):
+        raise protocol.CommandError("bad_value", f"record: {path} is a symbolic link, which "
+                                    f"the recording would replace; name its target "
+                                    f"({os.path.realpath(path)}) or another file")
+    if os.path.lexists(path):
+        mode = os.lstat(path).st_mode
+        if not stat.S_ISREG(mode):
+            kind = {stat.S_IFCHR: "a character device", stat.S_IFBLK: "a block device",
+                    stat.S_IFIFO: "a named pipe", stat.S_IFSOCK: "a socket"}.get(
+                        stat.S_IFMT(mode), "not a regular file")
+            raise protocol.CommandError("bad_value", f"record: {path} is {kind}, which the "
+                                                     "recording would replace; name a FITS file")
+        if not overwrite:
+            raise protocol.CommandError("bad_value", f"record: {path} exists; give "
+                                                     "--overwrite to replace it")
     parent = os.path.dirname(path)
     if not os.path.isdir(parent):
         raise protocol.CommandError("bad_value", f"record: the folder {parent} does not exist")
-    if not os.access(parent, os.W_OK):
-        raise protocol.CommandError("bad_value", f"record: the folder {parent} is not writable")
+    probe = os.path.join(parent, f".{os.path.basename(path)}.{os.getpid()}.probe")
+    try:
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+        os.unlink(probe)
+    except OSError as exc:
+        raise protocol.CommandError("bad_value", f"record: no file can be written in the "
+                                                 f"folder {parent} ({exc.strerror})") from None
     return path
 

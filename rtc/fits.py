@@ -341,6 +341,9 @@ def write_fits(path, hdus) -> Path:
     try:
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     except FileNotFoundError:
+        if path.parent.is_dir():       # /proc, say: a folder where no file can be made
+            raise FileNotFoundError(f"{path}: no file can be made in {path.parent}; "
+                                    "nothing written") from None
         raise FileNotFoundError(f"{path}: its folder {path.parent} no longer exists; "
                                 "nothing written") from None
     except OSError as exc:

@@ -207,7 +207,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "model")
     p = sub.add_parser("record", help="record telemetry of streams to FITS")
     p.add_argument("frames", type=int)
-    p.add_argument("--out", required=True, help="FITS file")
+    p.add_argument("--out", required=True, help="FITS file (new, unless --overwrite)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     p.add_argument("--streams", help="comma-separated stream names (default camera, modes "
                                      "and, while the loop is closed, the tweeter loop channel)")
     p = sub.add_parser("restart", help="restart one process")
@@ -372,7 +373,7 @@ def _record(client, args):
         with terminate_raises():
             return client.call("record", timeout_s=wait, frames=args.frames,
                                out=os.path.abspath(args.out), streams=names, token=token,
-                               wait_s=wait)
+                               wait_s=wait, overwrite=args.overwrite)
     except (KeyboardInterrupt, Terminated, TransportError) as exc:
         try:
             client.call("record_cancel", timeout_s=2.0, token=token)

@@ -196,8 +196,12 @@ class ControllerWorker(Worker):
         self._recompute()
         log.info("%s = %s after frame %d", what,
                  value if np.ndim(value) == 0 else f"<{len(value)} values>", self.last_frame)
-        shown = value if np.ndim(value) == 0 else [float(v) for v in value[:8]]
-        return {what: shown, "applied_after_frame": self.last_frame}
+        if np.ndim(value) == 0:
+            return {what: value, "applied_after_frame": self.last_frame}
+        v = np.asarray(value, dtype=np.float64)     # per-mode values: their summary
+        return {f"{what}_mean": round(float(v.mean()), 6), f"{what}_min": float(v.min()),
+                f"{what}_max": float(v.max()), "n_modes": int(v.size),
+                "applied_after_frame": self.last_frame}
 
     def _loop_now(self, closed: bool):
         """Close or open now; a scheduled change still pending is cancelled."""

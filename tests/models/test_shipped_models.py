@@ -126,3 +126,16 @@ def test_shipped_models_carry_the_simulated_twins_basis(name, twin_m2c):
     other = m2c.copy()
     other[[500, 501]] = other[[501, 500]]
     assert "2 of its 1000 modes are not the loop's" in basis_problem(model, other)
+
+
+def test_the_main_job_closes_its_simulated_loop_with_the_shipped_cnn():
+    """`make run` (configs/magaox.yaml --simulate) runs the shipped CNN on the twin's m2c:
+    with the twin's calibrated linear model, the default until this version, a first
+    `rtcctl loop close` made the image worse (the linear model does not hold the loop in
+    the default turbulence)."""
+    from rtc.config import load_config
+    cfg = load_config(os.path.join(ROOT, "configs", "magaox.yaml"), simulate_hardware=True,
+                      check_files=False)
+    assert cfg["reconstructor"]["model"] == os.path.join(SHIPPED, "cnn.onnx")
+    assert cfg["controller"]["m2c"] == os.path.join(ROOT, "build", "sim", "m2c.npy")
+    assert load_reconstructor(cfg["reconstructor"]["model"]).n_modes == 1000

@@ -23,18 +23,30 @@ def test_rtcctl_refuses_an_abbreviated_option(argv, full, capsys):
     assert exit_.value.code == 2
     bad = next(a for a in argv if a.startswith("--") and full.startswith(a))
     err = capsys.readouterr().err.splitlines()[-1]
-    # refused where it stands: an unknown option, or the word after it taken for a command
-    assert bad != full and ("unrecognized arguments" in err or "invalid choice" in err), err
+    # named, with the option meant: not what follows from it (the word after it taken
+    # for a command, a required option missing)
+    assert bad != full and f"unrecognized option {bad}: options are taken by their full " \
+        f"names (did you mean {full}?)" in err, err
 
 
 def test_rtcd_and_its_jobs_refuse_abbreviated_options(capsys):
     with pytest.raises(SystemExit) as exit_:
         rtcd.main(["start", "--conf", "configs/magaox.yaml"])
-    assert exit_.value.code == 2 and "--config" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and "unrecognized option --conf: options are taken by " \
+        "their full names (did you mean --config?)" in err, err
+    with pytest.raises(SystemExit) as exit_:            # the value after it is not a command
+        rtcctl.main(["--inst", "x", "status"])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and "unrecognized option --inst" in err and \
+        "--instance" in err and "invalid choice" not in err, err
+    with pytest.raises(SystemExit):                     # a misspelling, not a prefix
+        rtcd.main(["check", "--confgi", "c.yaml"])
+    assert "did you mean --config?" in capsys.readouterr().err
     for parser, argv in ((experiment_parser(), ["--config", "c.yaml", "--out", "o",
                                                 "--reconstructor", "cnn=m.onnx", "--iter", "5"]),
                          (loop_dataset_parser(), ["--config", "c.yaml", "--out", "o",
                                                   "--reconstructor", "m.onnx", "--rep", "1"])):
         with pytest.raises(SystemExit):
             parser.parse_args(argv)
-        assert "unrecognized arguments: --" in capsys.readouterr().err
+        assert "unrecognized option --" in capsys.readouterr().err

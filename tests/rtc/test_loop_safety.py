@@ -621,3 +621,29 @@ def test_a_float_camera_s_few_nan_pixels_count_as_zero_and_a_nan_frame_is_skippe
         assert "pixels are NaN or infinite" in d.logs()
     finally:
         cam.close()
+
+
+def test_a_restarted_controller_keeps_the_modal_gains_and_its_reply_says_the_loop_opened(
+        rtcd_factory, rtc_env, assets, tmp_path):
+    """Gain, leak and the tip-tilt settings came back after `rtcctl restart controller`,
+    the modal gains did not (all 1 again), and the reply did not say the loop had opened."""
+    import os
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    d.wait_running()
+    gains = np.linspace(0.2, 1.0, 20)
+    res = d.call("modal_gains", gains=gains.tolist())
+    assert res["modal_gains_mean"] == pytest.approx(0.6, abs=1e-6)
+    assert res["modal_gains_min"] == pytest.approx(0.2, abs=1e-6)
+    assert res["modal_gains_max"] == pytest.approx(1.0) and res["n_modes"] == 20
+    d.call("gain", value=0.3)
+    d.call("loop", state="close")
+    assert _wait(lambda: d.call("status")["loop"] == "closed")
+    res = d.call("restart", name="controller")
+    assert res["ready"] is True and res["loop_opened"] is True
+    ctl = d.wait_running()["processes"]["controller"]
+    assert ctl["modal_gains_mean"] == pytest.approx(0.6, abs=1e-6) and ctl["gain"] == 0.3
+    res = d.call("restart", name="controller")          # open already: nothing to say
+    assert res["ready"] is True and "loop_opened" not in res
+    assert d.wait_running()["processes"]["controller"]["modal_gains_mean"] == \
+        pytest.approx(0.6, abs=1e-6)
+    assert os.path.exists(os.path.join(rtc_env["run"], "test.modal_gains.npy"))

@@ -96,6 +96,25 @@ def test_bad_input_is_named_and_changes_nothing(rtcd_factory, assets, tmp_path):
     # the loop is open: its tweeter channel is not written, so it is not in the default
     code, out, _ = rtcctl("--json", "record", "3", "--out", str(tmp_path / "open.fits"))
     assert code == 0 and sorted(json.loads(out)["streams"]) == ["aol1_modevalWFS", "camwfs"]
+    # what the rename onto --out would replace: a file, unless --overwrite; a link; a
+    # device or a pipe (as root, /dev/null became a regular file); a folder like /proc
+    first = (tmp_path / "open.fits").read_bytes()
+    code, _, err = rtcctl("record", "3", "--out", str(tmp_path / "open.fits"))
+    assert code == 3 and "open.fits exists; give --overwrite to replace it" in err, err
+    assert (tmp_path / "open.fits").read_bytes() == first
+    code, _, err = rtcctl("record", "3", "--out", str(tmp_path / "open.fits"), "--overwrite")
+    assert code == 0, err
+    os.symlink(tmp_path / "open.fits", tmp_path / "link.fits")
+    code, _, err = rtcctl("record", "3", "--out", str(tmp_path / "link.fits"), "--overwrite")
+    assert code == 3 and "is a symbolic link" in err and str(tmp_path / "open.fits") in err
+    os.mkfifo(tmp_path / "pipe.fits")
+    code, _, err = rtcctl("record", "3", "--out", str(tmp_path / "pipe.fits"), "--overwrite")
+    assert code == 3 and "is a named pipe, which the recording would replace" in err, err
+    code, _, err = rtcctl("record", "3", "--out", "/dev/null", "--overwrite")
+    assert code == 3 and "/dev/null is a character device" in err, err
+    code, _, err = rtcctl("record", "3", "--out", "/proc/rtcd-test.fits")
+    assert code == 3 and "no file can be written in the folder /proc" in err, err
+    assert os.path.islink(tmp_path / "link.fits") and not os.path.exists("/proc/rtcd-test.fits")
 
     # an acknowledged setting shows in the very next status
     for g in (0.41, 0.42, 0.43):
