@@ -416,13 +416,25 @@ def _resolve_paths(cfg: dict, base: Path) -> None:
             sim[k] = _resolve(base, v)
 
 
+_REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+MADE_BY = {
+    os.path.join(_REPO, "build", "sim"): "`make calibrate-sim` (rtcd calibrate --config "
+                                         "configs/magaox.yaml --simulate --out build/sim)",
+    os.path.join(_REPO, "build", "demo"): "`make demo-assets` (python -m rtc.demo build/demo)",
+}
+"""The checkout's folders of generated files, and the command that makes each."""
+
+
 def _need_file(key: str, p) -> None:
     if p is None:
         return
     if os.path.isdir(p):
         raise ConfigError(key, p, "a file (this is a directory)")
     if not os.path.isfile(p):
-        raise ConfigError(key, p, "an existing file (not found)")
+        folder = os.path.dirname(os.path.abspath(p))
+        made = MADE_BY.get(folder)
+        raise ConfigError(key, p, "an existing file (not found" +
+                          (f"; it is made by {made})" if made else ")"))
 
 
 def _load_npy(key: str, p, mmap: bool = False) -> np.ndarray:

@@ -391,3 +391,19 @@ def test_hardware_files_are_found_beside_the_config_and_a_map_is_checked(tmp_pat
     with pytest.raises(ConfigError) as e:
         load_config(_hw_cfg(tmp_path, assets, woofer={"driver": "bmc", "bmc": BMC}))
     assert e.value.key in ("dms.woofer.bmc", "dms.woofer.driver")
+
+
+def test_a_missing_generated_file_names_the_command_that_makes_it(tmp_path, assets,
+                                                                  monkeypatch):
+    """The README's first commands on a fresh checkout stopped at `expected an existing
+    file (not found)` for build/demo/cube.npy or build/sim/m2c.npy, naming no way out."""
+    import rtc.config as config
+    assert set(config.MADE_BY) == {os.path.join(ROOT, "build", "sim"),
+                                   os.path.join(ROOT, "build", "demo")}
+    gen = tmp_path / "gen"
+    monkeypatch.setitem(config.MADE_BY, str(gen), "`make gen`")
+    with pytest.raises(ConfigError, match=r"controller\.m2c.*not found; it is made by "
+                                          r"`make gen`"):
+        load_config(_cfg(tmp_path, assets, controller={"m2c": str(gen / "m2c.npy")}))
+    with pytest.raises(ConfigError, match=r"not found\)$"):
+        load_config(_cfg(tmp_path, assets, controller={"m2c": str(tmp_path / "m2c.npy")}))
