@@ -91,9 +91,14 @@ def _print_status(st: dict) -> None:
     print(f"rtcd {st['instance']}  config {st['config']}"
           + ("  (simulated)" if st.get("simulated") else ""))
     rate = st.get("frame_rate_hz")
+    ctl = st.get("processes", {}).get("controller")
     loop = (f"loop {st['loop']}  gain {st['gain']}  leak {st['leak']}  tt-gain {st['tt_gain']}"
-            if "controller" in st.get("processes", {}) else "no controller (no loop)")
+            f"  tt-leak {ctl.get('tt_leak')}" if ctl is not None else "no controller (no loop)")
     print(f"{loop}  frame rate {rate:.1f} Hz" if rate else loop)
+    lo, hi = (ctl or {}).get("modal_gains_min"), (ctl or {}).get("modal_gains_max")
+    if lo is not None and hi is not None and not lo == hi == 1.0:
+        print(f"modal gains mean {ctl['modal_gains_mean']:.4g}  min {lo:.4g}  max {hi:.4g}"
+              f"  ({ctl.get('n_modes')} modes)")
     print(f"reconstructor {st['reconstructor']}")
     age = st.get("seconds_since_frame")
     external = str(st.get("reconstructor", "")).startswith("external")
@@ -424,6 +429,10 @@ def main(argv=None) -> int:
             res = client.call("loop", state=args.state, **extra)
         elif cmd in ("gain", "leak", "tt-gain", "tt-leak"):
             res = client.call(cmd.replace("-", "_"), value=args.value)
+            if cmd in ("gain", "tt-gain") and args.value > 1.0:
+                print(f"rtcctl: warning: {cmd} {args.value:g} is above 1: an integrator "
+                      "with the usual two frames of delay is unstable there (applied; "
+                      f"`rtcctl {cmd} VALUE` to set another)", file=sys.stderr)
         elif cmd == "zero":
             res = client.call("zero")
         elif cmd == "modal-gains":
@@ -497,6 +506,12 @@ def main(argv=None) -> int:
               f"{res['ready_s']:g} s; it goes on starting (rtcctl status)")
     else:
         print(" ".join(f"{k}={v}" for k, v in (res or {}).items()) or "ok")
+    if cmd == "record":
+        lost = {n: s.get("missed") for n, s in ((res or {}).get("streams") or {}).items()
+                if isinstance(s, dict) and s.get("missed")}
+        if lost:      # the file is complete as far as it goes; say what it lacks
+            print("rtcctl: record: warning: frames lost (MISSED in the FITS header): "
+                  + ", ".join(f"{n} {k}" for n, k in lost.items()), file=sys.stderr)
     return 0
 
 

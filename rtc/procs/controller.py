@@ -450,6 +450,8 @@ class ControllerWorker(Worker):
                                     "at_frame": self.loop_at[1]}),
                 "leak": self.leak, "tt_gain": self.tt_gain, "tt_leak": self.tt_leak,
                 "modal_gains_mean": float(self.modal_gains.mean()),
+                "modal_gains_min": float(self.modal_gains.min()),
+                "modal_gains_max": float(self.modal_gains.max()),
                 "missed": self.reader.missed_total,
                 "input_problem": (self._format_problem or self.input_problem
                                   or self.reader.problem),

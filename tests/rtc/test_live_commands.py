@@ -246,11 +246,19 @@ def test_status_without_a_controller_says_there_is_no_loop(capsys):
     out = capsys.readouterr().out
     assert "no controller (no loop)  frame rate 100.0 Hz" in out, out
     assert "gain" not in out.split("\n")[1]
-    st["processes"]["controller"] = {"state": "running", "pid": 12, "frames": 5, "restarts": 0}
+    st["processes"]["controller"] = {"state": "running", "pid": 12, "frames": 5, "restarts": 0,
+                                     "tt_leak": 0.05, "modal_gains_mean": 1.0,
+                                     "modal_gains_min": 1.0, "modal_gains_max": 1.0,
+                                     "n_modes": 20}
     st.update(loop="open", gain=0.4, leak=0.01, tt_gain=0.2)
     _print_status(st)
-    assert "loop open  gain 0.4  leak 0.01  tt-gain 0.2  frame rate 100.0 Hz" in \
-        capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "loop open  gain 0.4  leak 0.01  tt-gain 0.2  tt-leak 0.05  frame rate 100.0 Hz" \
+        in out, out
+    assert "modal gains" not in out                    # all 1: nothing to say
+    st["processes"]["controller"].update(modal_gains_mean=0.6, modal_gains_min=0.2)
+    _print_status(st)
+    assert "modal gains mean 0.6  min 0.2  max 1  (20 modes)" in capsys.readouterr().out
 
 
 def test_status_shows_the_simulated_bench_s_strehl(capsys):
@@ -288,3 +296,49 @@ def test_the_daemon_removes_the_half_built_stream_files_of_its_processes_only(
     d._remove_streams()
     assert not mine.exists() and not stale.exists()
     assert foreign.exists() and unrelated.exists()
+
+
+def test_rtcctl_record_warns_of_lost_frames(monkeypatch, capsys, tmp_path):
+    """A recording that lost frames said so only in its FITS header (MISSED)."""
+    import rtc.client
+    from rtc.cli import rtcctl
+    result = {"out": str(tmp_path / "t.fits"), "frames": 10,
+              "streams": {"camwfs": {"missed": 120, "recovered": 3},
+                          "aol1_modevalWFS": {"missed": 0, "recovered": 0}}}
+
+    class FakeClient:
+        def __init__(self, *a, **kw):
+            pass
+    monkeypatch.setattr(rtc.client, "Client", FakeClient)
+    monkeypatch.setattr(rtcctl, "_instance_default", lambda *a: "test")
+    monkeypatch.setattr(rtcctl, "_record", lambda client, args: result)
+    assert rtcctl.main(["record", "10", "--out", str(tmp_path / "t.fits")]) == 0
+    err = capsys.readouterr().err
+    assert "rtcctl: record: warning: frames lost (MISSED in the FITS header): camwfs 120" \
+        in err and "aol1_modevalWFS" not in err, err
+    result["streams"]["camwfs"]["missed"] = 0
+    assert rtcctl.main(["record", "10", "--out", str(tmp_path / "t.fits")]) == 0
+    assert "warning" not in capsys.readouterr().err
+
+
+def test_rtcctl_warns_of_a_loop_gain_above_one(monkeypatch, capsys):
+    """`rtcctl gain 1.5` (a slip for 0.15) was applied without a word."""
+    import rtc.client
+    from rtc.cli import rtcctl
+    sent = []
+
+    class FakeClient:
+        def __init__(self, *a, **kw):
+            pass
+
+        def call(self, cmd, **args):
+            sent.append((cmd, args))
+            return {cmd: args["value"], "applied_after_frame": 7}
+    monkeypatch.setattr(rtc.client, "Client", FakeClient)
+    monkeypatch.setattr(rtcctl, "_instance_default", lambda *a: "test")
+    for cmd, value, warned in (("gain", "1.5", True), ("tt-gain", "1.2", True),
+                               ("gain", "1", False), ("leak", "1", False)):
+        assert rtcctl.main([cmd, value]) == 0
+        err = capsys.readouterr().err
+        assert (f"rtcctl: warning: {cmd} {float(value):g} is above 1" in err) is warned, err
+    assert sent[0] == ("gain", {"value": 1.5})
