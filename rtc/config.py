@@ -477,10 +477,16 @@ def loop_streams(cfg: dict) -> dict:
     }
     cam = cfg["camera"]
     if cam["driver"] == "sim" and (cam.get("sim") or {}).get("truth") is True:
-        names["truth"] = f"{loop}_modevalTrue"     # the simulated bench's ground truth
+        names["truth"], wrapped = truth_streams(loop)    # the simulated bench's ground truth
         if cam["sim"].get("truth_wrapped") in (True, "rim"):
-            names["truth_wrapped"] = f"{loop}_modevalTrueWrapped"   # what the WFS can see
+            names["truth_wrapped"] = wrapped              # what the WFS can see
     return names
+
+
+def truth_streams(loop: str) -> tuple:
+    """The simulated bench's truth streams of loop ``loop``: (the wavefront's, the wrapped
+    one's) (``camera.sim.truth``, ``camera.sim.truth_wrapped``)."""
+    return f"{loop}_modevalTrue", f"{loop}_modevalTrueWrapped"
 
 
 _STREAM_KEYS = {"camera": "camera.stream", "input": "reconstructor.input",

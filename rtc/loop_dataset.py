@@ -299,6 +299,7 @@ def record_run(config: str, cond: dict, settings: dict, loop: str, camera: str,
     """One run through a fresh ``rtcd start --simulate``: (frames, truths, bench frames),
     truths a dict of two truths, each (frames, n_modes): ``wavefront`` and, by
     ``cond["labels"]``, ``rim`` or ``wrapped``."""
+    from .config import truth_streams
     from .experiment import bench_run_sets, close_loop_at, simulated_daemon
     second = _second(cond)
     sets = {**bench_run_sets(cond["seeing_arcsec"], cond["wind_mps"], cond["nd"],
@@ -312,8 +313,8 @@ def record_run(config: str, cond: dict, settings: dict, loop: str, camera: str,
     recorder = None
     with simulated_daemon(config, sets, work_root, instance="loopdata") as (client, shm):
         try:
-            recorder = PairedRecorder(shm, camera, [f"{loop}_modevalTrue"] + (
-                [f"{loop}_modevalTrueWrapped"] if second else []))
+            truth, wrapped = truth_streams(loop)
+            recorder = PairedRecorder(shm, camera, [truth] + ([wrapped] if second else []))
             close_loop_at(client, cond["close_at_frame"])
             got = 0
             while got < n:
