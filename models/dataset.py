@@ -133,6 +133,7 @@ class ChunkedDataset:
         self.flux = np.concatenate(self._flux).astype(np.float64)
         self.optics = _recorded_optics(directory, files[0])
         """The simulated bench's recorded settings (``bench``), or None if not recorded."""
+        _check_recorded_frames(directory, files, self.n_frames)
 
     def _scan(self, path: str):
         try:
@@ -300,6 +301,37 @@ def check_same_optics(parts) -> None:
                              f"(camera.sim.{'; camera.sim.'.join(differ)}): mixing them "
                              f"trains one model for two benches; --mixed-optics if that "
                              f"is meant")
+
+
+def _check_recorded_frames(directory: str, files: list, n_frames: int) -> None:
+    """ValueError when the chunks hold fewer frames than the set's ``dataset.json`` says
+    it was made with: a chunk lost or deleted. The 60/15/25 split depends on the number
+    of frames, so frames once held out would be trained on and scored as held out. More
+    frames than recorded (a set being extended by a later run) are taken."""
+    try:
+        with open(os.path.join(directory, "dataset.json")) as f:
+            record = json.load(f)
+    except (OSError, ValueError):
+        return
+    frames = record.get("frames") if isinstance(record, dict) else None
+    if isinstance(frames, bool) or not isinstance(frames, int) or n_frames >= frames:
+        return
+    missing = ""
+    chunk = record.get("chunk")
+    have = {os.path.basename(f) for f in files}
+    if isinstance(chunk, int) and not isinstance(chunk, bool) and chunk > 0 and all(
+            len(h) == 15 and h.startswith("chunk_") and h[6:11].isdigit() for h in have):
+        # rtcd dataset's chunk_NNNNN.npz: chunk i holds frames i * chunk on
+        gone = [f"chunk_{i:05d}.npz" for i in range(-(-frames // chunk))
+                if f"chunk_{i:05d}.npz" not in have]
+        if gone:
+            missing = (" (missing: " + ", ".join(gone[:5])
+                       + (f" and {len(gone) - 5} more" if len(gone) > 5 else "") + ")")
+    raise ValueError(f"{directory}: its chunks hold {n_frames} frames, its dataset.json "
+                     f"records {frames}{missing}: the 60/15/25 split depends on the number "
+                     "of frames, so frames held out before would now be trained on; run the "
+                     "command that made the set again to finish it (it resumes), or move "
+                     "dataset.json away to use the chunks as they are")
 
 
 def _recorded_optics(directory: str, first_chunk: str) -> dict | None:

@@ -97,3 +97,23 @@ def test_photon_noise_has_poisson_statistics_at_the_scaled_flux():
     dark = np.full((100, 100), 7.0)
     with_dark = photon_noise(frame + 7.0, flux, scale, np.random.default_rng(0), dark=dark)
     np.testing.assert_allclose(with_dark - 7.0, noisy, rtol=1e-5)
+
+
+def test_a_set_missing_a_chunk_its_record_counts_is_refused(tmp_path):
+    """A deleted chunk moved the 60/15/25 split: 152 of 438 'held-out' frames of a 1,750
+    of 2,000-frame set were training frames of the whole one, and nothing said so."""
+    write_dataset(tmp_path, 250, n_modes=4, chunk=100)
+    for i in range(3):                                    # rtcd dataset's names
+        os.rename(tmp_path / f"chunk_{i:04d}.npz", tmp_path / f"chunk_{i:05d}.npz")
+    (tmp_path / "dataset.json").write_text(json.dumps({"frames": 250, "chunk": 100}))
+    assert len(ChunkedDataset(tmp_path)) == 250
+    os.remove(tmp_path / "chunk_00001.npz")
+    with pytest.raises(ValueError, match=r"its chunks hold 150 frames, its dataset.json "
+                                         r"records 250 \(missing: chunk_00001.npz\): the "
+                                         r"60/15/25 split"):
+        ChunkedDataset(tmp_path)
+    (tmp_path / "dataset.json").write_text(json.dumps({"frames": 200}))   # no chunk size
+    with pytest.raises(ValueError, match=r"hold 150 frames, its dataset.json records 200: "):
+        ChunkedDataset(tmp_path)
+    (tmp_path / "dataset.json").write_text(json.dumps({"frames": 100}))  # being extended
+    assert len(ChunkedDataset(tmp_path)) == 150
