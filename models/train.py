@@ -624,10 +624,16 @@ def _train(args, d: _Dist) -> int:
             json.dump({"preprocess": params.to_dict(), "modes": modes,
                        "model": model.config, "training": training_info}, f, indent=1)
 
-    stop = {"signal": False}
+    stop = {"signal": False, "signum": None}
 
     def _on_signal(signum, frame):  # checkpoint at the next batch boundary
         stop["signal"] = True
+        stop["signum"] = signum
+
+    def stopped_code() -> int:
+        # 128 + the signal, as a shell reports it: `train && compact` must not pack the
+        # model.onnx of an earlier epoch (a rank the signal did not reach says SIGTERM)
+        return 128 + int(stop["signum"] or signal.SIGTERM)
 
     previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
 
@@ -706,7 +712,7 @@ def _train(args, d: _Dist) -> int:
                         why = "signal" if interrupted else f"--stop-after-batches {batches_run}"
                         _log(d, f"stopped at epoch {epoch + 1} batch {b + 1} ({why}); "
                                 f"checkpoint {ckpt_path}; continue with --resume")
-                        return 0
+                        return stopped_code() if interrupted else 0
             train_loss = d.sum([loss_sum, loss_n])
             train_loss = train_loss[0] / max(1.0, train_loss[1])
             val_loss, val_rms = _evaluate(net, val_set, d, args)
@@ -742,7 +748,7 @@ def _train(args, d: _Dist) -> int:
             if d.sum([1.0 if stop["signal"] else 0.0])[0] > 0 and epoch < args.epochs:
                 _log(d, f"stopped after epoch {epoch} (signal); checkpoint {ckpt_path}; "
                         "continue with --resume")
-                return 0
+                return stopped_code()
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)

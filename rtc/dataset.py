@@ -212,6 +212,9 @@ def run_worker(cfg: dict, out_dir: str, n_frames: int, n_modes: int, n_controlle
     # SIGTERM (from generate() on its way out) unwinds through the finally below, which stops
     # this bench's processes; the default action would leave them running
     signal.signal(signal.SIGTERM, raise_terminated)
+    # Ctrl-C reaches the whole process group: the parent alone takes it and stops the
+    # workers with SIGTERM (each printed a KeyboardInterrupt traceback of its own)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     parent = os.getppid()
     _watch_parent(parent)
     d = Daemon(cfg)
@@ -391,14 +394,18 @@ def generate(cfg: dict, out_dir: str, n_frames: int, n_modes: int = 1000,
                          args=(replies, w, (cfg, out_dir, n_frames, n_modes, n_controlled, seed,
                                             w, workers, chunk, root, settle)))
              for w in range(workers)]
+    finished = False
     try:
         with terminate_raises():
             for p in procs:
                 p.start()
             results = _collect(procs, replies)
+            finished = True
     finally:
         for p in procs:                   # SIGTERM: each worker stops its own bench
-            if p.is_alive():
+            if finished:
+                p.join(30)                # done: a SIGTERM in its interpreter's exit
+            if p.is_alive():              # printed "Exception ignored in atexit callback"
                 p.terminate()
         for w, p in enumerate(procs):
             p.join(60)

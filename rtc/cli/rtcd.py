@@ -161,6 +161,10 @@ def main(argv=None) -> int:
         except Terminated as exc:
             print(f"rtcd: dataset: stopped by SIGTERM in {args.out}; {RESUMES}", file=sys.stderr)
             return int(exc.code)
+        except KeyboardInterrupt:
+            print(f"rtcd: dataset: interrupted (Ctrl-C) in {args.out}; {RESUMES}",
+                  file=sys.stderr)
+            return 130
         except (RuntimeError, ValueError) as exc:
             print(f"rtcd: dataset: {exc}", file=sys.stderr)
             return 1
@@ -273,6 +277,10 @@ def _calibrate(cfg: dict, args) -> int:
         print(f"rtcd: calibration stopped by SIGTERM; {args.out} is incomplete",
               file=sys.stderr)
         return int(exc.code)
+    except KeyboardInterrupt:
+        print(f"rtcd: calibration interrupted (Ctrl-C); {args.out} is incomplete",
+              file=sys.stderr)
+        return 130
     finally:
         d.stop()
         if t.is_alive():

@@ -136,7 +136,7 @@ def test_a_signal_during_one_batch_epochs_stops_at_the_epoch_end(tmp_path):
         proc.send_signal(signal.SIGTERM)
         t0 = time.monotonic()
         rest = proc.communicate(timeout=60)[0]
-        assert proc.returncode == 0, rest
+        assert proc.returncode == 143, rest      # not 0: `train && compact` stops here
         assert "(signal)" in rest and time.monotonic() - t0 < 30
         assert "epoch 400/400" not in rest
     finally:

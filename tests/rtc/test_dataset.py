@@ -192,11 +192,11 @@ def _dataset_roots():
     return set(glob.glob("/dev/shm/rtcd-dataset-*"))
 
 
-def _interrupt_after_first_chunk(tmp_path, interrupt, timeout_s=90):
+def _interrupt_after_first_chunk(tmp_path, interrupt, timeout_s=90, **popen):
     """Run a two-worker dataset until its first chunk, call ``interrupt(proc)``, and
     return (proc, out, stderr) once the command has exited."""
     proc, out = _start_long_dataset(tmp_path, 2, stdout=subprocess.PIPE,
-                                    stderr=subprocess.PIPE, text=True)
+                                    stderr=subprocess.PIPE, text=True, **popen)
     try:
         _wait_for(lambda: list(out.glob("chunk_*[0-9].npz")), 120, proc)
         interrupt(proc)
@@ -224,6 +224,21 @@ def test_sigterm_stops_the_benches_and_keeps_complete_chunks(rtc_env, tmp_path):
     assert not list(out.glob("*.tmp*"))
     chunks = sorted(out.glob("chunk_*.npz"))
     assert chunks and all(np.load(c)["frames"].shape == (20, 120, 120) for c in chunks)
+
+
+def test_ctrl_c_stops_the_benches_with_one_message_and_no_traceback(rtc_env, tmp_path):
+    """Ctrl-C (SIGINT to the whole process group) printed KeyboardInterrupt tracebacks
+    of the command and of each worker, and not the line that says the command resumes."""
+    roots_before = _dataset_roots()
+    proc, out, err = _interrupt_after_first_chunk(
+        tmp_path, lambda proc: os.killpg(proc.pid, signal.SIGINT), start_new_session=True)
+    assert proc.returncode == 130, err
+    assert "interrupted (Ctrl-C)" in err and "resumes" in err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    _wait_for(lambda: not _processes_mentioning(rtc_env["run"]), 10)
+    assert _processes_mentioning(rtc_env["run"]) == []
+    assert not _dataset_roots() - roots_before and os.listdir(rtc_env["run"]) == []
+    assert not list(out.glob("*.tmp*")) and list(out.glob("chunk_*.npz"))
 
 
 def test_sigkill_of_the_command_stops_its_pool_and_benches(rtc_env, tmp_path):
