@@ -205,6 +205,10 @@ class ReconstructorWorker(Worker):
                 self.model, self.pre = model, pre
                 self.model_path = path
                 self.swaps += 1
+                # the timings are the model's: the old one's p50 and p99 stayed in status
+                # until `rtcctl reset-stats`, as if the new model took that long
+                self.compute_us.reset()
+                self.total_us.reset()
                 self._swap_logs.append((path, self.reader.last_cnt0, warm_ms))
                 return {"model": path, "kind": model.kind, "warmup_ms_per_frame": warm_ms,
                         "applied_after_frame": self.reader.last_cnt0}

@@ -387,3 +387,23 @@ def test_processes_stop_when_the_daemon_is_killed(rtc_env, assets, tmp_path):
             if pid_alive(p):
                 os.kill(p, signal.SIGKILL)
         d.log.close()
+
+
+def test_a_swap_starts_the_reconstructor_timings_afresh(rtcd_factory, assets, tmp_path):
+    """The old model's compute_us p50/p99 stayed in status after a swap until
+    `rtcctl reset-stats`, as if the new model took that long."""
+    d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
+    d.wait_running()
+
+    def timed():
+        return d.call("status")["processes"]["reconstructor"]["compute_us"]["n"]
+    deadline = time.monotonic() + 30
+    while timed() < 200 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    before = timed()
+    assert before >= 200
+    d.call("swap", path=assets["model"])
+    deadline = time.monotonic() + 5                      # status is the next heartbeat's
+    while timed() >= before / 2 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert timed() < before / 2
