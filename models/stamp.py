@@ -80,6 +80,17 @@ def _check_network(src: str, model, crop_size: int) -> int:
     return int(odims[1])
 
 
+MAX_FLAT_WAVEFRONT_NM = 50.0
+"""The most wavefront RMS (nm) a network may give on the flat-wavefront image: the
+shipped CNN gives 2.5 nm there, the linear model 0."""
+
+
+def _has_reference_image(reference) -> bool:
+    ref = getattr(reference, "reference", None)
+    size = reference.preprocess_params.crop_size
+    return ref is not None and np.shape(ref) == (4, size, size)
+
+
 def _flat_image(reference) -> np.ndarray:
     """A flat-wavefront-like input for the check run: the linear model's reference image,
     or uniform crops normalised as the loop normalises a frame."""
@@ -94,7 +105,7 @@ def _flat_image(reference) -> np.ndarray:
 
 def stamp_onnx(src: str, dst: str, like: str, *, m2c: np.ndarray | None = None,
                basis: str | None = None, training_flux_photons: float | None = None,
-               extra: dict | None = None) -> dict:
+               extra: dict | None = None, allow_large_flat_output: bool = False) -> dict:
     """Write ``dst``: the network ``src`` with rtcd's metadata, taken from the
     reconstructor file ``like`` (see the module docstring). Returns a summary.
 
@@ -177,6 +188,15 @@ def stamp_onnx(src: str, dst: str, like: str, *, m2c: np.ndarray | None = None,
         out = check_output(stamped, _flat_image(reference))
         if out.shape != (n_modes,):
             raise ModelError(f"{src}: gave {out.shape} on a flat image, expected ({n_modes},)")
+        flat_nm = float(np.linalg.norm(out.astype(np.float64)))   # orthonormal modes
+        if (flat_nm > MAX_FLAT_WAVEFRONT_NM and _has_reference_image(reference)
+                and not allow_large_flat_output):
+            raise ModelError(
+                f"{src}: gives {flat_nm:.4g} nm RMS of wavefront on the loop's flat-wavefront "
+                f"image (the reference frame of {like}; the loop's reconstructors give a "
+                f"few nm there, over {MAX_FLAT_WAVEFRONT_NM:g} is refused): its output is not "
+                "nm of wavefront in these modes, or it was made for other optics; "
+                "--allow-large-flat-output writes it anyway")
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)   # as an ordinary new file (mkstemp's is 0600)
@@ -189,7 +209,8 @@ def stamp_onnx(src: str, dst: str, like: str, *, m2c: np.ndarray | None = None,
     return {"out": dst, "n_modes": n_modes, "crop_size": params.crop_size,
             "basis": modes.get("basis"), "fingerprint": "m2c_fingerprint" in modes,
             "replaced_rtcd_keys": replaced,
-            "flat_image_output_rms_nm": float(np.sqrt(np.mean(out.astype(np.float64) ** 2)))}
+            "flat_image_output_rms_nm": float(np.sqrt(np.mean(out.astype(np.float64) ** 2))),
+            "flat_image_wavefront_rms_nm": flat_nm}
 
 
 def main(argv=None) -> int:
@@ -212,6 +233,9 @@ def main(argv=None) -> int:
     p.add_argument("--training-flux-photons", type=float,
                    help="photons per frame of the network's training data (default REF's)")
     p.add_argument("--extra", metavar="JSON", help="free-form JSON object stored with it")
+    p.add_argument("--allow-large-flat-output", action="store_true",
+                   help=f"write a network that gives more than {MAX_FLAT_WAVEFRONT_NM:g} nm RMS "
+                        "on the flat-wavefront image (refused by default)")
     args = p.parse_args(argv)
     if not args.dst.endswith(".onnx"):
         p.error(f"{args.dst}: the output must be an .onnx file")
@@ -238,7 +262,8 @@ def main(argv=None) -> int:
             p.error(f"--m2c {args.m2c}: {exc.expected}")
     print(json.dumps(stamp_onnx(args.src, args.dst, args.like, m2c=m2c, basis=args.basis,
                                 training_flux_photons=args.training_flux_photons,
-                                extra=extra)))
+                                extra=extra,
+                                allow_large_flat_output=args.allow_large_flat_output)))
     return 0
 
 

@@ -110,3 +110,25 @@ def test_the_command_line(tmp_path):
         r = run(*args)
         assert r.returncode == code and words in r.stderr, (args, r.stderr)
     assert not (tmp_path / "o.onnx").exists()
+
+
+def test_a_network_far_off_on_the_flat_wavefront_is_refused_unless_allowed(tmp_path,
+                                                                          reference):
+    """A network whose flat-image output was 1e6 nm a mode was stamped, swapped in, and
+    drove the tweeter to 2 um RMS: the loop's reconstructors give a few nm there."""
+    flat = reference.reference.astype(np.float64).mean(axis=(1, 2))   # the net's pooled input
+    src, dst = tmp_path / "big.onnx", tmp_path / "rtcd_big.onnx"
+    w = np.zeros((4, 1000), np.float32)
+    w[0] = 1e4 / flat[0]                    # 1e4 nm in every mode on the flat image
+    pooled_linear_net(src, 1000, weights=w)
+    with pytest.raises(ModelError, match=r"gives 3\.16\de\+05 nm RMS of wavefront on the "
+                                         r"loop's flat-wavefront image"):
+        stamp_onnx(str(src), str(dst), LINEAR)
+    assert not dst.exists()
+    summary = stamp_onnx(str(src), str(dst), LINEAR, allow_large_flat_output=True)
+    assert summary["flat_image_wavefront_rms_nm"] == pytest.approx(1e4 * np.sqrt(1000),
+                                                                   rel=1e-3)
+    w[0] = 1.0 / flat[0]                    # 1 nm a mode: 31.6 nm RMS, taken
+    pooled_linear_net(src, 1000, weights=w)
+    assert stamp_onnx(str(src), str(dst), LINEAR)["flat_image_wavefront_rms_nm"] == \
+        pytest.approx(np.sqrt(1000), rel=1e-3)
