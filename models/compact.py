@@ -504,6 +504,10 @@ def main(argv=None) -> int:
                                 ("--hessian", args.hessian)) if v]
         if given:
             p.error(f"{', '.join(given)}: only for int4, not {args.kind}")
+    suffix = ".npz" if args.kind == "linear" else ".onnx"
+    if not args.dst.endswith(suffix):   # the loop tells the two kinds apart by the name
+        p.error(f"{args.dst}: {args.kind} writes a{'' if suffix == '.npz' else 'n'} "
+                f"{suffix} file; name it so")
     try:
         check_out_file(args.dst, args.src)
     except ValueError as exc:

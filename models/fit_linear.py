@@ -81,6 +81,15 @@ def main(argv=None) -> int:
     val_sel = val_idx[rms[val_idx] < args.max_rms_nm][:args.n_val]
     if len(fit_idx) == 0 or len(val_sel) == 0:
         raise SystemExit(f"no sample under {args.max_rms_nm} nm RMS in {args.data}")
+    if len(fit_idx) <= data.n_modes:
+        # fewer equations than unknowns per pixel: rho alone fills the rest, and such a
+        # model (364 samples for 1000 modes) took the loop's Strehl to 0.001; without
+        # --reference the reference's affine fit refused the same set, with --reference
+        # nothing did
+        raise SystemExit(
+            f"{len(fit_idx)} fit samples under {args.max_rms_nm:g} nm RMS in {args.data}'s "
+            f"training split, for {data.n_modes} modes: at least {data.n_modes + 1} are "
+            "needed (a larger set, or a larger --max-rms-nm)")
     if args.like:
         params = load_reconstructor(args.like).preprocess_params
     else:

@@ -155,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--magnitude-range", type=float, nargs=2, metavar=("MIN", "MAX"),
                    help="add photon noise at magnitudes uniform in [MIN, MAX] "
                         "(0 = training flux)")
-    p.add_argument("--init", help="model.pt or exported .onnx (fp32, fp16 or int8) to start "
+    p.add_argument("--init", help="model.pt or exported .onnx (fp32, fp16, int8 or int4) to start "
                    "from: transfer learning, fine-tuning a shipped model")
     p.add_argument("--init-lr-factor", type=float, default=1.0, metavar="F",
                    help="with --init: the weights taken from the initial model learn at F x "

@@ -172,7 +172,7 @@ def test_int4_file_computes_the_dequantised_layer_exactly(tmp_path):
     np.testing.assert_allclose(y4, yref, rtol=1e-4, atol=1e-4 * np.abs(yref).max())
 
 
-def test_int4_keeps_metadata_outputs_and_refuses_a_compacted_file(tmp_path):
+def test_int4_keeps_metadata_outputs_and_refuses_a_compacted_file(tmp_path, capsys):
     from models.compact import main, quantize_onnx_nbits
     from models.errors import ModelError
     src = _exported_cnn(tmp_path)
@@ -190,6 +190,16 @@ def test_int4_keeps_metadata_outputs_and_refuses_a_compacted_file(tmp_path):
     assert main(["int4", dst, str(tmp_path / "again.onnx")]) == 1
     assert main(["int4", src, str(tmp_path / "bad.onnx"), "--block", "24"]) == 1
     assert not os.path.exists(tmp_path / "bad.onnx")
+    # the loop tells ONNX from linear files by the name: an ONNX file named .npz was
+    # written without a word
+    for kind, name in (("int4", "bad.npz"), ("fp16", "bad"), ("linear", "bad.onnx")):
+        with pytest.raises(SystemExit) as exc:
+            main([kind, src, str(tmp_path / name)])
+        assert exc.value.code == 2 and not os.path.exists(tmp_path / name)
+    err = capsys.readouterr().err
+    assert all(w in err for w in ("bad.npz: int4 writes an .onnx file",
+                                  "bad: fp16 writes an .onnx file",
+                                  "bad.onnx: linear writes a .npz file")), err
 
 
 def _correlated_inputs(n, k, seed):

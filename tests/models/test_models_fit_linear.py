@@ -53,3 +53,19 @@ def test_like_reuses_the_preprocessing(fitted, tmp_path):
 def test_time_apply_reports_latency(fitted):
     stats = time_apply(load_reconstructor(fitted[3]), n=50, warmup=5)
     assert stats["n"] == 50 and 0 < stats["median_us"] <= stats["p99_us"] <= stats["max_us"]
+
+
+def test_fewer_fit_samples_than_modes_is_refused_with_or_without_a_reference(fitted,
+                                                                             tmp_path):
+    """With --reference, 364 samples for 1000 modes were fitted without a word (rho alone
+    filled the rest) and the model took the loop's Strehl to 0.001; with --like the
+    reference's affine fit refused the same set, in other words."""
+    wfs, _, directory, out = fitted
+    reference = tmp_path / "ref.npy"
+    np.save(reference, wfs.frames(np.zeros((1, 6)))[0])
+    for extra in (["--reference", str(reference)], ["--like", str(out)], []):
+        with pytest.raises(SystemExit, match=r"^5 fit samples under 20 nm RMS in .*'s "
+                                             r"training split, for 6 modes: at least 7"):
+            fit_linear(["--data", str(directory / "data"), "--out", str(tmp_path / "l.npz"),
+                        "--n-train", "5", *extra])
+    assert not (tmp_path / "l.npz").exists()
