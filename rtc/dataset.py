@@ -149,15 +149,30 @@ def check_existing_chunks(out_dir: str, n_frames: int, n_modes: int, seed: int, 
         indices = [i for i in range(n_chunks) if os.path.exists(_chunk_path(out_dir, i))]
     for i in indices:
         problem = chunk_mismatch(_chunk_path(out_dir, i), _chunk_seed(seed, i),
-                                 min(chunk, n_frames - i * chunk), n_modes, geometry)
+                                 min(chunk, n_frames - i * chunk), n_modes, geometry,
+                                 index=i, seed=seed)
+        if problem and problem.startswith("unreadable"):
+            raise ValueError(f"{_chunk_path(out_dir, i)}: {problem}; a damaged chunk (a "
+                             "copy or a disk that failed?): remove it and run the same "
+                             "command again to record it again")
         if problem:
             raise ValueError(f"{_chunk_path(out_dir, i)}: {problem}; it is not a chunk of "
                              "this dataset (other --seed, --chunk, --modes or bench?): "
                              "record into another --out, or remove it to record it again")
 
 
+def _seed_of_chunk(chunk_seed: int, index: int, tries: int = 10000) -> int | None:
+    """The ``--seed`` whose chunk ``index`` has the screens' seed ``chunk_seed`` (the
+    seeds 0 to ``tries`` - 1 are tried), or None."""
+    for seed in range(tries):
+        if _chunk_seed(seed, index) == chunk_seed:
+            return seed
+    return None
+
+
 def chunk_mismatch(path: str, chunk_seed: int, n: int, n_modes: int,
-                   geometry: dict | None) -> str | None:
+                   geometry: dict | None, index: int | None = None,
+                   seed: int | None = None) -> str | None:
     """Why the chunk file at ``path`` is not chunk (seed ``chunk_seed``, ``n`` frames,
     ``n_modes`` modes, ``geometry``; None: any) of a dataset being resumed, or None.
     Reads the small arrays and only the headers of the frames and coefficients."""
@@ -177,6 +192,9 @@ def chunk_mismatch(path: str, chunk_seed: int, n: int, n_modes: int,
     except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
         return f"unreadable ({type(exc).__name__}: {exc})"
     if got_seed != chunk_seed:
+        was = None if index is None else _seed_of_chunk(got_seed, index)
+        if was is not None and seed is not None:
+            return f"its screens were drawn with --seed {was}, this command's is {seed}"
         return f"its screens' seed is {got_seed}, this set's is {chunk_seed}"
     if frames[0] != n or coeffs != (n, n_modes):
         return (f"it holds {frames[0]} frames of {coeffs[1] if len(coeffs) > 1 else '?'} "

@@ -78,7 +78,8 @@ def test_dataset_records_chunks_and_resumes(rtc_env, tmp_path):
     # (they used to count as done: 15 frames for --frames 10, a truncated chunk kept)
     # (refused by the command itself before any bench starts: no worker is named)
     r = subprocess.run(cmd + ["--seed", "7"], capture_output=True, text=True, timeout=300)
-    assert r.returncode != 0 and "chunk_00000.npz: its screens' seed is" in r.stderr, r.stderr
+    assert r.returncode != 0 and "chunk_00000.npz: its screens were drawn with --seed 0, " \
+        "this command's is 7" in r.stderr, r.stderr
     assert "worker" not in r.stderr, r.stderr
     r = subprocess.run(cmd[:-2] + ["--modes", "40", "--workers", "1"], capture_output=True,
                        text=True, timeout=300)
@@ -88,6 +89,7 @@ def test_dataset_records_chunks_and_resumes(rtc_env, tmp_path):
         f.truncate(1000)
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert r.returncode != 0 and "chunk_00001.npz: unreadable" in r.stderr, r.stderr
+    assert "a damaged chunk" in r.stderr and "not a chunk of this dataset" not in r.stderr
     assert "worker" not in r.stderr, r.stderr
     assert os.listdir(rtc_env["shm"]) == [] and os.listdir(rtc_env["run"]) == []
 
@@ -104,8 +106,13 @@ def test_existing_chunks_are_checked_without_a_bench(tmp_path):
     _fake_chunk(_chunk_path(str(tmp_path), 0), _chunk_seed(5, 0), geometry=geometry)
     _fake_chunk(_chunk_path(str(tmp_path), 1), _chunk_seed(5, 1), geometry=geometry)
     check_existing_chunks(str(tmp_path), 8, 3, 5, 4, geometry)      # this set's: accepted
-    with pytest.raises(ValueError, match="chunk_00000.npz: its screens' seed is"):
+    with pytest.raises(ValueError, match="chunk_00000.npz: its screens were drawn with "
+                                         "--seed 5, this command's is 6"):
         check_existing_chunks(str(tmp_path), 8, 3, 6, 4, None)
+    _fake_chunk(_chunk_path(str(tmp_path), 0), 12345, geometry=geometry)   # no --seed's
+    with pytest.raises(ValueError, match="chunk_00000.npz: its screens' seed is 12345"):
+        check_existing_chunks(str(tmp_path), 8, 3, 5, 4, None)
+    _fake_chunk(_chunk_path(str(tmp_path), 0), _chunk_seed(5, 0), geometry=geometry)
     with pytest.raises(ValueError, match="holds 4 frames of 3 modes, this set's has 4 of 2"):
         check_existing_chunks(str(tmp_path), 8, 2, 5, 4, None)
     other = dict(geometry, frame_shape=[120, 120])
