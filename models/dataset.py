@@ -37,7 +37,8 @@ import numpy as np
 
 from .metadata import basis_identity_mismatch, without_basis_identity
 
-__all__ = ["ChunkedDataset", "ConcatDataset", "open_dataset", "check_same_optics", "MIX_KEYS", "split_dataset", "split_indices", "photon_noise", "magnitude_to_flux_scale"]
+__all__ = ["ChunkedDataset", "ConcatDataset", "open_dataset", "check_same_optics", "MIX_KEYS",
+           "training_optics", "model_optics_differences", "split_dataset", "split_indices", "photon_noise", "magnitude_to_flux_scale"]
 
 _LOCAL_HEADER = struct.Struct("<4s5H3L2H")  # zip local file header, 30 bytes
 
@@ -285,6 +286,29 @@ def open_dataset(directories, cache_chunks: int = 4, mixed_optics: bool = False)
         directories = [directories]
     parts = [ChunkedDataset(d, cache_chunks) for d in directories]
     return parts[0] if len(parts) == 1 else ConcatDataset(parts, mixed_optics)
+
+
+def training_optics(data) -> dict | None:
+    """The :data:`MIX_KEYS` settings of the bench that recorded ``data`` (a
+    :class:`ChunkedDataset` or :class:`ConcatDataset`): what a model trained on it
+    records as ``training_optics``. None when a part has no record or the parts differ
+    (``--mixed-optics``)."""
+    records = [p.optics for p in getattr(data, "parts", [data])]
+    if not records or any(not isinstance(r, dict) for r in records):
+        return None
+    keyed = [{k: r[k] for k in MIX_KEYS if k in r} for r in records]
+    return keyed[0] if all(k == keyed[0] for k in keyed) else None
+
+
+def model_optics_differences(model_optics, bench: dict | None) -> list:
+    """``"camera.sim.K A in its training, B here"`` for each :data:`MIX_KEYS` setting in
+    which a model's recorded ``training_optics`` and a bench's settings differ; empty
+    when either is unknown (a model made before the record, a real instrument)."""
+    if not isinstance(model_optics, dict) or not isinstance(bench, dict):
+        return []
+    return [f"camera.sim.{k} {model_optics[k]!r} in its training, {bench[k]!r} here"
+            for k in MIX_KEYS if k in model_optics and k in bench
+            and model_optics[k] != bench[k]]
 
 
 def check_same_optics(parts) -> None:

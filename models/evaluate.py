@@ -40,7 +40,8 @@ import time
 
 import numpy as np
 
-from .dataset import ChunkedDataset, magnitude_to_flux_scale, photon_noise, split_indices
+from .dataset import (ChunkedDataset, magnitude_to_flux_scale, model_optics_differences,
+                      photon_noise, split_indices)
 from .metadata import model_data_mismatch
 from .onnx_backend import load_reconstructor
 from .preprocess import Preprocessor
@@ -186,9 +187,12 @@ def evaluate(data_dir: str, models: dict, out_dir: str, n_test: int | None = Non
     inp = np.linalg.norm(y[test], axis=1)
     inp_s = np.linalg.norm(y[sweep], axis=1)
     loaded = {k: load_reconstructor(p) for k, p in models.items()}
+    optics_warnings = {}
     faint = {k: load_reconstructor(p) for k, p in (faint_models or {}).items()}
-    for k, m in {**loaded, **faint}.items():
-        path = (models.get(k) or (faint_models or {}).get(k))
+    # each file checked (a dict of both lost the bright model of a name both have)
+    checked = [(k, m, models[k]) for k, m in loaded.items()] + \
+        [(f"{k}_faint", m, faint_models[k]) for k, m in faint.items()]
+    for k, m, path in checked:
         if m.n_modes != data.n_modes:
             raise ValueError(f"{path}: {m.n_modes} modes, but {data_dir} is labelled with "
                              f"{data.n_modes}")
@@ -196,6 +200,11 @@ def evaluate(data_dir: str, models: dict, out_dir: str, n_test: int | None = Non
                                       data.frame_shape, data.geometry)
         if problem:
             raise ValueError(f"{path}: not a model of {data_dir}: {problem}")
+        differ = model_optics_differences(m.metadata.get("training_optics"), data.optics)
+        if differ:      # figures of a model on optics it was not made for: say so
+            optics_warnings[k] = differ
+            print(f"models.evaluate: warning: {path} was trained on other bench optics than "
+                  f"{data_dir}'s ({'; '.join(differ)})", file=sys.stderr)
     if next(_bins(inp, BINS_NM), None) is None:
         raise ValueError(f"{len(test)} test frames: no input-RMS bin holds the "
                          f"{MIN_BIN_COUNT} a point of the curves needs; give more --n-test "
@@ -242,6 +251,8 @@ def evaluate(data_dir: str, models: dict, out_dir: str, n_test: int | None = Non
     report["analytic_limit_nm"] = {str(m): analytic_limit_nm(data.n_modes, flux *
                                                              magnitude_to_flux_scale(m))
                                    for m in magnitudes}
+    if optics_warnings:
+        report["trained_on_other_optics"] = optics_warnings
     report["seconds"] = round(time.monotonic() - t0, 1)
     with open(os.path.join(out_dir, "report.json"), "w") as f:
         json.dump(report, f, indent=1)

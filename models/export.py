@@ -25,7 +25,8 @@ INPUT_NAME = "image4"
 OUTPUT_NAME = "modes_nm"
 
 _METADATA_ARGS = {"basis", "m2c", "m2c_sha256", "m2c_fingerprint", "training_flux_photons",
-                  "training_magnitude_range", "frame_shape", "extra", "created"}
+                  "training_magnitude_range", "training_optics", "frame_shape", "extra",
+                  "created"}
 
 
 def _metadata_props(module, preprocess_params, metadata: dict) -> dict:
@@ -53,6 +54,9 @@ def _metadata_props(module, preprocess_params, metadata: dict) -> dict:
         "training_magnitude_range": None if magnitudes is None else
         [float(magnitudes[0]), float(magnitudes[1])],
         "frame_shape": None if frame_shape is None else [int(n) for n in frame_shape],
+        # the simulated bench's settings of the training data (models.dataset.MIX_KEYS),
+        # None for a real instrument's or an unrecorded set
+        "training_optics": metadata.get("training_optics"),
         "architecture": dict(module.config, valid_pixels_only=module.valid_index is not None),
         "created": metadata.get("created") or utc_now(),
         "extra": dict(metadata.get("extra") or {}),

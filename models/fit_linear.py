@@ -24,7 +24,8 @@ import sys
 import numpy as np
 
 from .errors import check_out_file
-from .dataset import ChunkedDataset, magnitude_to_flux_scale, photon_noise, split_indices
+from .dataset import (ChunkedDataset, magnitude_to_flux_scale, photon_noise, split_indices,
+                      training_optics)
 from .linear import estimate_reference, fit
 from .metadata import mode_description
 from .onnx_backend import load_reconstructor
@@ -118,7 +119,8 @@ def main(argv=None) -> int:
         valid_mask=mask, preprocess_params=params, modes=modes,
         metadata={"data": args.data, "max_rms_nm": args.max_rms_nm,
                   "magnitude": args.magnitude, "reference": reference_source,
-                  "training_flux_photons": float(np.mean(data.flux))})
+                  "training_flux_photons": float(np.mean(data.flux)),
+                  "training_optics": training_optics(data)})
     model.save(args.out)
     print(f"{args.out}: {len(fit_idx)} fit and {len(val_sel)} validation samples under "
           f"{args.max_rms_nm} nm, {model.n_valid_pixels} valid pixels, rho {rho:.3g}, "

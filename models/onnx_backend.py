@@ -49,6 +49,8 @@ METADATA_KEYS = {
     "output_scale": False,      # [n_modes] nm, already applied inside the graph
     "training_flux_photons": False,         # photons per frame of the training data
     "training_magnitude_range": False,      # [min, max] mag of added photon noise, or null
+    "training_optics": False,   # the simulated bench's settings of the training data
+    #                             (models.dataset.MIX_KEYS), or null (a real instrument's)
     "frame_shape": False,       # [rows, cols] of the training frames
     "dark": False,              # encoded float32 dark frame (models.metadata.encode_array)
     "architecture": False,      # model configuration (informational)

@@ -52,6 +52,7 @@ import time
 import numpy as np
 
 from .dataset import (ChunkedDataset, ConcatDataset, magnitude_to_flux_scale, open_dataset,
+                      training_optics,
                       photon_noise, split_dataset)
 from .preprocess import Preprocessor
 
@@ -484,7 +485,7 @@ def main(argv=None) -> int:
         "basis": modes["basis"], "m2c_sha256": modes.get("m2c_sha256"),
         "m2c_fingerprint": modes.get("m2c_fingerprint"),
         "training_flux_photons": flux, "training_magnitude_range": magnitudes,
-        "frame_shape": data.frame_shape,
+        "training_optics": training_optics(data), "frame_shape": data.frame_shape,
         "extra": {"refit": {k: result[k] for k in ("chosen", "val_loss", "n_train", "n_val",
                                                    "eps_nm", "pixels") if k in result},
                   "init": str(args.init)}})

@@ -779,6 +779,7 @@ def _write_results(args, model, info, test_set, modes, training_info, test_loss,
                    "n_test": len(test_set), "model": os.path.join(args.out, "model.pt"),
                    "epoch": info["training"].get("epoch")}, f, indent=1)
     if not args.no_export:
+        from .dataset import training_optics
         from .export import export_onnx
         magnitudes = training_info["magnitude_range"]
         path = export_onnx(model.cpu(), os.path.join(args.out, "model.onnx"),
@@ -787,6 +788,7 @@ def _write_results(args, model, info, test_set, modes, training_info, test_loss,
                                "m2c_fingerprint": modes.get("m2c_fingerprint"),
                                "training_flux_photons": training_info["training_flux_photons"],
                                "training_magnitude_range": magnitudes,
+                               "training_optics": training_optics(test_set.data),
                                "frame_shape": test_set.data.frame_shape,
                                "extra": {"test_loss": test_loss, "test_rms_nm": test_rms,
                                          "init": args.init}})

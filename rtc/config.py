@@ -656,8 +656,10 @@ def _check_vendor_dm(which: str, d: dict) -> None:
                           "a volume factor whose ratio to the stroke is a finite number")
 
 
-def check_config(cfg: dict) -> None:
-    """Checks that involve several keys or the files they name."""
+def check_config(cfg: dict) -> list:
+    """Checks that involve several keys or the files they name. Returns the warnings
+    found on the way (one line each, naming the key): a reconstructor trained on other
+    simulated optics than the bench it is to run on."""
     cam = cfg["camera"]
     _check_names(cfg)
     if cam["driver"] == "sim":
@@ -724,11 +726,11 @@ def check_config(cfg: dict) -> None:
                                               "is the reconstructor, rtcd's controller "
                                               "integrates what it writes)")
     elif rec["model"] is None:
-        return   # camera and DMs only: no loop to check
+        return []   # camera and DMs only: no loop to check
     elif not cfg["controller"]["enabled"]:
         _need_file("reconstructor.model", rec["model"])
-        check_model_fits(cfg, rec["model"], None)
-        return   # the reconstructor alone
+        model = check_model_fits(cfg, rec["model"], None)     # the reconstructor alone
+        return model_optics_warnings(cfg, model, "reconstructor.model", rec["model"])
     else:
         _need_file("reconstructor.model", rec["model"])
     if cfg["controller"]["m2c"] is None:
@@ -780,7 +782,23 @@ def check_config(cfg: dict) -> None:
                               f"finite counts everywhere; {len(bad)} pixels are NaN or "
                               f"infinite, the first at (row, col) {tuple(int(i) for i in bad[0])}")
     if not rec["external"]:
-        check_model_fits(cfg, rec["model"], m2c.shape[0], m2c=m2c)
+        model = check_model_fits(cfg, rec["model"], m2c.shape[0], m2c=m2c)
+        return model_optics_warnings(cfg, model, "reconstructor.model", rec["model"])
+    return []
+
+
+def model_optics_warnings(cfg: dict, model, key: str, path) -> list:
+    """A line naming each simulated-bench setting (models.dataset.MIX_KEYS) in which
+    ``model``'s recorded training optics differ from the bench ``cfg`` runs; none for a
+    real camera, or a model without the record."""
+    if cfg["camera"]["driver"] != "sim":
+        return []
+    from models.dataset import model_optics_differences
+    from .dataset import bench_optics
+    differ = model_optics_differences((model.metadata or {}).get("training_optics"),
+                                      bench_optics(cfg))
+    return [f"{key}: {path} was trained on other bench optics ({'; '.join(differ)}): a "
+            "CNN must be trained on the optics it runs on"] if differ else []
 
 
 def check_model_fits(cfg: dict, model_path: str, n_modes: int | None,

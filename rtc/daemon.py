@@ -508,6 +508,8 @@ class Daemon:
             self._keep_modal_gains(c, pending[5].get("gains"))
         elif msg.get("ok"):
             self._note_setting(c, pending[4], msg.get("result") or {})
+            if pending[4] == "swap" and isinstance(msg.get("result"), dict):
+                self._warn_of_other_optics(msg["result"])
         msg["id"] = req_id
         self._reply(ident_c, msg)
 
@@ -546,6 +548,20 @@ class Daemon:
         else:
             cfg["controller"]["tip_tilt"][cmd[3:]] = result[cmd]
         proc.spec = {**proc.spec, "config": cfg}
+
+    def _warn_of_other_optics(self, result: dict) -> None:
+        """A swapped-in model trained on other simulated optics than this bench's: applied
+        (it may be meant), and the reply says so (``warning``)."""
+        from .config import model_optics_warnings
+        optics = result.pop("training_optics", None)
+        if optics is None:
+            return
+        from types import SimpleNamespace
+        lines = model_optics_warnings(self.cfg, SimpleNamespace(
+            metadata={"training_optics": optics}), "swap-reconstructor", result.get("model"))
+        if lines:
+            result["warning"] = lines[0]
+            log.warning("%s", lines[0])
 
     def _modal_gains_file(self) -> str:
         return os.path.join(self.ep["runtime_dir"], f"{self.cfg['instance']}.modal_gains.npy")

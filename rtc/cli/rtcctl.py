@@ -497,6 +497,9 @@ def main(argv=None) -> int:
     except CommandError as exc:
         print(f"rtcctl: {cmd} refused ({exc.code}): {exc}", file=sys.stderr)
         return 3
+    if isinstance(res, dict) and res.get("warning") and not args.json:
+        res = dict(res)
+        print(f"rtcctl: warning: {res.pop('warning')}", file=sys.stderr)
     if args.json:
         print(json.dumps(res))
     elif cmd == "status":

@@ -132,12 +132,12 @@ def main(argv=None) -> int:
         print(f"rtcd: {what}: {hw}", file=sys.stderr)
         return 1
     try:
-        check_config(cfg)
+        model_warnings = check_config(cfg) or []
     except ConfigError as exc:
         print(f"rtcd: bad configuration: {exc}", file=sys.stderr)
         return 2
     from ..config import config_warnings, machine_warnings
-    warnings = config_warnings(cfg) + machine_warnings(cfg)
+    warnings = model_warnings + config_warnings(cfg) + machine_warnings(cfg)
     for w in warnings:
         print(f"rtcd: warning: {w}", file=sys.stderr)
     if args.command == "check":

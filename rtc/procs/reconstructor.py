@@ -211,7 +211,8 @@ class ReconstructorWorker(Worker):
                 self.total_us.reset()
                 self._swap_logs.append((path, self.reader.last_cnt0, warm_ms))
                 return {"model": path, "kind": model.kind, "warmup_ms_per_frame": warm_ms,
-                        "applied_after_frame": self.reader.last_cnt0}
+                        "applied_after_frame": self.reader.last_cnt0,
+                        "training_optics": (model.metadata or {}).get("training_optics")}
             return self.stage(apply)
         if cmd == "reset_stats":
             return self.stage(self._reset_stats)

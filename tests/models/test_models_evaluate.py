@@ -198,3 +198,39 @@ def test_gain_schedule_fits_the_scale_that_undoes_a_shrunk_output(tmp_path, caps
     with pytest.raises(SystemExit) as exc:
         gs.main([model, "--data", str(data), "--n", "0"])
     assert exc.value.code == 2
+
+
+def test_models_record_their_training_optics_and_evaluate_names_other_optics(tmp_path,
+                                                                            capsys):
+    """A model trained on a 60-px bench's set scored on a 120-px one (or swapped into its
+    loop) gave plausible figures with nothing said: models now carry the recorded optics
+    of their training set, and models.evaluate names the settings that differ."""
+    from models.dataset import ChunkedDataset, ConcatDataset, training_optics
+    from models.onnx_backend import load_reconstructor
+    bench = {"pupil_pixels": 60, "wavelength_wfs": 8.42e-07, "nd": 2, "magnitude": 0.0}
+    a, b = tmp_path / "a", tmp_path / "b"
+    write_dataset(str(a), 600, n_modes=6, chunk=200, seed=3)
+    write_dataset(str(b), 600, n_modes=6, chunk=200, seed=4)
+    (a / "dataset.json").write_text(json.dumps({"bench": bench}))
+    (b / "dataset.json").write_text(json.dumps({"bench": dict(bench, pupil_pixels=120,
+                                                              nd=5)}))
+    assert training_optics(ChunkedDataset(str(a))) == {"pupil_pixels": 60,
+                                                       "wavelength_wfs": 8.42e-07}
+    both = ConcatDataset([ChunkedDataset(str(a)), ChunkedDataset(str(b))], mixed_optics=True)
+    assert training_optics(both) is None                 # two benches: no one record
+    model = str(tmp_path / "linear.npz")
+    assert fit_linear(["--data", str(a), "--out", model, "--max-rms-nm", "20"]) == 0
+    assert load_reconstructor(model).metadata["training_optics"] == training_optics(
+        ChunkedDataset(str(a)))
+    capsys.readouterr()
+    rep = ev.evaluate(str(a), {"linear": model}, str(tmp_path / "ra"), n_sweep=50,
+                      magnitudes=[0])
+    assert "trained_on_other_optics" not in rep and "warning" not in capsys.readouterr().err
+    rep = ev.evaluate(str(b), {"linear": model}, str(tmp_path / "rb"), n_sweep=50,
+                      magnitudes=[0])
+    err = capsys.readouterr().err
+    # the ND is other noise, not other optics: not named
+    assert rep["trained_on_other_optics"] == {
+        "linear": ["camera.sim.pupil_pixels 60 in its training, 120 here"]}
+    assert f"models.evaluate: warning: {model} was trained on other bench optics than " \
+        f"{b}'s (camera.sim.pupil_pixels 60 in its training, 120 here)" in err, err
