@@ -218,22 +218,23 @@ def compute_layout(shape, dtype, nbkw: int = DEFAULT_NBKW, nsem: int = DEFAULT_N
     off += nsem * SEM_T_SIZE
     semlog = off
     off = align8(off + SEM_T_SIZE)
+    # each block's start rounded up to 8, not the arrays inside one (semReadPID and
+    # semWritePID are one block, semctrl and semstatus another, the frame records and
+    # the buffer frames the last): an odd `sem` moves nothing by 4 bytes, and nothing
+    # pads the end of the file
     sem_read_pid = off
-    off = align8(off + 4 * nsem)
-    sem_write_pid = off
-    off = align8(off + 4 * nsem)
+    sem_write_pid = off + 4 * nsem
+    off = align8(sem_write_pid + 4 * nsem)
     semctrl = off
-    off = align8(off + 4 * nsem)
-    semstatus = off
-    off = align8(off + 4 * nsem)
+    semstatus = off + 4 * nsem
+    off = align8(semstatus + 4 * nsem)
     proctrace = off
-    off = align8(off + nbproctrace * PROCTRACE_SIZE)
+    off = off + nbproctrace * PROCTRACE_SIZE
     cb_records = cb_frames = off
     if cbsize > 0:
-        cb_records = off
-        off = align8(off + cbsize * CB_RECORD_SIZE)
-        cb_frames = off
-        off = align8(off + cbsize * frame_bytes)
+        cb_records = align8(off)
+        cb_frames = cb_records + cbsize * CB_RECORD_SIZE
+        off = cb_frames + cbsize * frame_bytes
     return Layout(shape, dt, nbkw, nsem, nbproctrace, cbsize, data, keywords, semaphores,
                   semlog, sem_read_pid, sem_write_pid, semctrl, semstatus, proctrace,
                   cb_records, cb_frames, off)

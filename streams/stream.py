@@ -167,7 +167,8 @@ class Stream:
         else:
             self.cb_data = None
             self.cb_records = None
-        self.inode = int(self.header["inode"])
+        st = os.fstat(fd)             # the file mapped, whatever the header's inode says
+        self.inode, self._dev = int(st.st_ino), int(st.st_dev)
         self._pid = os.getpid()
         self._closed = False
         self.readonly = False
@@ -398,11 +399,15 @@ class Stream:
         return int(self._cbcycle[0])
 
     def is_stale(self) -> bool:
-        """True when the file on disk is gone or was re-created (new inode)."""
+        """True when the file on disk is gone or was re-created: the path's file is not
+        the one mapped (inode and device). Not the header's ``inode`` field: another
+        writer may leave it 0 or copy a file, and a reader then re-opened the stream on
+        every wait and handed out the same frame again."""
         try:
-            return os.stat(self.path).st_ino != self.inode
+            now = os.stat(self.path)
         except FileNotFoundError:
             return True
+        return (now.st_ino, now.st_dev) != (self.inode, self._dev)
 
     def truncated(self) -> bool:
         """True when the mapped file is now shorter than the stream (another program
@@ -581,7 +586,7 @@ class Stream:
         self._cnt0[0] = cnt0
         self._write[0] = 0
         self.sems.post_below(L.SEM_POST_CEILING)
-        if self.sem_write_pid[0] != self._pid:
+        if (self.sem_write_pid != self._pid).any():     # any entry another program set
             self.sem_write_pid[:] = self._pid
         return cnt0
 
@@ -708,9 +713,11 @@ class Stream:
         version = bytes(h["version"]).split(b"\0", 1)[0]
         if version != L.VERSION:
             return f"version string now {version[:16]!r}"
-        now = (int(h["naxis"]), tuple(int(x) for x in h["size"]), int(h["sem"]),
+        naxis = int(h["naxis"])       # the size entries past naxis mean nothing (another
+        #                               writer may leave 1 there, rtcd leaves 0)
+        now = (naxis, tuple(int(x) for x in h["size"][:naxis]), int(h["sem"]),
                int(h["NBkw"]), int(h["CBsize"]))
-        was = (lay.naxis, lay.size, lay.nsem, lay.nbkw, lay.cbsize)
+        was = (lay.naxis, tuple(lay.size[:lay.naxis]), lay.nsem, lay.nbkw, lay.cbsize)
         if now != was or int(h["datatype"]) != L.datatype_code(lay.dtype):
             return (f"header now says naxis/size/sem/NBkw/CBsize {now} and datatype "
                     f"{int(h['datatype'])}; it was created {was}, {lay.dtype}")
@@ -750,7 +757,8 @@ class Stream:
     def destroy(self) -> None:
         """Unmap and delete the stream file (only if it is still this stream's)."""
         try:
-            if os.stat(self.path).st_ino == self.inode:
+            now = os.stat(self.path)
+            if (now.st_ino, now.st_dev) == (self.inode, self._dev):
                 os.unlink(self.path)
         except FileNotFoundError:
             pass

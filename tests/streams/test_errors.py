@@ -319,3 +319,33 @@ def test_a_labelled_copy_carries_the_copied_frames_own_cnt1_and_time(tmp_path):
         t.join()
         r.close()
         s.destroy()
+
+
+def test_what_other_writers_leave_in_a_header_is_not_taken_for_an_overwrite(shm_dir):
+    """Other programs' streams: size entries past naxis set to 1 were reported every
+    second as "overwritten by another program"; a header inode left at 0 (or a copied
+    file) made a reader re-open the stream on every wait and hand out the same frame
+    again; a semWritePID entry other than the first, changed by another program, was
+    never set back."""
+    s = Stream.create("foreign", (4, 4), np.float32)
+    path = s.path
+    s.close()
+    _corrupt(path, 116 + 8, struct.pack("<I", 1))     # size[2] (uint32[3] at 116)
+    _corrupt(path, 232, struct.pack("<Q", 0))          # inode
+    w = Stream.open("foreign")
+    assert tuple(int(x) for x in w.header["size"]) == (4, 4, 1)
+    assert w.header_problem() is None and not w.is_stale()
+    r = Reader("foreign")
+    w.write(np.full((4, 4), 1.0, np.float32))
+    c, frame = r.wait(timeout=2), r.stream.data.copy()
+    assert c == 1 and frame[0, 0] == 1.0
+    with pytest.raises(TimeoutError):                  # no new frame: none handed out
+        r.wait(timeout=0.3)
+    assert r.reopened == 0
+    w.sem_write_pid[5] = 12345
+    w.write(np.zeros((4, 4), np.float32))
+    assert (w.sem_write_pid == os.getpid()).all()
+    os.unlink(path)                                     # now it is stale
+    assert w.is_stale()
+    r.close()
+    w.close()

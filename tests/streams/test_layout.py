@@ -31,6 +31,23 @@ def test_test_vector_circular_buffer():
     assert lay.file_size == 296128
 
 
+def test_blocks_are_aligned_not_the_arrays_inside_them():
+    """Each block's start is rounded up to 8, not each array: semWritePID follows
+    semReadPID directly, semstatus semctrl, the buffer frames their records, and the
+    file ends where the last block does. With an odd sem or an odd-sized buffer frame
+    the layout was 4-8 bytes off, and a spec-exact file was refused as the wrong size."""
+    lay = compute_layout((3, 3), np.uint8, nbkw=50, nsem=3, cbsize=1)
+    assert lay.data == 384 and lay.keywords == 400             # 384 + 9, rounded up
+    assert lay.semaphores == 6800 and lay.semlog == 6896
+    assert lay.sem_read_pid == 6928 and lay.sem_write_pid == 6928 + 12
+    assert lay.semctrl == 6952 and lay.semstatus == 6952 + 12   # 6952 = 6940 rounded up
+    assert lay.proctrace == 6976                                # 6976 = 6964 rounded up
+    assert lay.cb_records == 6976 + 640 and lay.cb_frames == 7616 + 48
+    assert lay.file_size == 7664 + 9                            # no padding at the end
+    ten = compute_layout((3, 3), np.uint8, nbkw=50, nsem=10, cbsize=1)
+    assert (ten.sem_write_pid - ten.sem_read_pid, ten.file_size) == (40, 8009)
+
+
 def test_test_vector_cube():
     lay = compute_layout((5, 120, 120), np.float32, nbkw=50, nsem=10, cbsize=0)
     assert lay.keywords == 288384
