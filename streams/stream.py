@@ -108,7 +108,9 @@ def check_semaphores(raw: bytes) -> str | None:
     """What is wrong with the ``sem_t`` records of a stream file (its semaphores, then
     its semlog), or None. glibc's process-shared semaphore (x86-64 and aarch64): a
     64-bit word whose low half is the value (at most SEM_VALUE_MAX), then an int
-    ``private`` that is 0 (FUTEX_SHARED) or 128 (FUTEX_PRIVATE). Garbage there makes
+    ``private``: 128 for a process-shared one (what ``sem_init(ptr, 1, 0)`` writes,
+    checked with glibc 2.36), 0 for a process-private one, accepted too (an area never
+    initialised also reads 0, and its futex calls still work). Garbage there makes
     the futex calls fail, and glibc aborts the process; a value near SEM_VALUE_MAX
     makes a reader's drain of stale posts take minutes."""
     n = len(raw) // L.SEM_T_SIZE
