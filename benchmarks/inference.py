@@ -25,7 +25,7 @@ import time
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
+sys.path[:0] = [ROOT, os.path.dirname(os.path.abspath(__file__))]   # benchmarks/_machine
 
 from models.onnx_backend import load_reconstructor  # noqa: E402
 import _machine  # noqa: E402
@@ -35,16 +35,33 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cnn", default=os.path.join(ROOT, "models", "shipped", "cnn.onnx"))
     ap.add_argument("--linear", default=os.path.join(ROOT, "models", "shipped", "linear.npz"))
-    ap.add_argument("--n", type=int, default=3000)
+    ap.add_argument("--n", type=int, default=3000,
+                    help="calls timed per model, a multiple of 100 (in blocks of 100)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--cnn-baseline", help="another CNN file timed in the same run")
     args = ap.parse_args(argv)
-    models = {"cnn": load_reconstructor(args.cnn, intra_op_threads=args.threads),
-              "linear": load_reconstructor(args.linear, intra_op_threads=args.threads),
-              "linear_int8": load_reconstructor(args.linear, precision="int8",
-                                                intra_op_threads=args.threads)}
-    if args.cnn_baseline:
-        models["cnn_baseline"] = load_reconstructor(args.cnn_baseline, intra_op_threads=args.threads)
+    if args.n < 100 or args.n % 100:
+        ap.error(f"--n {args.n}: a multiple of 100, at least 100 (the calls are timed in "
+                 "blocks of 100, the models taking turns)")
+    from models.errors import ModelError
+    try:
+        models = {"cnn": load_reconstructor(args.cnn, intra_op_threads=args.threads),
+                  "linear": load_reconstructor(args.linear, intra_op_threads=args.threads)}
+        if args.cnn_baseline:
+            models["cnn_baseline"] = load_reconstructor(args.cnn_baseline,
+                                                        intra_op_threads=args.threads)
+        for key, want in (("cnn", "onnx"), ("linear", "linear"), ("cnn_baseline", "onnx")):
+            if key in models and models[key].kind != want:
+                path = getattr(args, key)
+                kind = {"onnx": "an ONNX", "linear": "a linear"}.get(models[key].kind,
+                                                                     models[key].kind)
+                ap.error(f"--{key.replace('_', '-')} {path}: {kind} model; "
+                         f"this option takes {'an ONNX CNN' if want == 'onnx' else 'a linear .npz'}")
+        models["linear_int8"] = load_reconstructor(args.linear, precision="int8",
+                                                   intra_op_threads=args.threads)
+    except (ModelError, OSError, ValueError) as exc:
+        print(f"inference.py: {exc}", file=sys.stderr)
+        return 1
     rng = np.random.default_rng(0)
     image = rng.uniform(0, 1, (4, 64, 64)).astype(np.float32)
     outs = {k: np.empty(m.n_modes, np.float32) for k, m in models.items()}
@@ -52,7 +69,7 @@ def main(argv=None):
     for m in models.values():
         m.warmup(200)
     block = 100
-    for _ in range(max(1, args.n // block)):
+    for _ in range(args.n // block):
         for k, m in models.items():
             out = outs[k]
             for _ in range(block):
@@ -73,7 +90,8 @@ def main(argv=None):
         res["cnn_baseline_file"] = os.path.abspath(args.cnn_baseline)
     res["machine"] = _machine.describe()
     print(json.dumps(res))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -212,6 +212,7 @@ def run_once(config: str, condition: Condition, seed: int, iterations: int,
     cam = status["processes"]["camera"]["driver"]
     return {"strehl_measured": measured, "strehl_exact": exact,
             "psf_sum": psf_sum, "psf_frames": psf_frames, "lost": lost,
+            "saturated_frames": status["processes"]["reconstructor"].get("saturated_frames"),
             "lockstep_timeouts": cam.get("lockstep_timeouts"),
             "loop": status.get("loop"),
             "reconstructor_status": status["processes"]["reconstructor"].get("model")}
@@ -381,6 +382,7 @@ def summarise(condition: Condition, runs: list, iterations: int, open_iterations
                              "perfect PSF), mean over the second half of the closed-loop "
                              "iterations; min/max/std over the repeats' means",
         "lost_frames": int(sum(r["lost"] for r in runs)),
+        "saturated_frames": int(sum(r.get("saturated_frames") or 0 for r in runs)),
         "lockstep_timeouts": int(sum(r["lockstep_timeouts"] or 0 for r in runs)),
         "seeds": [r["seed"] for r in runs],
     }
@@ -659,9 +661,15 @@ def _main(args, argv) -> int:
                                   args.close_at_frame)   # the same for every seed
         for seed in seeds:
             done += 1
-            run_file = run_file_path(args.out, cond, seed, settings)
+            # a cached run of other settings (another --iterations, say) is kept, not
+            # overwritten: this one goes beside it, under its signature's tag
+            run_file = _cache_slot(run_file_path(args.out, cond, seed, settings), signature)
             r = _load_run(run_file, signature) if args.resume else None
             reused += r is not None
+            if r is not None:
+                print(f"[{done}/{n_runs}] {cond.key()} seed {seed}: Strehl "
+                      f"{np.nanmean(r['strehl_measured'][-args.iterations // 2:]):.3f} "
+                      f"(reused {run_file})", file=sys.stderr, flush=True)
             if r is None:
                 t0 = time.monotonic()
                 try:
@@ -679,6 +687,10 @@ def _main(args, argv) -> int:
                       f"{np.nanmean(r['strehl_measured'][-args.iterations // 2:]):.3f} "
                       f"({time.monotonic() - t0:.0f} s, lost {r['lost']})", file=sys.stderr,
                       flush=True)
+                if r.get("saturated_frames"):
+                    print(f"rtcd experiment: warning: {cond.key()} seed {seed}: "
+                          f"{saturation_warning(r['saturated_frames'])}", file=sys.stderr,
+                          flush=True)
             runs.append(r)
             if "seconds" in r:
                 run_seconds += r["seconds"]
@@ -732,6 +744,29 @@ def file_sha256(path: str) -> str | None:
         return None
 
 
+def saturation_warning(frames: int) -> str:
+    """What a run whose camera saturated did: the reconstructor skips such frames, so
+    the loop held its commands on them (above the training flux, --nd 1 or 0: all)."""
+    return (f"the camera saturated on {frames} frames, which the reconstructor skips (the "
+            "commands hold): the loop did not run on them; use --nd 2 or more (the models' "
+            "training flux), or raise camera.saturation_counts")
+
+
+def _cache_slot(path: str, signature: str) -> str:
+    """``path``, unless a run of another signature is cached there: then the same name
+    tagged with this signature's hash, so that both are kept."""
+    if not os.path.exists(path):
+        return path
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if str(z["signature"]) == signature:
+                return path
+    except Exception:  # noqa: BLE001 - unreadable: _load_run says so and it is run again
+        return path
+    digest = hashlib.sha256(signature.encode()).hexdigest()[:10]
+    return path[:-len(".npz")] + f"_sig-{digest}.npz"
+
+
 def run_file_path(out: str, condition: Condition, seed: int, settings=None) -> str:
     """Where a run is cached: ``OUT/runs/<condition>[_set-<hash>]_seed<N>.npz``.
 
@@ -771,8 +806,8 @@ def _save_run(path: str, r: dict, signature: str) -> None:
                         psf_sum=(r["psf_sum"] if r["psf_sum"] is not None
                                  else np.zeros((0, 0))),
                         info=np.array(json.dumps({k: r[k] for k in (
-                            "psf_frames", "lost", "lockstep_timeouts", "loop", "seed",
-                            "seconds") if k in r})))
+                            "psf_frames", "lost", "saturated_frames", "lockstep_timeouts",
+                            "loop", "seed", "seconds") if k in r})))
     os.replace(tmp, path)
 
 

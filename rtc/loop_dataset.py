@@ -295,10 +295,12 @@ class PairedRecorder:
 
 
 def record_run(config: str, cond: dict, settings: dict, loop: str, camera: str,
-               work_root: str | None = None, frame_timeout_s: float = 30.0):
+               work_root: str | None = None, frame_timeout_s: float = 30.0,
+               report: dict | None = None):
     """One run through a fresh ``rtcd start --simulate``: (frames, truths, bench frames),
     truths a dict of two truths, each (frames, n_modes): ``wavefront`` and, by
-    ``cond["labels"]``, ``rim`` or ``wrapped``."""
+    ``cond["labels"]``, ``rim`` or ``wrapped``. ``report`` (a dict) receives the
+    reconstructor's ``saturated_frames`` at the end."""
     from .config import truth_streams
     from .experiment import bench_run_sets, close_loop_at, simulated_daemon
     second = _second(cond)
@@ -334,6 +336,9 @@ def record_run(config: str, cond: dict, settings: dict, loop: str, camera: str,
                     for key, value in zip(kinds, values):
                         truths[key][got] = value
                     got += 1
+            if report is not None:
+                rec = client.call("status")["processes"].get("reconstructor", {})
+                report["saturated_frames"] = rec.get("saturated_frames")
         finally:
             if recorder is not None:
                 recorder.close()
@@ -486,9 +491,11 @@ def _main(args) -> int:
             print(f"{label}: already recorded", file=sys.stderr)
             continue
         t_run = time.monotonic()
+        report = {}
         try:
             frames, truths, numbers = record_run(args.config, cond, settings, cfg["loop"],
-                                                cfg["camera"]["stream"], args.work_dir)
+                                                cfg["camera"]["stream"], args.work_dir,
+                                                report=report)
         except RuntimeError as exc:
             print(f"rtcd loop-dataset: {label} failed: {exc}; the complete runs are kept "
                   f"(the same command resumes)", file=sys.stderr)
@@ -504,6 +511,11 @@ def _main(args) -> int:
         print(f"{label}: {len(frames)} frames, true residual ({args.labels}) median "
               f"{np.median(rms):.1f} nm (first 100: {np.median(rms[:100]):.1f}){waves}, "
               f"{time.monotonic() - t_run:.0f} s", file=sys.stderr, flush=True)
+        if report.get("saturated_frames"):
+            from .experiment import saturation_warning
+            print(f"rtcd loop-dataset: warning: {label}: "
+                  f"{saturation_warning(report['saturated_frames'])}; these frames are "
+                  "not what a closed loop shows", file=sys.stderr, flush=True)
     summary = {"format": FORMAT_NAME, "runs": len(conditions), "runs_written": written,
                "runs_skipped": len(conditions) - written,
                "frames": int(sum(c["frames"] for c in conditions)),

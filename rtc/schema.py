@@ -21,7 +21,14 @@ class ConfigError(ValueError):
         self.value = value
         self.expected = expected
         where = f"{source}: " if source else ""
-        super().__init__(f"{where}config key '{key}': value {value!r}: expected {expected}")
+        if expected.startswith(UNKNOWN_KEY):   # not the value's fault: say what is wrong
+            super().__init__(f"{where}config key '{key}': {expected}")
+        else:
+            super().__init__(f"{where}config key '{key}': value {value!r}: expected {expected}")
+
+
+UNKNOWN_KEY = "no such key"
+"""The start of ``expected`` for a key the schema does not have."""
 
 
 _MISSING = object()
@@ -174,7 +181,10 @@ def validate(data, schema: Section, prefix: str = "", source: str | None = None)
     for key in data:
         if key not in known and not schema.open_keys:
             where = f"{prefix}.{key}" if prefix else str(key)
-            raise ConfigError(where, data[key], "no such key; known keys: "
+            import difflib
+            near = difflib.get_close_matches(str(key), sorted(known), n=1, cutoff=0.75)
+            hint = f" (did you mean '{near[0]}'?)" if near else ""
+            raise ConfigError(where, data[key], f"{UNKNOWN_KEY}{hint}; known keys: "
                               + ", ".join(sorted(known)), source)
     for name, f in schema.fields.items():
         key = f"{prefix}.{name}" if prefix else name

@@ -234,3 +234,20 @@ def test_models_record_their_training_optics_and_evaluate_names_other_optics(tmp
         "linear": ["camera.sim.pupil_pixels 60 in its training, 120 here"]}
     assert f"models.evaluate: warning: {model} was trained on other bench optics than " \
         f"{b}'s (camera.sim.pupil_pixels 60 in its training, 120 here)" in err, err
+
+
+def test_the_inference_benchmark_refuses_a_model_of_the_wrong_kind(tmp_path, capsys):
+    """--cnn linear.npz was timed and labelled cnn_us; --linear cnn.onnx and a missing
+    file were tracebacks; --n 50 ran 100 calls."""
+    bench = load_benchmark("inference")
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    linear = os.path.join(root, "models", "shipped", "linear.npz")
+    cnn = os.path.join(root, "models", "shipped", "cnn.onnx")
+    for argv, words in ((["--cnn", linear], "a linear model; this option takes an ONNX CNN"),
+                        (["--linear", cnn], "an ONNX model; this option takes a linear .npz"),
+                        (["--n", "50"], "--n 50: a multiple of 100")):
+        with pytest.raises(SystemExit) as exc:
+            bench.main(argv)
+        assert exc.value.code == 2 and words in capsys.readouterr().err
+    assert bench.main(["--linear", str(tmp_path / "none.npz")]) == 1
+    assert "none.npz" in capsys.readouterr().err

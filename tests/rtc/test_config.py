@@ -438,3 +438,16 @@ def test_a_model_trained_on_other_simulated_optics_is_named_at_start_and_on_a_sw
     result = {"model": "m.onnx", "training_optics": None}
     d._warn_of_other_optics(result)
     assert result == {"model": "m.onnx"}
+
+
+def test_an_unknown_key_is_named_as_such_with_the_key_it_may_mean(tmp_path, assets):
+    """`--set controller.gainn=0.5` said "value 0.5: expected no such key", as if the
+    value were wrong."""
+    with pytest.raises(ConfigError) as e:
+        load_config(_cfg(tmp_path, assets, controller={"gainn": 0.5}))
+    text = str(e.value)
+    assert "config key 'controller.gainn': no such key (did you mean 'gain'?); known keys: " \
+        in text and "value 0.5" not in text, text
+    with pytest.raises(ConfigError) as e:
+        load_config(_cfg(tmp_path, assets, controller={"zzz": 1}))
+    assert "'controller.zzz': no such key; known keys" in str(e.value)

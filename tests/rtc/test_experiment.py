@@ -75,7 +75,7 @@ def test_short_closed_loop_experiment_raises_the_strehl_and_writes_its_outputs(
         assert key in rec
     assert rec["repeats"] == 2 and rec["iterations"] == 150 and rec["reconstructor"] == "linear"
     assert rec["seeds"] == [100, 101]
-    assert rec["lost_frames"] == 0
+    assert rec["lost_frames"] == 0 and rec["saturated_frames"] == 0   # ND2: none
     # the loop raises the Strehl well above the open-loop one, below the fitting limit
     assert rec["strehl_mean"] > rec["strehl_open_loop"] + 0.1, rec
     assert rec["strehl_min"] <= rec["strehl_mean"] <= rec["strehl_max"]
@@ -94,7 +94,10 @@ def test_short_closed_loop_experiment_raises_the_strehl_and_writes_its_outputs(
     r2 = subprocess.run(cmd + ["--resume", "--no-fitting-error"], capture_output=True,
                         text=True, timeout=120)
     assert r2.returncode == 0, r2.stderr[-3000:]
-    assert "seed" not in r2.stderr          # no "[k/n] ... seed N" progress line: nothing ran
+    # nothing ran: each run's line says it was reused, and from where
+    lines = [ln for ln in r2.stderr.splitlines() if " seed " in ln]
+    assert len(lines) == 2 and all("(reused " in ln and ln.endswith(".npz)") for ln in lines), \
+        r2.stderr
     doc2 = json.loads((out / "short.json").read_text())
     rec2 = doc2["records"][0]
     assert rec2["strehl_mean"] == rec["strehl_mean"]
@@ -273,3 +276,30 @@ def test_an_unreadable_cached_run_is_run_again_not_a_traceback(tmp_path, capsys)
     np.savez(bad, signature=np.array([object()], dtype=object))
     assert _load_run(str(bad), "sig") is None
     assert "not a readable run" in capsys.readouterr().err
+
+
+def test_a_run_of_other_settings_is_kept_beside_not_overwritten(tmp_path):
+    """`--resume` with another --iterations ran the condition again, correctly, and wrote
+    over the cached run of the grid's settings (40 minutes of runs for a quick test)."""
+    from rtc.experiment import _cache_slot, _load_run, _save_run
+    path = str(tmp_path / "s0.7_w18_nd2_cnn_seed100.npz")
+    assert _cache_slot(path, "grid") == path                # nothing there yet
+    run = {"strehl_measured": np.ones(4), "strehl_exact": np.ones(4), "psf_sum": None,
+           "psf_frames": 0, "lost": 0, "saturated_frames": 3, "seed": 100}
+    _save_run(path, run, "grid")
+    assert _cache_slot(path, "grid") == path
+    other = _cache_slot(path, "quick")
+    assert other != path and other.startswith(path[:-4] + "_sig-") and other.endswith(".npz")
+    _save_run(other, dict(run, strehl_measured=np.zeros(4)), "quick")
+    assert _load_run(path, "grid")["strehl_measured"].tolist() == [1, 1, 1, 1]
+    assert _load_run(other, "quick")["saturated_frames"] == 3
+    assert _cache_slot(path, "quick") == other               # and found again
+
+
+def test_a_saturating_run_says_that_the_loop_did_not_run():
+    """At --nd 1 the camera saturates, the reconstructor skips every frame and the
+    'closed loop' is the open one: its Strehl was printed as any other run's."""
+    from rtc.experiment import saturation_warning
+    text = saturation_warning(2000)
+    assert text.startswith("the camera saturated on 2000 frames, which the reconstructor "
+                           "skips") and "--nd 2 or more" in text
