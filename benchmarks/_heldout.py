@@ -23,7 +23,8 @@ def open_models_and_data(files, data_dir: str, prog: str):
 
 def add_held_out_arguments(parser, n: int, seed: int) -> None:
     """The dataset and subset options every held-out benchmark takes."""
-    parser.add_argument("--data", default="data/bench", help="dataset directory (rtcd dataset)")
+    parser.add_argument("--data", default="data/bench",
+                        help="dataset directory (rtcd dataset; default data/bench)")
     parser.add_argument("--n", type=int, default=n, help="held-out frames used")
     parser.add_argument("--seed", type=int, default=seed, help="seed of the subset")
 

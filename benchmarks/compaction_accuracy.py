@@ -34,7 +34,8 @@ BINS_NM = (0.2, 2, 6, 20, 60, 150, 300, 430, 600)
 def main(argv=None) -> int:
     from _heldout import add_held_out_arguments, open_models_and_data
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("files", nargs="+", help="ONNX files; the first is the reference")
+    p.add_argument("files", nargs="+", help="reconstructor files (.onnx or linear .npz); "
+                   "the first is the reference")
     add_held_out_arguments(p, n=4000, seed=5)
     args = p.parse_args(argv)
     from models.evaluate import held_out_sample, images_of, predict

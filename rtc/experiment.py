@@ -523,9 +523,11 @@ def parse_reconstructors(items) -> list:
 
 def check_arguments(args, settings: dict) -> str | None:
     """What is wrong with the arguments, before any configuration is read."""
-    if args.repeats < 1 or args.iterations < 2 or args.open_iterations < 0:
-        return ("--repeats >= 1, --iterations >= 2 and --open-iterations >= 0 "
-                "are needed")
+    for option, value, least in (("--repeats", args.repeats, 1),
+                                 ("--iterations", args.iterations, 2),
+                                 ("--open-iterations", args.open_iterations, 0)):
+        if value < least:
+            return f"{option} {value}: at least {least} is needed"
     if args.close_at_frame and args.close_at_frame <= args.open_iterations:
         return (f"--close-at-frame {args.close_at_frame} must be 0 or more than "
                 f"--open-iterations ({args.open_iterations})")

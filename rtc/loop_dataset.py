@@ -137,7 +137,10 @@ def check_arguments(args, settings: dict) -> str | None:
     if args.gain and max(args.gain) > 1.0:
         return f"--gain {max(args.gain):g}: a loop gain above 1 diverges"
     if not os.path.isfile(args.reconstructor):
-        return f"--reconstructor {args.reconstructor}: not a file"
+        hint = ("; loop-dataset takes the model file alone (no NAME=, which is rtcd "
+                "experiment's)" if "=" in args.reconstructor and os.path.isfile(
+                    args.reconstructor.split("=", 1)[1]) else "")
+        return f"--reconstructor {args.reconstructor}: not a file{hint}"
     if os.path.exists(args.out) and not os.path.isdir(args.out):
         return f"--out {args.out}: exists and is not a folder"
     if args.work_dir is not None and not os.path.isdir(args.work_dir):

@@ -249,6 +249,8 @@ def test_fitting_error_uses_the_bench_pupil_sampling(pixels):
     (["--set", "camera.sim.nd=5"], "--set camera.sim.nd: each run sets it"),
     (["--set", "reconstructor.model=models/shipped/cnn.onnx"], "--set reconstructor.model"),
     (["--seed", "-1"], "--seed -1: a turbulence seed is an integer >= 0"),
+    (["--iterations", "0"], "--iterations 0: at least 2 is needed"),
+    (["--repeats", "0"], "--repeats 0: at least 1 is needed"),
     (["--name", "sub/x"], "--name 'sub/x': a file name stem, without '/'"),
     (["--out", "README.md"], "--out README.md: exists and is not a folder"),
 ])

@@ -159,6 +159,11 @@ def test_a_missing_model_and_a_foreign_chunk_are_named(tmp_path):
     r = _rtcd("loop-dataset", "--config", "configs/magaox.yaml", "--out", str(tmp_path / "o"),
               "--reconstructor", str(tmp_path / "none.onnx"), timeout=60)
     assert r.returncode == 2 and "none.onnx: not a file" in r.stderr
+    model = tmp_path / "m.onnx"                  # rtcd experiment's NAME=FILE given here
+    model.write_bytes(b"x")
+    r = _rtcd("loop-dataset", "--config", "configs/magaox.yaml", "--out", str(tmp_path / "o"),
+              "--reconstructor", f"cnn={model}", timeout=60)
+    assert r.returncode == 2 and "takes the model file alone (no NAME=" in r.stderr, r.stderr
     from rtc.loop_dataset import check_out
     (tmp_path / "o").mkdir()
     np.savez(tmp_path / "o" / "chunk_00000.npz", frames=np.zeros((1, 2, 2)))
