@@ -69,16 +69,9 @@ def apply_schedule(pred: np.ndarray, gains: np.ndarray, edges: np.ndarray) -> np
     return pred * (g[:, None] if g.ndim == 1 else g)
 
 
-def bin_means(res: np.ndarray, size: np.ndarray, edges) -> list:
-    out = []
-    for a, b in zip(edges[:-1], edges[1:]):
-        sel = (size >= a) & (size < b)
-        out.append(round(float(res[sel].mean()), 2) if sel.any() else None)
-    return out
-
-
 def main(argv=None) -> int:
-    from _heldout import add_held_out_arguments, open_models_and_data, predict_frames
+    from _heldout import (add_held_out_arguments, bin_means, open_models_and_data,
+                          predict_frames)
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0], allow_abbrev=False)
     p.add_argument("files", nargs="+", help="reconstructors (.onnx or linear .npz)")
     add_held_out_arguments(p, n=25000, seed=0)

@@ -730,7 +730,8 @@ def check_config(cfg: dict) -> list:
     elif not cfg["controller"]["enabled"]:
         _need_file("reconstructor.model", rec["model"])
         model = check_model_fits(cfg, rec["model"], None)     # the reconstructor alone
-        return model_optics_warnings(cfg, model, "reconstructor.model", rec["model"])
+        return model_optics_warnings(cfg, (model.metadata or {}).get("training_optics"),
+                                     "reconstructor.model", rec["model"])
     else:
         _need_file("reconstructor.model", rec["model"])
     if cfg["controller"]["m2c"] is None:
@@ -783,20 +784,20 @@ def check_config(cfg: dict) -> list:
                               f"infinite, the first at (row, col) {tuple(int(i) for i in bad[0])}")
     if not rec["external"]:
         model = check_model_fits(cfg, rec["model"], m2c.shape[0], m2c=m2c)
-        return model_optics_warnings(cfg, model, "reconstructor.model", rec["model"])
+        return model_optics_warnings(cfg, (model.metadata or {}).get("training_optics"),
+                                     "reconstructor.model", rec["model"])
     return []
 
 
-def model_optics_warnings(cfg: dict, model, key: str, path) -> list:
-    """A line naming each simulated-bench setting (models.dataset.MIX_KEYS) in which
-    ``model``'s recorded training optics differ from the bench ``cfg`` runs; none for a
-    real camera, or a model without the record."""
+def model_optics_warnings(cfg: dict, training_optics, key: str, path) -> list:
+    """A line naming each simulated-bench setting (models.dataset.MIX_KEYS) in which a
+    model's recorded ``training_optics`` differ from the bench ``cfg`` runs; none for a
+    real camera, or a model without the record (None)."""
     if cfg["camera"]["driver"] != "sim":
         return []
     from models.dataset import model_optics_differences
     from .dataset import bench_optics
-    differ = model_optics_differences((model.metadata or {}).get("training_optics"),
-                                      bench_optics(cfg))
+    differ = model_optics_differences(training_optics, bench_optics(cfg))
     return [f"{key}: {path} was trained on other bench optics ({'; '.join(differ)}): a "
             "CNN must be trained on the optics it runs on"] if differ else []
 

@@ -556,9 +556,8 @@ class Daemon:
         optics = result.pop("training_optics", None)
         if optics is None:
             return
-        from types import SimpleNamespace
-        lines = model_optics_warnings(self.cfg, SimpleNamespace(
-            metadata={"training_optics": optics}), "swap-reconstructor", result.get("model"))
+        lines = model_optics_warnings(self.cfg, optics, "swap-reconstructor",
+                                      result.get("model"))
         if lines:
             result["warning"] = lines[0]
             log.warning("%s", lines[0])
@@ -794,6 +793,21 @@ class Daemon:
             names.update(f"{prefix}disp{k:02d}" for k in range(self.cfg["dms"]["channels"]))
         return names
 
+    def _stream_creators(self) -> list:
+        """``(name, creator PID)`` of each of this configuration's streams that exists
+        and opens as a stream, in name order."""
+        out = []
+        for name in sorted(self._stream_names()):
+            try:
+                s = Stream.open(name)
+            except StreamError:
+                continue
+            try:
+                out.append((name, int(s.header["creatorPID"])))
+            finally:
+                s.close()
+        return out
+
     def refuse_another_rtcds_streams(self) -> None:
         """Refuse to start where a live process of another rtcd (another instance or
         runtime directory, a calibration or dataset job) made one of this loop's
@@ -801,18 +815,8 @@ class Daemon:
         stops. A stream another program made (CACAO's modal stream, a MagAO-X DM's
         channels) is written in place, as before."""
         from streams import shm_dir
-        found = []
-        for name in sorted(self._stream_names()):
-            try:
-                s = Stream.open(name)
-            except StreamError:
-                continue
-            try:
-                pid = int(s.header["creatorPID"])
-            finally:
-                s.close()
-            if pid != os.getpid() and pid_alive(pid) and rtcd_process(pid):
-                found.append((name, pid))
+        found = [(name, pid) for name, pid in self._stream_creators()
+                 if pid != os.getpid() and pid_alive(pid) and rtcd_process(pid)]
         if found:
             shown = ", ".join(f"{n} (PID {p})" for n, p in found[:4])
             more = f" and {len(found) - 4} more" if len(found) > 4 else ""
@@ -828,15 +832,7 @@ class Daemon:
         its leftovers. Our processes reuse them; note them so that they are removed at
         our stop like the ones we create."""
         previous = self._read_pid_file()
-        for name in sorted(self._stream_names()):
-            try:
-                s = Stream.open(name)
-            except StreamError:
-                continue
-            try:
-                pid = int(s.header["creatorPID"])
-            finally:
-                s.close()
+        for name, pid in self._stream_creators():
             # only what that rtcd's own processes created: a dead creator alone may be a
             # foreign program's (a milk stream outlives the process that made it)
             if pid in previous and not pid_alive(pid):

@@ -172,6 +172,8 @@ class Stream:
         st = os.fstat(fd)             # the file mapped, whatever the header's inode says
         self.inode, self._dev = int(st.st_ino), int(st.st_dev)
         self._pid = os.getpid()
+        # semWritePID as a write leaves it: compared as bytes, 0.13 us a frame
+        self._own_write_pids = np.full(lay.nsem, self._pid, np.int32).tobytes()
         self._closed = False
         self.readonly = False
 
@@ -588,8 +590,8 @@ class Stream:
         self._cnt0[0] = cnt0
         self._write[0] = 0
         self.sems.post_below(L.SEM_POST_CEILING)
-        if (self.sem_write_pid != self._pid).any():     # any entry another program set
-            self.sem_write_pid[:] = self._pid
+        if self.sem_write_pid.tobytes() != self._own_write_pids:   # any entry another
+            self.sem_write_pid[:] = self._pid                       # program set
         return cnt0
 
     def write(self, frame: np.ndarray, atime_ns: int | None = None,
@@ -700,12 +702,7 @@ class Stream:
         """Whether the file at this stream's path is no longer the one mapped here: it
         was deleted, or another program created a new stream in its place (whose
         readers and writers then no longer meet this mapping)."""
-        try:
-            now = os.stat(self.path)
-        except FileNotFoundError:
-            return True
-        mine = os.fstat(self._fd)
-        return (now.st_ino, now.st_dev) != (mine.st_ino, mine.st_dev)
+        return self.is_stale()
 
     def header_problem(self) -> str | None:
         """What in the mapped header no longer matches this stream's layout (another

@@ -412,18 +412,17 @@ def test_a_missing_generated_file_names_the_command_that_makes_it(tmp_path, asse
 def test_a_model_trained_on_other_simulated_optics_is_named_at_start_and_on_a_swap():
     """A CNN trained on a 60-px bench's set was taken by the 120-px loop (rtcd check,
     start and swap-reconstructor) without a word."""
-    from types import SimpleNamespace
     from rtc.config import model_optics_warnings
     from rtc.daemon import Daemon
     cfg = load_config(os.path.join(ROOT, "configs", "magaox.yaml"), simulate_hardware=True,
                       check_files=False)
-    other = SimpleNamespace(metadata={"training_optics": {"pupil_pixels": 60, "q": 2}})
+    other = {"pupil_pixels": 60, "q": 2}
     assert model_optics_warnings(cfg, other, "reconstructor.model", "m.onnx") == [
         "reconstructor.model: m.onnx was trained on other bench optics (camera.sim."
         "pupil_pixels 60 in its training, 120 here): a CNN must be trained on the optics it "
         "runs on"]
-    same = SimpleNamespace(metadata={"training_optics": {"pupil_pixels": 120, "q": 2}})
-    unrecorded = SimpleNamespace(metadata={})
+    same = {"pupil_pixels": 120, "q": 2}
+    unrecorded = None
     assert model_optics_warnings(cfg, same, "k", "m") == [] == \
         model_optics_warnings(cfg, unrecorded, "k", "m")
     real = load_config(os.path.join(ROOT, "configs", "magaox.yaml"), check_files=False)
