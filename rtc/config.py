@@ -162,6 +162,15 @@ SCHEMA = Section({
                          minimum=0.1, maximum=100000),
         "cbsize": Field("int", 0, "circular-buffer frames of the camera stream", minimum=0,
                         maximum=100000),
+        "photons_per_count": Field("float", None, "photo-electrons (detected photons) per "
+                                   "camera count above the dark, at the camera's EM gain and "
+                                   "readout settings (e- per ADU / EM gain; measure it, and "
+                                   "again when the EM gain changes): rtcctl dataset stores "
+                                   "each set's flux in photons with it; null: in counts, "
+                                   "and photon noise at other magnitudes is refused on "
+                                   "such a set (the simulated bench's frames are "
+                                   "photo-electrons: 1 there)", nullable=True,
+                                   check=_positive),
         "saturation_counts": Field("float", None, "a frame with more than 1% of its pixels "
                                    "at or above this many counts is skipped as saturated "
                                    "(default: the largest value of an integer camera's "
@@ -776,7 +785,8 @@ def check_config(cfg: dict) -> list:
         _need_file("reconstructor.model", rec["model"])
         model = check_model_fits(cfg, rec["model"], None)     # the reconstructor alone
         return model_optics_warnings(cfg, (model.metadata or {}).get("training_optics"),
-                                     "reconstructor.model", rec["model"])
+                                     "reconstructor.model", rec["model"]) + \
+            model_dark_warnings(cfg, model, "reconstructor.model", rec["model"])
     else:
         _need_file("reconstructor.model", rec["model"])
     if cfg["controller"]["m2c"] is None:
@@ -830,8 +840,51 @@ def check_config(cfg: dict) -> list:
     if not rec["external"]:
         model = check_model_fits(cfg, rec["model"], m2c.shape[0], m2c=m2c)
         return model_optics_warnings(cfg, (model.metadata or {}).get("training_optics"),
-                                     "reconstructor.model", rec["model"])
+                                     "reconstructor.model", rec["model"]) + \
+            model_dark_warnings(cfg, model, "reconstructor.model", rec["model"])
     return []
+
+
+def model_dark_warnings(cfg: dict, model, key: str, path) -> list:
+    """The line of :func:`dark_mismatch_warning` for a loaded ``model`` and the
+    configuration's ``reconstructor.dark``, in a list (empty when they agree, or when
+    either is not there)."""
+    dark_file = cfg["reconstructor"]["dark"]
+    if not dark_file or model.preprocess_params.dark is None:
+        return []
+    line = dark_mismatch_warning(model.preprocess_params.dark,
+                                 _load_npy("reconstructor.dark", dark_file), dark_file, key,
+                                 path)
+    return [line] if line else []
+
+
+def dark_mismatch_warning(model_dark, dark, dark_file, key: str, path) -> str | None:
+    """What to say when a model carries a dark (its training set's, models.train puts
+    it there) and ``reconstructor.dark`` is another: None when either is missing or
+    they are equal.
+
+    The configured dark is used, as it is for a model without one: it is the camera's
+    dark now, and the model learned frames less the dark of their own night, whose
+    flux normalisation and zero level a dark of today's bias gives again; the model's
+    dark is only right while the camera's bias has not moved since. So the line names
+    the difference, and how to use the model's dark instead (null the key)."""
+    if model_dark is None or dark is None:
+        return None
+    model_dark = np.asarray(model_dark, np.float32)
+    dark = np.asarray(dark, np.float32)
+    if model_dark.shape == dark.shape and np.array_equal(model_dark, dark):
+        return None
+    if model_dark.shape == dark.shape:
+        diff = dark - model_dark
+        how = (f"by {float(diff.mean()):+.4g} counts a pixel on average (at most "
+               f"{float(np.abs(diff).max()):.4g})")
+    else:
+        how = f"in shape ({list(dark.shape)} against {list(model_dark.shape)})"
+    return (f"{key}: {path} carries the dark of its training set, and reconstructor.dark "
+            f"{dark_file} differs from it {how}: the configured dark is used (the camera's "
+            "now); if the camera's EM gain, frame rate or temperature changed since that "
+            "set was recorded, the model sees other inputs than it was trained on (record "
+            "the set again), and to run the model's own dark set reconstructor.dark to null")
 
 
 def model_optics_warnings(cfg: dict, training_optics, key: str, path) -> list:

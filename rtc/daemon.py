@@ -580,7 +580,7 @@ class Daemon:
         lines = model_optics_warnings(self.cfg, optics, "swap-reconstructor",
                                       result.get("model"))
         if lines:
-            result["warning"] = lines[0]
+            result["warning"] = "; ".join(filter(None, (result.get("warning"), lines[0])))
             log.warning("%s", lines[0])
 
     def _modal_gains_file(self) -> str:
@@ -776,7 +776,40 @@ class Daemon:
                 "dropped": {"reconstructor": rec.get("missed"),
                             "controller": ctl.get("missed"),
                             "camera_skipped": cam.get("skipped")},
-                "processes": procs, "streams": self.streams, "events": self.events[-10:]}
+                "processes": procs, "streams": self.streams, "events": self.events[-10:],
+                "setup": self._setup(procs)}
+
+    def _setup(self, procs: dict) -> dict:
+        """What a dataset recorded through this rtcd is recorded against (``rtcctl
+        dataset`` stores it with the set): the dark the loop subtracts
+        (``reconstructor.dark``, with the sha256 of the file the reconstructor loaded;
+        null when none runs), each DM's flat with the sha256 of the file its process
+        wrote, and the camera's settings as its driver reports them (null where
+        unknown)."""
+        cfg, cam = self.cfg, self.cfg["camera"]
+        dark = cfg["reconstructor"]["dark"]
+        flats = {}
+        for which in ("woofer", "tweeter"):
+            d = cfg["dms"][which]
+            flats[which] = {"dm": d["name"], "path": d["flat"],
+                            "sha256": (procs.get(which) or {}).get("flat_sha256")} \
+                if d["flat"] else None
+        driver = (procs.get("camera") or {}).get("driver")
+        driver = driver if isinstance(driver, dict) else {}
+        settings = {"driver": cam["driver"], "frame_rate_hz": None, "em_gain": None,
+                    "binning": None, "photons_per_count": cam["photons_per_count"]}
+        if cam["driver"] == "ocam2k":
+            opts = cam["ocam2k"] or {}
+            settings.update({"frame_rate_hz": driver.get("fps", opts.get("fps")),
+                             "em_gain": driver.get("em_gain", opts.get("em_gain")),
+                             "binning": driver.get("binning", opts.get("binning"))})
+        elif cam["driver"] in ("replay", "sim"):
+            settings["frame_rate_hz"] = driver.get("rate_hz", cam["rate_hz"])
+        if cam["driver"] == "sim":
+            settings["photons_per_count"] = 1.0     # the bench's frames are photo-electrons
+        return {"dark": {"path": dark, "sha256": (procs.get("reconstructor") or {})
+                         .get("dark_sha256")} if dark else None,
+                "camera": settings, "flats": flats}
 
     # ------------------------------------------------------------------ shutdown
     def _shutdown(self) -> None:

@@ -17,6 +17,8 @@ are turned by the daemon into an open loop.
 
 from __future__ import annotations
 
+import hashlib
+import io
 import logging
 import time
 
@@ -84,8 +86,13 @@ class DMWorker(Worker):
                 log.warning("replacing %s, not a valid stream: %s", name, exc.problem)
                 s = Stream.create(name, self.shape, np.float32, mode=mode, cbsize=cb)
             self.channels.append(s)
+        self.flat_sha256 = None
         if d.get("flat"):    # the bias the mirror rests at, under every other channel
-            self.channels[0].write(np.load(d["flat"], allow_pickle=False).astype(np.float32))
+            with open(d["flat"], "rb") as f:    # its sha256 names the shape written
+                raw = f.read()
+            self.flat_sha256 = hashlib.sha256(raw).hexdigest()
+            self.channels[0].write(np.load(io.BytesIO(raw), allow_pickle=False)
+                                   .astype(np.float32))
             log.info("flat %s written to %s", d["flat"], self.channels[0].name)
         self.loop_index = (self.cfg["controller"]["tweeter_channel"] if self.which == "tweeter"
                            else self.cfg["controller"]["tip_tilt"]["woofer_channel"])
@@ -165,5 +172,6 @@ class DMWorker(Worker):
         if not hasattr(self, "driver"):
             return {}
         return {"dm": self.which, "updates": self.updates, "driver": self.driver.status(),
+                "flat_sha256": getattr(self, "flat_sha256", None),
                 "tripped": bool(self.driver.tripped), "refusing": bool(self.refusing),
                 "combine_us": self.combine_us.summary()}

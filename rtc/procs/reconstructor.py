@@ -14,6 +14,8 @@ between two frames. A bad file is refused and the old model keeps running.
 
 from __future__ import annotations
 
+import hashlib
+import io
 import logging
 import os
 import time
@@ -28,7 +30,7 @@ from models.preprocess import Preprocessor, pupil_fluxes
 from streams import Reader, StreamError, StreamTimeout
 
 from .. import protocol
-from ..config import basis_problem, loop_streams
+from ..config import basis_problem, dark_mismatch_warning, loop_streams
 from ..worker import TimingRing, Worker, like_the_hot_loop, settle_heap, thread_ids
 from . import attach_or_create
 
@@ -83,7 +85,10 @@ class ReconstructorWorker(Worker):
         in_stream = self.reader.stream
         self.frame_shape = in_stream.shape
         self.frame = np.empty(in_stream.shape, in_stream.dtype)
-        self.model, self.pre = model, self._preprocessor(model, rec["model"])
+        self.pre, self.dark_sha256, dark_warning = self._preprocessor(model, rec["model"])
+        self.model = model
+        if dark_warning:
+            log.warning("%s", dark_warning)
         self.image = np.empty(self.pre.output_shape, np.float32)
         self.modes = np.empty(model.n_modes, np.float32)
         self.tt = np.zeros(2, np.float32)
@@ -126,16 +131,29 @@ class ReconstructorWorker(Worker):
         return load_reconstructor(path, providers=tuple(rec["providers"]), precision=precision,
                                   intra_op_threads=self.spec["process"]["threads"]), sha
 
-    def _preprocessor(self, model, path) -> Preprocessor:
+    def _preprocessor(self, model, path, key: str = "reconstructor.model"):
+        """(the model's Preprocessor, the sha256 of the dark file it subtracts or None,
+        the line that says the configured dark is not the model's own, or None).
+
+        ``reconstructor.dark`` replaces a dark the model carries (its training set's):
+        it is the camera's dark now, which a model normalised by the frame's flux wants
+        (see :func:`rtc.config.dark_mismatch_warning`). A model's own dark is used
+        when none is configured."""
         problem = frame_shape_problem(model.metadata.get("frame_shape"), self.frame_shape)
         if problem:
             raise ModelError(f"{path}: not a model of this camera: {problem}")
         params = model.preprocess_params
         dark_file = self.cfg["reconstructor"]["dark"]
+        sha = warning = None
         if dark_file:
-            params = params.replace(dark=np.load(dark_file))
+            with open(dark_file, "rb") as f:      # the sha256 of the very bytes subtracted
+                raw = f.read()
+            dark = np.load(io.BytesIO(raw), allow_pickle=False)
+            sha = hashlib.sha256(raw).hexdigest()
+            warning = dark_mismatch_warning(params.dark, dark, dark_file, key, path)
+            params = params.replace(dark=dark)
         try:
-            return Preprocessor(params, self.frame_shape)
+            return Preprocessor(params, self.frame_shape), sha, warning
         except ValueError as exc:
             raise ModelError(f"{path}: does not fit the {self.frame_shape} camera frame: {exc}")
 
@@ -163,7 +181,7 @@ class ReconstructorWorker(Worker):
             model, sha = self._load(path)
             # an onnxruntime session of several threads: its threads serve the hot loop
             like_the_hot_loop(thread_ids() - threads_before, self.hot_tid)
-            pre = self._preprocessor(model, path)
+            pre, dark_sha, dark_warning = self._preprocessor(model, path, "swap-reconstructor")
             if model.n_modes != self.model.n_modes:
                 raise ModelError(f"{path}: {model.n_modes} modes, the loop controls "
                                  f"{self.model.n_modes} (controller.m2c)")
@@ -195,13 +213,15 @@ class ReconstructorWorker(Worker):
         except Exception as exc:  # noqa: BLE001 - any failure refuses the model
             raise protocol.CommandError("bad_value", _refusal(path, f"{type(exc).__name__}: "
                                                                     f"{exc}")) from None
-        return model, pre, warm_ms, sha
+        return model, pre, warm_ms, sha, dark_sha, dark_warning
 
     def command(self, cmd: str, args: dict):
         if cmd == "swap":
             path = args.get("path")
             t0 = time.monotonic()
-            model, pre, warm_ms, sha = self._prepare(path)
+            model, pre, warm_ms, sha, dark_sha, dark_warning = self._prepare(path)
+            if dark_warning:
+                log.warning("%s", dark_warning)
             took, limit = time.monotonic() - t0, args.get("timeout_s")
             if isinstance(limit, (int, float)) and took > limit - 1.0:
                 # the request has been answered 'timeout' already: applying it now would
@@ -218,6 +238,7 @@ class ReconstructorWorker(Worker):
                 self._retired.append((self.model, self.pre))
                 self.model, self.pre = model, pre
                 self.model_path, self.model_sha256 = path, sha
+                self.dark_sha256 = dark_sha
                 self.swaps += 1
                 # the timings are the model's: the old one's p50 and p99 stayed in status
                 # until `rtcctl reset-stats`, as if the new model took that long
@@ -227,7 +248,8 @@ class ReconstructorWorker(Worker):
                 return {"model": path, "kind": model.kind, "model_sha256": sha,
                         "warmup_ms_per_frame": warm_ms,
                         "applied_after_frame": self.reader.last_cnt0,
-                        "training_optics": (model.metadata or {}).get("training_optics")}
+                        "training_optics": (model.metadata or {}).get("training_optics"),
+                        **({"warning": dark_warning} if dark_warning else {})}
             return self.stage(apply)
         if cmd == "reset_stats":
             return self.stage(self._reset_stats)
@@ -388,6 +410,7 @@ class ReconstructorWorker(Worker):
             return {}
         return {"model": self.model_path, "kind": self.model.kind, "n_modes": self.model.n_modes,
                 "model_sha256": self.model_sha256,
+                "dark_sha256": self.dark_sha256,
                 "missed": self.reader.missed_total,
                 "input_problem": getattr(self, "input_problem", None) or self.reader.problem,
                 "swaps": self.swaps,
