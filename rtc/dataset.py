@@ -20,6 +20,13 @@ gives the same data.
     rtcd dataset --config configs/magaox.yaml --simulate --out data/bench \\
         --frames 100000 --workers 2
     rtcctl dataset --out DIR --frames N          # through a running rtcd
+
+``dataset.json`` records what the frames were recorded against: ``dark`` (the dark
+file in the folder and its sha256; null without), ``flux_units`` (the chunks' flux:
+``photons``, or ``counts`` without ``camera.photons_per_count``), ``camera`` (driver,
+frame rate, EM gain, binning, photons per count; null where unknown) and ``flats``
+(each DM's ``dms.<dm>.flat`` and its sha256, or null). The simulated bench's frames are
+photo-electrons without bias: photons, no dark.
 """
 
 from __future__ import annotations
@@ -337,40 +344,231 @@ def dataset_geometry(frame_shape, n_modes: int, n_controlled: int, m2c: np.ndarr
 def record_through_streams(out_dir: str, n_frames: int, n_modes: int = 1000,
                            n_controlled: int = 1600, seed: int = 0, chunk: int = 1000,
                            settle: int = HARDWARE_SETTLE, camera: str = "camwfs", tweeter: str = "dm01",
-                           woofer: str = "dm00", progress: bool = True) -> dict:
+                           woofer: str = "dm00", progress: bool = True, dark: str | None = None,
+                           dark_source: str | None = None, dark_sha256: str | None = None,
+                           setup: dict | None = None) -> dict:
     """Record a dataset through the streams of a running rtcd (``rtcctl dataset``).
 
-    The screens go on the tweeter's test channel 02 as in :func:`generate`; the flux
-    stored with each chunk is the summed counts of a flat-command frame measured
-    first (photons when the camera is calibrated in photo-electrons). The test
-    channels are cleared at the end, also on an error or SIGTERM. ``frames_clipped``
-    counts the frames of the chunks written now whose screen the tweeter clipped (each
-    chunk's ``clipped``).
+    The screens go on the tweeter's test channel 02 as in :func:`generate`; the frames
+    are stored raw, as the camera gives them. The set is recorded against ``dark`` (a
+    .npy file, camera counts; ``dark_source`` says where it came from, ``dark_sha256``
+    the sha256 of the file the loop loaded, checked against the file now), which is
+    copied into the set as ``dark.npy`` with its sha256 in ``dataset.json`` (``dark``:
+    null without one). The flux stored with each chunk is the sum of a flat-command
+    frame less the dark, in photons with ``setup["camera"]["photons_per_count"]``, in
+    counts without (``flux_units``). ``setup`` is what the running rtcd reports as its
+    ``setup`` (:meth:`rtc.daemon.Daemon._setup`: the camera's settings and the DMs'
+    flats, recorded as they are; None: unknown, all null).
+
+    A resume keeps the first run's record (its dark, settings, flats, flux and
+    settle), refuses other camera settings, flats or flux units
+    (:func:`check_resumed_setup`) or flux (:func:`check_resumed_flux`), and counts
+    ``chunks`` and ``frames_clipped`` over all the set's chunks; ``runs`` lists what
+    each run did. The result is the record plus this run's ``chunks_written``,
+    ``chunks_skipped``, ``seconds`` and ``warnings`` (lines for the user). The test
+    channels are cleared at the end, also on an error or SIGTERM.
     """
     problem = dataset_args_problem(n_frames, chunk, n_modes, n_controlled, settle)
     if problem:
         raise ValueError(problem)
-    from drivers.bench.modes import make_fourier_modes      # imports HCIPy: seconds
     t0 = time.monotonic()
+    n_chunks = -(-n_frames // chunk)
+    there = []
     if os.path.isdir(out_dir):      # another set's chunks: refused before the basis is made
         check_existing_chunks(out_dir, n_frames, n_modes, seed, chunk, None)
+        there = [i for i in range(n_chunks) if os.path.exists(_chunk_path(out_dir, i))]
+    settings = dict(UNKNOWN_CAMERA, **((setup or {}).get("camera") or {}))
+    flats = dict({"woofer": None, "tweeter": None}, **((setup or {}).get("flats") or {}))
+    units = "photons" if settings["photons_per_count"] else "counts"
+    before = _instrument_record(out_dir) if there else None
+    to_record = len(there) < n_chunks
+    if before is not None and to_record:
+        check_resumed_setup(out_dir, before, settings, flats, units)
+    given = None
+    if dark is not None:
+        given = _read_dark(dark, dark_source or dark)
+        if dark_sha256 and given[1] != dark_sha256:
+            raise ValueError(f"{dark_source or dark}: {dark} changed on disk since the loop "
+                             f"loaded it (sha256 {dark_sha256[:12]}..., now "
+                             f"{given[1][:12]}...): the loop subtracts the other; `rtcctl "
+                             "restart reconstructor` to load this one, or give the dark meant "
+                             "with --dark FILE")
+    from drivers.bench.modes import make_fourier_modes      # imports HCIPy: seconds
     basis = make_fourier_modes(n_controlled)
     with Poker(camera, tweeter, woofer, settle=settle, average=4) as poker:
         poker.clear()
-        flux = float(poker.measure().sum())
+        flat_frame = poker.measure().copy()
         shape = poker.cam.stream.shape
-    check_resumed_flux(out_dir, n_frames, chunk, flux)
+    warnings = []
+    set_dark, dark_record = _set_dark(out_dir, before, there, given, shape, warnings)
+    if not dark_record and not there:
+        warnings.append("no dark (the running rtcd's reconstructor.dark is not set, and no "
+                        "--dark): dataset.json says dark null, and the flux includes the "
+                        "camera's bias")
+    signal = float(flat_frame.sum() - (0.0 if set_dark is None else
+                                       set_dark.sum(dtype=np.float64)))
+    if not signal > 0:
+        raise ValueError(f"the flat-command frame holds {signal:.4g} counts above the dark: "
+                         "no light (a shutter closed?), or a dark taken with the light on")
+    if before is not None:        # the set's own units: those of its first chunks
+        units = before["flux_units"]
+    ppc = settings["photons_per_count"]
+    # (photons without a conversion now: a finished set, nothing to record)
+    flux = signal if units == "counts" else signal * ppc if ppc else None
+    if units == "counts":
+        warnings.append("the flux is in camera counts, not photons (camera.photons_per_count "
+                        "is not set in the running rtcd's configuration): photon noise at "
+                        "other magnitudes would be wrong by the camera's gain, and "
+                        "models.train --magnitude-range, models.refit, models.fit_linear "
+                        "--magnitude and models.evaluate refuse it on this set")
+    check_resumed_flux(out_dir, n_frames, chunk, flux, units)
+    first = before or {"settle": settle, "flux": flux, "flux_units": units,
+                       "dark": dark_record, "camera": settings, "flats": flats, "runs": []}
+    record_json = {"frames": n_frames, "n_modes": n_modes, "n_controlled_modes": n_controlled,
+                   "chunk": chunk, "seed": seed,
+                   **{k: first[k] for k in ("settle", "flux", "flux_units", "dark", "camera",
+                                            "flats")}}
+    os.makedirs(out_dir, exist_ok=True)
+    # written before the first chunk (its frames: those already there), so that a run
+    # stopped midway leaves the set's record with its chunks
+    _write_summary(out_dir, {**record_json, "frames": sum(_chunk_frames(n_frames, chunk, i)
+                                                           for i in there),
+                             **_chunk_totals(out_dir, n_chunks), "runs": first["runs"]})
     done = record(out_dir, n_frames, basis.m2c.astype(np.float32),
                   np.hypot(*basis.frequencies.T), n_modes, flux,
                   dataset_geometry(shape, n_modes, n_controlled, basis.m2c), seed=seed,
                   chunk=chunk, settle=settle, camera=camera, tweeter=tweeter, woofer=woofer,
                   progress=progress)
-    summary = {"frames": n_frames, "n_modes": n_modes, "n_controlled_modes": n_controlled,
-               "chunk": chunk, "seed": seed, "settle": settle, "flux": flux,
-               "chunks_written": done["written"], "chunks_skipped": done["skipped"],
-               "frames_clipped": done["frames_clipped"],
-               "seconds": round(time.monotonic() - t0, 1)}
-    return _write_summary(out_dir, summary)
+    seconds = round(time.monotonic() - t0, 1)
+    run = {"settle": settle, "flux": flux, "chunks_written": done["written"],
+           "chunks_skipped": done["skipped"], "frames_clipped": done["frames_clipped"],
+           "seconds": seconds}
+    summary = _write_summary(out_dir, {**record_json, **_chunk_totals(out_dir, n_chunks),
+                                       "runs": first["runs"] + [run]})
+    return {**summary, "chunks_written": done["written"], "chunks_skipped": done["skipped"],
+            "seconds": seconds, "warnings": warnings}
+
+
+UNKNOWN_CAMERA = {"driver": None, "frame_rate_hz": None, "em_gain": None, "binning": None,
+                  "photons_per_count": None}
+"""The camera settings a dataset records (``camera`` in ``dataset.json``), all unknown."""
+
+DARK_FILE = "dark.npy"
+"""The dark a set was recorded against, in the set's folder (``dark`` in dataset.json)."""
+
+
+def _chunk_frames(n_frames: int, chunk: int, i: int) -> int:
+    return min(chunk, n_frames - i * chunk)
+
+
+def _chunk_totals(out_dir: str, n_chunks: int) -> dict:
+    """``chunks`` (how many of the set's ``n_chunks`` are on disk) and ``frames_clipped``
+    (their frames whose screen the tweeter clipped, from each chunk's ``clipped``)."""
+    chunks = clipped = 0
+    for i in range(n_chunks):
+        path = _chunk_path(out_dir, i)
+        if not os.path.exists(path):
+            continue
+        chunks += 1
+        with np.load(path, allow_pickle=False) as z:
+            if "clipped" in z.files:
+                clipped += int(np.count_nonzero(z["clipped"]))
+    return {"chunks": chunks, "frames_clipped": clipped}
+
+
+def _instrument_record(out_dir: str) -> dict:
+    """The record of the set in ``out_dir`` whose chunks are there (its dataset.json):
+    its dark, camera settings, flats, flux units, settle, flux and runs. A set of a
+    version before the record (or without dataset.json) was recorded raw against no
+    known dark, its flux in counts."""
+    try:
+        with open(os.path.join(out_dir, "dataset.json")) as f:
+            got = json.load(f)
+    except (OSError, ValueError):
+        got = None
+    if not isinstance(got, dict) or "flux_units" not in got:
+        got = {"settle": (got or {}).get("settle"), "flux": (got or {}).get("flux"),
+               "flux_units": "counts", "dark": None, "camera": dict(UNKNOWN_CAMERA),
+               "flats": {"woofer": None, "tweeter": None}, "runs": [], "older": True}
+    got.setdefault("runs", [])
+    return got
+
+
+def check_resumed_setup(out_dir: str, before: dict, camera: dict, flats: dict,
+                        units: str) -> None:
+    """ValueError naming each camera setting (``camera.KEY A there, B now``; one
+    unknown on either side is not compared), DM flat (sha256) or flux unit in which the
+    set in ``out_dir`` (its record ``before``) was recorded otherwise than now: its
+    frames and these would not be one set (an EM gain that changed alters counts and
+    noise, another flat the static shape under every screen)."""
+    differ = []
+    for k, v in (before.get("camera") or {}).items():
+        if v is not None and camera.get(k) is not None and camera[k] != v:
+            differ.append(f"camera.{k} {v!r} there, {camera[k]!r} now")
+    for which, was in (before.get("flats") or {}).items():
+        now = flats.get(which)
+        a, b = (was or {}).get("sha256"), (now or {}).get("sha256")
+        if a and b and a != b:
+            differ.append(f"dms.{which}.flat sha256 {a[:12]}... there, {b[:12]}... now")
+    if before.get("flux_units") != units:
+        differ.append(f"flux in {before.get('flux_units')} there, in {units} now "
+                      "(camera.photons_per_count)")
+    if differ:
+        raise ValueError(f"{out_dir} was recorded with other settings ({'; '.join(differ)}): "
+                         "its frames and these would not be one set; record into another "
+                         "--out, or set the instrument back")
+
+
+def _read_dark(path: str, source: str):
+    """(dark frame, sha256 of its file) of a .npy dark; ValueError naming ``source``."""
+    import hashlib
+    import io
+    try:
+        with open(path, "rb") as f:
+            raw = f.read()
+        dark = np.load(io.BytesIO(raw), allow_pickle=False)
+    except (OSError, ValueError, EOFError) as exc:
+        raise ValueError(f"{source}: not a readable .npy dark frame ({exc})") from None
+    if dark.ndim != 2 or dark.dtype.kind not in "biuf" or not np.all(np.isfinite(dark)):
+        raise ValueError(f"{source}: a dark must be a 2-D frame of finite counts, got "
+                         f"{dark.dtype} {list(dark.shape)}")
+    return dark, hashlib.sha256(raw).hexdigest(), path, source
+
+
+def _set_dark(out_dir: str, before, there: list, given, shape, warnings: list):
+    """(the dark this set's flux is measured against or None, its ``dark`` record).
+
+    A new set takes ``given`` (:func:`_read_dark`), copied into it as ``dark.npy``; a
+    resumed one keeps its own (``before``'s), and a ``given`` other dark is told in
+    ``warnings``."""
+    if given is not None and tuple(given[0].shape) != tuple(shape):
+        raise ValueError(f"{given[3]}: a dark of {list(given[0].shape)} pixels for the "
+                         f"camera's {list(shape)} frames")
+    if before is None:
+        if given is None:
+            return None, None
+        os.makedirs(out_dir, exist_ok=True)
+        shutil.copyfile(given[2], os.path.join(out_dir, DARK_FILE))
+        return given[0], {"file": DARK_FILE, "sha256": given[1], "source": given[3]}
+    record = before.get("dark")
+    if not record:
+        if given is not None:
+            warnings.append(f"{out_dir} was recorded without a dark"
+                            + (" (by a version before the record)" if before.get("older")
+                               else "")
+                            + f": it goes on without one, {given[3]} is not used")
+        return None, None
+    dark, sha, _, _ = _read_dark(os.path.join(out_dir, record["file"]),
+                                 os.path.join(out_dir, record["file"]))
+    if sha != record.get("sha256"):
+        raise ValueError(f"{os.path.join(out_dir, record['file'])}: sha256 {sha[:12]}..., "
+                         f"its dataset.json records {str(record.get('sha256'))[:12]}...: the "
+                         "set's dark was replaced; put the one it was recorded against back")
+    if given is not None and given[1] != sha:
+        warnings.append(f"{out_dir} was recorded against its own dark ({record['file']}, "
+                        f"{record.get('source')}), not {given[3]}: it keeps its own; the "
+                        "frames are raw as before and the flux is measured against it")
+    return dark, record
 
 
 FLUX_TOLERANCE = 1.3
@@ -378,7 +576,8 @@ FLUX_TOLERANCE = 1.3
 factor is refused (another ND filter, EM gain or frame rate: not one set)."""
 
 
-def check_resumed_flux(out_dir: str, n_frames: int, chunk: int, flux: float) -> None:
+def check_resumed_flux(out_dir: str, n_frames: int, chunk: int, flux: float,
+                       units: str = "counts") -> None:
     """ValueError when chunks are still to be recorded into ``out_dir`` and the flux
     measured now is not the flux its existing chunks were recorded at (the instrument
     has no bench settings to compare, as :func:`check_bench_optics` does)."""
@@ -389,7 +588,7 @@ def check_resumed_flux(out_dir: str, n_frames: int, chunk: int, flux: float) -> 
     with np.load(_chunk_path(out_dir, there[0]), allow_pickle=False) as z:
         before = float(np.median(z["flux"]))
     if not before / FLUX_TOLERANCE <= flux <= before * FLUX_TOLERANCE:
-        raise ValueError(f"{out_dir} was recorded at a flux of {before:.4g} counts a frame, "
+        raise ValueError(f"{out_dir} was recorded at a flux of {before:.4g} {units} a frame, "
                          f"the camera sees {flux:.4g} now (another ND filter, EM gain or "
                          "frame rate?): its frames and these would not be one set; record "
                          "into another --out, or set the instrument back")
@@ -419,7 +618,7 @@ def generate(cfg: dict, out_dir: str, n_frames: int, n_modes: int = 1000,
             "frames": n_frames, "n_modes": n_modes, "n_controlled_modes": n_controlled,
             "workers": workers, "chunk": chunk, "seed": seed, "settle": settle,
             "bench": bench, "chunks_written": written, "chunks_skipped": skipped,
-            "seconds": round(time.monotonic() - t0, 1)})
+            "seconds": round(time.monotonic() - t0, 1), **bench_record(cfg)})
     if os.path.isdir(out_dir):      # refuse another set's chunks before a bench starts
         check_bench_optics(out_dir, bench)
         check_existing_chunks(out_dir, n_frames, n_modes, seed, chunk, None)
@@ -469,6 +668,21 @@ OPTICS_KEYS = ("pupil_pixels", "wavelength_wfs", "wfs_bandwidth", "wfs_wavelengt
                "emccd_gain", "read_noise_e", "static_aberration_nm_rms", "wfs_dtype")
 """The simulated bench's settings that shape its WFS frames (``BenchConfig`` fields),
 recorded as ``bench`` in a dataset's ``dataset.json``."""
+
+
+def bench_record(cfg: dict) -> dict:
+    """What a simulated bench's set records besides its optics, as ``rtcctl dataset``
+    does on the instrument: its frames are photo-electrons without bias (``dark``
+    null, ``flux_units`` photons: the chunks' flux is the bench's photons a frame), the
+    camera's settings and each DM's flat (the sha256 of ``dms.<dm>.flat``, or null)."""
+    from models.metadata import file_sha256
+    flats = {which: {"dm": cfg["dms"][which]["name"], "path": cfg["dms"][which]["flat"],
+                     "sha256": file_sha256(cfg["dms"][which]["flat"])}
+             if (cfg.get("dms") or {}).get(which, {}).get("flat") else None
+             for which in ("woofer", "tweeter")}
+    camera = dict(UNKNOWN_CAMERA, driver="sim", photons_per_count=1.0,
+                  frame_rate_hz=cfg["camera"].get("rate_hz"))
+    return {"flux_units": "photons", "dark": None, "camera": camera, "flats": flats}
 
 
 def bench_optics(cfg: dict) -> dict:

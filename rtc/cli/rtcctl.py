@@ -254,6 +254,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--settle", type=int, default=HARDWARE_SETTLE,
                    help="frames skipped after each screen: 1 + the camera's delay in frames, "
                         f"rounded up (default {HARDWARE_SETTLE}, the OCAM2K's 1-2)")
+    p.add_argument("--dark", metavar="FILE",
+                   help="dark frame (.npy, camera counts) the set is recorded against "
+                        "(default the running rtcd's reconstructor.dark): copied into the "
+                        "set, the frames stay raw")
     p.add_argument("--camera", default="camwfs")
     p.add_argument("--tweeter", default="dm01")
     p.add_argument("--woofer", default="dm00")
@@ -265,18 +269,27 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _job_refusal(args, job: str) -> str | None:
+def _daemon_status(args) -> dict | None:
+    """The running rtcd's status, or None when none answers (the streams may be a
+    foreign program's)."""
+    from ..client import Client
+    try:
+        return Client(args.endpoint, instance=args.instance or _instance_default(args.runtime_dir),
+                      runtime_dir=args.runtime_dir, timeout_s=2).call("status")
+    except Exception:  # noqa: BLE001 - no daemon (TransportError) or no answer
+        return None
+
+
+def _job_refusal(args, job: str, st: dict | None = None) -> str | None:
     """Why the running rtcd must not be poked by a ``job`` ('calibrate' or 'dataset') now,
     or None: its loop is closed or scheduled to close (the loop would fight the pokes;
     a close scheduled before the job took the test channel went ahead), or it runs the simulated
     bench with turbulence on (every poke would be measured through it; ``rtcd calibrate``
     and ``rtcd dataset`` turn it off). None as well when no rtcd answers: the streams may
-    be a foreign program's, and nothing here can tell."""
-    from ..client import Client
-    try:
-        st = Client(args.endpoint, instance=args.instance or _instance_default(args.runtime_dir),
-                    runtime_dir=args.runtime_dir, timeout_s=2).call("status")
-    except Exception:  # noqa: BLE001 - no daemon (TransportError) or no answer
+    be a foreign program's, and nothing here can tell. ``st``: its status, asked for
+    when not given."""
+    st = _daemon_status(args) if st is None else st
+    if st is None:
         return None
     if st.get("loop") == "closed":
         return "open the loop first (rtcctl loop open)"
@@ -308,15 +321,29 @@ def cmd_dataset(args) -> int:
     if problem:      # before the basis is built (seconds) and before any stream is touched
         print(f"rtcctl: dataset: {problem}", file=sys.stderr)
         return 2
-    refusal = _job_refusal(args, "dataset")
+    st = _daemon_status(args)
+    refusal = _job_refusal(args, "dataset", st or {})
     if refusal:
         print(f"rtcctl: dataset: {refusal}", file=sys.stderr)
         return 3
+    # what the set is recorded against: the loop's dark (or --dark), the camera's
+    # settings and the DMs' flats, as the running rtcd reports them (unknown without one)
+    setup = (st or {}).get("setup") or {}
+    loop_dark = setup.get("dark") or {}
+    if args.dark:
+        dark, source, sha = os.path.abspath(args.dark), f"--dark {args.dark}", None
+    elif loop_dark.get("path"):
+        dark, source, sha = loop_dark["path"], f"reconstructor.dark {loop_dark['path']}", \
+            loop_dark.get("sha256")
+    else:
+        dark = source = sha = None
     try:
         with terminate_raises():
             res = record_through_streams(args.out, args.frames, args.modes,
                                          args.controlled_modes, args.seed, args.chunk,
-                                         args.settle, args.camera, args.tweeter, args.woofer)
+                                         args.settle, args.camera, args.tweeter, args.woofer,
+                                         dark=dark, dark_source=source, dark_sha256=sha,
+                                         setup=setup)
     except (Terminated, KeyboardInterrupt) as exc:
         how = "SIGTERM" if isinstance(exc, Terminated) else "Ctrl-C"
         print(f"rtcctl: dataset: stopped by {how} in {args.out}; {RESUMES}", file=sys.stderr)
@@ -328,6 +355,8 @@ def cmd_dataset(args) -> int:
     print(json.dumps(res) if args.json else
           f"recorded {res['chunks_written']} chunks ({res['chunks_skipped']} already there) in "
           f"{res['seconds']} s into {args.out}")
+    for line in res.get("warnings") or ():
+        print(f"rtcctl: dataset: warning: {line}", file=sys.stderr)
     if res.get("frames_clipped"):
         print(f"rtcctl: dataset: warning: {res['frames_clipped']} frames' screens were clipped "
               "by the tweeter's stroke (each chunk's 'clipped' counts the actuators): their "
