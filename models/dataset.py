@@ -19,6 +19,13 @@ A dataset is a directory of chunk files (sorted by name), each holding
 A folder's ``dataset.json`` (``rtcd dataset``) or its chunks' ``condition``
 (``rtcd loop-dataset``) may record the simulated bench's optics as ``bench``;
 sets whose optics differ in :data:`MIX_KEYS` are not mixed unless asked.
+An instrument's set (``rtcctl dataset``) records in its ``dataset.json`` the dark
+its raw frames were recorded against (``dark``: the file in the folder and its
+sha256, or null), which the models trained on it subtract (:func:`with_dataset_dark`;
+sets of other darks are not mixed), and ``flux_units``: ``photons``, or ``counts``
+when the camera's conversion was not configured, on which photon noise is refused
+(:func:`check_photon_flux`). A set without the record is photons without a dark (the
+simulated bench's), or counts for an instrument set of a version before it.
 
 Chunks written uncompressed (``np.savez``) are memory-mapped; compressed ones
 are read whole on first use and a few are kept in memory. Numpy only.
@@ -27,6 +34,8 @@ are read whole on first use and a few are kept in memory. Numpy only.
 from __future__ import annotations
 
 import glob
+import hashlib
+import io
 import json
 import os
 import struct
@@ -38,7 +47,8 @@ import numpy as np
 from .metadata import basis_identity_mismatch, without_basis_identity
 
 __all__ = ["ChunkedDataset", "ConcatDataset", "open_dataset", "check_same_optics", "MIX_KEYS",
-           "training_optics", "model_optics_differences", "split_dataset", "split_indices", "photon_noise", "magnitude_to_flux_scale"]
+           "training_optics", "model_optics_differences", "split_dataset", "split_indices", "photon_noise", "magnitude_to_flux_scale",
+           "check_same_dark", "check_photon_flux", "with_dataset_dark"]
 
 _LOCAL_HEADER = struct.Struct("<4s5H3L2H")  # zip local file header, 30 bytes
 
@@ -134,6 +144,12 @@ class ChunkedDataset:
         self.flux = np.concatenate(self._flux).astype(np.float64)
         self.optics = _recorded_optics(directory, files[0])
         """The simulated bench's recorded settings (``bench``), or None if not recorded."""
+        self.dark, self.dark_record, self.flux_units = _recorded_dark(directory)
+        """The dark the raw frames were recorded against (float32 (H, W), or None), its
+        ``dark`` record in dataset.json, and the unit of ``flux``."""
+        if self.dark is not None and self.dark.shape != tuple(frame_shape):
+            raise ValueError(f"{directory}: its dark is {list(self.dark.shape)} pixels, its "
+                             f"frames {list(frame_shape)}")
         _check_recorded_frames(directory, files, self.n_frames)
 
     def _scan(self, path: str):
@@ -248,6 +264,7 @@ class ConcatDataset:
                 raise ValueError(f"{p.directory}: {problem}")
         if not mixed_optics:
             check_same_optics(self.parts)
+        check_same_dark(self.parts)          # one model subtracts one dark: never mixed
         self.directory = ",".join(p.directory for p in self.parts)
         self.files = [f for p in self.parts for f in p.files]
         self.frame_shape = first.frame_shape
@@ -260,6 +277,7 @@ class ConcatDataset:
         """Which part (``--data``, in order) each frame comes from."""
         self.coeffs = np.concatenate([p.coeffs for p in self.parts])
         self.flux = np.concatenate([p.flux for p in self.parts])
+        self.dark, self.dark_record = first.dark, first.dark_record
 
     def __len__(self) -> int:
         return self.n_frames
@@ -325,6 +343,93 @@ def check_same_optics(parts) -> None:
                              f"(camera.sim.{'; camera.sim.'.join(differ)}): mixing them "
                              f"trains one model for two benches; --mixed-optics if that "
                              f"is meant")
+
+
+def check_same_dark(parts) -> None:
+    """ValueError naming both folders when two sets were recorded against other darks
+    (or one against a dark, the other without): a model subtracts one dark from every
+    frame, so the frames of one of them would be off by the difference (their zero
+    level, and the flux they are normalised by)."""
+    first = parts[0]
+    for p in parts[1:]:
+        if p.dark is None and first.dark is None:
+            continue
+        if p.dark is not None and first.dark is not None and np.array_equal(p.dark, first.dark):
+            continue
+        raise ValueError(f"{p.directory} was recorded against {_dark_name(p)}, "
+                         f"{first.directory} against {_dark_name(first)}: a model subtracts "
+                         "one dark from all its frames; train on sets of one dark (record "
+                         "them again against the same dark)")
+
+
+def _dark_name(data) -> str:
+    if data.dark is None:
+        return "no dark"
+    rec = data.dark_record or {}
+    return f"the dark {rec.get('file')} (sha256 {str(rec.get('sha256'))[:12]}...)"
+
+
+def check_photon_flux(data, what: str) -> None:
+    """ValueError when photon noise (``what``: the option that asks for it) is asked of a
+    set whose flux is in camera counts: the Poisson draw would be made as if each count
+    were a photon, wrong by the camera's gain (an EMCCD's counts are photo-electrons
+    times its EM gain over its e-/ADU), and the noise, the faint model and the
+    magnitudes' figures with it."""
+    for p in getattr(data, "parts", [data]):
+        if p.flux_units != "photons":
+            raise ValueError(
+                f"{p.directory}: its flux is in camera {p.flux_units}, not photons "
+                f"(dataset.json's flux_units), so {what} would draw the wrong photon noise; "
+                "set camera.photons_per_count (photo-electrons per count at the camera's "
+                "EM gain) in rtcd's configuration and record the set again with rtcctl "
+                "dataset")
+
+
+def with_dataset_dark(params, data):
+    """``params`` (a :class:`models.preprocess.PreprocessParams`) with the dark the
+    dataset's raw frames were recorded against, the one a model trained on them must
+    subtract; ``params`` as they are for a set without one (the simulated bench's, whose
+    frames are photo-electrons)."""
+    if data.dark is None:
+        return params
+    return params.replace(dark=data.dark)
+
+
+def _recorded_dark(directory: str):
+    """(dark or None, its record, flux units) from a set's ``dataset.json``:
+    :data:`rtc.dataset.DARK_FILE`'s frame when ``dark`` names it (its sha256 checked),
+    and ``flux_units``; without the record, photons (the simulated bench's), or counts
+    for ``rtcctl dataset``'s record of a version before it (its ``flux`` and ``settle``,
+    no ``bench``)."""
+    try:
+        with open(os.path.join(directory, "dataset.json")) as f:
+            record = json.load(f)
+    except (OSError, ValueError):
+        return None, None, "photons"
+    if not isinstance(record, dict):
+        return None, None, "photons"
+    units = record.get("flux_units")
+    if units is None:
+        older = "flux" in record and "settle" in record and "bench" not in record \
+            and "format" not in record
+        units = "counts" if older else "photons"
+    dark = record.get("dark")
+    if not isinstance(dark, dict):
+        return None, None, units
+    path = os.path.join(directory, str(dark.get("file")))
+    try:
+        with open(path, "rb") as f:
+            raw = f.read()
+    except OSError as exc:
+        raise ValueError(f"{directory}: its dataset.json records the dark {dark.get('file')}, "
+                         f"which cannot be read ({exc.strerror}): the frames are raw and "
+                         "need it; put it back") from None
+    if hashlib.sha256(raw).hexdigest() != dark.get("sha256"):
+        raise ValueError(f"{path}: not the dark the set was recorded against (its sha256 "
+                         f"differs from dataset.json's {str(dark.get('sha256'))[:12]}...); "
+                         "put that one back")
+    frame = np.load(io.BytesIO(raw), allow_pickle=False)
+    return np.asarray(frame, np.float32), dark, units
 
 
 def _check_recorded_frames(directory: str, files: list, n_frames: int) -> None:

@@ -40,8 +40,8 @@ import time
 
 import numpy as np
 
-from .dataset import (ChunkedDataset, magnitude_to_flux_scale, model_optics_differences,
-                      photon_noise, split_indices)
+from .dataset import (ChunkedDataset, check_photon_flux, magnitude_to_flux_scale,
+                      model_optics_differences, photon_noise, split_indices)
 from .metadata import model_data_mismatch
 from .onnx_backend import load_reconstructor
 from .preprocess import Preprocessor
@@ -73,8 +73,10 @@ def images_of(data: ChunkedDataset, indices, pre: Preprocessor, magnitude=None,
         frame = data.frame(int(i))
         if magnitude is not None:
             rng = np.random.default_rng([seed, int(i), int(round(10 * magnitude))])
+            # the dark the set was recorded against, the one its flux is measured above
+            dark = getattr(data, "dark", None)
             frame = photon_noise(frame, data.flux[i], magnitude_to_flux_scale(magnitude), rng,
-                                 dark=pre.params.dark)
+                                 dark=pre.params.dark if dark is None else dark)
         pre(frame, out=out[k])
     return out
 
@@ -179,6 +181,7 @@ def evaluate(data_dir: str, models: dict, out_dir: str, n_test: int | None = Non
     os.makedirs(out_dir, exist_ok=True)
     t0 = time.monotonic()
     data = ChunkedDataset(data_dir)
+    check_photon_flux(data, "models.evaluate's figures at magnitudes")
     _, _, test = split_indices(len(data), seed=split_seed)
     if n_test:
         test = test[np.linspace(0, len(test) - 1, min(n_test, len(test))).astype(int)]

@@ -13,7 +13,9 @@ the one with the lowest validation RMS. The flat-wavefront reference is a
 given frame (``--reference``) or the intercept of an affine fit on the
 smallest aberrations (:func:`models.linear.estimate_reference`).
 ``--magnitude M`` adds photon noise at magnitude M first (the paper refits at
-8th magnitude with ``--max-rms-nm 100``). Numpy only.
+8th magnitude with ``--max-rms-nm 100``; refused on a set whose flux is in camera
+counts). The dark an instrument's set was recorded against (its dataset.json's
+``dark``) is subtracted, and the model carries it. Numpy only.
 """
 
 from __future__ import annotations
@@ -24,8 +26,8 @@ import sys
 import numpy as np
 
 from .errors import check_out_file
-from .dataset import (ChunkedDataset, magnitude_to_flux_scale, photon_noise, split_indices,
-                      training_optics)
+from .dataset import (ChunkedDataset, check_photon_flux, magnitude_to_flux_scale, photon_noise,
+                      split_indices, training_optics, with_dataset_dark)
 from .linear import estimate_reference, fit
 from .metadata import mode_description
 from .onnx_backend import load_reconstructor
@@ -76,6 +78,8 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     check_out_file(args.out, args.like)
     data = ChunkedDataset(args.data)
+    if args.magnitude is not None:
+        check_photon_flux(data, "--magnitude")
     train_idx, val_idx, _ = split_indices(len(data), seed=args.split_seed)
     rms = np.linalg.norm(data.coeffs, axis=1)
     fit_idx = train_idx[rms[train_idx] < args.max_rms_nm][:args.n_train]
@@ -91,14 +95,14 @@ def main(argv=None) -> int:
             f"{len(fit_idx)} fit samples under {args.max_rms_nm:g} nm RMS in {args.data}'s "
             f"training split, for {data.n_modes} modes: at least {data.n_modes + 1} are "
             "needed (a larger set, or a larger --max-rms-nm)")
-    if args.like:
-        params = load_reconstructor(args.like).preprocess_params
+    if args.like:     # its crops and normalisation; the dark of these frames
+        params = with_dataset_dark(load_reconstructor(args.like).preprocess_params, data)
     else:
         centres = data.crop_centres()
         norm = args.norm_constant or suggest_norm_constant(data.frames(fit_idx[:256]), centres,
-                                                           args.crop_size)
+                                                           args.crop_size, dark=data.dark)
         params = PreprocessParams(crop_centres=centres, crop_size=args.crop_size,
-                                  norm_constant=norm)
+                                  norm_constant=norm, dark=data.dark)
     pre = Preprocessor(params, data.frame_shape)
     X = _images(data, fit_idx, pre, args.magnitude, args.seed)
     Xv = _images(data, val_sel, pre, args.magnitude, args.seed + 1)

@@ -51,9 +51,9 @@ import time
 
 import numpy as np
 
-from .dataset import (ChunkedDataset, ConcatDataset, magnitude_to_flux_scale, open_dataset,
-                      training_optics,
-                      photon_noise, split_dataset)
+from .dataset import (ChunkedDataset, ConcatDataset, check_photon_flux, magnitude_to_flux_scale,
+                      open_dataset, photon_noise, split_dataset, training_optics,
+                      with_dataset_dark)
 from .preprocess import Preprocessor
 
 __all__ = ["refit_last_layer", "normal_equations", "solve_refit", "select_features", "main"]
@@ -453,11 +453,17 @@ def main(argv=None) -> int:
             raise SystemExit(f"--weight must be finite numbers > 0, got {args.weight}")
         weights = np.asarray(args.weight, np.float64)[0 if parts is None else parts]
         weights = np.broadcast_to(weights, (len(data),))
-    params = info["preprocess_params"]
+    # --init's crops and normalisation, the dark of the frames refitted on
+    params = with_dataset_dark(info["preprocess_params"], data)
     magnitudes = list(args.magnitude_range) if args.magnitude_range else None
     if magnitudes and not (np.all(np.isfinite(magnitudes)) and magnitudes[0] <= magnitudes[1]):
         raise SystemExit(f"--magnitude-range must be two finite numbers MIN <= MAX, got "
                          f"{magnitudes}")
+    if magnitudes:
+        try:
+            check_photon_flux(data, "--magnitude-range")
+        except ValueError as exc:
+            raise SystemExit(f"--data {data_name}: {exc}") from None
     try:
         result = refit_last_layer(model, data, params, train_idx, val_idx, args.ridge,
                                   args.eps_nm, args.batch, progress, magnitudes, args.seed,

@@ -17,7 +17,13 @@ Photon noise (``--magnitude-range MIN MAX``): for every sample a magnitude m
 is drawn uniformly in [MIN, MAX] and the frame is replaced by a Poisson draw
 at ``10**(-0.4 m)`` times the training flux (the chunks' ``flux``, photons per
 frame, is magnitude 0); see :func:`models.dataset.photon_noise`. The draw
-is seeded by (seed, epoch, sample), so a resumed run sees the same noise.
+is seeded by (seed, epoch, sample), so a resumed run sees the same noise. A set
+whose flux is in camera counts (``flux_units`` in its dataset.json) is refused.
+
+A set recorded on the instrument against a dark (``dark`` in its dataset.json,
+``rtcctl dataset``) puts that dark into the model's preprocessing, so the exported
+model subtracts it from the raw frames as the training did (with ``--init`` too, whose
+crops and normalisation are kept); sets of other darks are not mixed.
 
 Fine-tuning the large-amplitude end (``--init RUN/model.pt --freeze-last
 --emphasis 150 0.5``): the last layer stays as ``--init`` has it (e.g. after
@@ -64,8 +70,8 @@ from torch.utils.data.distributed import DistributedSampler
 
 from .cnn import (UNetReconstructor, load_initial_model, load_model, relative_loss,
                   save_model)
-from .dataset import (ChunkedDataset, magnitude_to_flux_scale, open_dataset, photon_noise,
-                      split_dataset)
+from .dataset import (ChunkedDataset, check_photon_flux, magnitude_to_flux_scale, open_dataset,
+                      photon_noise, split_dataset, with_dataset_dark)
 from .metadata import mode_description, utc_now
 from .preprocess import (PreprocessParams, Preprocessor, pupil_mask_from_images,
                          suggest_norm_constant)
@@ -408,7 +414,8 @@ def _build(args, data: ChunkedDataset, train_idx, checkpoint):
                              m2c_fingerprint=geometry.get("m2c_fingerprint"))
     if args.init:
         model, info = load_initial_model(args.init, data, _data_name(args))
-        params = info["preprocess_params"]
+        # the normalisation and crops of --init, the dark of the frames trained on
+        params = with_dataset_dark(info["preprocess_params"], data)
         have = model.config["channels"]
         if args.channels and list(args.channels) != have:
             if len(args.channels) <= len(have) or list(args.channels[:len(have)]) != have:
@@ -427,8 +434,10 @@ def _build(args, data: ChunkedDataset, train_idx, checkpoint):
                if args.crop_centres else data.crop_centres())
     sample = train_idx[:256]
     frames = data.frames(sample)
-    norm = args.norm_constant or suggest_norm_constant(frames, centres, args.crop_size)
-    params = PreprocessParams(crop_centres=centres, crop_size=args.crop_size, norm_constant=norm)
+    norm = args.norm_constant or suggest_norm_constant(frames, centres, args.crop_size,
+                                                       dark=data.dark)
+    params = PreprocessParams(crop_centres=centres, crop_size=args.crop_size, norm_constant=norm,
+                              dark=data.dark)
     images = Preprocessor(params, data.frame_shape).batch(frames)
     mask = None if args.all_pixels else pupil_mask_from_images(images, rel_threshold=0.05)
     std = data.coeffs[train_idx].astype(np.float64).std(axis=0)
@@ -454,17 +463,22 @@ def dataset_identity(data: ChunkedDataset) -> dict:
     """What a resumed run must find again: the chunks (names and sizes), the screens (a
     hash of every frame's mode coefficients and flux), the frames' shape, the geometry
     and each folder's recorded bench optics (the same screens imaged by other optics
-    have the same coefficients and chunk sizes)."""
+    have the same coefficients and chunk sizes), and the sha256 of the dark the frames
+    were recorded against when there is one (a set without keeps the identity it had
+    before darks were recorded)."""
     import hashlib
     h = hashlib.sha256(np.ascontiguousarray(data.coeffs).data)
     h.update(np.ascontiguousarray(data.flux).data)
     parts = getattr(data, "parts", [data])
-    return {"chunks": [[os.path.basename(f), os.path.getsize(f)] for f in data.files],
-            "screens_sha256": h.hexdigest(),
-            "n_modes": int(data.n_modes), "frame_shape": list(data.frame_shape),
-            "geometry": json.loads(json.dumps(data.geometry, sort_keys=True, default=str)),
-            "optics": [json.loads(json.dumps(p.optics, sort_keys=True, default=str))
-                       for p in parts]}
+    identity = {"chunks": [[os.path.basename(f), os.path.getsize(f)] for f in data.files],
+                "screens_sha256": h.hexdigest(),
+                "n_modes": int(data.n_modes), "frame_shape": list(data.frame_shape),
+                "geometry": json.loads(json.dumps(data.geometry, sort_keys=True, default=str)),
+                "optics": [json.loads(json.dumps(p.optics, sort_keys=True, default=str))
+                           for p in parts]}
+    if data.dark is not None:
+        identity["dark_sha256"] = (data.dark_record or {}).get("sha256")
+    return identity
 
 
 def same_dataset(saved: dict, identity: dict) -> bool:
@@ -558,6 +572,8 @@ def _train(args, d: _Dist) -> int:
         else:
             _log(d, f"resume: no checkpoint in {args.out}, starting from scratch")
     data = open_dataset(args.data, mixed_optics=args.mixed_optics)
+    if args.magnitude_range:
+        check_photon_flux(data, "--magnitude-range")
     train_idx, val_idx, test_idx = split_dataset(data, seed=args.split_seed)
     if min(len(train_idx), len(val_idx), len(test_idx)) == 0:
         raise ValueError(f"--data {_data_name(args)}: {len(data)} frames split into {len(train_idx)} "
@@ -572,7 +588,7 @@ def _train(args, d: _Dist) -> int:
         if "identity" in saved and not same_dataset(saved["identity"], identity):
             raise ValueError(f"resume: the checkpoint was made on another dataset "
                              f"({saved.get('path')}) than --data {_data_name(args)}: its chunks, "
-                             f"seeds, modes, geometry or bench optics differ")
+                             f"seeds, modes, geometry, bench optics or dark differ")
         if checkpoint["batch"] and len(checkpoint["ranks"]) != d.world:
             raise ValueError(f"resume: the checkpoint stopped inside an epoch with "
                              f"{len(checkpoint['ranks'])} process(es); resume it with as many "
