@@ -77,3 +77,26 @@ def write_dataset(directory, n_frames, n_modes=6, chunk=100, seed=0, dtype=np.fl
         np.savez(os.path.join(directory, f"chunk_{k:04d}.npz"), frames=frames, coeffs=c,
                  flux=np.float64(wfs.flux), seed=np.int64(seed + k), geometry=np.array(geometry))
     return wfs, coeffs
+
+
+def write_instrument_dataset(directory, n_frames, dark_level, flux_units="photons", **kwargs):
+    """:func:`write_dataset` as ``rtcctl dataset`` records an instrument: the frames raw,
+    ``dark_level`` counts of bias above the photons, and the dark in the folder with its
+    sha256 in dataset.json (``flux_units`` as given). Returns the dark frame."""
+    import hashlib
+    write_dataset(directory, n_frames, **kwargs)
+    for name in sorted(os.listdir(directory)):
+        if name.endswith(".npz"):
+            path = os.path.join(directory, name)
+            with np.load(path) as z:
+                chunk = {k: z[k] for k in z.files}
+            chunk["frames"] = chunk["frames"] + np.float32(dark_level)
+            np.savez(path, **chunk)
+    dark = np.full(FRAME_SHAPE, dark_level, np.float32)
+    np.save(os.path.join(directory, "dark.npy"), dark)
+    with open(os.path.join(directory, "dark.npy"), "rb") as f:
+        sha = hashlib.sha256(f.read()).hexdigest()
+    with open(os.path.join(directory, "dataset.json"), "w") as f:
+        json.dump({"frames": n_frames, "flux_units": flux_units,
+                   "dark": {"file": "dark.npy", "sha256": sha, "source": "test"}}, f)
+    return dark

@@ -117,3 +117,38 @@ def test_a_set_missing_a_chunk_its_record_counts_is_refused(tmp_path):
         ChunkedDataset(tmp_path)
     (tmp_path / "dataset.json").write_text(json.dumps({"frames": 100}))  # being extended
     assert len(ChunkedDataset(tmp_path)) == 150
+
+
+def test_sets_of_other_darks_are_not_mixed_and_a_set_in_counts_gets_no_photon_noise(tmp_path):
+    from models.dataset import check_photon_flux, open_dataset
+    from models_synthetic import write_instrument_dataset
+    a, b, sim = (str(tmp_path / n) for n in ("a", "b", "sim"))
+    dark = write_instrument_dataset(a, 20, 300.0, chunk=10)
+    write_instrument_dataset(b, 20, 250.0, chunk=10)
+    write_dataset(sim, 20, chunk=10)
+    assert np.array_equal(ChunkedDataset(a).dark, dark) and ChunkedDataset(sim).dark is None
+    # one model subtracts one dark: refused, also when other optics may mix
+    with pytest.raises(ValueError, match=r"b was recorded against the dark dark.npy \(sha256 "
+                                         r"\w{12}\.\.\.\), \S+a against the dark dark.npy"):
+        open_dataset([a, b], mixed_optics=True)
+    with pytest.raises(ValueError, match=r"sim was recorded against no dark, \S+a against"):
+        open_dataset([a, sim])
+    assert np.array_equal(open_dataset([a, a]).dark, dark)
+    # photon noise asked of a set whose flux is in counts: refused, naming it and the key
+    counts = str(tmp_path / "counts")
+    write_instrument_dataset(counts, 20, 300.0, flux_units="counts", chunk=10)
+    with pytest.raises(ValueError, match=r"counts: its flux is in camera counts, not photons.*"
+                                         r"--magnitude-range.*camera.photons_per_count"):
+        check_photon_flux(open_dataset([a, counts]), "--magnitude-range")
+    check_photon_flux(ChunkedDataset(a), "--magnitude-range")
+    check_photon_flux(ChunkedDataset(sim), "--magnitude-range")
+    # an instrument set of a version before the record (its flux was the summed counts)
+    old = str(tmp_path / "old")
+    write_dataset(old, 20, chunk=10)
+    with open(os.path.join(old, "dataset.json"), "w") as f:
+        json.dump({"frames": 20, "chunk": 10, "settle": 3, "flux": 1.0e6}, f)
+    assert ChunkedDataset(old).flux_units == "counts"
+    # the raw frames need their dark: a replaced one is refused
+    np.save(os.path.join(a, "dark.npy"), dark + 1)
+    with pytest.raises(ValueError, match="not the dark the set was recorded against"):
+        ChunkedDataset(a)

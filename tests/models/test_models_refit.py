@@ -329,3 +329,24 @@ def test_last_layer_rank_benchmark_full_rank_is_the_layer_and_less_drops_signal(
     missing = [str(out / "missing.npy") if a.endswith("gram.npy") else a for a in args]
     assert rank.main(missing) == 1
     assert "missing.npy" in capsys.readouterr().err
+
+
+def test_the_refit_of_an_instrument_set_carries_its_dark(dataset, tmp_path):
+    """--init without a dark refitted on raw frames recorded against one: the refitted
+    model subtracts that dark (the --init's crops and normalisation are kept)."""
+    from models_synthetic import write_instrument_dataset
+    init = _saved_model(tmp_path, ChunkedDataset(dataset))
+    data = str(tmp_path / "inst")
+    dark = write_instrument_dataset(data, 100, 300.0, n_modes=N_MODES, chunk=50)
+    out = tmp_path / "refit"
+    assert main(["--data", data, "--init", str(init), "--out", str(out), "--threads", "1",
+                 "--n-val", "10", "--ridge", "1e-3"]) == 0
+    rec = load_reconstructor(out / "model.onnx")
+    assert np.array_equal(rec.preprocess_params.dark, dark)
+    assert rec.preprocess_params.norm_constant == _params(ChunkedDataset(dataset)).norm_constant
+    # photon noise on a set whose flux is in counts: refused, naming the key
+    counts = str(tmp_path / "counts")
+    write_instrument_dataset(counts, 100, 300.0, flux_units="counts", n_modes=N_MODES, chunk=50)
+    with pytest.raises(SystemExit, match="camera.photons_per_count"):
+        main(["--data", counts, "--init", str(init), "--out", str(tmp_path / "faint"),
+              "--magnitude-range", "0", "5"])

@@ -273,3 +273,34 @@ def test_capacity_probe_trains_variants_on_a_frozen_read_out(dataset, tmp_path, 
     assert probe.main(["--data", dataset, "--init", str(tmp_path / "missing.pt"),
                        "--variant", "init"]) == 1
     assert "missing.pt" in capsys.readouterr().err
+
+
+def test_an_instrument_sets_dark_goes_into_the_models_made_of_it(tmp_path):
+    """Raw instrument frames (bias included) trained on with the dark they were recorded
+    against: the exported models subtract it (models.train, models.fit_linear; models.refit
+    in its tests), so the running reconstructor sees what they learned."""
+    from models.dataset import split_dataset
+    from models.fit_linear import main as fit_linear
+    from models.preprocess import make_crop_centres, suggest_norm_constant
+    from models_synthetic import write_instrument_dataset
+    data, clean = str(tmp_path / "inst"), str(tmp_path / "clean")
+    dark = write_instrument_dataset(data, 100, 300.0, n_modes=6, chunk=50)
+    write_dataset(clean, 100, n_modes=6, chunk=50)        # the same frames without the bias
+    out = tmp_path / "run"
+    assert _run(data, out, "--epochs", "1") == 0
+    rec = load_reconstructor(out / "model.onnx")
+    assert np.array_equal(rec.preprocess_params.dark, dark)
+    # its normalisation is that of the frames less the dark
+    train_idx = split_dataset(ChunkedDataset(clean))[0][:256]
+    norm = suggest_norm_constant(ChunkedDataset(clean).frames(train_idx), make_crop_centres())
+    assert rec.preprocess_params.norm_constant == pytest.approx(norm, rel=1e-5)
+    assert fit_linear(["--data", data, "--out", str(tmp_path / "linear.npz"),
+                       "--max-rms-nm", "60"]) == 0
+    assert np.array_equal(load_reconstructor(tmp_path / "linear.npz").preprocess_params.dark,
+                          dark)
+    # photon noise on a set whose flux is in counts: refused before training
+    counts = str(tmp_path / "counts")
+    write_instrument_dataset(counts, 100, 300.0, flux_units="counts", n_modes=6, chunk=50)
+    with pytest.raises(ValueError, match="camera.photons_per_count"):
+        _run(counts, tmp_path / "faint", "--epochs", "1", "--magnitude-range", "0", "5")
+    assert not (tmp_path / "faint" / "model.pt").exists()

@@ -476,3 +476,118 @@ def test_rtcctl_settle_waits_out_the_cameras_delay(shm_dir):
         th.join(5)
         for s in (cam, *chans.values(), *srcs.values()):
             s.close()
+
+
+def _emccd_replay(assets, tmp_path, bias=200, gain=4):
+    """A replay camera double of an EMCCD: every frame is ``bias`` counts plus ``gain``
+    counts a photo-electron of the assets' first frame. Returns (cube file, its dark
+    file, the frame's photo-electrons)."""
+    electrons = np.load(assets["cube"])[0].astype(np.int64)
+    np.save(tmp_path / "cube.npy",
+            np.repeat((bias + gain * electrons)[None], 4, axis=0).astype(np.uint16))
+    np.save(tmp_path / "dark.npy", np.full(electrons.shape, bias, np.float32))
+    return str(tmp_path / "cube.npy"), str(tmp_path / "dark.npy"), float(electrons.sum())
+
+
+def test_rtcctl_dataset_records_the_instruments_dark_flux_and_settings(rtcd_factory, rtc_env,
+                                                                      assets, tmp_path, capsys):
+    """On the instrument the frames are raw counts (bias, EM gain): the set keeps the dark
+    the loop subtracts, its flux is photons above it, and dataset.json says what the
+    camera and the flats were; a resume keeps that record and counts all the chunks."""
+    from models.linear import LinearModel
+    from models.metadata import file_sha256
+    from rtc.cli.rtcctl import build_parser, cmd_dataset
+    from rtc.config import check_config, load_config
+    from rtc.dataset import record_through_streams
+    from rtc_helpers import wait_until, write_config
+    cube, dark, electrons = _emccd_replay(assets, tmp_path)
+    np.save(tmp_path / "flat.npy", np.full((50, 50), 0.5, np.float32))
+    cfg = write_config(tmp_path / "inst.yaml", assets, camera={
+        "driver": "replay", "rate_hz": 200.0, "replay": {"file": cube}, "photons_per_count": 0.25},
+        reconstructor={"model": assets["model"], "dark": dark},
+        dms={"tweeter": {"flat": "flat.npy"}})
+    d = rtcd_factory(cfg)
+    d.wait_running()
+    assert wait_until(lambda: (d.call("status")["setup"]["dark"] or {}).get("sha256"))
+    out = tmp_path / "set"
+    args = build_parser().parse_args(["dataset", "--out", str(out), "--frames", "20", "--chunk",
+                                      "10", "--modes", "5", "--controlled-modes", "10",
+                                      "--settle", "1"])
+    assert cmd_dataset(args) == 0, capsys.readouterr().err
+    assert "warning" not in capsys.readouterr().err
+    rec = json.loads((out / "dataset.json").read_text())
+    assert rec["flux_units"] == "photons" and rec["flux"] == pytest.approx(electrons, rel=1e-12)
+    assert rec["dark"] == {"file": "dark.npy", "sha256": file_sha256(dark),
+                           "source": f"reconstructor.dark {dark}"}
+    assert np.array_equal(np.load(out / "dark.npy"), np.load(dark))
+    assert rec["camera"] == {"driver": "replay", "frame_rate_hz": 200.0, "em_gain": None,
+                             "binning": None, "photons_per_count": 0.25}
+    assert rec["flats"]["woofer"] is None
+    assert rec["flats"]["tweeter"]["sha256"] == file_sha256(tmp_path / "flat.npy")
+    assert (rec["chunks"], rec["frames_clipped"], len(rec["runs"])) == (2, 0, 1)
+    with np.load(out / "chunk_00000.npz") as z:
+        assert float(z["flux"]) == rec["flux"] and z["frames"].min() >= 200    # raw frames
+        chunk0 = {k: z[k] for k in z.files}
+    data = ChunkedDataset(str(out))
+    assert np.array_equal(data.dark, np.load(dark)) and data.flux_units == "photons"
+
+    # resumed with another dark given: the set keeps its own (the flux is measured above
+    # it), and the totals count every chunk (a resume wrote the last run's alone)
+    np.savez(out / "chunk_00000.npz", **dict(chunk0, clipped=np.ones(10, np.int32)))
+    os.remove(out / "chunk_00001.npz")
+    np.save(tmp_path / "dark2.npy", np.full((120, 120), 190, np.float32))
+    setup = d.call("status")["setup"]
+    res = record_through_streams(str(out), 20, 5, 10, chunk=10, settle=1, progress=False,
+                                 dark=str(tmp_path / "dark2.npy"), dark_source="--dark dark2",
+                                 setup=setup)
+    assert (res["chunks_written"], res["chunks_skipped"]) == (1, 1)
+    assert any("it keeps its own" in w for w in res["warnings"]), res["warnings"]
+    again = json.loads((out / "dataset.json").read_text())
+    assert (again["chunks"], again["frames_clipped"], len(again["runs"])) == (2, 10, 2)
+    assert {k: again[k] for k in ("dark", "flux", "camera", "flats")} == \
+        {k: rec[k] for k in ("dark", "flux", "camera", "flats")}
+    with np.load(out / "chunk_00001.npz") as z:
+        assert float(z["flux"]) == pytest.approx(electrons, rel=1e-12)
+    # other camera settings: refused before a frame is recorded
+    os.remove(out / "chunk_00001.npz")
+    other = {**setup, "camera": {**setup["camera"], "photons_per_count": 0.5}}
+    with pytest.raises(ValueError, match=r"camera.photons_per_count 0.25 there, 0.5 now"):
+        record_through_streams(str(out), 20, 5, 10, chunk=10, settle=1, progress=False,
+                               dark=dark, setup=other)
+    assert not (out / "chunk_00001.npz").exists()
+    # without the camera's conversion and without a dark: the set says so, and a warning
+    bare = record_through_streams(str(tmp_path / "bare"), 10, 5, 10, chunk=10, settle=1,
+                                  progress=False, setup={"camera": {**setup["camera"],
+                                                                    "photons_per_count": None}})
+    assert bare["flux_units"] == "counts" and bare["dark"] is None
+    assert bare["flux"] == pytest.approx(4 * electrons + 200 * 120 * 120, rel=1e-12)
+    assert any("photon noise at other magnitudes would be wrong" in w for w in bare["warnings"])
+
+    # a model that carries another dark than reconstructor.dark: rtcd check / start and a
+    # swap say so, and which is used
+    model = LinearModel.load(assets["model"])
+    model.preprocess_params = model.preprocess_params.replace(
+        dark=np.full((120, 120), 150, np.float32))
+    model.save(tmp_path / "darked.npz")
+    loaded = load_config(cfg, overrides={"reconstructor": {"model": str(tmp_path / "darked.npz")}},
+                         check_files=False)
+    lines = [w for w in check_config(loaded) if "dark" in w]
+    assert len(lines) == 1 and "by +50 counts a pixel" in lines[0], lines
+    assert "the configured dark is used" in lines[0] and "reconstructor.dark to null" in lines[0]
+    reply = d.call("swap", path=str(tmp_path / "darked.npz"))
+    assert "the configured dark is used" in reply["warning"], reply
+    assert check_config(load_config(cfg, check_files=False)) == []   # a model without: quiet
+
+
+def test_a_resume_with_another_em_gain_or_flat_is_refused(tmp_path):
+    from rtc.dataset import UNKNOWN_CAMERA, check_resumed_setup
+    before = {"camera": dict(UNKNOWN_CAMERA, driver="ocam2k", em_gain=100, frame_rate_hz=2000),
+              "flats": {"woofer": None, "tweeter": {"sha256": "a" * 64}}, "flux_units": "photons"}
+    same = dict(before["camera"], frame_rate_hz=None)        # unknown now: not compared
+    check_resumed_setup(str(tmp_path), before, same, before["flats"], "photons")
+    with pytest.raises(ValueError, match=r"camera.em_gain 100 there, 300 now; dms.tweeter.flat "
+                                         r"sha256 aaaaaaaaaaaa... there, bbbbbbbbbbbb... now"):
+        check_resumed_setup(str(tmp_path), before, dict(same, em_gain=300),
+                            {"woofer": None, "tweeter": {"sha256": "b" * 64}}, "photons")
+    with pytest.raises(ValueError, match=r"flux in photons there, in counts now"):
+        check_resumed_setup(str(tmp_path), before, same, before["flats"], "counts")

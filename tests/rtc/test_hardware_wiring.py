@@ -125,3 +125,26 @@ def test_saturation_trip_opens_the_loop(rtcd_factory, assets, tmp_path, monkeypa
         assert "rtcctl restart tweeter clears it" in str(exc)
     else:
         raise AssertionError("the loop closed on a tripped tweeter")
+
+
+def test_the_daemon_reports_the_ocam2ks_settings_a_dataset_records():
+    """rtcctl dataset records the camera's settings as the OCAM2K driver reports them (the
+    configured ones before it has), the conversion to photons and each DM's flat."""
+    from rtc.daemon import Daemon
+    d = Daemon.__new__(Daemon)
+    d.cfg = {"camera": {"driver": "ocam2k", "rate_hz": 1000.0, "photons_per_count": 0.02,
+                        "ocam2k": {"fps": 2000, "em_gain": 50, "binning": 2}},
+             "reconstructor": {"dark": "/calib/dark.npy"},
+             "dms": {"woofer": {"name": "dm00", "flat": None},
+                     "tweeter": {"name": "dm01", "flat": "/calib/flat.npy"}}}
+    procs = {"camera": {"driver": {"driver": "OCAM2KCamera", "fps": 1500, "em_gain": 100,
+                                   "binning": 2}},
+             "reconstructor": {"dark_sha256": "ab" * 32}, "tweeter": {"flat_sha256": "cd" * 32}}
+    setup = d._setup(procs)
+    assert setup == {"dark": {"path": "/calib/dark.npy", "sha256": "ab" * 32},
+                     "camera": {"driver": "ocam2k", "frame_rate_hz": 1500, "em_gain": 100,
+                                "binning": 2, "photons_per_count": 0.02},
+                     "flats": {"woofer": None, "tweeter": {"dm": "dm01", "path": "/calib/flat.npy",
+                                                           "sha256": "cd" * 32}}}
+    early = d._setup({})
+    assert early["camera"]["em_gain"] == 50 and early["dark"]["sha256"] is None
