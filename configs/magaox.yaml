@@ -18,6 +18,8 @@ camera:
     descrambling_file: /opt/MagAOX/calib/ocam2k/ocam2k_descrambling_2x2.txt
     fps: 2000
     em_gain: 1
+  # photons_per_count: ...  # photo-electrons per count above the dark at this em_gain (e- per
+  #                         # ADU / EM gain; measure it): rtcctl dataset's flux in photons
   sim:                     # the simulated twin (rtcd start --simulate): see drivers/bench
     turbulence_mode: lab   # the paper's turbulence, through the tweeter channel dm01disp10
     seeing_arcsec: 0.7

@@ -8,7 +8,8 @@ A dataset is a directory of chunk files (sorted by name), each holding
     (n, n_modes) float32, applied modal coefficients in nm.
 ``flux``
     scalar or (n,) float, photons per frame at the training flux (the
-    magnitude-0 reference of the photon-noise option).
+    magnitude-0 reference of the photon-noise option); camera counts where the
+    set's ``dataset.json`` says ``flux_units: "counts"``.
 ``seed``
     integer, the seed the chunk was generated with (provenance only).
 ``geometry``

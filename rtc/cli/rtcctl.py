@@ -358,9 +358,10 @@ def cmd_dataset(args) -> int:
     for line in res.get("warnings") or ():
         print(f"rtcctl: dataset: warning: {line}", file=sys.stderr)
     if res.get("frames_clipped"):
-        print(f"rtcctl: dataset: warning: {res['frames_clipped']} frames' screens were clipped "
-              "by the tweeter's stroke (each chunk's 'clipped' counts the actuators): their "
-              "coefficients are not the shape the mirror took", file=sys.stderr)
+        print(f"rtcctl: dataset: warning: {res['frames_clipped']} of the set's frames' screens "
+              "were clipped by the tweeter's stroke (each chunk's 'clipped' counts the "
+              "actuators): their coefficients are not the shape the mirror took",
+              file=sys.stderr)
     return 0
 
 
