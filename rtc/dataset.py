@@ -388,7 +388,7 @@ def record_through_streams(out_dir: str, n_frames: int, n_modes: int = 1000,
     if dark is not None:
         given = _read_dark(dark, dark_source or dark)
         if dark_sha256 and given[1] != dark_sha256:
-            raise ValueError(f"{dark_source or dark}: {dark} changed on disk since the loop "
+            raise ValueError(f"{dark_source or dark}: changed on disk since the loop "
                              f"loaded it (sha256 {dark_sha256[:12]}..., now "
                              f"{given[1][:12]}...): the loop subtracts the other; `rtcctl "
                              "restart reconstructor` to load this one, or give the dark meant "
@@ -424,6 +424,9 @@ def record_through_streams(out_dir: str, n_frames: int, n_modes: int = 1000,
     check_resumed_flux(out_dir, n_frames, chunk, flux, units)
     first = before or {"settle": settle, "flux": flux, "flux_units": units,
                        "dark": dark_record, "camera": settings, "flats": flats, "runs": []}
+    for key, now in (("settle", settle), ("flux", flux)):   # a set without its record
+        if first.get(key) is None:
+            first[key] = now
     record_json = {"frames": n_frames, "n_modes": n_modes, "n_controlled_modes": n_controlled,
                    "chunk": chunk, "seed": seed,
                    **{k: first[k] for k in ("settle", "flux", "flux_units", "dark", "camera",

@@ -577,6 +577,13 @@ def test_rtcctl_dataset_records_the_instruments_dark_flux_and_settings(rtcd_fact
     reply = d.call("swap", path=str(tmp_path / "darked.npz"))
     assert "the configured dark is used" in reply["warning"], reply
     assert check_config(load_config(cfg, check_files=False)) == []   # a model without: quiet
+    # the loop's dark replaced on disk since the reconstructor loaded it: which one the
+    # frames were taken against is unclear, refused before anything is touched
+    np.save(dark, np.full((120, 120), 210, np.float32))
+    with pytest.raises(ValueError, match="changed on disk since the loop loaded it"):
+        record_through_streams(str(tmp_path / "later"), 10, 5, 10, chunk=10, dark=dark,
+                               dark_sha256=setup["dark"]["sha256"], setup=setup)
+    assert not (tmp_path / "later").exists()
 
 
 def test_a_resume_with_another_em_gain_or_flat_is_refused(tmp_path):
