@@ -49,7 +49,7 @@ from .metadata import basis_identity_mismatch, without_basis_identity
 
 __all__ = ["ChunkedDataset", "ConcatDataset", "open_dataset", "check_same_optics", "MIX_KEYS",
            "training_optics", "model_optics_differences", "split_dataset", "split_indices", "photon_noise", "magnitude_to_flux_scale",
-           "check_same_dark", "check_photon_flux", "with_dataset_dark"]
+           "check_same_dark", "check_photon_flux", "with_dataset_dark", "em_gain_of"]
 
 _LOCAL_HEADER = struct.Struct("<4s5H3L2H")  # zip local file header, 30 bytes
 
@@ -148,6 +148,10 @@ class ChunkedDataset:
         self.dark, self.dark_record, self.flux_units = _recorded_dark(directory)
         """The dark the raw frames were recorded against (float32 (H, W), or None), its
         ``dark`` record in dataset.json, and the unit of ``flux``."""
+        self.em_gain = np.full(self.n_frames, _recorded_em_gain(directory, self.optics))
+        """Per frame, the EM gain the camera recorded it at (the instrument's record,
+        the simulated bench's ``emccd_gain``; 1 where not recorded): > 1 puts the EM
+        register's excess noise into :func:`photon_noise`."""
         if self.dark is not None and self.dark.shape != tuple(frame_shape):
             raise ValueError(f"{directory}: its dark is {list(self.dark.shape)} pixels, its "
                              f"frames {list(frame_shape)}")
@@ -279,6 +283,7 @@ class ConcatDataset:
         self.coeffs = np.concatenate([p.coeffs for p in self.parts])
         self.flux = np.concatenate([p.flux for p in self.parts])
         self.dark, self.dark_record = first.dark, first.dark_record
+        self.em_gain = np.concatenate([p.em_gain for p in self.parts])
 
     def __len__(self) -> int:
         return self.n_frames
@@ -394,6 +399,32 @@ def with_dataset_dark(params, data):
     if data.dark is None:
         return params
     return params.replace(dark=data.dark)
+
+
+def em_gain_of(data, index: int) -> float:
+    """The EM gain frame ``index`` of ``data`` was recorded at (1 for data that does not
+    say: a set of another kind, or a test's stand-in)."""
+    gains = getattr(data, "em_gain", None)
+    return 1.0 if gains is None else float(gains[index])
+
+
+def _recorded_em_gain(directory: str, optics: dict | None) -> float:
+    """The EM gain a set's frames were recorded at: its dataset.json's ``camera``
+    record's ``em_gain`` (``rtcctl dataset``, as the OCAM2K's driver reported it), else
+    the simulated bench's recorded ``emccd_gain``, else 1 (unknown: no excess noise)."""
+    try:
+        with open(os.path.join(directory, "dataset.json")) as f:
+            record = json.load(f)
+        gain = (record.get("camera") or {}).get("em_gain")
+    except (OSError, ValueError, AttributeError):
+        gain = None
+    if gain is None and isinstance(optics, dict):
+        gain = optics.get("emccd_gain")
+    try:
+        gain = float(gain)
+    except (TypeError, ValueError):
+        return 1.0
+    return gain if np.isfinite(gain) and gain > 0 else 1.0
 
 
 def _recorded_dark(directory: str):
@@ -544,14 +575,21 @@ def magnitude_to_flux_scale(magnitude: float) -> float:
 
 
 def photon_noise(frame: np.ndarray, flux_photons: float, flux_scale: float,
-                 rng: np.random.Generator, dark: np.ndarray | None = None) -> np.ndarray:
+                 rng: np.random.Generator, dark: np.ndarray | None = None,
+                 em_gain: float = 1.0) -> np.ndarray:
     """A noisy copy of a frame as seen at ``flux_scale`` times the training flux.
 
     The dark-subtracted frame is scaled to expected photons so that its
     total is ``flux_photons * flux_scale``, Poisson noise is drawn, and the
     result is brought back to the frame's count scale (plus the dark), so it
     goes through the usual preprocessing unchanged. Read noise is ignored
-    (photon noise dominates for EMCCDs), as in the paper.
+    (photon noise dominates for EMCCDs), as in the paper. With ``em_gain`` > 1
+    (the camera's electron multiplication on, as the set records it:
+    :attr:`ChunkedDataset.em_gain`) each pixel's photo-electrons go through the
+    EM register as the simulated bench's camera does (a gamma draw of shape n,
+    mean n), which doubles the variance: the excess-noise factor sqrt(2) of an
+    EMCCD at high gain, without which the augmented frames would be less noisy
+    than the camera's at that flux.
 
     Parameters
     ----------
@@ -564,6 +602,9 @@ def photon_noise(frame: np.ndarray, flux_photons: float, flux_scale: float,
     rng : numpy.random.Generator
     dark : ndarray (H, W), optional
         Dark frame in counts included in ``frame``.
+    em_gain : float
+        The EM gain the frames were recorded at; > 1 adds the EM register's excess
+        noise (its value only switches it on: the output is in the frame's counts).
 
     Returns
     -------
@@ -577,7 +618,10 @@ def photon_noise(frame: np.ndarray, flux_photons: float, flux_scale: float,
     if not total > 0:
         raise ValueError("frame has no signal to add photon noise to")
     photons_per_count = flux_photons * flux_scale / total
-    noisy = rng.poisson(signal * photons_per_count) / photons_per_count
+    electrons = rng.poisson(signal * photons_per_count)
+    if em_gain > 1:
+        electrons = np.where(electrons > 0, rng.gamma(np.maximum(electrons, 1e-30)), 0.0)
+    noisy = electrons / photons_per_count
     if dark is not None:
         noisy = noisy + dark
     return noisy.astype(np.float32)

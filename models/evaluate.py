@@ -40,7 +40,7 @@ import time
 
 import numpy as np
 
-from .dataset import (ChunkedDataset, check_photon_flux, magnitude_to_flux_scale,
+from .dataset import (ChunkedDataset, check_photon_flux, em_gain_of, magnitude_to_flux_scale,
                       model_optics_differences, photon_noise, split_indices)
 from .metadata import model_data_mismatch
 from .onnx_backend import load_reconstructor
@@ -76,7 +76,8 @@ def images_of(data: ChunkedDataset, indices, pre: Preprocessor, magnitude=None,
             # the dark the set was recorded against, the one its flux is measured above
             dark = getattr(data, "dark", None)
             frame = photon_noise(frame, data.flux[i], magnitude_to_flux_scale(magnitude), rng,
-                                 dark=pre.params.dark if dark is None else dark)
+                                 dark=pre.params.dark if dark is None else dark,
+                                 em_gain=em_gain_of(data, int(i)))
         pre(frame, out=out[k])
     return out
 

@@ -26,8 +26,8 @@ import sys
 import numpy as np
 
 from .errors import check_out_file
-from .dataset import (ChunkedDataset, check_photon_flux, magnitude_to_flux_scale, photon_noise,
-                      split_indices, training_optics, with_dataset_dark)
+from .dataset import (ChunkedDataset, check_photon_flux, em_gain_of, magnitude_to_flux_scale,
+                      photon_noise, split_indices, training_optics, with_dataset_dark)
 from .linear import estimate_reference, fit
 from .metadata import mode_description
 from .onnx_backend import load_reconstructor
@@ -44,7 +44,7 @@ def _images(data, indices, pre, magnitude, seed):
         if magnitude is not None:
             rng = np.random.default_rng([seed, int(i)])
             frame = photon_noise(frame, data.flux[i], magnitude_to_flux_scale(magnitude), rng,
-                                 dark=pre.params.dark)
+                                 dark=pre.params.dark, em_gain=em_gain_of(data, int(i)))
         pre(frame, out=out[k])
     return out
 

@@ -51,9 +51,9 @@ import time
 
 import numpy as np
 
-from .dataset import (ChunkedDataset, ConcatDataset, check_photon_flux, magnitude_to_flux_scale,
-                      open_dataset, photon_noise, split_dataset, training_optics,
-                      with_dataset_dark)
+from .dataset import (ChunkedDataset, ConcatDataset, check_photon_flux, em_gain_of,
+                      magnitude_to_flux_scale, open_dataset, photon_noise, split_dataset,
+                      training_optics, with_dataset_dark)
 from .preprocess import Preprocessor
 
 __all__ = ["refit_last_layer", "normal_equations", "solve_refit", "select_features", "main"]
@@ -80,7 +80,8 @@ def _batches(data, indices, pre, batch, magnitude_range=None, seed=0):
             if magnitude_range is not None:
                 rng = np.random.default_rng([seed, int(i)])
                 scale = magnitude_to_flux_scale(rng.uniform(*magnitude_range))
-                frame = photon_noise(frame, data.flux[int(i)], scale, rng, dark=pre.params.dark)
+                frame = photon_noise(frame, data.flux[int(i)], scale, rng, dark=pre.params.dark,
+                                     em_gain=em_gain_of(data, int(i)))
             pre(frame, out=out[k])
         yield idx, out
 

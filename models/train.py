@@ -70,8 +70,8 @@ from torch.utils.data.distributed import DistributedSampler
 
 from .cnn import (UNetReconstructor, load_initial_model, load_model, relative_loss,
                   save_model)
-from .dataset import (ChunkedDataset, check_photon_flux, magnitude_to_flux_scale, open_dataset,
-                      photon_noise, split_dataset, with_dataset_dark)
+from .dataset import (ChunkedDataset, check_photon_flux, em_gain_of, magnitude_to_flux_scale,
+                      open_dataset, photon_noise, split_dataset, with_dataset_dark)
 from .metadata import mode_description, utc_now
 from .preprocess import (PreprocessParams, Preprocessor, pupil_mask_from_images,
                          suggest_norm_constant)
@@ -118,7 +118,7 @@ class FrameDataset(Dataset):
             rng = np.random.default_rng([self.seed, self.epoch, index])
             magnitude = rng.uniform(*self.magnitude_range)
             frame = photon_noise(frame, self.data.flux[index], magnitude_to_flux_scale(magnitude),
-                                 rng, dark=self.dark)
+                                 rng, dark=self.dark, em_gain=em_gain_of(self.data, index))
         image = self.preprocessor(frame)
         return torch.from_numpy(image), torch.from_numpy(self.data.coeffs[index].copy())
 

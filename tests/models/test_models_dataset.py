@@ -6,7 +6,8 @@ import os
 import numpy as np
 import pytest
 
-from models.dataset import ChunkedDataset, magnitude_to_flux_scale, photon_noise, split_indices
+from models.dataset import (ChunkedDataset, em_gain_of, magnitude_to_flux_scale, open_dataset,
+                            photon_noise, split_indices)
 from models_synthetic import write_dataset
 
 
@@ -97,6 +98,30 @@ def test_photon_noise_has_poisson_statistics_at_the_scaled_flux():
     dark = np.full((100, 100), 7.0)
     with_dark = photon_noise(frame + 7.0, flux, scale, np.random.default_rng(0), dark=dark)
     np.testing.assert_allclose(with_dark - 7.0, noisy, rtol=1e-5)
+
+
+def test_photon_noise_of_an_emccd_set_has_the_em_registers_excess_noise(tmp_path):
+    frame = np.full((100, 100), 50.0, dtype=np.float32)
+    flux, scale = 1.0e6, magnitude_to_flux_scale(5.0)      # 1 photon per pixel
+    plain = photon_noise(frame, flux, scale, np.random.default_rng(1)) / 50.0
+    em = photon_noise(frame, flux, scale, np.random.default_rng(1), em_gain=300.0) / 50.0
+    assert em.mean() == pytest.approx(1.0, rel=0.03)       # the same photons on average
+    assert plain.var() == pytest.approx(1.0, rel=0.05)
+    assert em.var() == pytest.approx(2.0, rel=0.05)        # excess-noise factor sqrt(2)
+    assert np.all(em[plain == 0] == 0)                     # no electron, nothing multiplied
+    # the gain a set was recorded at: the instrument's record, the bench's emccd_gain, or 1
+    write_dataset(tmp_path / "inst", 200)
+    with open(tmp_path / "inst" / "dataset.json", "w") as f:
+        json.dump({"frames": 200, "flux_units": "photons", "camera": {"em_gain": 300}}, f)
+    write_dataset(tmp_path / "sim", 100)
+    with open(tmp_path / "sim" / "dataset.json", "w") as f:
+        json.dump({"frames": 100, "bench": {"emccd_gain": 1.0}}, f)
+    write_dataset(tmp_path / "old", 100)
+    assert ChunkedDataset(tmp_path / "inst").em_gain.tolist() == [300.0] * 200
+    assert ChunkedDataset(tmp_path / "sim").em_gain.tolist() == [1.0] * 100
+    assert ChunkedDataset(tmp_path / "old").em_gain.tolist() == [1.0] * 100
+    both = open_dataset([tmp_path / "sim", tmp_path / "inst"])
+    assert em_gain_of(both, 99) == 1.0 and em_gain_of(both, 100) == 300.0
 
 
 def test_a_set_missing_a_chunk_its_record_counts_is_refused(tmp_path):
