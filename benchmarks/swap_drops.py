@@ -54,7 +54,8 @@ def make_models(workdir: str, n_modes: int) -> dict:
     assets = make_assets(adir, n_modes=n_modes, n_frames=100, seed=0, fit_model=False)
     cnn = os.path.join(adir, "cnn.onnx")
     stamp_onnx(os.path.join(ROOT, "models", "shipped", "cnn.onnx"), cnn, assets["model"],
-               m2c=np.load(assets["m2c"]))
+               m2c=np.load(assets["m2c"]),   # the demo's synthetic frames: timing, not optics
+               allow_large_flat_output=True, allow_gain_mismatch=True)
     assets["pairs"] = {"linear": [assets["model"], os.path.join(adir, "linear_b.npz")],
                        "cnn": [cnn, os.path.join(adir, "cnn_b.onnx")]}
     for a, b in assets["pairs"].values():

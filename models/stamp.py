@@ -11,7 +11,10 @@ that the network fits them (one float32 input ``(1 or batch, 4, S, S)``
 with S the crop size, one float32 output ``(1 or batch, n_modes)`` in nm),
 writes DST and loads it back the way the loop does, running it once on a
 flat image: a network that does not load, or gives a non-finite or
-mis-shaped output, is refused and nothing is written.
+mis-shaped output, is refused and nothing is written. With a linear REF the
+network's response to small known wavefronts is compared with REF's
+(:func:`measure_gain`): a gain outside :data:`MIN_GAIN`-:data:`MAX_GAIN`
+(outputs in um for nm, say) is refused unless ``allow_gain_mismatch``.
 
 ``--m2c M2C.npy`` describes the modes by the loop's mode-to-command matrix
 instead (its basis fingerprint, which rtcd compares with
@@ -36,7 +39,8 @@ import tempfile
 import numpy as np
 
 from .errors import ModelError, check_out_file
-from .metadata import mode_description, to_json, utc_now
+from .metadata import fingerprints_mismatch, mode_description, to_json, utc_now
+from .onnx_backend import check_output
 
 __all__ = ["stamp_onnx", "stamp_linear"]
 
@@ -197,9 +201,95 @@ def _flat_image(reference) -> np.ndarray:
     return np.full(shape, value, np.float32)
 
 
+GAIN_PROBE_MODES = 10
+"""The gain check's wavefronts are in the reference's lowest modes: the ones every
+network reads best (a network regularised for faint stars, as the shipped faint CNN,
+reads its high modes at a few percent of their size, which is no units error)."""
+GAIN_PROBE_RMS_NM = 10.0
+"""RMS of wavefront (nm) of each of the gain check's wavefronts: within the linear
+range of the pyramid (the optical gain is 0.98 at 25 nm) and well above the noise."""
+GAIN_PROBES = 8
+"""Number of the gain check's wavefronts, each applied with both signs."""
+MIN_GAIN, MAX_GAIN = 0.2, 5.0
+"""The band of gains (the network's response over the reference's) that is accepted.
+Networks in nm of wavefront read 0.5-1 there (the shipped CNN 0.73, the faint one 0.55,
+the linear model itself 1); a unit error is a factor of 1000 (um or pm for nm) or about
+100-1000 (radians or waves of phase), and a loop at its usual gains does not run
+beyond this band (5 times its gain is unstable, a fifth of it barely corrects)."""
+
+
+def _gain_probe_images(reference) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Images that the linear model ``reference`` reads as known small wavefronts.
+
+    For mode amplitudes A (:data:`GAIN_PROBES` random wavefronts of
+    :data:`GAIN_PROBE_RMS_NM` nm RMS in the lowest :data:`GAIN_PROBE_MODES` modes), the
+    intensity changes D = R (R^T R)^-1 A are the smallest ones that R^T reads as A: with
+    R the regularised inverse of the loop's interaction matrix, about that matrix's
+    response to A (the part of it that R reads). Returns (reference + D, reference - D, A^T),
+    the images as (n, 4, S, S) float32."""
+    R = reference.R
+    n_modes = R.shape[1]
+    k = min(GAIN_PROBE_MODES, n_modes)
+    amplitudes = np.zeros((n_modes, GAIN_PROBES))
+    amplitudes[:k] = np.random.default_rng(20240).standard_normal((k, GAIN_PROBES))
+    amplitudes *= GAIN_PROBE_RMS_NM / np.linalg.norm(amplitudes, axis=0)
+    gram = (R.T @ R).astype(np.float64)
+    try:
+        x = np.linalg.solve(gram, amplitudes)
+    except np.linalg.LinAlgError:       # a rank-deficient R: the least-squares image
+        x = np.linalg.lstsq(gram, amplitudes, rcond=None)[0]
+    change = (R @ x.astype(np.float32)).T                       # (n, n_valid)
+    flat = np.broadcast_to(reference.reference.reshape(1, -1),
+                           (GAIN_PROBES, reference.reference.size))
+    idx = np.flatnonzero(reference.valid_mask)
+    images = []
+    for sign in (1, -1):
+        im = np.array(flat, np.float32)
+        im[:, idx] += sign * change
+        images.append(im.reshape((GAIN_PROBES,) + reference.reference.shape))
+    return images[0], images[1], amplitudes.T
+
+
+def _gain_cause(gain: float) -> str:
+    """What a gain outside the band likely means, in words."""
+    if not gain > 0:
+        return ("it answers the wavefront with the opposite sign or not at all: its modes' "
+                "signs are not the loop's, it reconstructs the correction instead of the "
+                "wavefront, or it does not respond to these images")
+    if gain < MIN_GAIN:
+        return (f"its outputs are {1 / gain:.3g} times too small: um instead of nm (a factor "
+                "1000), radians or waves of phase instead of nm, modes normalised otherwise "
+                "than nm RMS, or a network made for other optics")
+    return (f"its outputs are {gain:.3g} times too large: pm instead of nm (a factor 1000), "
+            "modes normalised otherwise than nm RMS, or a network made for other optics")
+
+
+def measure_gain(model, reference) -> dict:
+    """The response of ``model`` to the linear model ``reference``'s probe images
+    (:func:`_gain_probe_images`) relative to ``reference``'s own: the least-squares
+    scale from the reference's modal response to the model's, push minus pull (so a
+    constant offset, as on the flat image, and even-order terms cancel).
+
+    Returns {"gain", "gain_range" (of the single wavefronts), "modes", "rms_nm",
+    "wavefronts"}."""
+    plus, minus, _ = _gain_probe_images(reference)
+    ours = (np.asarray(reference.predict(plus), np.float64)
+            - np.asarray(reference.predict(minus), np.float64)) / 2
+    theirs = np.empty_like(ours)
+    for i in range(len(plus)):      # one image at a time, as the loop runs it
+        theirs[i] = (check_output(model, plus[i], "a gain-check image").astype(np.float64)
+                     - check_output(model, minus[i], "a gain-check image")) / 2
+    each = np.sum(theirs * ours, axis=1) / np.sum(ours * ours, axis=1)
+    return {"gain": float(np.sum(theirs * ours) / np.sum(ours * ours)),
+            "gain_range": [float(each.min()), float(each.max())],
+            "modes": int(min(GAIN_PROBE_MODES, reference.n_modes)),
+            "rms_nm": GAIN_PROBE_RMS_NM, "wavefronts": GAIN_PROBES}
+
+
 def stamp_onnx(src: str, dst: str, like: str, *, m2c: np.ndarray | None = None,
                basis: str | None = None, training_flux_photons: float | None = None,
-               extra: dict | None = None, allow_large_flat_output: bool = False) -> dict:
+               extra: dict | None = None, allow_large_flat_output: bool = False,
+               allow_gain_mismatch: bool = False) -> dict:
     """Write ``dst``: the network ``src`` with rtcd's metadata, taken from the
     reconstructor file ``like`` (see the module docstring). Returns a summary.
 
@@ -208,8 +298,7 @@ def stamp_onnx(src: str, dst: str, like: str, *, m2c: np.ndarray | None = None,
     """
     import onnx
 
-    from .onnx_backend import METADATA_PREFIX, ONNX_FORMAT_VERSION, check_output, \
-        load_reconstructor
+    from .onnx_backend import METADATA_PREFIX, ONNX_FORMAT_VERSION, load_reconstructor
     check_out_file(dst, src, like)
     if not os.path.isfile(src):
         raise ModelError(f"{src}: no such file")
@@ -273,6 +362,17 @@ def stamp_onnx(src: str, dst: str, like: str, *, m2c: np.ndarray | None = None,
                 f"few nm there, over {MAX_FLAT_WAVEFRONT_NM:g} is refused): its output is not "
                 "nm of wavefront in these modes, or it was made for other optics; "
                 "--allow-large-flat-output writes it anyway")
+        gain, gain_check = None, _gain_check_skipped(reference, modes)
+        if gain_check is None:
+            gain = measure_gain(stamped, reference)
+            g = gain["gain"]
+            if not MIN_GAIN <= g <= MAX_GAIN and not allow_gain_mismatch:
+                raise ModelError(
+                    f"{src}: answers small known wavefronts with {g:.3g} times the response "
+                    f"of {like} (the images its calibration implies for {gain['rms_nm']:g} nm "
+                    f"RMS in its lowest {gain['modes']} modes; networks in nm of wavefront "
+                    f"read 0.5-1 there, outside {MIN_GAIN:g}-{MAX_GAIN:g} is refused): "
+                    f"{_gain_cause(g)}; --allow-gain-mismatch writes it anyway")
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)   # as an ordinary new file (mkstemp's is 0600)
@@ -286,7 +386,22 @@ def stamp_onnx(src: str, dst: str, like: str, *, m2c: np.ndarray | None = None,
             "basis": modes.get("basis"), "fingerprint": "m2c_fingerprint" in modes,
             "replaced_rtcd_keys": replaced,
             "flat_image_output_rms_nm": float(np.sqrt(np.mean(out.astype(np.float64) ** 2))),
-            "flat_image_wavefront_rms_nm": flat_nm}
+            "flat_image_wavefront_rms_nm": flat_nm,
+            "gain_vs_like": None if gain is None else gain["gain"],
+            "gain_check": gain if gain is not None else {"skipped": gain_check}}
+
+
+def _gain_check_skipped(reference, modes: dict) -> str | None:
+    """Why the gain check cannot be made against ``reference`` for a network of
+    ``modes``, or None when it can."""
+    if not _has_reference_image(reference) or not hasattr(reference, "R"):
+        return "--like is not a linear model: no known response to compare with"
+    ref_fp = reference.modes.get("m2c_fingerprint")
+    fp = modes.get("m2c_fingerprint")
+    if fp is not ref_fp and (fp is None or ref_fp is None
+                             or fingerprints_mismatch(fp, ref_fp) is not None):
+        return "the network's modes (--m2c) are not those of --like"
+    return None
 
 
 def main(argv=None) -> int:
@@ -315,13 +430,19 @@ def main(argv=None) -> int:
     p.add_argument("--allow-large-flat-output", action="store_true",
                    help=f"write a network that gives more than {MAX_FLAT_WAVEFRONT_NM:g} nm RMS "
                         "on the flat-wavefront image (refused by default)")
+    p.add_argument("--allow-gain-mismatch", action="store_true",
+                   help=f"write a network whose response to small wavefronts is not "
+                        f"{MIN_GAIN:g}-{MAX_GAIN:g} times a linear --like's (refused by "
+                        "default: other units than nm of wavefront)")
     args = p.parse_args(argv)
     matrix = args.src.endswith(".npy")
     if not args.dst.endswith(".npz" if matrix else ".onnx"):
         p.error(f"{args.dst}: the output must be an " + (".npz file (a linear model) for a "
                                                          "matrix" if matrix else ".onnx file"))
-    if matrix and (args.training_flux_photons is not None or args.allow_large_flat_output):
-        p.error("--training-flux-photons and --allow-large-flat-output are for a network")
+    if matrix and (args.training_flux_photons is not None or args.allow_large_flat_output
+                   or args.allow_gain_mismatch):
+        p.error("--training-flux-photons, --allow-large-flat-output and "
+                "--allow-gain-mismatch are for a network")
     extra = None
     if args.extra:
         def no_constant(name):
@@ -350,7 +471,8 @@ def main(argv=None) -> int:
     print(json.dumps(stamp_onnx(args.src, args.dst, args.like, m2c=m2c, basis=args.basis,
                                 training_flux_photons=args.training_flux_photons,
                                 extra=extra,
-                                allow_large_flat_output=args.allow_large_flat_output)))
+                                allow_large_flat_output=args.allow_large_flat_output,
+                                allow_gain_mismatch=args.allow_gain_mismatch)))
     return 0
 
 

@@ -56,3 +56,34 @@ def slow_net(path, n_modes, crop_size=64, repeats=60, width=1024, rows=256):
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
     onnx.save(model, str(path))
+
+
+def lowmode_linear_net(path, reference, scale=1.0, n_read=10):
+    """The linear model ``reference``'s reconstruction of its lowest ``n_read`` modes
+    (the others 0), times ``scale``: input (batch, 4, S, S) -> valid pixels minus the
+    reference's -> @ R[:, :n_read] -> (batch, n_modes). A network in nm of these modes
+    at ``scale`` 1; in um at 1e-3."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+    size = reference.preprocess_params.crop_size
+    n_modes = reference.n_modes
+    idx = np.flatnonzero(reference.valid_mask).astype(np.int64)
+    ref = reference.reference.reshape(-1)[idx].astype(np.float32)
+    select = np.eye(n_read, n_modes, dtype=np.float32)
+    inits = [numpy_helper.from_array(np.array([-1, 4 * size * size], np.int64), "shape"),
+             numpy_helper.from_array(idx, "idx"), numpy_helper.from_array(ref, "ref"),
+             numpy_helper.from_array((reference.R[:, :n_read] * scale).astype(np.float32),
+                                     "W"),
+             numpy_helper.from_array(select, "E")]
+    nodes = [helper.make_node("Reshape", ["x", "shape"], ["flat"]),
+             helper.make_node("Gather", ["flat", "idx"], ["v"], axis=1),
+             helper.make_node("Sub", ["v", "ref"], ["d"]),
+             helper.make_node("MatMul", ["d", "W"], ["low"]),
+             helper.make_node("MatMul", ["low", "E"], ["y"])]
+    f = TensorProto.FLOAT
+    graph = helper.make_graph(
+        nodes, "lowmode", [helper.make_tensor_value_info("x", f, ["batch", 4, size, size])],
+        [helper.make_tensor_value_info("y", f, ["batch", n_modes])], initializer=inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.save(model, str(path))

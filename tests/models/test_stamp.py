@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from foreign_nets import pooled_linear_net
+from foreign_nets import lowmode_linear_net, pooled_linear_net
 
 pytest.importorskip("onnx")
 pytest.importorskip("onnxruntime")
@@ -34,7 +34,8 @@ def test_a_stamped_network_runs_with_the_reference_preprocessing_and_modes(tmp_p
     src, dst = tmp_path / "net.onnx", tmp_path / "rtcd_net.onnx"
     w = pooled_linear_net(src, reference.n_modes,
                           metadata={"author": "me", "rtcd.units": '"um"'})
-    summary = stamp_onnx(str(src), str(dst), LINEAR)
+    # the pooled test network reads no wavefront: past the gain check only when allowed
+    summary = stamp_onnx(str(src), str(dst), LINEAR, allow_gain_mismatch=True)
     assert summary["n_modes"] == reference.n_modes and summary["replaced_rtcd_keys"] == \
         ["rtcd.units"]
     model = load_reconstructor(dst)
@@ -84,7 +85,7 @@ def test_a_network_that_does_not_fit_is_refused_and_nothing_is_written(tmp_path,
     assert sorted(os.listdir(tmp_path)) == ["net.onnx"]
 
 
-def test_the_command_line(tmp_path):
+def test_the_command_line(tmp_path, capsys):
     src, dst = tmp_path / "net.onnx", tmp_path / "rtcd.onnx"
     pooled_linear_net(src, 1000)
 
@@ -94,6 +95,10 @@ def test_the_command_line(tmp_path):
         assert "Traceback" not in r.stderr, r.stderr
         return r
     r = run(str(src), str(dst), "--like", LINEAR, "--extra", '{"run": 7}')
+    assert r.returncode == 2 and "--allow-gain-mismatch writes it anyway" in r.stderr, r.stderr
+    assert not dst.exists()
+    r = run(str(src), str(dst), "--like", LINEAR, "--extra", '{"run": 7}',
+            "--allow-gain-mismatch")
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["n_modes"] == 1000
     assert load_reconstructor(dst).metadata["extra"]["run"] == 7
@@ -111,6 +116,12 @@ def test_the_command_line(tmp_path):
         r = run(*args)
         assert r.returncode == code and words in r.stderr, (args, r.stderr)
     assert not (tmp_path / "o.onnx").exists()
+    from models.stamp import main
+    with pytest.raises(SystemExit) as e:    # a usage error: no need of a process
+        main([str(tmp_path / "R.npy"), str(tmp_path / "o.npz"), "--like", LINEAR,
+              "--allow-gain-mismatch"])
+    assert e.value.code == 2 and "--allow-gain-mismatch are for a network" in \
+        capsys.readouterr().err
 
 
 def test_a_network_far_off_on_the_flat_wavefront_is_refused_unless_allowed(tmp_path,
@@ -126,13 +137,73 @@ def test_a_network_far_off_on_the_flat_wavefront_is_refused_unless_allowed(tmp_p
                                          r"loop's flat-wavefront image"):
         stamp_onnx(str(src), str(dst), LINEAR)
     assert not dst.exists()
-    summary = stamp_onnx(str(src), str(dst), LINEAR, allow_large_flat_output=True)
+    summary = stamp_onnx(str(src), str(dst), LINEAR, allow_large_flat_output=True,
+                         allow_gain_mismatch=True)
     assert summary["flat_image_wavefront_rms_nm"] == pytest.approx(1e4 * np.sqrt(1000),
                                                                    rel=1e-3)
     w[0] = 1.0 / flat[0]                    # 1 nm a mode: 31.6 nm RMS, taken
     pooled_linear_net(src, 1000, weights=w)
-    assert stamp_onnx(str(src), str(dst), LINEAR)["flat_image_wavefront_rms_nm"] == \
-        pytest.approx(np.sqrt(1000), rel=1e-3)
+    assert stamp_onnx(str(src), str(dst), LINEAR, allow_gain_mismatch=True)[
+        "flat_image_wavefront_rms_nm"] == pytest.approx(np.sqrt(1000), rel=1e-3)
+
+
+@pytest.mark.parametrize("scale, words", [
+    (1e-3, "1e+03 times too small: um instead of nm"),
+    (1e3, "1e+03 times too large: pm instead of nm"),
+    (-1.0, "opposite sign"),
+])
+def test_a_network_in_other_units_is_refused_by_its_gain_unless_allowed(tmp_path, reference,
+                                                                        scale, words):
+    """A network giving um where the loop takes nm (1000 times too small) passed: its
+    flat-image output is small either way. Its response to the images the linear
+    model's calibration implies for small wavefronts is compared with the linear
+    model's."""
+    src, dst = tmp_path / "net.onnx", tmp_path / "rtcd_net.onnx"
+    lowmode_linear_net(src, reference, scale=scale)
+    with pytest.raises(ModelError) as e:
+        stamp_onnx(str(src), str(dst), LINEAR)
+    assert re.search(re.escape(f"net.onnx: answers small known wavefronts with {scale:.3g}")
+                     + " times the "
+                     r"response of .*linear\.npz .*10 nm RMS in its lowest 10 modes", str(e.value))
+    assert words in str(e.value) and "--allow-gain-mismatch writes it anyway" in str(e.value)
+    assert sorted(os.listdir(tmp_path)) == ["net.onnx"]
+    summary = stamp_onnx(str(src), str(dst), LINEAR, allow_gain_mismatch=True)
+    assert summary["gain_vs_like"] == pytest.approx(scale, rel=1e-3)
+
+
+@pytest.mark.parametrize("scale", [1.0, 0.5, 2.0])
+def test_the_gain_against_the_linear_model_is_in_the_summary(tmp_path, reference, scale):
+    """The reference's own reconstruction reads 1; a factor 2 (surface for wavefront) is
+    inside the accepted band (networks in nm read 0.5-1) and is reported, not refused."""
+    src, dst = tmp_path / "net.onnx", tmp_path / "rtcd_net.onnx"
+    lowmode_linear_net(src, reference, scale=scale)
+    summary = stamp_onnx(str(src), str(dst), LINEAR)
+    assert summary["gain_vs_like"] == pytest.approx(scale, rel=1e-3)
+    assert summary["gain_check"]["gain_range"] == pytest.approx([scale, scale], rel=1e-3)
+    assert summary["flat_image_wavefront_rms_nm"] == pytest.approx(0, abs=1e-3)
+
+
+def test_the_shipped_cnn_passes_the_gain_check(tmp_path):
+    """The good case: the shipped CNN against the shipped linear model (0.73 here)."""
+    summary = stamp_onnx(os.path.join(ROOT, "models", "shipped", "cnn.onnx"),
+                         str(tmp_path / "cnn.onnx"), LINEAR)
+    assert 0.5 < summary["gain_vs_like"] < 1.0
+    assert load_reconstructor(tmp_path / "cnn.onnx").n_modes == 1000
+
+
+def test_the_gain_check_is_skipped_where_it_has_nothing_to_compare(tmp_path, reference):
+    """An ONNX --like has no known response, and a network of other modes (--m2c) is not
+    compared with the reference's modes: the summary says why."""
+    src = tmp_path / "net.onnx"
+    lowmode_linear_net(src, reference, scale=1e-3)
+    onnx_like = str(tmp_path / "like.onnx")
+    stamp_onnx(str(src), onnx_like, LINEAR, allow_gain_mismatch=True)
+    summary = stamp_onnx(str(src), str(tmp_path / "a.onnx"), onnx_like)
+    assert summary["gain_vs_like"] is None
+    assert "not a linear model" in summary["gain_check"]["skipped"]
+    m2c = np.random.default_rng(2).standard_normal((1000, 50)).astype(np.float32)
+    summary = stamp_onnx(str(src), str(tmp_path / "b.onnx"), LINEAR, m2c=m2c)
+    assert "are not those of --like" in summary["gain_check"]["skipped"]
 
 
 @pytest.mark.parametrize("declared", ["none", "symbolic"])
@@ -149,7 +220,8 @@ def test_an_output_shape_left_to_onnxruntime_is_taken(tmp_path, reference, decla
     else:
         shape.dim[1].dim_param = "unk__1"
     onnx.save(model, str(src))
-    assert stamp_onnx(str(src), str(dst), LINEAR)["n_modes"] == reference.n_modes
+    assert stamp_onnx(str(src), str(dst), LINEAR, allow_gain_mismatch=True)["n_modes"] == \
+        reference.n_modes
     image = np.random.default_rng(3).random((4, 64, 64), dtype=np.float32)
     np.testing.assert_allclose(load_reconstructor(dst).apply(image),
                                image.mean(axis=(1, 2)) @ w, rtol=1e-4)

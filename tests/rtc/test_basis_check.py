@@ -55,7 +55,9 @@ def test_a_network_built_elsewhere_and_stamped_runs_in_the_loop(rtcd_factory, as
     pooled_linear_net(tmp_path / "net.onnx", ref.n_modes, crop_size=ref.preprocess_params.crop_size,
                       weights=np.zeros((4, ref.n_modes), np.float32))
     good, bad = str(tmp_path / "good.onnx"), str(tmp_path / "bad.onnx")
-    stamp_onnx(str(tmp_path / "net.onnx"), good, assets["model"], m2c=m2c)
+    # a network of zeros: past the gain check against the linear model only when allowed
+    stamp_onnx(str(tmp_path / "net.onnx"), good, assets["model"], m2c=m2c,
+               allow_gain_mismatch=True)
     stamp_onnx(str(tmp_path / "net.onnx"), bad, assets["model"], m2c=m2c[::-1])
     with pytest.raises(ConfigError, match="a model of the loop's modes"):
         load_config(write_config(tmp_path / "bad.yaml", assets, reconstructor={"model": bad}))
@@ -90,7 +92,8 @@ def test_a_swap_that_outlasts_its_request_is_abandoned(rtcd_factory, assets, tmp
     ref = LinearModel.load(assets["model"])
     slow_net(tmp_path / "slow.onnx", ref.n_modes, crop_size=ref.preprocess_params.crop_size)
     slow = str(tmp_path / "slow_rtcd.onnx")
-    stamp_onnx(str(tmp_path / "slow.onnx"), slow, assets["model"], m2c=np.load(assets["m2c"]))
+    stamp_onnx(str(tmp_path / "slow.onnx"), slow, assets["model"], m2c=np.load(assets["m2c"]),
+               allow_gain_mismatch=True)   # its output is zeros
     d = rtcd_factory(write_config(tmp_path / "rtcd.yaml", assets))
     d.wait_running()
     with pytest.raises(protocol.CommandError, match="did not answer 'swap' in time") as e:
