@@ -22,7 +22,8 @@ import numpy as np
 
 from drivers.base import worth_logging
 from models.errors import ModelError
-from models.metadata import file_sha256, frame_shape_problem
+from models.metadata import frame_shape_problem
+from models.model_files import external_data_locations, model_sha256
 from models.onnx_backend import check_output, load_reconstructor
 from models.preprocess import Preprocessor, pupil_fluxes
 from streams import Reader, StreamError, StreamTimeout
@@ -73,11 +74,19 @@ class ReconstructorWorker(Worker):
         model, self.model_sha256 = self._load(rec["model"])
         loaded = self.spec.get("model_sha256")     # of the file the loop ran: a restart
         if loaded and self.model_sha256 != loaded:
+            try:
+                data = external_data_locations(rec["model"]) \
+                    if rec["model"].endswith(".onnx") else []
+            except OSError:
+                data = []
+            files = (f" or its external data file{'s' if len(data) > 1 else ''} "
+                     f"{', '.join(data)}" if data else "")
             raise ModelError(
-                f"{rec['model']}: changed on disk since the loop loaded it (sha256 "
+                f"{rec['model']}{files}: changed on disk since the loop loaded it (sha256 "
                 f"{loaded[:12]}..., now {(self.model_sha256 or 'unreadable')[:12]}...): not "
-                "run unchecked; put that file back and `rtcctl restart reconstructor`, or "
-                "restart rtcd to run the file as it is now")
+                f"run unchecked; put {'those files' if data else 'that file'} back and "
+                "`rtcctl restart reconstructor`, or restart rtcd to run the "
+                f"{'files' if data else 'file'} as {'they are' if data else 'it is'} now")
         self.reader = Reader.wait_for(self.names["input"], self.cfg["supervision"]["start_timeout_s"])
         self.reader.spin_s = self.spec["process"]["spin_us"] * 1e-6
         in_stream = self.reader.stream
@@ -118,11 +127,14 @@ class ReconstructorWorker(Worker):
 
     # ---------------------------------------------------------------- model handling
     def _load(self, path: str):
-        """The model of ``path`` and the sha256 of the file (a restarted process runs the
-        same file or none: it used to run whatever had been written there since)."""
+        """The model of ``path`` and the sha256 of its files (a restarted process runs the
+        same files or none: it used to run whatever had been written there since), the
+        external data files of an ONNX model among them (:func:`models.model_files.
+        model_sha256`: they change the model without changing the .onnx; a missing one
+        is a ModelError naming it)."""
         rec = self.cfg["reconstructor"]
         precision = rec["precision"] if path.endswith(".npz") else "float32"
-        sha = file_sha256(path)
+        sha = model_sha256(path)
         return load_reconstructor(path, providers=tuple(rec["providers"]), precision=precision,
                                   intra_op_threads=self.spec["process"]["threads"]), sha
 
