@@ -154,6 +154,31 @@ class CameraFrame:
     sequence: int | None = None
 
 
+FRAME_TIMEOUT_PERIODS = 3
+"""The camera process waits this many frame periods for a frame before it calls it a
+timeout (the OCAM2K delivers a frame 1-2 frame times after its exposure ends) ..."""
+FRAME_TIMEOUT_MARGIN_S = 0.05
+"""... plus this margin (the scheduler, the frame grabber's DMA), s ..."""
+FRAME_TIMEOUT_FLOOR_S = 0.1
+"""... and never less than this, s: at kHz rates a stalled camera is reported within a
+tenth of a second, as it was before the timeout followed the frame rate ..."""
+FRAME_TIMEOUT_CAP_S = 1.5
+"""... nor more than this, s: a read blocks the camera process's stop for that long, and
+the daemon kills a process that has not stopped 3 s after SIGTERM (at 1 frame/s, the
+slowest the OCAM2K takes, this is 1.5 frame periods)."""
+
+
+def frame_timeout_for(rate_hz: float | None) -> float:
+    """The longest wait for one frame of a camera running at ``rate_hz`` frames/s, s:
+    :data:`FRAME_TIMEOUT_PERIODS` periods plus :data:`FRAME_TIMEOUT_MARGIN_S`, within
+    :data:`FRAME_TIMEOUT_FLOOR_S` .. :data:`FRAME_TIMEOUT_CAP_S`; the cap when the rate
+    is not known (None)."""
+    if rate_hz is None or not rate_hz > 0:
+        return FRAME_TIMEOUT_CAP_S
+    wait = FRAME_TIMEOUT_PERIODS / float(rate_hz) + FRAME_TIMEOUT_MARGIN_S
+    return min(FRAME_TIMEOUT_CAP_S, max(FRAME_TIMEOUT_FLOOR_S, wait))
+
+
 class CameraDriver(abc.ABC):
     """A camera that delivers frames one at a time.
 
@@ -167,6 +192,14 @@ class CameraDriver(abc.ABC):
 
     shape: tuple[int, int]
     dtype: np.dtype
+
+    @property
+    def frame_timeout_s(self) -> float:
+        """The timeout the camera process gives each :meth:`read`, s: a few frame periods
+        of a driver that knows its frame rate (:func:`frame_timeout_for`), else
+        :data:`FRAME_TIMEOUT_FLOOR_S`. Read before every frame, so it follows a frame
+        rate changed at run time."""
+        return FRAME_TIMEOUT_FLOOR_S
 
     @abc.abstractmethod
     def open(self) -> None:

@@ -31,7 +31,8 @@ from typing import Callable
 
 import numpy as np
 
-from drivers.base import CameraDriver, CameraFrame, CameraTimeout, DriverError, missing_sdk
+from drivers.base import CameraDriver, CameraFrame, CameraTimeout, DriverError, \
+    frame_timeout_for, missing_sdk
 
 log = logging.getLogger(__name__)
 
@@ -542,6 +543,15 @@ class OCAM2KCamera(CameraDriver):
 
     # --- frames ---------------------------------------------------------
 
+    @property
+    def frame_timeout_s(self) -> float:
+        """A few frame periods at `fps` (:func:`drivers.base.frame_timeout_for`: 0.1 s at
+        kHz rates, 0.35 s at 10 frames/s, 1.5 s at 1 or 2), recomputed when `set_fps`
+        changes it; 1.5 s, the most, when `fps` is not known (the camera's own rate is
+        left). A fixed 0.1 s timed out every read of a camera run slower than 10
+        frames/s, as for an alignment."""
+        return frame_timeout_for(self.fps)
+
     def read(self, timeout_s: float) -> CameraFrame:
         """Block for the newest frame and descramble it.
 
@@ -574,7 +584,8 @@ class OCAM2KCamera(CameraDriver):
             self.timeouts_total += 1
             pdv.pdv_timeout_restart(1)
             raise CameraTimeout(
-                f"OCAM2K (EDT unit {self.unit} channel {self.channel}): no frame within {timeout_s} s"
+                f"OCAM2K (EDT unit {self.unit} channel {self.channel}): no frame within "
+                f"{timeout_s:.3g} s" + ("" if self.fps is None else f" at {self.fps} frames/s")
             )
         try:
             raw = np.frombuffer(data, dtype="<u2", count=self.raw_pixels)
@@ -587,7 +598,7 @@ class OCAM2KCamera(CameraDriver):
         if frame_number == self.counter.last:
             raise CameraTimeout(
                 f"OCAM2K (EDT unit {self.unit} channel {self.channel}): no new frame within "
-                f"{timeout_s} s (frame number {frame_number} again)"
+                f"{timeout_s:.3g} s (frame number {frame_number} again)"
             )
         image = np.empty(self.shape, dtype=self.dtype)
         self._descrambler.descramble(raw, image)
@@ -621,15 +632,16 @@ class OCAM2KCamera(CameraDriver):
         else:
             self._gaps_unlogged += 1
 
-    def capture_dark(self, n_frames: int, timeout_s: float = 1.0) -> np.ndarray:
+    def capture_dark(self, n_frames: int, timeout_s: float | None = None) -> np.ndarray:
         """Average `n_frames` frames (block the light first: the OCAM2K has no shutter).
 
         Parameters
         ----------
         n_frames : int
             Frames to average.
-        timeout_s : float
-            Timeout for each frame in seconds.
+        timeout_s : float, optional
+            Timeout for each frame in seconds; default `frame_timeout_s` (it was 1 s,
+            short of a frame at 1 frame/s).
 
         Returns
         -------
@@ -638,6 +650,8 @@ class OCAM2KCamera(CameraDriver):
         """
         if n_frames < 1:
             raise ValueError(f"n_frames must be at least 1, got {n_frames}")
+        if timeout_s is None:
+            timeout_s = self.frame_timeout_s
         total = np.zeros(self.shape, dtype=np.float64)
         for _ in range(n_frames):
             total += self.read(timeout_s).image
@@ -787,5 +801,6 @@ class OCAM2KCamera(CameraDriver):
             "frame_number_jumps": self.counter.resyncs,
             "repeated_frames": self.counter.repeats,
             "timeouts_total": self.timeouts_total,
+            "frame_timeout_s": self.frame_timeout_s,
             "last_frame_number": self.counter.last,
         }

@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from .base import CameraDriver, CameraFrame, DriverError
+from .base import CameraDriver, CameraFrame, DriverError, frame_timeout_for
 
 
 def load_cube(path: str) -> np.ndarray:
@@ -92,6 +92,11 @@ class ReplayCamera(CameraDriver):
         self.frame_number = 0
         self.late = 0
         self._next = None
+
+    @property
+    def frame_timeout_s(self) -> float:
+        """A few periods of the replay's rate (0.1 s from 60 Hz up)."""
+        return frame_timeout_for(1.0 / self.period_s)
 
     def open(self) -> None:
         self._next = time.perf_counter()

@@ -15,6 +15,7 @@ tests can check what the driver did and in which order.
 
 from __future__ import annotations
 
+import math
 import types
 
 import numpy as np
@@ -144,9 +145,16 @@ class FakePdvChannel:
         ``responder(command) -> str`` gives the camera's serial reply.
     """
 
-    def __init__(self, image_size, responder=None):
+    def __init__(self, image_size, responder=None, period_s=None):
         self.image_size = image_size
         self.responder = responder or (lambda command: "")
+        # a camera sending a frame every period_s on a simulated clock (no sleeping): a
+        # wait shorter than the time to the next queued frame times out. None: the queued
+        # frames are there at once
+        self.period_s = period_s
+        self.clock = 0.0
+        self._arrived = 0.0       # when the last frame arrived
+        self.timeout_ms = None
         self.calls = []
         self.commands = []
         self.frames = []          # queued (raw uint16 array, (sec, nsec))
@@ -172,6 +180,7 @@ class FakePdvChannel:
 
     def pdv_set_timeout(self, value):
         self.calls.append(("pdv_set_timeout", value))
+        self.timeout_ms = value
         return 0
 
     def pdv_start_images(self, count):
@@ -181,6 +190,16 @@ class FakePdvChannel:
         pass
 
     def pdv_wait_last_image_timed(self):
+        if self.frames and self.period_s is not None:
+            arrival = self._arrived + self.period_s
+            limit = math.inf if self.timeout_ms is None else self.timeout_ms / 1000
+            if arrival - self.clock > limit:      # the next frame comes after the timeout
+                self.clock += limit
+                self._timeouts += 1
+                if self._last is None:
+                    self._last = (np.zeros(self.image_size, dtype=np.uint8), (0, 0))
+                return self._last
+            self.clock = self._arrived = max(self.clock, arrival)
         if self.frames:
             raw, timep = self.frames.pop(0)
             self._last = (raw.view(np.uint8), timep)

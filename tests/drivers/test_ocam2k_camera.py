@@ -322,8 +322,9 @@ def test_the_camera_process_logs_frame_grabber_timeouts(rig, tmp_path, monkeypat
     finally:
         worker.teardown()
     lines = [r.getMessage() for r in caplog.records if r.name == "rtcd.camera"]
-    assert lines == ["OCAM2K (EDT unit 1 channel 0): no frame within 0.1 s (1 timeouts in a row)",
-                     "OCAM2K (EDT unit 1 channel 0): no frame within 0.1 s (10 timeouts in a "
+    # the rig's camera has no fps: its rate is not known, so the longest timeout
+    assert lines == ["OCAM2K (EDT unit 1 channel 0): no frame within 1.5 s (1 timeouts in a row)",
+                     "OCAM2K (EDT unit 1 channel 0): no frame within 1.5 s (10 timeouts in a "
                      "row)", "camera frames again after 12 timeouts"], lines
     assert worker.stalls == 12 and worker.frames == 1
 
@@ -398,3 +399,46 @@ def test_a_short_frame_grabber_buffer_is_a_driver_error(rig):
     camera.open()
     with pytest.raises(DriverError, match="200-byte buffer, a raw frame is 65472 bytes"):
         camera.read(0.01)
+
+
+def test_the_read_timeout_follows_the_frame_rate(rig, tmp_path, monkeypatch, caplog):
+    """A camera run at 5 frames/s (an alignment): the camera process's fixed 0.1 s timeout
+    timed out every read and logged it. It is a few frame periods of the configured rate,
+    and follows set_fps at run time."""
+    import logging
+    camera, channel, frame = rig
+    camera.fps = 5                      # as camera.ocam2k.fps: 5 sends it at open
+    channel.period_s = 0.2              # the camera's frames, on the channel's clock
+    worker, _ = _camera_process(rig, tmp_path, monkeypatch)
+    caplog.set_level(logging.INFO, logger="rtcd.camera")
+    try:
+        image = np.zeros((120, 120), np.uint16)
+        for number in range(1, 6):
+            frame(image, number)
+        for _ in range(5):
+            worker.step()
+        assert worker.frames == 5 and worker.stalls == 0 and camera.timeouts_total == 0
+        assert ("pdv_set_timeout", 650) in channel.calls        # 3 periods + 0.05 s
+        assert camera.status()["frame_timeout_s"] == pytest.approx(0.65)
+        worker.step()                       # the camera stops: one timeout, named
+        assert worker.stalls == 1
+        assert "no frame within 0.65 s at 5 frames/s (1 timeouts in a row)" in caplog.text
+        camera.set_fps(2000)                # back to the loop's rate: a tenth of a second
+        channel.period_s = 1 / 2000
+        frame(image, 6)
+        worker.step()
+        assert [c for c in channel.calls if c[0] == "pdv_set_timeout"][-1] == \
+            ("pdv_set_timeout", 100)
+        assert worker.frames == 6 and camera.frame_timeout_s == pytest.approx(0.1)
+    finally:
+        worker.teardown()
+
+
+@pytest.mark.parametrize("fps, timeout_s", [(None, 1.5), (1, 1.5), (10, 0.35), (30, 0.15),
+                                            (100, 0.1), (3620, 0.1)])
+def test_the_frame_timeout_for_each_rate(tmp_path, fps, timeout_s):
+    """Three periods plus 0.05 s, at least 0.1 s (a stalled loop camera is reported as
+    soon as before), at most 1.5 s (a read holds the process's stop that long); the
+    most when the rate is the camera's own, not known."""
+    camera = OCAM2KCamera(descrambling_file=tmp_path / "t", binning=2, fps=fps)
+    assert camera.frame_timeout_s == pytest.approx(timeout_s)

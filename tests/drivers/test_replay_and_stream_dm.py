@@ -30,6 +30,14 @@ def test_a_replay_cube_that_fits_plays_unchanged():
     assert floats.cube.dtype == np.float32
 
 
+def test_a_slow_replay_is_read_with_a_timeout_of_its_rate():
+    """A replay at 5 Hz: every 0.1 s read of the camera process timed out, as for a slow
+    OCAM2K; the timeout is a few of its periods (0.1 s from 60 Hz up)."""
+    cube = np.zeros((2, 4, 4), np.uint16)
+    assert ReplayCamera(cube, 5.0).frame_timeout_s == pytest.approx(0.65)
+    assert ReplayCamera(cube, 100.0).frame_timeout_s == pytest.approx(0.1)
+
+
 def test_a_stream_dm_refuses_an_integer_target(tmp_path):
     s = Stream.create("foreign_dm", (2, 2), np.uint16, directory=tmp_path)
     try:
