@@ -45,7 +45,7 @@ from models.metadata import mode_description
 from models.preprocess import (PreprocessParams, Preprocessor, make_crop_centres,
                                pupil_fluxes, pupil_mask_from_images, suggest_norm_constant,
                                tip_tilt_signals)
-from streams import Reader, Stream
+from streams import Reader, Stream, pid_alive
 
 from .control import woofer_ramps
 from .procs.dm import CLIPPED_KEYWORD
@@ -124,6 +124,18 @@ def test_channel_busy(path) -> bool:
         os.close(fd)
 
 
+FAILING_CLEAR_WAIT_S = 1.0
+"""How long a job stopping on an error waits for live combiners to take the zeros on the
+test channels, s (they take a poke within milliseconds): the job's own timeout (10 s) came
+on top of the camera's, so a job whose daemon had died took 20 s to fail."""
+
+
+class CombinerGone(TimeoutError):
+    """The DM process that would send a test channel's shape to the mirror is not running
+    (the daemon died or stopped): raised at once, not after the timeout; a TimeoutError
+    for the callers that handle the combiner's timeout."""
+
+
 class Poker:
     """Applies shapes on DM test channels and collects the camera's answer."""
 
@@ -159,16 +171,30 @@ class Poker:
         self._wait_taken([(ch, src, cnt)], "the poke on {}")
         return int(src.keywords.get(CLIPPED_KEYWORD, 0))
 
-    def _wait_taken(self, pokes: list, what: str) -> None:
+    def _wait_taken(self, pokes: list, what: str, timeout_s: float | None = None) -> None:
         """Wait until each ``(channel, its disp_src, cnt0 written)`` is in its combiner's
         sum; TimeoutError naming ``what`` (formatted with the channel's name) after
-        ``timeout_s`` for them all."""
-        end = time.monotonic() + self.timeout_s
+        ``timeout_s`` (default the Poker's) for them all. A channel whose combiner is not
+        running (the process that made its disp_src is gone) is not waited for: after the
+        live ones, CombinerGone naming it."""
+        end = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
+        gone = []
         for ch, src, cnt in pokes:
+            check_owner = 0.0           # whether its process runs: at once, then every 10 ms
             while int(src.data[self.channel]) < cnt:
-                if time.monotonic() > end:
+                now = time.monotonic()
+                if now >= check_owner:
+                    pid = _gone_owner(src)
+                    if pid is not None:
+                        gone.append(f"{what.format(ch.name)}: its DM process (pid {pid}, "
+                                    f"which made {src.name}) is not running")
+                        break
+                    check_owner = now + 0.01
+                if now > end:
                     raise TimeoutError(f"the DM combiner did not take {what.format(ch.name)}")
                 time.sleep(50e-6)
+        if gone:
+            raise CombinerGone("the DM combiner did not take " + "; nor ".join(gone))
 
     def measure(self, tweeter_um=None, woofer_um=None) -> np.ndarray:
         """Mean camera frame (float64) with these test-channel shapes applied."""
@@ -190,13 +216,15 @@ class Poker:
         self.frames_used += self.settle + self.average
         return self.frame / self.average
 
-    def clear(self) -> None:
-        """Zero both test channels, then wait for the combiners to send them (both are
-        written first: with the daemon dead, the tweeter's wait used to time out with the
-        woofer's poke still on its channel)."""
+    def clear(self, timeout_s: float | None = None) -> None:
+        """Zero both test channels, then wait (up to ``timeout_s``, default the Poker's)
+        for the combiners that run to send them (both are written first: with the daemon
+        dead, the tweeter's wait used to time out with the woofer's poke still on its
+        channel)."""
         pokes = [(ch, src, ch.write(np.zeros(ch.shape, np.float32)))
                  for ch, src in ((self.t_ch, self.t_src), (self.w_ch, self.w_src))]
-        self._wait_taken(pokes, "the zeros on {} (no rtcd running?); the channel holds them")
+        self._wait_taken(pokes, "the zeros on {} (no rtcd running?); the channel holds them",
+                         timeout_s)
         self.clipped = 0
 
     def __enter__(self) -> "Poker":
@@ -210,9 +238,12 @@ class Poker:
         """Zero the test channels and let go of the streams. With ``failing`` (the job is
         stopping on an error), a combiner that does not take the zeros is a warning, not
         an error: the error that stopped the job (the camera's frames stopped: the daemon
-        died) is the one to tell, and it was replaced by this one after 10 s more."""
+        died) is the one to tell, and it was replaced by this one after 10 s more. The
+        zeros are then waited for :data:`FAILING_CLEAR_WAIT_S` at most, and not at all on
+        a combiner whose process is gone, so the job fails within about the camera's
+        timeout (it took both timeouts, 20 s)."""
         try:
-            self.clear()
+            self.clear(min(self.timeout_s, FAILING_CLEAR_WAIT_S) if failing else None)
         except TimeoutError as exc:
             if not failing:
                 raise
@@ -221,6 +252,13 @@ class Poker:
             self.cam.close()
             for s in (self.t_ch, self.w_ch, self.t_src, self.w_src):
                 s.close()
+
+
+def _gone_owner(stream: Stream) -> int | None:
+    """The pid of the process that made ``stream`` (its header's ownerPID) when that
+    process no longer runs; None when it runs or is not recorded."""
+    pid = int(stream.header["ownerPID"])
+    return pid if pid > 0 and not pid_alive(pid) else None
 
 
 def calibrate(out_dir: str, n_modes: int = 1000, amplitude_nm: float = 20.0, settle: int = 2,

@@ -404,7 +404,53 @@ def test_rtcd_dataset_and_calibrate_refuse_an_out_that_is_a_file(tmp_path):
         assert r.returncode == 2 and "exists and is not a folder" in r.stderr, r.stderr
 
 
-def test_rtcctl_settle_waits_out_the_cameras_delay(shm_dir):
+def _dead_pid() -> int:
+    """The pid of a process that has exited (and been reaped)."""
+    p = subprocess.Popen(["true"])
+    p.wait()
+    return p.pid
+
+
+def test_a_job_stopping_on_an_error_waits_for_the_zeros_a_second_at_most(shm_dir, capsys,
+                                                                         monkeypatch):
+    """Combiners whose processes run but which do not take the zeros (stuck): a job
+    stopping on an error waited the whole timeout (10 s) for them after the camera's;
+    at most FAILING_CLEAR_WAIT_S now. Whose process is gone: not waited for at all, and
+    a job's own clear says so at once."""
+    import rtc.calibrate as calibrate
+    from rtc.calibrate import CombinerGone, Poker
+    from streams import Stream
+    cam = Stream.create("camwfs", (2, 2), np.float32)
+    cam.write(np.zeros((2, 2), np.float32))
+    made = [Stream.create(f"{n}disp02", (2, 2), np.float32) for n in ("dm01", "dm00")] + \
+        [Stream.create(f"{n}disp_src", (12,), np.uint64) for n in ("dm01", "dm00")]
+    monkeypatch.setattr(calibrate, "FAILING_CLEAR_WAIT_S", 0.05)
+    try:
+        poker = Poker("camwfs", "dm01", "dm00", timeout_s=10)
+        made[0].write(np.ones((2, 2), np.float32))
+        t0 = time.monotonic()
+        poker.close(failing=True)
+        assert time.monotonic() - t0 < 2
+        assert "warning: the DM combiner did not take the zeros on dm01disp02" in \
+            capsys.readouterr().err
+        assert not made[0].data.any()
+        dead = _dead_pid()
+        for src in made[2:]:
+            src.header["ownerPID"] = dead
+        poker = Poker("camwfs", "dm01", "dm00", timeout_s=10)
+        t0 = time.monotonic()
+        with pytest.raises(CombinerGone, match=r"the zeros on dm01disp02 .*its DM process "
+                                               rf"\(pid {dead}, which made dm01disp_src\) is "
+                                               r"not running; nor the zeros on dm00disp02"):
+            poker.clear()
+        assert time.monotonic() - t0 < 2
+        poker.close(failing=True)
+    finally:
+        for s in (cam, *made):
+            s.close()
+
+
+def test_rtcctl_settle_waits_out_the_cameras_delay(shm_dir, capsys):
     """A frame reaches the stream 1-2 frame times after its exposure ends (OCAM2K behind
     the EDT grabber): with rtcctl's default --settle every frame used was exposed wholly
     after its screen reached the mirror (the old default, 1, used a frame exposed mostly
@@ -458,19 +504,34 @@ def test_rtcctl_settle_waits_out_the_cameras_delay(shm_dir):
             assert mixed == 0, (job, n, mixed)
         # the daemon dies mid-job: the error told is the camera's (it was the zeroing's,
         # "the DM combiner did not take the poke", 10 s later), and both channels are
-        # zeroed (the woofer's kept its poke: the tweeter's wait raised first)
+        # zeroed (the woofer's kept its poke: the tweeter's wait raised first). The job
+        # fails within the camera's timeout: the zeros are not waited for, the DM
+        # processes (which made the disp_src streams) having stopped with the daemon (it
+        # took the camera's timeout and then the zeroing's: 20 s)
         from streams import StreamTimeout
-        poker = Poker("camwfs", "dm01", "dm00", settle=1, timeout_s=0.3)
+        poker = Poker("camwfs", "dm01", "dm00", settle=1, timeout_s=0.5)
         poker.measure(woofer_um=np.ones((2, 2)))
         stop.set()
         th.join(5)
-        with pytest.raises(StreamTimeout):
+        dead = _dead_pid()
+        for src in srcs.values():
+            src.header["ownerPID"] = dead
+        capsys.readouterr()
+        t0 = time.monotonic()
+        with pytest.raises(StreamTimeout, match=r"camwfs.*no new frame within 0\.5 s"):
             try:
                 poker.measure()
             except BaseException:
                 poker.close(failing=True)
                 raise
+        took = time.monotonic() - t0
         assert not chans["dm00"].data.any() and not chans["dm01"].data.any()
+        assert took < 0.8, took           # one timeout of 0.5 s (two before: 1.0 s)
+        warning = capsys.readouterr().err
+        for n in ("dm01", "dm00"):
+            assert f"the zeros on {n}disp02" in warning and \
+                f"its DM process (pid {dead}, which made {n}disp_src) is not running" in \
+                warning, warning
     finally:
         stop.set()
         th.join(5)
