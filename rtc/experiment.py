@@ -58,6 +58,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from models.metadata import file_sha256
+from models.model_files import model_sha256
 
 from .cli import Parser
 from .launch import start as start_daemon
@@ -784,7 +785,7 @@ def run_signature(model: str, iterations: int, open_iterations: int, settings, c
     does not silently reuse the runs of the old one. (``close_at_frame`` 0,
     the closing of earlier versions, leaves the signature as it was.)
     """
-    sig = {"model": model, "model_sha256": file_sha256(model),
+    sig = {"model": model, "model_sha256": model_sha256(model),   # with external data
            "iterations": iterations, "open": open_iterations, "settings": settings,
            "config": os.path.abspath(config), "config_sha256": file_sha256(config)}
     if close_at_frame:

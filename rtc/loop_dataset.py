@@ -460,7 +460,9 @@ def main(argv=None) -> int:
 
 def _main(args) -> int:
     from .dataset import bench_optics, dataset_geometry
-    from .experiment import file_sha256, load_job
+    from models.model_files import model_sha256
+
+    from .experiment import load_job
     job = load_job("rtcd loop-dataset", args, check_arguments)
     if isinstance(job, int):
         return job
@@ -475,7 +477,7 @@ def _main(args) -> int:
     flux = photons_per_frame(sim.get("magnitude", 0.0), args.nd, cfg["camera"]["rate_hz"])
     m2c = np.load(cfg["controller"]["m2c"])
     geometry = dataset_geometry(cfg["camera"]["shape"], int(m2c.shape[0]), 1600, m2c)
-    model_sha = file_sha256(args.reconstructor)
+    model_sha = model_sha256(args.reconstructor)     # an ONNX model's external data too
     bench = bench_optics(cfg)
     conditions = [run_condition(r, args, model_sha, bench) for r in runs]
     try:

@@ -86,3 +86,20 @@ def test_external_data_files_are_found_and_hashed(tmp_path):
                                          r"'shared\.onnx\.data' \(.*shared\.onnx\.data\) "
                                          "is missing"):
         model_sha256(path2)
+
+
+def test_an_experiments_cached_runs_are_not_reused_for_other_external_data(tmp_path):
+    """`rtcd experiment --resume` (and `rtcd loop-dataset`'s resume) identified a model by
+    its .onnx file alone: new weights in its .data file reused the old weights' runs."""
+    from rtc.experiment import run_signature
+    path = tmp_path / "net.onnx"
+    onnx.save(_model(), str(path), save_as_external_data=True, location="net.onnx.data",
+              size_threshold=0)
+    config = tmp_path / "c.yaml"
+    config.write_text("x: 1\n")
+    before = run_signature(str(path), 100, 10, {}, str(config))
+    data = tmp_path / "net.onnx.data"
+    weights = bytearray(data.read_bytes())
+    weights[0] ^= 1
+    data.write_bytes(bytes(weights))
+    assert run_signature(str(path), 100, 10, {}, str(config)) != before
