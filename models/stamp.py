@@ -134,11 +134,15 @@ def _modes(src: str, what: str, like: str, reference, n_modes: int, m2c, basis) 
 
 
 def stamp_linear(src: str, dst: str, like: str, *, m2c: np.ndarray | None = None,
-                 basis: str | None = None, extra: dict | None = None) -> dict:
+                 basis: str | None = None, extra: dict | None = None,
+                 allow_gain_mismatch: bool = False) -> dict:
     """Write ``dst`` (.npz): the reconstruction matrix of ``src`` (.npy, nm of each mode per
     unit of normalised intensity, one row per valid pixel of ``like``, a linear model of
     the loop) with ``like``'s reference frame, valid pixels, preprocessing and modes (or
-    ``m2c``'s). Raises ModelError naming what does not fit; nothing is written then."""
+    ``m2c``'s). Its gain is checked against ``like``'s as a network's is
+    (:func:`measure_gain`; a matrix in um for nm is refused unless
+    ``allow_gain_mismatch``). Raises ModelError naming what does not fit; nothing is
+    written then."""
     from rtc.config import ConfigError, _load_npy
 
     from .linear import LinearModel
@@ -173,9 +177,11 @@ def stamp_linear(src: str, dst: str, like: str, *, m2c: np.ndarray | None = None
                              "metadata_like": os.path.basename(like), "created": utc_now()})
     except ValueError as exc:
         raise ModelError(f"{src}: {exc} (nothing written to {dst})") from None
+    gain = _checked_gain(model, reference, modes, src, like, allow_gain_mismatch)
     model.save(dst)
     return {"out": dst, "n_modes": model.n_modes, "n_valid_pixels": n_valid,
-            "basis": modes.get("basis"), "fingerprint": "m2c_fingerprint" in modes}
+            "basis": modes.get("basis"), "fingerprint": "m2c_fingerprint" in modes,
+            **_gain_summary(gain)}
 
 
 MAX_FLAT_WAVEFRONT_NM = 50.0
@@ -362,17 +368,7 @@ def stamp_onnx(src: str, dst: str, like: str, *, m2c: np.ndarray | None = None,
                 f"few nm there, over {MAX_FLAT_WAVEFRONT_NM:g} is refused): its output is not "
                 "nm of wavefront in these modes, or it was made for other optics; "
                 "--allow-large-flat-output writes it anyway")
-        gain, gain_check = None, _gain_check_skipped(reference, modes)
-        if gain_check is None:
-            gain = measure_gain(stamped, reference)
-            g = gain["gain"]
-            if not MIN_GAIN <= g <= MAX_GAIN and not allow_gain_mismatch:
-                raise ModelError(
-                    f"{src}: answers small known wavefronts with {g:.3g} times the response "
-                    f"of {like} (the images its calibration implies for {gain['rms_nm']:g} nm "
-                    f"RMS in its lowest {gain['modes']} modes; networks in nm of wavefront "
-                    f"read 0.5-1 there, outside {MIN_GAIN:g}-{MAX_GAIN:g} is refused): "
-                    f"{_gain_cause(g)}; --allow-gain-mismatch writes it anyway")
+        gain = _checked_gain(stamped, reference, modes, src, like, allow_gain_mismatch)
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)   # as an ordinary new file (mkstemp's is 0600)
@@ -386,9 +382,34 @@ def stamp_onnx(src: str, dst: str, like: str, *, m2c: np.ndarray | None = None,
             "basis": modes.get("basis"), "fingerprint": "m2c_fingerprint" in modes,
             "replaced_rtcd_keys": replaced,
             "flat_image_output_rms_nm": float(np.sqrt(np.mean(out.astype(np.float64) ** 2))),
-            "flat_image_wavefront_rms_nm": flat_nm,
-            "gain_vs_like": None if gain is None else gain["gain"],
-            "gain_check": gain if gain is not None else {"skipped": gain_check}}
+            "flat_image_wavefront_rms_nm": flat_nm, **_gain_summary(gain)}
+
+
+def _checked_gain(model, reference, modes: dict, src: str, like: str,
+                  allow_gain_mismatch: bool):
+    """:func:`measure_gain` of ``model`` (a network or a matrix stamped from ``src``)
+    against ``like``, a ModelError when outside :data:`MIN_GAIN`-:data:`MAX_GAIN` (unless
+    ``allow_gain_mismatch``); the reason as a string when the check cannot be made."""
+    skipped = _gain_check_skipped(reference, modes)
+    if skipped is not None:
+        return skipped
+    gain = measure_gain(model, reference)
+    g = gain["gain"]
+    if not MIN_GAIN <= g <= MAX_GAIN and not allow_gain_mismatch:
+        raise ModelError(
+            f"{src}: answers small known wavefronts with {g:.3g} times the response "
+            f"of {like} (the images its calibration implies for {gain['rms_nm']:g} nm "
+            f"RMS in its lowest {gain['modes']} modes; reconstructors in nm of wavefront "
+            f"read 0.5-1 there, outside {MIN_GAIN:g}-{MAX_GAIN:g} is refused): "
+            f"{_gain_cause(g)}; --allow-gain-mismatch writes it anyway")
+    return gain
+
+
+def _gain_summary(gain) -> dict:
+    """The summary's ``gain_vs_like`` and ``gain_check`` (the measurement, or why skipped)."""
+    if isinstance(gain, str):
+        return {"gain_vs_like": None, "gain_check": {"skipped": gain}}
+    return {"gain_vs_like": gain["gain"], "gain_check": gain}
 
 
 def _gain_check_skipped(reference, modes: dict) -> str | None:
@@ -439,10 +460,8 @@ def main(argv=None) -> int:
     if not args.dst.endswith(".npz" if matrix else ".onnx"):
         p.error(f"{args.dst}: the output must be an " + (".npz file (a linear model) for a "
                                                          "matrix" if matrix else ".onnx file"))
-    if matrix and (args.training_flux_photons is not None or args.allow_large_flat_output
-                   or args.allow_gain_mismatch):
-        p.error("--training-flux-photons, --allow-large-flat-output and "
-                "--allow-gain-mismatch are for a network")
+    if matrix and (args.training_flux_photons is not None or args.allow_large_flat_output):
+        p.error("--training-flux-photons and --allow-large-flat-output are for a network")
     extra = None
     if args.extra:
         def no_constant(name):
@@ -466,7 +485,8 @@ def main(argv=None) -> int:
             p.error(f"--m2c {args.m2c}: {exc.expected}")
     if matrix:
         print(json.dumps(stamp_linear(args.src, args.dst, args.like, m2c=m2c, basis=args.basis,
-                                      extra=extra)))
+                                      extra=extra,
+                                      allow_gain_mismatch=args.allow_gain_mismatch)))
         return 0
     print(json.dumps(stamp_onnx(args.src, args.dst, args.like, m2c=m2c, basis=args.basis,
                                 training_flux_photons=args.training_flux_photons,

@@ -119,8 +119,8 @@ def test_the_command_line(tmp_path, capsys):
     from models.stamp import main
     with pytest.raises(SystemExit) as e:    # a usage error: no need of a process
         main([str(tmp_path / "R.npy"), str(tmp_path / "o.npz"), "--like", LINEAR,
-              "--allow-gain-mismatch"])
-    assert e.value.code == 2 and "--allow-gain-mismatch are for a network" in \
+              "--allow-large-flat-output"])
+    assert e.value.code == 2 and "--allow-large-flat-output are for a network" in \
         capsys.readouterr().err
 
 
@@ -235,8 +235,9 @@ def test_a_matrix_of_one_s_own_calibration_becomes_a_linear_model(tmp_path, refe
     n_valid, n_modes = reference.n_valid_pixels, reference.n_modes
     R = np.random.default_rng(4).standard_normal((n_valid, n_modes)).astype(np.float32)
     src, dst = tmp_path / "R.npy", tmp_path / "mine.npz"
-    np.save(src, R)
-    assert stamp_linear(str(src), str(dst), LINEAR)["n_modes"] == n_modes
+    np.save(src, R)     # no reconstructor of the loop's modes: only with the override
+    assert stamp_linear(str(src), str(dst), LINEAR,
+                        allow_gain_mismatch=True)["n_modes"] == n_modes
     model = load_reconstructor(dst)
     assert model.kind == "linear" and model.modes == reference.modes
     image = reference.reference * 1.01
@@ -255,3 +256,23 @@ def test_a_matrix_of_one_s_own_calibration_becomes_a_linear_model(tmp_path, refe
     r = subprocess.run([sys.executable, "-m", "models.stamp", str(src), str(tmp_path / "o.onnx"),
                         "--like", LINEAR], capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert r.returncode == 2 and "must be an .npz file" in r.stderr
+
+
+def test_a_matrix_in_other_units_is_refused_by_its_gain(tmp_path, reference):
+    """A matrix of one's own in um instead of nm was stamped and run (its outputs 1000
+    times too small): the network's gain check applies to matrices too."""
+    from models.stamp import stamp_linear
+    src, dst = tmp_path / "R.npy", tmp_path / "mine.npz"
+    np.save(src, np.asarray(reference.R) * 0.9)
+    got = stamp_linear(str(src), str(dst), LINEAR)
+    assert got["gain_vs_like"] == pytest.approx(0.9, rel=1e-3)
+    dst.unlink()
+    np.save(src, np.asarray(reference.R) * 1e-3)
+    with pytest.raises(ModelError, match=r"0\.001 times the response.*um instead of nm"):
+        stamp_linear(str(src), str(dst), LINEAR)
+    assert not dst.exists()
+    r = subprocess.run([sys.executable, "-m", "models.stamp", str(src), str(dst), "--like",
+                        LINEAR, "--allow-gain-mismatch"], capture_output=True, text=True,
+                       timeout=60, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["gain_vs_like"] == pytest.approx(1e-3, rel=1e-3)
