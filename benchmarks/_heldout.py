@@ -33,14 +33,13 @@ def predict_frames(model, name: str, data, indices, prog: str):
     """Reconstructions (N, n_modes) by ``model`` (file ``name``) of the dataset frames
     ``indices``, each preprocessed as the model says, or ``None`` after printing,
     prefixed with ``prog``, that its modes do not match the data's."""
-    from models.evaluate import images_of, predict
-    from models.preprocess import Preprocessor
+    from models.evaluate import images_of, predict, preprocessor_for
     if model.n_modes != data.n_modes:
         print(f"{prog}: {name} has {model.n_modes} modes, the data {data.n_modes}",
               file=sys.stderr)
         return None
-    return predict(model, images_of(data, indices, Preprocessor(model.preprocess_params,
-                                                                data.frame_shape)))
+    # with the set's dark where it has one, as the loop subtracts the camera's own
+    return predict(model, images_of(data, indices, preprocessor_for(model, data)))
 
 
 def large_screen_split(data, threshold_nm: float, n_test: int, seed: int, min_train: int = 1):

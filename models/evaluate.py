@@ -58,6 +58,38 @@ def predict(model, images: np.ndarray, batch: int = 256) -> np.ndarray:
     return out
 
 
+def preprocessor_for(model, data) -> Preprocessor:
+    """The Preprocessor a model runs with on ``data``'s frames: its own, but with the
+    dark the set was recorded against where the set has one (an instrument's set,
+    ``rtcctl dataset``), as the loop subtracts the camera's dark of its night
+    (``reconstructor.dark``) in place of the one the model carries; a set without a
+    dark (the simulated bench's) keeps the model's preprocessing as it is."""
+    params = model.preprocess_params
+    dark = getattr(data, "dark", None)
+    if dark is not None:
+        params = params.replace(dark=dark)
+    return Preprocessor(params, data.frame_shape)
+
+
+def dark_difference(model, data) -> str | None:
+    """Words for a model whose dark is not the one ``data`` was recorded against (None
+    when both agree or neither has one): its figures there are those of frames less
+    the set's dark (:func:`preprocessor_for`), or, for a set without a dark, of raw
+    frames less the model's."""
+    mine, theirs = model.preprocess_params.dark, getattr(data, "dark", None)
+    if mine is None and theirs is None:
+        return None
+    if mine is not None and theirs is not None and np.shape(mine) == np.shape(theirs) \
+            and np.array_equal(np.asarray(mine, np.float32), np.asarray(theirs, np.float32)):
+        return None
+    if theirs is None:
+        return ("it carries a dark and the set was recorded without one: its raw frames "
+                "less the model's dark")
+    if mine is None:
+        return "it carries no dark: the set's frames less the set's dark"
+    return "it carries another dark than the set's: the set's frames less the set's dark"
+
+
 def held_out_sample(data: ChunkedDataset, n: int, seed: int, split_seed: int = 0) -> np.ndarray:
     """Sorted indices of ``n`` frames drawn at random (``seed``) from the test split
     (all of it when it holds fewer): the held-out frames of the benchmarks."""
@@ -191,7 +223,7 @@ def evaluate(data_dir: str, models: dict, out_dir: str, n_test: int | None = Non
     inp = np.linalg.norm(y[test], axis=1)
     inp_s = np.linalg.norm(y[sweep], axis=1)
     loaded = {k: load_reconstructor(p) for k, p in models.items()}
-    optics_warnings = {}
+    optics_warnings, dark_warnings = {}, {}
     faint = {k: load_reconstructor(p) for k, p in (faint_models or {}).items()}
     # each file checked (a dict of both lost the bright model of a name both have)
     checked = [(k, m, models[k]) for k, m in loaded.items()] + \
@@ -204,6 +236,10 @@ def evaluate(data_dir: str, models: dict, out_dir: str, n_test: int | None = Non
                                       data.frame_shape, data.geometry)
         if problem:
             raise ValueError(f"{path}: not a model of {data_dir}: {problem}")
+        dark = dark_difference(m, data)
+        if dark:        # figures of a model on frames of another camera dark: say so
+            dark_warnings[k] = dark
+            print(f"models.evaluate: warning: {path} on {data_dir}: {dark}", file=sys.stderr)
         differ = model_optics_differences(m.metadata.get("training_optics"), data.optics)
         if differ:      # figures of a model on optics it was not made for: say so
             optics_warnings[k] = differ
@@ -219,7 +255,7 @@ def evaluate(data_dir: str, models: dict, out_dir: str, n_test: int | None = Non
               "curves": {}, "curves_magnitude_8": {}}
     flux = float(np.mean(data.flux))
     for name, model in loaded.items():
-        pre = Preprocessor(model.preprocess_params, data.frame_shape)
+        pre = preprocessor_for(model, data)
         pred = predict(model, images_of(data, test, pre))
         res = np.linalg.norm(pred - y[test], axis=1)
         c = curve(inp, res)
@@ -227,7 +263,7 @@ def evaluate(data_dir: str, models: dict, out_dir: str, n_test: int | None = Non
         report.setdefault("modal_gain", {})[name] = gain_curve(inp, pred, y[test])
         report[name] = summarise(c)
     for name, model in faint.items():      # the faint models at the training flux too
-        pre = Preprocessor(model.preprocess_params, data.frame_shape)
+        pre = preprocessor_for(model, data)
         pred = predict(model, images_of(data, test, pre))
         c = curve(inp, np.linalg.norm(pred - y[test], axis=1))
         report["curves"][f"{name}_faint"] = c
@@ -235,7 +271,7 @@ def evaluate(data_dir: str, models: dict, out_dir: str, n_test: int | None = Non
     # at I = 8: the faint model of each kind where given, the bright one otherwise
     for name in loaded:
         model = faint.get(name, loaded[name])
-        pre = Preprocessor(model.preprocess_params, data.frame_shape)
+        pre = preprocessor_for(model, data)
         pred = predict(model, images_of(data, sweep, pre, faint_magnitude, seed=8))
         c = curve(inp_s, np.linalg.norm(pred - y[sweep], axis=1))
         report["curves_magnitude_8"][name] = {**c, "model": "faint" if name in faint else
@@ -245,7 +281,7 @@ def evaluate(data_dir: str, models: dict, out_dir: str, n_test: int | None = Non
     for k, m in faint.items():
         every[f"{k}_faint"] = m
     for name, model in every.items():
-        pre = Preprocessor(model.preprocess_params, data.frame_shape)
+        pre = preprocessor_for(model, data)
         limits = {}
         for mag in magnitudes:
             pred = predict(model, images_of(data, sweep, pre, float(mag), seed=1))
@@ -257,6 +293,8 @@ def evaluate(data_dir: str, models: dict, out_dir: str, n_test: int | None = Non
                                    for m in magnitudes}
     if optics_warnings:
         report["trained_on_other_optics"] = optics_warnings
+    if dark_warnings:
+        report["other_dark"] = dark_warnings
     report["seconds"] = round(time.monotonic() - t0, 1)
     with open(os.path.join(out_dir, "report.json"), "w") as f:
         json.dump(report, f, indent=1)

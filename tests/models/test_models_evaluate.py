@@ -251,3 +251,33 @@ def test_the_inference_benchmark_refuses_a_model_of_the_wrong_kind(tmp_path, cap
         assert exc.value.code == 2 and words in capsys.readouterr().err
     assert bench.main(["--linear", str(tmp_path / "none.npz")]) == 1
     assert "none.npz" in capsys.readouterr().err
+
+
+def test_a_model_is_scored_on_an_instrument_set_with_the_sets_dark(tmp_path, capsys):
+    """A model scored on raw frames recorded against another dark (another night's bias)
+    subtracted its own and gave the figures of inputs the loop never sees: the set's dark
+    is used, as the loop uses the camera's dark of its night, and the difference is said."""
+    from models.onnx_backend import load_reconstructor
+    from models_synthetic import write_instrument_dataset
+    a, b, clean = tmp_path / "a", tmp_path / "b", tmp_path / "clean"
+    write_instrument_dataset(str(a), 600, 300.0, n_modes=6, chunk=200, seed=3)
+    write_instrument_dataset(str(b), 600, 340.0, n_modes=6, chunk=200, seed=3)
+    write_dataset(str(clean), 600, n_modes=6, chunk=200, seed=3)     # no bias, no dark
+    model = str(tmp_path / "linear.npz")
+    assert fit_linear(["--data", str(a), "--out", model, "--max-rms-nm", "20"]) == 0
+    assert load_reconstructor(model).preprocess_params.dark is not None
+    capsys.readouterr()
+    rep_a = ev.evaluate(str(a), {"linear": model}, str(tmp_path / "ra"), n_sweep=50,
+                        magnitudes=[0])
+    assert "other_dark" not in rep_a and "warning" not in capsys.readouterr().err
+    rep_b = ev.evaluate(str(b), {"linear": model}, str(tmp_path / "rb"), n_sweep=50,
+                        magnitudes=[0])
+    assert rep_b["other_dark"] == {"linear": "it carries another dark than the set's: the "
+                                             "set's frames less the set's dark"}
+    assert "warning" in capsys.readouterr().err
+    # the same frames less their own bias: the same figures as on the set of its own dark
+    np.testing.assert_allclose(rep_b["curves"]["linear"]["residual_mean_nm"],
+                               rep_a["curves"]["linear"]["residual_mean_nm"], rtol=1e-4)
+    from models.dataset import ChunkedDataset
+    assert "recorded without one" in ev.dark_difference(load_reconstructor(model),
+                                                        ChunkedDataset(str(clean)))
