@@ -90,6 +90,24 @@ def parse_blocks(spec: str, n_modes: int):
     return g
 
 
+def _setup_line(setup: dict) -> str:
+    """One line of the daemon's ``setup``: the dark the loop subtracts, the camera's
+    settings as its driver reports them and each DM's flat (unknown ones left out)."""
+    dark = setup.get("dark") or {}
+    cam = setup.get("camera") or {}
+    parts = [f"dark {dark.get('path') or 'none'}"]
+    for key, words in (("frame_rate_hz", "{} frames/s"), ("em_gain", "EM gain {}"),
+                       ("binning", "binning {}"), ("photons_per_count", "{} photons/count")):
+        if cam.get(key) is not None:
+            parts.append(words.format(cam[key]))
+    if cam.get("photons_per_count") is None and cam.get("driver") not in (None, "sim"):
+        parts.append("photons/count not set (camera.photons_per_count)")
+    flats = setup.get("flats") or {}
+    parts.append("flats " + ", ".join(f"{which} {(f or {}).get('path') or 'none'}"
+                                      for which, f in flats.items()))
+    return "setup: " + "  ".join(parts)
+
+
 def _print_status(st: dict) -> None:
     print(f"rtcd {st['instance']}  config {st['config']}"
           + ("  (simulated)" if st.get("simulated") else ""))
@@ -107,6 +125,9 @@ def _print_status(st: dict) -> None:
         print(f"reconstructor: no model reported (process {state or 'absent'})")
     else:
         print(f"reconstructor {st['reconstructor']}")
+    setup = st.get("setup")
+    if isinstance(setup, dict):     # what a dataset recorded through this rtcd records
+        print(_setup_line(setup))
     age = st.get("seconds_since_frame")
     external = str(st.get("reconstructor", "")).startswith("external")
     if external and age is None:

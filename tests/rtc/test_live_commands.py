@@ -263,6 +263,15 @@ def test_status_without_a_controller_says_there_is_no_loop(capsys):
     st["processes"]["reconstructor"] = {"state": "failed", "pid": None, "restarts": 3}
     _print_status(st)
     assert "reconstructor: no model reported (process failed)" in capsys.readouterr().out
+    # what a dataset would be recorded against, which only --json showed
+    st["setup"] = {"dark": {"path": "/calib/dark.npy", "sha256": "ab"},
+                   "camera": {"driver": "ocam2k", "frame_rate_hz": 2000, "em_gain": 50,
+                              "binning": 2, "photons_per_count": None},
+                   "flats": {"woofer": None, "tweeter": {"path": "/calib/bmc_flat.npy"}}}
+    _print_status(st)
+    assert "setup: dark /calib/dark.npy  2000 frames/s  EM gain 50  binning 2  photons/count " \
+        "not set (camera.photons_per_count)  flats woofer none, tweeter /calib/bmc_flat.npy" \
+        in capsys.readouterr().out
 
 
 def test_status_shows_the_simulated_bench_s_strehl(capsys):
