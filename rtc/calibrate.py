@@ -45,7 +45,7 @@ from models.metadata import mode_description
 from models.preprocess import (PreprocessParams, Preprocessor, make_crop_centres,
                                pupil_fluxes, pupil_mask_from_images, suggest_norm_constant,
                                tip_tilt_signals)
-from streams import Reader, Stream, pid_alive
+from streams import Reader, Stream, StreamTimeout, pid_alive
 
 from .control import woofer_ramps
 from .procs.dm import CLIPPED_KEYWORD
@@ -130,6 +130,18 @@ test channels, s (they take a poke within milliseconds): the job's own timeout (
 on top of the camera's, so a job whose daemon had died took 20 s to fail."""
 
 
+CAMERA_CHECK_S = 0.25
+"""While a job waits for a camera frame, it looks this often whether the process that
+makes the camera stream still runs, s: the daemon dead, it used to wait the whole
+timeout (10 s) for a frame nothing would write."""
+
+
+class CameraGone(StreamTimeout):
+    """The process that writes the camera stream is not running: raised within
+    :data:`CAMERA_CHECK_S`, not after the timeout; a StreamTimeout for the callers that
+    handle the camera's timeout."""
+
+
 class CombinerGone(TimeoutError):
     """The DM process that would send a test channel's shape to the mirror is not running
     (the daemon died or stopped): raised at once, not after the timeout; a TimeoutError
@@ -209,12 +221,32 @@ class Poker:
         # exposing; on the instrument see HARDWARE_SETTLE), so the first frame used is
         # start + settle + 1 (a frame the camera skipped only makes it later)
         while self.cam.last_cnt0 < start + self.settle:
-            self.cam.wait(self.timeout_s)
+            self._camera_frame(copy=False)
         self.frame[:] = 0
         for _ in range(self.average):
-            self.frame += self.cam.read(self.timeout_s, out=self.buf)
+            self.frame += self._camera_frame(copy=True)
         self.frames_used += self.settle + self.average
         return self.frame / self.average
+
+    def _camera_frame(self, copy: bool):
+        """The camera's next frame (a copy in ``self.buf`` with ``copy``, else its cnt0)
+        within the Poker's timeout, StreamTimeout after it; CameraGone as soon as the
+        process that made the camera stream (its ownerPID) is seen not to run."""
+        end = time.monotonic() + self.timeout_s
+        while True:
+            wait = max(1e-3, min(CAMERA_CHECK_S, end - time.monotonic()))
+            try:
+                return self.cam.read(wait, out=self.buf) if copy else self.cam.wait(wait)
+            except StreamTimeout:
+                if time.monotonic() >= end:
+                    raise StreamTimeout(self.cam.name, f"no new frame within "
+                                        f"{self.timeout_s:g} s (cnt0 = "
+                                        f"{self.cam.stream.cnt0})") from None
+                pid = _gone_owner(self.cam.stream)
+                if pid is not None:
+                    raise CameraGone(self.cam.name, f"no new frame: the process that "
+                                     f"writes it (pid {pid}) is not running (rtcd stopped "
+                                     "or died?)") from None
 
     def clear(self, timeout_s: float | None = None) -> None:
         """Zero both test channels, then wait (up to ``timeout_s``, default the Poker's)

@@ -532,6 +532,20 @@ def test_rtcctl_settle_waits_out_the_cameras_delay(shm_dir, capsys):
             assert f"the zeros on {n}disp02" in warning and \
                 f"its DM process (pid {dead}, which made {n}disp_src) is not running" in \
                 warning, warning
+        # the camera's process gone too: told within a quarter second, not after the
+        # timeout (10 s on the instrument) for a frame nothing will write
+        from rtc.calibrate import CameraGone
+        cam.header["ownerPID"] = dead
+        poker = Poker("camwfs", "dm01", "dm00", settle=1, timeout_s=5.0)
+        t0 = time.monotonic()
+        with pytest.raises(CameraGone, match=rf"camwfs.*the process that writes it \(pid "
+                                             rf"{dead}\) is not running"):
+            try:
+                poker.measure()
+            except BaseException:
+                poker.close(failing=True)
+                raise
+        assert time.monotonic() - t0 < 1.0
     finally:
         stop.set()
         th.join(5)
