@@ -199,7 +199,7 @@ class Poker:
                     pid = _gone_owner(src)
                     if pid is not None:
                         gone.append(f"{what.format(ch.name)}: its DM process (pid {pid}, "
-                                    f"which made {src.name}) is not running")
+                                    f"which writes {src.name}) is not running")
                         break
                     check_owner = now + 0.01
                 if now > end:
@@ -231,7 +231,7 @@ class Poker:
     def _camera_frame(self, copy: bool):
         """The camera's next frame (a copy in ``self.buf`` with ``copy``, else its cnt0)
         within the Poker's timeout, StreamTimeout after it; CameraGone as soon as the
-        process that made the camera stream (its ownerPID) is seen not to run."""
+        process that writes the camera stream (:func:`_gone_owner`) is seen not to run."""
         end = time.monotonic() + self.timeout_s
         while True:
             wait = max(1e-3, min(CAMERA_CHECK_S, end - time.monotonic()))
@@ -287,8 +287,14 @@ class Poker:
 
 
 def _gone_owner(stream: Stream) -> int | None:
-    """The pid of the process that made ``stream`` (its header's ownerPID) when that
-    process no longer runs; None when it runs or is not recorded."""
+    """The pid of the process that writes ``stream`` when that process no longer runs;
+    None when it runs or is not known. The writer is the one its frames record
+    (semWritePID: another program may write a stream it did not make, and a milk
+    stream outlives its creator), else, for a stream never written, the header's
+    ownerPID."""
+    writers = {int(p) for p in stream.sem_write_pid if p > 0}
+    if writers:
+        return None if any(pid_alive(p) for p in writers) else min(writers)
     pid = int(stream.header["ownerPID"])
     return pid if pid > 0 and not pid_alive(pid) else None
 

@@ -411,6 +411,27 @@ def _dead_pid() -> int:
     return p.pid
 
 
+def test_a_stream_is_gone_when_its_writers_are_not_its_maker(shm_dir):
+    """A stream another program writes (a milk stream outlives its creator; MagAO-X's
+    camera may write one it did not make) is not taken for gone because its maker
+    exited: the writers its frames record decide, the maker only for a stream never
+    written."""
+    from rtc.calibrate import _gone_owner
+    from streams import Stream
+    s = Stream.create("gone_probe", (2, 2), np.float32)
+    try:
+        dead = _dead_pid()
+        assert _gone_owner(s) is None                      # made here, never written
+        s.header["ownerPID"] = dead
+        assert _gone_owner(s) == dead                      # never written, maker gone
+        s.write(np.ones((2, 2), np.float32))               # written by a live process
+        assert _gone_owner(s) is None
+        s.sem_write_pid[:] = dead                          # its only writer gone
+        assert _gone_owner(s) == dead
+    finally:
+        s.destroy()
+
+
 def test_a_job_stopping_on_an_error_waits_for_the_zeros_a_second_at_most(shm_dir, capsys,
                                                                          monkeypatch):
     """Combiners whose processes run but which do not take the zeros (stuck): a job
@@ -440,7 +461,7 @@ def test_a_job_stopping_on_an_error_waits_for_the_zeros_a_second_at_most(shm_dir
         poker = Poker("camwfs", "dm01", "dm00", timeout_s=10)
         t0 = time.monotonic()
         with pytest.raises(CombinerGone, match=r"the zeros on dm01disp02 .*its DM process "
-                                               rf"\(pid {dead}, which made dm01disp_src\) is "
+                                               rf"\(pid {dead}, which writes dm01disp_src\) is "
                                                r"not running; nor the zeros on dm00disp02"):
             poker.clear()
         assert time.monotonic() - t0 < 2
@@ -514,8 +535,9 @@ def test_rtcctl_settle_waits_out_the_cameras_delay(shm_dir, capsys):
         stop.set()
         th.join(5)
         dead = _dead_pid()
-        for src in srcs.values():
+        for src in srcs.values():       # their writer (and maker) gone
             src.header["ownerPID"] = dead
+            src.sem_write_pid[:] = dead
         capsys.readouterr()
         t0 = time.monotonic()
         with pytest.raises(StreamTimeout, match=r"camwfs.*no new frame within 0\.5 s"):
@@ -530,12 +552,12 @@ def test_rtcctl_settle_waits_out_the_cameras_delay(shm_dir, capsys):
         warning = capsys.readouterr().err
         for n in ("dm01", "dm00"):
             assert f"the zeros on {n}disp02" in warning and \
-                f"its DM process (pid {dead}, which made {n}disp_src) is not running" in \
+                f"its DM process (pid {dead}, which writes {n}disp_src) is not running" in \
                 warning, warning
         # the camera's process gone too: told within a quarter second, not after the
         # timeout (10 s on the instrument) for a frame nothing will write
         from rtc.calibrate import CameraGone
-        cam.header["ownerPID"] = dead
+        cam.sem_write_pid[:] = dead
         poker = Poker("camwfs", "dm01", "dm00", settle=1, timeout_s=5.0)
         t0 = time.monotonic()
         with pytest.raises(CameraGone, match=rf"camwfs.*the process that writes it \(pid "
