@@ -48,7 +48,9 @@ Files written to ``--out`` (rank 0 only):
     the exported model with its metadata (unless ``--no-export``).
 
 Under ``torchrun`` each process trains on its ``DistributedSampler`` share
-with ``--batch-size`` samples per step (gloo on CPU, nccl with CUDA).
+with ``--batch-size`` samples per step (gloo on CPU, nccl with CUDA). Only
+rank 0 reads ``--out``: the others get the checkpoint and the best model from
+it, so the machines of a multi-node run need not share it.
 """
 
 from __future__ import annotations
@@ -233,6 +235,30 @@ class _Dist:
         out = [None] * self.world
         dist.all_gather_object(out, obj)
         return out
+
+    def from_main(self, read):
+        """``read()`` run by rank 0 alone, its result (or the error it raised) given to
+        every rank: only rank 0 reads ``--out``, so the ranks of another machine need
+        not see the same folder, and all of them start from the one checkpoint."""
+        result = error = None
+        if self.main:
+            try:
+                result = read()
+            except (Exception, SystemExit) as exc:    # raised again on every rank below
+                error = exc
+        if self.enabled:
+            box = [(result, None if error is None else (type(error), str(error)))]
+            dist.broadcast_object_list(box, src=0)
+            if not self.main:
+                result, sent = box[0]
+                if sent is not None:
+                    try:
+                        error = sent[0](sent[1])
+                    except Exception:  # noqa: BLE001 - a type not built from its message
+                        error = RuntimeError(f"rank 0: {sent[0].__name__}: {sent[1]}")
+        if error is not None:
+            raise error
+        return result
 
     def barrier(self) -> None:
         if self.enabled:
@@ -481,6 +507,20 @@ def dataset_identity(data: ChunkedDataset) -> dict:
     return identity
 
 
+def _check_same_data_on_ranks(d, identity: dict, args) -> None:
+    """ValueError on every rank unless all of them read the same dataset (each machine
+    reads ``--data`` from its own disk: a copy short of a chunk, or of another
+    recording, would make them train on other splits and wait for each other)."""
+    import hashlib
+    mine = hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()
+    digests = d.gather(mine)
+    other = [r for r, h in enumerate(digests) if h != digests[0]]
+    if other:
+        raise ValueError(f"--data {_data_name(args)}: rank(s) {other} read another dataset "
+                         f"than rank 0 (chunks, screens, geometry, optics or dark differ): "
+                         f"give every machine the same copy")
+
+
 def same_dataset(saved: dict, identity: dict) -> bool:
     """Whether a checkpoint's dataset identity is ``identity`` (one saved before the
     optics were part of it is compared without them)."""
@@ -537,8 +577,9 @@ def train(argv=None) -> int:
         d.close()
 
 
-def _train(args, d: _Dist) -> int:
-    ckpt_path = os.path.join(args.out, "checkpoint.pt")
+def _read_out(args, ckpt_path: str):
+    """Rank 0's look at ``--out``: refuse one that holds a run (without ``--resume`` or
+    ``--overwrite``), make it, and read the checkpoint to resume from (None if none)."""
     if not args.resume and not args.overwrite:
         held = [f for f in ("checkpoint.pt", "model.pt") if
                 os.path.exists(os.path.join(args.out, f))]
@@ -547,17 +588,26 @@ def _train(args, d: _Dist) -> int:
                              f"--resume continues it, --overwrite starts again there, or "
                              f"choose another --out")
     os.makedirs(args.out, exist_ok=True)
-    checkpoint = None
+    if not (args.resume and os.path.exists(ckpt_path)):
+        return None
+    try:
+        checkpoint = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # noqa: BLE001 - truncated, garbage, another format
+        raise ValueError(f"{ckpt_path}: cannot read the checkpoint ({type(exc).__name__}"
+                         f": {str(exc)[:200]}); restore it, delete it to start "
+                         f"again, or train without --resume") from None
+    if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
+        raise SystemExit(f"{ckpt_path}: not an rtcd training checkpoint")
+    return checkpoint
+
+
+def _train(args, d: _Dist) -> int:
+    ckpt_path = os.path.join(args.out, "checkpoint.pt")
+    # rank 0 reads --out and every rank resumes from what it read: under torchrun on
+    # several machines their folders may differ (node-local, or a stale earlier run)
+    checkpoint = d.from_main(lambda: _read_out(args, ckpt_path))
     if args.resume:
-        if os.path.exists(ckpt_path):
-            try:
-                checkpoint = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-            except Exception as exc:  # noqa: BLE001 - truncated, garbage, another format
-                raise ValueError(f"{ckpt_path}: cannot read the checkpoint ({type(exc).__name__}"
-                                 f": {str(exc)[:200]}); restore it, delete it to start "
-                                 f"again, or train without --resume") from None
-            if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
-                raise SystemExit(f"{ckpt_path}: not an rtcd training checkpoint")
+        if checkpoint is not None:
             for key in _RUN_ARGS:
                 saved = checkpoint["args"].get(key, getattr(args, key))
                 if getattr(args, key) not in (None, saved):
@@ -580,6 +630,7 @@ def _train(args, d: _Dist) -> int:
                          f"training, {len(val_idx)} validation and {len(test_idx)} test "
                          f"frames; each needs at least one (give at least 4 frames)")
     identity = dataset_identity(data)
+    _check_same_data_on_ranks(d, identity, args)
     if checkpoint is not None:
         saved = checkpoint["data"]
         if saved["n_frames"] != len(data):
@@ -776,13 +827,22 @@ def _train(args, d: _Dist) -> int:
 def _finish(args, d: _Dist, test_set: FrameDataset, modes: dict, training_info: dict) -> None:
     """Test-set score of the best model and its ONNX export."""
     best_path = os.path.join(args.out, "model.pt")
-    d.barrier()
-    model, info = load_model(best_path, map_location=d.device)
+    held = {}
+
+    def read_best():        # rank 0's model.pt, sent to the ranks of other machines
+        held["model"], held["info"] = load_model(best_path)
+        return (held["model"].config, held["model"].state_dict(),
+                held["info"]["training"].get("epoch"))
+
+    config, state, best_epoch = d.from_main(read_best)
+    model = held["model"] if "model" in held else UNetReconstructor.from_config(config, state)
+    model.to(d.device)      # where _evaluate puts the test frames (cuda:LOCAL_RANK)
     test_loss, test_rms = _evaluate(model, test_set, d, args)
     _log(d, f"test: loss {test_loss:.4f} RMS {test_rms:.2f} nm ({len(test_set)} samples, "
-            f"best epoch {info['training'].get('epoch')})")
+            f"best epoch {best_epoch})")
     if d.main:
-        _write_results(args, model, info, test_set, modes, training_info, test_loss, test_rms)
+        _write_results(args, model, held["info"], test_set, modes, training_info, test_loss,
+                       test_rms)
     # every rank leaves together: a rank that tears its process group down while rank 0
     # is still exporting aborts in gloo's threads
     d.barrier()

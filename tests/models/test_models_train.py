@@ -148,27 +148,40 @@ def _free_port():
 @pytest.mark.parametrize("emphasis", [False, True])
 def test_ddp_two_cpu_processes_on_gloo(dataset, tmp_path, emphasis):
     out = tmp_path / "ddp"
-    extra = []
+    entry = ["-m", "models.train"]
     if emphasis:
         size = np.linalg.norm(ChunkedDataset(dataset).coeffs, axis=1)
         extra = ["--emphasis", f"{np.median(size):.4f}", "0.5"]
+        # rank 1 runs as on another machine, with an --out of its own that holds junk
+        # where a checkpoint would be: only rank 0 reads (and writes) --out
+        entry = [os.path.join(REPO_ROOT, "tests", "models", "train_rank_out.py")]
+        other = tmp_path / "ddp.rank1"
+        other.mkdir()
+        (other / "checkpoint.pt").write_text("junk")
+    else:
+        extra = []
     env = dict(os.environ, PYTHONPATH=REPO_ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""),
                OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes=1", "--nproc_per_node=2",
            "--master_addr=127.0.0.1", f"--master_port={_free_port()}",
-           "-m", "models.train", "--data", dataset, "--out", str(out), "--epochs", "2",
+           *entry, "--data", dataset, "--out", str(out), "--epochs", "2",
            "--batch-size", "16", *TINY, *extra]
     res = subprocess.run(cmd, cwd=REPO_ROOT, env=env, capture_output=True, text=True,
                          timeout=120)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     # only rank 0 prints progress and writes files
     assert res.stdout.count("epoch 2/2 done") == 1, res.stdout
+    assert res.stdout.count("exported") == 1, res.stdout
     ckpt = torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=False)
     assert len(ckpt["ranks"]) == 2
     # each rank saw half of the 180 samples: 6 batches of 16 per epoch
     assert ckpt["step"] == 12
-    assert (out / "model.onnx").exists()
+    for name in ("model.onnx", "test.json", "history.json", "losses.png"):
+        assert (out / name).exists(), name
     assert not list(out.glob("*.tmp"))
+    if emphasis:
+        assert sorted(os.listdir(other)) == ["checkpoint.pt"]
+        assert (other / "checkpoint.pt").read_text() == "junk"
 
 
 def test_dropout_can_be_set_for_a_fine_tuning(dataset, tmp_path, capsys):
@@ -304,3 +317,47 @@ def test_an_instrument_sets_dark_goes_into_the_models_made_of_it(tmp_path):
     with pytest.raises(ValueError, match="camera.photons_per_count"):
         _run(counts, tmp_path / "faint", "--epochs", "1", "--magnitude-range", "0", "5")
     assert not (tmp_path / "faint" / "model.pt").exists()
+
+
+def test_the_best_model_is_scored_on_the_training_device(dataset, tmp_path, monkeypatch):
+    """_finish scores model.pt where the test frames go (cuda:LOCAL_RANK on a GPU; the
+    "meta" device stands in for it here): it was left on the CPU, so a GPU run met a
+    device mismatch in the test-set score, after all its epochs."""
+    import argparse
+    import models.train as mt
+    out = tmp_path / "run"
+    assert _run(dataset, out, "--epochs", "1", "--no-export") == 0
+    d = mt._Dist("cpu")
+    d.device = torch.device("meta")
+    seen = {}
+
+    def evaluate(model, data, dist, args):
+        seen["device"] = next(model.parameters()).device
+        return 1.0, 1.0
+
+    monkeypatch.setattr(mt, "_evaluate", evaluate)
+    monkeypatch.setattr(mt, "_write_results", lambda *a: seen.setdefault("written", True))
+    mt._finish(argparse.Namespace(out=str(out)), d, [0] * 3, {}, {})
+    assert seen == {"device": torch.device("meta"), "written": True}
+
+
+def test_rank_0s_error_and_data_check_reach_every_rank(monkeypatch):
+    """What rank 0 raised reading --out is raised on the others (not a wait for a rank
+    that has left); ranks that read other copies of --data are refused by name."""
+    import argparse
+    import models.train as mt
+    d = mt._Dist("cpu")
+    d.rank, d.world, d.enabled = 1, 2, True
+    monkeypatch.setattr(mt.dist, "broadcast_object_list",
+                        lambda box, src: box.__setitem__(0, (None, (ValueError, "--out x"))))
+    with pytest.raises(ValueError, match="--out x"):
+        d.from_main(lambda: pytest.fail("only rank 0 reads"))
+    monkeypatch.setattr(mt.dist, "broadcast_object_list",
+                        lambda box, src: box.__setitem__(0, ({"epoch": 3}, None)))
+    assert d.from_main(lambda: pytest.fail("only rank 0 reads")) == {"epoch": 3}
+    args = argparse.Namespace(data=["data/a"])
+    monkeypatch.setattr(d, "gather", lambda obj: [obj, obj])
+    mt._check_same_data_on_ranks(d, {"chunks": [["c0.npz", 10]]}, args)
+    monkeypatch.setattr(d, "gather", lambda obj: [obj, "another", obj])
+    with pytest.raises(ValueError, match=r"rank\(s\) \[1\] read another dataset"):
+        mt._check_same_data_on_ranks(d, {"chunks": [["c0.npz", 10]]}, args)
