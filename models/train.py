@@ -48,9 +48,10 @@ Files written to ``--out`` (rank 0 only):
     the exported model with its metadata (unless ``--no-export``).
 
 Under ``torchrun`` each process trains on its ``DistributedSampler`` share
-with ``--batch-size`` samples per step (gloo on CPU, nccl with CUDA). Only
-rank 0 reads ``--out``: the others get the checkpoint and the best model from
-it, so the machines of a multi-node run need not share it.
+with ``--batch-size`` samples per step (gloo on CPU, nccl with CUDA on
+``cuda:LOCAL_RANK``): N processes step on N x ``--batch-size`` samples at the
+same ``--lr``. Only rank 0 reads ``--out``: the others get the checkpoint and
+the best model from it, so the machines of a multi-node run need not share it.
 """
 
 from __future__ import annotations
@@ -762,16 +763,21 @@ def _train(args, d: _Dist) -> int:
                 optimizer.step()
                 step += 1
                 batches_run += 1
-                loss_sum += loss.item() * len(x)
+                batch_loss = loss.item() * len(x)
+                loss_sum += batch_loss
                 loss_n += len(x)
+                # one all-reduce: whether a rank was signalled, and the loss of the batch
+                # of all ranks (what one process stepping on them all would print)
+                signalled, batch_loss, batch_n = d.sum([1.0 if stop["signal"] else 0.0,
+                                                        batch_loss, float(len(x))])
                 if d.main and ((b + 1) % args.log_every == 0 or b + 1 == len(batches)):
                     rate = (time.perf_counter() - t0) / max(1, b + 1 - batch_start)
                     print(f"epoch {epoch + 1}/{args.epochs} batch {b + 1}/{len(batches)} "
-                          f"loss {loss.item():.4f} lr {scheduler.get_last_lr()[0]:.3e} "
+                          f"loss {batch_loss / batch_n:.4f} lr {scheduler.get_last_lr()[0]:.3e} "
                           f"{1e3 * rate:.1f} ms/batch", flush=True)
                 requested = (args.stop_after_batches is not None
                              and batches_run >= args.stop_after_batches)
-                interrupted = d.sum([1.0 if stop["signal"] else 0.0])[0] > 0
+                interrupted = signalled > 0
                 if b + 1 < len(batches) and (requested or interrupted
                                              or (b + 1) % args.checkpoint_every == 0):
                     save_checkpoint(epoch, b + 1, [loss_sum, loss_n])

@@ -145,8 +145,14 @@ def _free_port():
         return s.getsockname()[1]
 
 
+def _progress_losses(text):
+    """(epoch, batch, loss) of each progress line."""
+    return [(w[1], w[3], float(w[5])) for w in (line.split() for line in text.splitlines())
+            if len(w) > 5 and w[0] == "epoch" and w[2] == "batch"]
+
+
 @pytest.mark.parametrize("emphasis", [False, True])
-def test_ddp_two_cpu_processes_on_gloo(dataset, tmp_path, emphasis):
+def test_ddp_two_cpu_processes_on_gloo(dataset, tmp_path, emphasis, capsys):
     out = tmp_path / "ddp"
     entry = ["-m", "models.train"]
     if emphasis:
@@ -159,7 +165,7 @@ def test_ddp_two_cpu_processes_on_gloo(dataset, tmp_path, emphasis):
         other.mkdir()
         (other / "checkpoint.pt").write_text("junk")
     else:
-        extra = []
+        extra = ["--dropout", "0", "0", "0"]      # no dropout: compared with one process
     env = dict(os.environ, PYTHONPATH=REPO_ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""),
                OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes=1", "--nproc_per_node=2",
@@ -182,6 +188,23 @@ def test_ddp_two_cpu_processes_on_gloo(dataset, tmp_path, emphasis):
     if emphasis:
         assert sorted(os.listdir(other)) == ["checkpoint.pt"]
         assert (other / "checkpoint.pt").read_text() == "junk"
+        return
+    # two processes of 16 samples a step train as one process of 32 (the same batches,
+    # gradients averaged over them), and report the same losses, progress lines included
+    capsys.readouterr()
+    single = tmp_path / "single"
+    assert _run(dataset, single, "--epochs", "2", "--batch-size", "32", "--no-export",
+                *extra) == 0
+    one = _final_state(single)
+    for key, value in one["state_dict"].items():
+        torch.testing.assert_close(ckpt["state_dict"][key], value, rtol=1e-5, atol=1e-6)
+    for key in ("train_loss", "val_loss", "val_rms_nm"):
+        assert ckpt["history"][key] == pytest.approx(one["history"][key], rel=1e-5), key
+    test = [json.loads((o / "test.json").read_text()) for o in (out, single)]
+    assert test[0]["test_loss"] == pytest.approx(test[1]["test_loss"], rel=1e-5)
+    lines, reference = _progress_losses(res.stdout), _progress_losses(capsys.readouterr().out)
+    assert [w[:2] for w in lines] == [w[:2] for w in reference] and len(lines) == 6
+    assert [w[2] for w in lines] == pytest.approx([w[2] for w in reference], abs=2e-4)
 
 
 def test_dropout_can_be_set_for_a_fine_tuning(dataset, tmp_path, capsys):
