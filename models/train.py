@@ -607,6 +607,10 @@ def _train(args, d: _Dist) -> int:
     # rank 0 reads --out and every rank resumes from what it read: under torchrun on
     # several machines their folders may differ (node-local, or a stale earlier run)
     checkpoint = d.from_main(lambda: _read_out(args, ckpt_path))
+    if d.enabled:       # which machine that is (torchrun's c10d rendezvous picks it)
+        import socket
+        _log(d, f"{d.world} processes ({dist.get_backend()}): rank 0, on "
+                f"{socket.gethostname()}, reads and writes {os.path.abspath(args.out)}")
     if args.resume:
         if checkpoint is not None:
             for key in _RUN_ARGS:

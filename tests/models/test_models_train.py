@@ -178,6 +178,7 @@ def test_ddp_two_cpu_processes_on_gloo(dataset, tmp_path, emphasis, capsys):
     # only rank 0 prints progress and writes files
     assert res.stdout.count("epoch 2/2 done") == 1, res.stdout
     assert res.stdout.count("exported") == 1, res.stdout
+    assert res.stdout.count("2 processes (gloo): rank 0, on ") == 1, res.stdout
     ckpt = torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=False)
     assert len(ckpt["ranks"]) == 2
     # each rank saw half of the 180 samples: 6 batches of 16 per epoch
