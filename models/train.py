@@ -200,6 +200,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # ------------------------------------------------------------- distributed
+def cuda_index(local_rank: int, visible: int) -> int:
+    """The CUDA device of the process of ``local_rank`` among the ``visible`` ones: its
+    local rank where each process sees all the node's GPUs (torchrun), the one it sees
+    where a scheduler gives each process its own (SLURM's --gpus-per-task=1 leaves one
+    visible device, and cuda:LOCAL_RANK would not exist on ranks above 0)."""
+    if visible < 1:
+        raise SystemExit("--device cuda: no CUDA device is visible to this process")
+    if visible == 1:
+        return 0
+    if local_rank >= visible:
+        raise SystemExit(f"LOCAL_RANK {local_rank}: this process sees {visible} CUDA devices "
+                         f"(0-{visible - 1}); start at most {visible} processes a machine "
+                         "(torchrun --nproc_per_node) or give each its own device")
+    return local_rank
+
+
 class _Dist:
     """Rank, world size and collective helpers; trivial in a single process."""
 
@@ -211,8 +227,9 @@ class _Dist:
         if use_cuda and not torch.cuda.is_available():
             raise SystemExit("--device cuda: CUDA is not available")
         if use_cuda:
-            torch.cuda.set_device(self.local_rank)
-            self.device = torch.device("cuda", self.local_rank)
+            index = cuda_index(self.local_rank, torch.cuda.device_count())
+            torch.cuda.set_device(index)
+            self.device = torch.device("cuda", index)
         else:
             self.device = torch.device("cpu")
         self.enabled = self.world > 1
@@ -276,23 +293,30 @@ def _log(d: _Dist, msg: str) -> None:
 
 
 # ------------------------------------------------------------------ states
-def _rng_state() -> dict:
+def _rng_state(device: torch.device) -> dict:
+    """The generators' states; of CUDA, the training device's alone (all the machine's
+    GPUs' states were saved, which started a CUDA context on each for a CPU run and made
+    a resume on a machine with fewer GPUs fail)."""
     state = {"torch": torch.get_rng_state(), "python": random.getstate(),
              "numpy": [v.tolist() if isinstance(v, np.ndarray) else v
                        for v in np.random.get_state()]}
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
+    if device.type == "cuda":
+        state["cuda_device"] = torch.cuda.get_rng_state(device)
     return state
 
 
-def _set_rng_state(state: dict) -> None:
+def _set_rng_state(state: dict, device: torch.device) -> None:
     torch.set_rng_state(state["torch"])
     py = state["python"]
     random.setstate((py[0], tuple(py[1]), py[2]))
     npy = state["numpy"]
     np.random.set_state((npy[0], np.asarray(npy[1], dtype=np.uint32), *npy[2:]))
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+    if device.type == "cuda":
+        if "cuda_device" in state:
+            torch.cuda.set_rng_state(state["cuda_device"], device)
+        elif "cuda" in state and device.index is not None \
+                and device.index < len(state["cuda"]):     # a checkpoint of before
+            torch.cuda.set_rng_state(state["cuda"][device.index], device)
 
 
 def _atomic_save(obj, path: str) -> None:
@@ -675,7 +699,7 @@ def _train(args, d: _Dist) -> int:
         history, best = checkpoint["history"], checkpoint["best_val_loss"]
         states = checkpoint["ranks"]
         if len(states) == d.world:
-            _set_rng_state(states[d.rank]["rng"])
+            _set_rng_state(states[d.rank]["rng"], d.device)
             partial = list(states[d.rank]["partial"])
         else:
             _log(d, f"resume: checkpoint from {len(states)} processes, running {d.world}: "
@@ -710,7 +734,7 @@ def _train(args, d: _Dist) -> int:
     previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
 
     def save_checkpoint(next_epoch, next_batch, loss_partial):
-        states = d.gather({"rng": _rng_state(), "partial": loss_partial})
+        states = d.gather({"rng": _rng_state(d.device), "partial": loss_partial})
         if d.main:
             _atomic_save({
                 "format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION,

@@ -385,3 +385,15 @@ def test_rank_0s_error_and_data_check_reach_every_rank(monkeypatch):
     monkeypatch.setattr(d, "gather", lambda obj: [obj, "another", obj])
     with pytest.raises(ValueError, match=r"rank\(s\) \[1\] read another dataset"):
         mt._check_same_data_on_ranks(d, {"chunks": [["c0.npz", 10]]}, args)
+
+
+def test_each_process_takes_a_cuda_device_it_can_see():
+    """cuda:LOCAL_RANK was taken as it is: a scheduler that gives each process its own GPU
+    (SLURM's --gpus-per-task=1: one visible device) failed on every rank above 0."""
+    from models.train import cuda_index
+    assert [cuda_index(r, 4) for r in range(4)] == [0, 1, 2, 3]      # torchrun on a node
+    assert [cuda_index(r, 1) for r in range(4)] == [0, 0, 0, 0]      # one GPU each
+    with pytest.raises(SystemExit, match=r"LOCAL_RANK 2: this process sees 2 CUDA devices"):
+        cuda_index(2, 2)
+    with pytest.raises(SystemExit, match="no CUDA device is visible"):
+        cuda_index(0, 0)
