@@ -48,6 +48,16 @@ def file_sha256(path) -> str | None:
         return None
 
 
+def load_npy_sha256(path) -> tuple[np.ndarray, str]:
+    """``(array, sha256 hex of the file)`` of a .npy file, both from one read of its
+    bytes (so the digest names the very array loaded, even if the file is replaced in
+    between). OSError / ValueError as ``open`` and ``numpy.load`` raise them."""
+    import io
+    with open(path, "rb") as f:
+        raw = f.read()
+    return np.load(io.BytesIO(raw), allow_pickle=False), hashlib.sha256(raw).hexdigest()
+
+
 def matrix_sha256(matrix: np.ndarray) -> str:
     """SHA-256 of a matrix, independent of its dtype and memory layout.
 

@@ -524,18 +524,15 @@ def check_resumed_setup(out_dir: str, before: dict, camera: dict, flats: dict,
 
 def _read_dark(path: str, source: str):
     """(dark frame, sha256 of its file) of a .npy dark; ValueError naming ``source``."""
-    import hashlib
-    import io
+    from models.metadata import load_npy_sha256
     try:
-        with open(path, "rb") as f:
-            raw = f.read()
-        dark = np.load(io.BytesIO(raw), allow_pickle=False)
+        dark, sha = load_npy_sha256(path)
     except (OSError, ValueError, EOFError) as exc:
         raise ValueError(f"{source}: not a readable .npy dark frame ({exc})") from None
     if dark.ndim != 2 or dark.dtype.kind not in "biuf" or not np.all(np.isfinite(dark)):
         raise ValueError(f"{source}: a dark must be a 2-D frame of finite counts, got "
                          f"{dark.dtype} {list(dark.shape)}")
-    return dark, hashlib.sha256(raw).hexdigest(), path, source
+    return dark, sha, path, source
 
 
 def _set_dark(out_dir: str, before, there: list, given, shape, warnings: list):

@@ -17,14 +17,13 @@ are turned by the daemon into an open loop.
 
 from __future__ import annotations
 
-import hashlib
-import io
 import logging
 import time
 
 import numpy as np
 
 from drivers.base import DriverError, SimDMDriver
+from models.metadata import load_npy_sha256
 from streams import Reader, Stream, StreamError, StreamNotFound
 
 from ..worker import TimingRing, Worker
@@ -88,11 +87,8 @@ class DMWorker(Worker):
             self.channels.append(s)
         self.flat_sha256 = None
         if d.get("flat"):    # the bias the mirror rests at, under every other channel
-            with open(d["flat"], "rb") as f:    # its sha256 names the shape written
-                raw = f.read()
-            self.flat_sha256 = hashlib.sha256(raw).hexdigest()
-            self.channels[0].write(np.load(io.BytesIO(raw), allow_pickle=False)
-                                   .astype(np.float32))
+            flat, self.flat_sha256 = load_npy_sha256(d["flat"])   # names the shape written
+            self.channels[0].write(flat.astype(np.float32))
             log.info("flat %s written to %s", d["flat"], self.channels[0].name)
         self.loop_index = (self.cfg["controller"]["tweeter_channel"] if self.which == "tweeter"
                            else self.cfg["controller"]["tip_tilt"]["woofer_channel"])

@@ -14,8 +14,6 @@ between two frames. A bad file is refused and the old model keeps running.
 
 from __future__ import annotations
 
-import hashlib
-import io
 import logging
 import os
 import time
@@ -24,7 +22,7 @@ import numpy as np
 
 from drivers.base import worth_logging
 from models.errors import ModelError
-from models.metadata import frame_shape_problem
+from models.metadata import frame_shape_problem, load_npy_sha256
 from models.model_files import external_data_locations, model_sha256
 from models.onnx_backend import check_output, load_reconstructor
 from models.preprocess import Preprocessor, pupil_fluxes
@@ -158,10 +156,7 @@ class ReconstructorWorker(Worker):
         dark_file = self.cfg["reconstructor"]["dark"]
         sha = warning = None
         if dark_file:
-            with open(dark_file, "rb") as f:      # the sha256 of the very bytes subtracted
-                raw = f.read()
-            dark = np.load(io.BytesIO(raw), allow_pickle=False)
-            sha = hashlib.sha256(raw).hexdigest()
+            dark, sha = load_npy_sha256(dark_file)     # the sha256 of the bytes subtracted
             warning = dark_mismatch_warning(params.dark, dark, dark_file, key, path)
             params = params.replace(dark=dark)
         try:
