@@ -238,6 +238,7 @@ class Daemon:
         try:
             result = self._dispatch(ident, req_id, cmd, args)
         except protocol.CommandError as exc:
+            _log_refusal(cmd, {"code": exc.code, "message": str(exc)})
             self._reply(ident, protocol.reply_error(req_id, exc.code, str(exc)))
             return
         except Exception as exc:  # noqa: BLE001 - the daemon must keep serving
@@ -453,9 +454,9 @@ class Daemon:
         for wid, (ident, req_id, deadline, name, cmd, _) in list(self._pending.items()):
             if now > deadline:
                 del self._pending[wid]
-                self._reply(ident, protocol.reply_error(req_id, "timeout",
-                                                        f"the {name} process did not answer "
-                                                        f"'{cmd}' in time"))
+                why = f"the {name} process did not answer '{cmd}' in time"
+                _log_refusal(cmd, {"code": "timeout", "message": why})
+                self._reply(ident, protocol.reply_error(req_id, "timeout", why))
 
     # ------------------------------------------------------------------ workers
     def _on_worker(self, ident: bytes, data: bytes) -> None:
@@ -519,6 +520,8 @@ class Daemon:
             if pending[4] == "swap" and isinstance(msg.get("result"), dict):
                 self._warn_of_other_optics(msg["result"])
                 self._warn_of_a_slow_model(msg["result"])
+        else:
+            _log_refusal(pending[4], msg.get("error"))
         msg["id"] = req_id
         self._reply(ident_c, msg)
 
@@ -966,6 +969,17 @@ class Daemon:
 
 
 _DEFERRED = object()
+
+
+def _log_refusal(cmd: str, error) -> None:
+    """A command refused, failed or timed out goes into rtcd's log as a warning (the
+    changes it makes are logged; an attempted bad swap or a refused loop close left no
+    trace in a night's log). Queries that only read are not logged."""
+    if cmd in ("status", "ping"):
+        return
+    error = error if isinstance(error, dict) else {}
+    log.warning("command %s refused (%s): %s", cmd, error.get("code", "error"),
+                error.get("message", ""))
 
 MAX_RECORD_FRAMES = 10 ** 9
 """Frames one recording may ask for (about six days at 2 kHz; memory limits it first)."""

@@ -160,6 +160,10 @@ def test_bad_model_refused_on_swap_and_loop_keeps_running(rtcd_factory, assets, 
     assert st["reconstructor"] == assets["model"]
     assert st["loop"] == "closed"
     assert st["processes"]["controller"]["frames"] > before
+    # each refusal is in rtcd's log, the one a process answered as the daemon's own
+    log = d.logs()
+    assert "command swap refused (bad_value): " in log and "garbage.onnx" in log, log
+    assert "7 modes, the loop controls 20" in log and "/dev/null is not a regular" in log
 
 
 def test_bad_commands_are_refused_with_reasons(rtcd_factory, assets, tmp_path):
