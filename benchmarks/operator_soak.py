@@ -278,18 +278,24 @@ def latency_report(polls: list) -> dict:
 
 
 def log_report(path: str) -> dict:
-    """rtcd's WARNING/ERROR/Traceback lines, counted by their text with numbers as N."""
+    """rtcd's WARNING/ERROR/Traceback lines, counted by their text with numbers as N;
+    the refused commands' lines (rtcd logs each refusal: the run's bad-file swaps
+    among them) apart, as ``refused_command_lines``."""
     kinds = collections.Counter()
     first = {}
+    refused = 0
     with open(path, errors="replace") as f:
         for line in f:
             if not re.search(r" (WARNING|ERROR|CRITICAL) |Traceback", line):
+                continue
+            if re.search(r" WARNING .*command \S+ refused \(", line):
+                refused += 1
                 continue
             text = line.strip().split(" ", 2)[-1]
             key = re.sub(r"\d+(\.\d+)?", "N", text)[:200]
             kinds[key] += 1
             first.setdefault(key, text[:300])
-    return {"warning_or_error_lines": sum(kinds.values()),
+    return {"warning_or_error_lines": sum(kinds.values()), "refused_command_lines": refused,
             "kinds": [{"count": n, "first": first[k]} for k, n in kinds.most_common()]}
 
 

@@ -50,3 +50,15 @@ def test_strehl_recovery_is_timed_from_the_reply_to_the_cnn_s_settled_level():
     assert s["settled_by_model"]["cnn.onnx"]["median"] == 0.9
     assert s["recovery"]["loop close"] == {"n": 1, "recovered": 1, "seconds_median": 3.0,
                                            "seconds_max": 3.0}
+
+
+def test_the_logs_refusals_are_counted_apart_from_its_warnings(tmp_path):
+    """rtcd logs each refused command; the soak's deliberate bad swaps are not warnings
+    of trouble."""
+    log = tmp_path / "rtcd.log"
+    log.write_text("2026-12-25 10:00:00 WARNING rtcd: command swap refused (bad_value): x.onnx\n"
+                   "2026-12-25 10:00:01 INFO rtcd: gain 0.4\n"
+                   "2026-12-25 10:00:02 WARNING rtcd.camera: no camera frame for 1.0 s\n")
+    got = _soak().log_report(str(log))
+    assert got["refused_command_lines"] == 1 and got["warning_or_error_lines"] == 1
+    assert "no camera frame" in got["kinds"][0]["first"]
