@@ -478,6 +478,7 @@ class Daemon:
         if kind == "ready":
             c.state = "running"
             c.last_status = msg
+            c.note_counters(msg)
             if c.role == "reconstructor" and msg.get("model_sha256") \
                     and not c.spec.get("model_sha256"):
                 # the file it runs: a restarted one refuses that file rewritten meanwhile
@@ -489,6 +490,7 @@ class Daemon:
                 # sent before the controller applied the daemon's open: the loop is open
                 msg["loop"], msg["loop_scheduled"] = "open", None
             c.last_status = msg
+            c.note_counters(msg)
             c.note_frames(msg.get("frames"), c.last_seen)
             if msg.get("tripped") and c.role == "dm":
                 # the loop ran away: its commands, which saturate the mirror, go too (the
@@ -779,8 +781,16 @@ class Daemon:
                 "dropped": {"reconstructor": rec.get("missed"),
                             "controller": ctl.get("missed"),
                             "camera_skipped": cam.get("skipped")},
+                # since rtcd started: over restarts and reset-stats (a night's count)
+                "dropped_total": {"reconstructor": self._total("reconstructor", "missed"),
+                                  "controller": self._total("controller", "missed"),
+                                  "camera_skipped": self._total("camera", "skipped")},
                 "processes": procs, "streams": self.streams, "events": self.events[-10:],
                 "setup": self._setup(procs)}
+
+    def _total(self, name: str, key: str):
+        c = self.sup.children.get(name)
+        return None if c is None else c.counter_total(key)
 
     def _setup(self, procs: dict) -> dict:
         """What a dataset recorded through this rtcd is recorded against (``rtcctl

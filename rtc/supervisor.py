@@ -19,6 +19,12 @@ RATE_WINDOW_S = 3.0
 """The frame rate in status is measured over about this many seconds."""
 
 
+COUNTERS = ("missed", "skipped")
+"""The frames a process's status counts as dropped (the reconstructor's and the
+controller's ``missed``, the camera's ``skipped``), kept over its lifetimes by
+:meth:`Child.note_counters` for status's ``dropped_total``."""
+
+
 @dataclass
 class Child:
     """One supervised process."""
@@ -37,6 +43,27 @@ class Child:
     pids: list = field(default_factory=list)
     killed: bool = False         # SIGKILLed while being stopped (rtcctl restart)
     rate_samples: list = field(default_factory=list)   # (monotonic s, frames) of recent statuses
+    counted: dict = field(default_factory=dict)   # COUNTERS: the last value reported
+    counted_before: dict = field(default_factory=dict)   # COUNTERS: earlier lifetimes' sums
+
+    def note_counters(self, status: dict) -> None:
+        """Keep :data:`COUNTERS` over the process's restarts and `rtcctl reset-stats`
+        (each starts a process's own count at 0 again): a count lower than the last
+        one reported adds the last one to what came before."""
+        for key in COUNTERS:
+            v = status.get(key)
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                continue
+            last = self.counted.get(key, 0)
+            if v < last:
+                self.counted_before[key] = self.counted_before.get(key, 0) + last
+            self.counted[key] = v
+
+    def counter_total(self, key: str):
+        """``key`` counted since rtcd started (None before the process reported it)."""
+        if key not in self.counted:
+            return None
+        return self.counted_before.get(key, 0) + self.counted[key]
 
     def note_frames(self, frames, now: float) -> None:
         """Keep the frame counts of the last few seconds' statuses (for a recent rate)."""

@@ -138,7 +138,11 @@ def _print_status(st: dict) -> None:
     sched = (st["processes"].get("controller") or {}).get("loop_scheduled")
     if sched:
         print(f"loop {sched['state']} scheduled at frame {sched['at_frame']}")
-    print(f"dropped {st['dropped']}")
+    total = st.get("dropped_total")
+    if isinstance(total, dict) and total != st["dropped"]:
+        print(f"dropped {st['dropped']}  since rtcd started {total}")
+    else:
+        print(f"dropped {st['dropped']}")
     print(f"{'process':<14} {'state':<9} {'pid':>7} {'frames':>9} {'restarts':>8}  notes")
     for name, p in st["processes"].items():
         notes = []

@@ -133,6 +133,23 @@ def test_status_reports_every_process(rtcd_factory, assets, tmp_path):
     rec = st["processes"]["reconstructor"]
     assert rec["n_modes"] == 20 and rec["realtime"]["threads"] == 1
     assert st["processes"]["tweeter"]["driver"]["driver"] == "SimDMDriver"
+    # nothing restarted: the night's count is the processes' own
+    assert st["dropped_total"] == st["dropped"] and st["dropped"]["controller"] is not None
+
+
+def test_dropped_frames_are_totalled_over_restarts_and_resets():
+    """status's counts of dropped frames start again at 0 with each restart and
+    `rtcctl reset-stats`; dropped_total keeps them over the night."""
+    from rtc.supervisor import Child
+    c = Child("reconstructor", "reconstructor", {})
+    assert c.counter_total("missed") is None
+    for missed in (0, 3, 5):
+        c.note_counters({"missed": missed})
+    c.note_counters({"missed": 0})            # restarted (or reset-stats)
+    c.note_counters({"missed": 2, "frames": 10, "skipped": True})
+    assert c.counter_total("missed") == 7 and c.counter_total("skipped") is None
+    c.note_counters({"missed": 1})
+    assert c.counter_total("missed") == 8
 
 
 def test_bad_model_refused_on_swap_and_loop_keeps_running(rtcd_factory, assets, tmp_path):

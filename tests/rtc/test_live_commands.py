@@ -272,6 +272,9 @@ def test_status_without_a_controller_says_there_is_no_loop(capsys):
     assert "setup: dark /calib/dark.npy  2000 frames/s  EM gain 50  binning 2  photons/count " \
         "not set (camera.photons_per_count)  flats woofer none, tweeter /calib/bmc_flat.npy" \
         in capsys.readouterr().out
+    st["dropped_total"] = {"reconstructor": 4}          # a restart since: both said
+    _print_status(st)
+    assert "dropped 0  since rtcd started {'reconstructor': 4}" in capsys.readouterr().out
 
 
 def test_status_shows_the_simulated_bench_s_strehl(capsys):
