@@ -18,3 +18,14 @@ def shm_dir(monkeypatch):
     monkeypatch.setenv("MILK_SHM_DIR", d)
     yield d
     shutil.rmtree(d, ignore_errors=True)
+
+
+@pytest.fixture(autouse=True)
+def _private_runtime_dir(monkeypatch):
+    """Every test's default runtime directory is its own (RTCD_RUNTIME_DIR): tests that
+    build a daemon or a client without one made /tmp/rtcd-<uid> and left it behind. A
+    test's own setting (rtc_env's, monkeypatch) still wins."""
+    d = tempfile.mkdtemp(prefix="rtcd-run-")
+    monkeypatch.setenv("RTCD_RUNTIME_DIR", d)
+    yield d
+    shutil.rmtree(d, ignore_errors=True)
