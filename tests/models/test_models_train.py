@@ -168,9 +168,11 @@ def test_ddp_two_cpu_processes_on_gloo(dataset, tmp_path, emphasis, capsys):
         extra = ["--dropout", "0", "0", "0"]      # no dropout: compared with one process
     env = dict(os.environ, PYTHONPATH=REPO_ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""),
                OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    # torchrun's logs in the test's folder (its default, a torchelastic_* folder in /tmp,
+    # was left behind by every run)
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes=1", "--nproc_per_node=2",
            "--master_addr=127.0.0.1", f"--master_port={_free_port()}",
-           *entry, "--data", dataset, "--out", str(out), "--epochs", "2",
+           f"--log-dir={tmp_path / 'torchrun_logs'}", *entry, "--data", dataset, "--out", str(out), "--epochs", "2",
            "--batch-size", "16", *TINY, *extra]
     res = subprocess.run(cmd, cwd=REPO_ROOT, env=env, capture_output=True, text=True,
                          timeout=120)
