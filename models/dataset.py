@@ -143,19 +143,20 @@ class ChunkedDataset:
         self.n_frames = int(self._starts[-1])
         self.coeffs = np.concatenate(self._coeffs).astype(np.float32, copy=False)
         self.flux = np.concatenate(self._flux).astype(np.float64)
-        self.optics = _recorded_optics(directory, files[0])
+        record = _read_record(directory)     # dataset.json, read once for all below
+        self.optics = _recorded_optics(record, files[0])
         """The simulated bench's recorded settings (``bench``), or None if not recorded."""
-        self.dark, self.dark_record, self.flux_units = _recorded_dark(directory)
+        self.dark, self.dark_record, self.flux_units = _recorded_dark(directory, record)
         """The dark the raw frames were recorded against (float32 (H, W), or None), its
         ``dark`` record in dataset.json, and the unit of ``flux``."""
-        self.em_gain = np.full(self.n_frames, _recorded_em_gain(directory, self.optics))
+        self.em_gain = np.full(self.n_frames, _recorded_em_gain(record, self.optics))
         """Per frame, the EM gain the camera recorded it at (the instrument's record,
         the simulated bench's ``emccd_gain``; 1 where not recorded): > 1 puts the EM
         register's excess noise into :func:`photon_noise`."""
         if self.dark is not None and self.dark.shape != tuple(frame_shape):
             raise ValueError(f"{directory}: its dark is {list(self.dark.shape)} pixels, its "
                              f"frames {list(frame_shape)}")
-        _check_recorded_frames(directory, files, self.n_frames)
+        _check_recorded_frames(directory, record, files, self.n_frames)
 
     def _scan(self, path: str):
         try:
@@ -408,16 +409,22 @@ def em_gain_of(data, index: int) -> float:
     return 1.0 if gains is None else float(gains[index])
 
 
-def _recorded_em_gain(directory: str, optics: dict | None) -> float:
-    """The EM gain a set's frames were recorded at: its dataset.json's ``camera``
-    record's ``em_gain`` (``rtcctl dataset``, as the OCAM2K's driver reported it), else
-    the simulated bench's recorded ``emccd_gain``, else 1 (unknown: no excess noise)."""
+def _read_record(directory: str) -> dict | None:
+    """A set's ``dataset.json`` as a dict, or None (none, unreadable, not an object)."""
     try:
         with open(os.path.join(directory, "dataset.json")) as f:
             record = json.load(f)
-        gain = (record.get("camera") or {}).get("em_gain")
-    except (OSError, ValueError, AttributeError):
-        gain = None
+    except (OSError, ValueError):
+        return None
+    return record if isinstance(record, dict) else None
+
+
+def _recorded_em_gain(record: dict | None, optics: dict | None) -> float:
+    """The EM gain a set's frames were recorded at: its dataset.json's ``camera``
+    record's ``em_gain`` (``rtcctl dataset``, as the OCAM2K's driver reported it), else
+    the simulated bench's recorded ``emccd_gain``, else 1 (unknown: no excess noise)."""
+    camera = (record or {}).get("camera")
+    gain = camera.get("em_gain") if isinstance(camera, dict) else None
     if gain is None and isinstance(optics, dict):
         gain = optics.get("emccd_gain")
     try:
@@ -427,18 +434,13 @@ def _recorded_em_gain(directory: str, optics: dict | None) -> float:
     return gain if np.isfinite(gain) and gain > 0 else 1.0
 
 
-def _recorded_dark(directory: str):
+def _recorded_dark(directory: str, record: dict | None):
     """(dark or None, its record, flux units) from a set's ``dataset.json``:
     :data:`rtc.dataset.DARK_FILE`'s frame when ``dark`` names it (its sha256 checked),
     and ``flux_units``; without the record, photons (the simulated bench's), or counts
     for ``rtcctl dataset``'s record of a version before it (its ``flux`` and ``settle``,
     no ``bench``)."""
-    try:
-        with open(os.path.join(directory, "dataset.json")) as f:
-            record = json.load(f)
-    except (OSError, ValueError):
-        return None, None, "photons"
-    if not isinstance(record, dict):
+    if record is None:
         return None, None, "photons"
     units = record.get("flux_units")
     if units is None:
@@ -464,17 +466,13 @@ def _recorded_dark(directory: str):
     return np.asarray(frame, np.float32), dark, units
 
 
-def _check_recorded_frames(directory: str, files: list, n_frames: int) -> None:
+def _check_recorded_frames(directory: str, record: dict | None, files: list,
+                           n_frames: int) -> None:
     """ValueError when the chunks hold fewer frames than the set's ``dataset.json`` says
     it was made with: a chunk lost or deleted. The 60/15/25 split depends on the number
     of frames, so frames once held out would be trained on and scored as held out. More
     frames than recorded (a set being extended by a later run) are taken."""
-    try:
-        with open(os.path.join(directory, "dataset.json")) as f:
-            record = json.load(f)
-    except (OSError, ValueError):
-        return
-    frames = record.get("frames") if isinstance(record, dict) else None
+    frames = (record or {}).get("frames")
     if isinstance(frames, bool) or not isinstance(frames, int) or n_frames >= frames:
         return
     missing = ""
@@ -495,16 +493,12 @@ def _check_recorded_frames(directory: str, files: list, n_frames: int) -> None:
                      "dataset.json away to use the chunks as they are")
 
 
-def _recorded_optics(directory: str, first_chunk: str) -> dict | None:
+def _recorded_optics(record: dict | None, first_chunk: str) -> dict | None:
     """The ``bench`` record of a set: its ``dataset.json``'s (``rtcd dataset``), else
     its first chunk's ``condition``'s (``rtcd loop-dataset``), else None."""
-    try:
-        with open(os.path.join(directory, "dataset.json")) as f:
-            bench = json.load(f).get("bench")
-        if isinstance(bench, dict):
-            return bench
-    except (OSError, ValueError, AttributeError):
-        pass
+    bench = (record or {}).get("bench")
+    if isinstance(bench, dict):
+        return bench
     try:
         with np.load(first_chunk, allow_pickle=False) as z:
             if "condition" not in z.files:

@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 
-from drivers.base import FRAME_TIMEOUT_FLOOR_S, CameraTimeout, DriverError, worth_logging
+from drivers.base import CameraTimeout, DriverError, worth_logging
 from streams import Stream
 
 from ..worker import TimingRing, Worker
@@ -58,8 +58,7 @@ class CameraWorker(Worker):
         try:
             # a few frame periods of the driver's current rate (a fixed 0.1 s timed out
             # every read of an OCAM2K run slower than 10 frames/s)
-            frame = self.driver.read(timeout_s=getattr(self.driver, "frame_timeout_s",
-                                                       FRAME_TIMEOUT_FLOOR_S))
+            frame = self.driver.read(timeout_s=self.driver.frame_timeout_s)
         except CameraTimeout as exc:
             # the driver's words (the frame grabber timed out, the same frame again): the
             # camera process said nothing while the camera sent no frame
